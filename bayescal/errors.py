@@ -1,0 +1,30 @@
+"""The project's own errors. The CLI prints each as one line and exits with its code."""
+
+from __future__ import annotations
+
+
+class BayescalError(Exception):
+    """Base class: a problem the user can fix. ``exit_code`` is what the CLI returns."""
+
+    exit_code = 2
+
+
+class InputError(BayescalError, ValueError):
+    """Bad input: a file, a row, an option. The message names where and what to do.
+
+    ``InputError("no numeric columns", path="s.csv", line=3, hint="pass --columns")``
+    reads ``s.csv:3: no numeric columns; pass --columns``.
+    """
+
+    def __init__(self, what: str, path=None, line: int | None = None, hint: str | None = None):
+        self.what, self.path, self.line, self.hint = what, path, line, hint
+        where = ""
+        if path is not None:
+            where = f"{path}:{line}: " if line is not None else f"{path}: "
+        super().__init__(where + what + (f"; {hint}" if hint else ""))
+
+
+class NotConverged(BayescalError):
+    """The fit did not converge; the message says what was tried and what to do."""
+
+    exit_code = 1

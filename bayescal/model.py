@@ -1,0 +1,153 @@
+"""The sensor model ``c = A (r - b)``, ``A = M · diag(1/k)``, and its three gauges.
+
+The norm ``|A (r - b)|`` fixes only ``AᵀA`` (6 numbers) and ``b`` (3), so ``M``
+needs a gauge. Every gauge is a flat parameter vector ``theta`` whose first three
+entries are the offset ``b``:
+
+==============  =====================================================  ======
+gauge           theta                                                  size
+==============  =====================================================  ======
+``triangular``  ``b (3), k (3), m_yx, m_zx, m_zy``; M unit lower-tri.   9
+``symmetric``   ``b (3), A_xx, A_xy, A_xz, A_yy, A_yz, A_zz``           9
+``diagonal``    ``b (3), k (3)``; M = I                                 6
+==============  =====================================================  ======
+
+Whatever the gauge, :func:`derived` reports the same four quantities: ``offset``
+``b``, ``scale`` ``k``, ``misalignment`` ``M`` (unit diagonal, so that
+``A = M · diag(1/k)`` with ``k_i = 1/A_ii``) and ``matrix`` ``A``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+GAUGES = ("triangular", "symmetric", "diagonal")
+
+PARAM_NAMES = {
+    "triangular": ["b_x", "b_y", "b_z", "k_x", "k_y", "k_z", "m_yx", "m_zx", "m_zy"],
+    "symmetric": ["b_x", "b_y", "b_z", "A_xx", "A_xy", "A_xz", "A_yy", "A_yz", "A_zz"],
+    "diagonal": ["b_x", "b_y", "b_z", "k_x", "k_y", "k_z"],
+}
+
+AXES = ("x", "y", "z")
+
+# Entries of M that are free (not fixed to 0 or 1 by the gauge), as (row, col).
+FREE_MISALIGNMENT = {
+    "triangular": [(1, 0), (2, 0), (2, 1)],
+    "symmetric": [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)],
+    "diagonal": [],
+}
+
+_SYM_INDEX = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
+
+
+def check_gauge(gauge: str) -> str:
+    if gauge not in GAUGES:
+        raise ValueError(f"unknown model {gauge!r}: choose one of {', '.join(GAUGES)}")
+    return gauge
+
+
+def n_params(gauge: str) -> int:
+    return len(PARAM_NAMES[check_gauge(gauge)])
+
+
+def matrix(theta, gauge: str, xp=None):
+    """``A(theta)`` as a 3×3 array (``xp`` = numpy or jax.numpy; inferred)."""
+    xp = xp or _xp(theta)
+    if gauge == "symmetric":
+        a = theta[3:9]
+        return xp.stack(
+            [
+                xp.stack([a[0], a[1], a[2]]),
+                xp.stack([a[1], a[3], a[4]]),
+                xp.stack([a[2], a[4], a[5]]),
+            ]
+        )
+    inv_k = 1.0 / theta[3:6]
+    if gauge == "diagonal":
+        return xp.diag(inv_k)
+    if gauge == "triangular":
+        one, zero = xp.ones_like(theta[0]), xp.zeros_like(theta[0])
+        m = xp.stack(
+            [
+                xp.stack([one, zero, zero]),
+                xp.stack([theta[6], one, zero]),
+                xp.stack([theta[7], theta[8], one]),
+            ]
+        )
+        return m * inv_k[None, :]
+    raise ValueError(f"unknown model {gauge!r}: choose one of {', '.join(GAUGES)}")
+
+
+def residuals(theta, readings, field, gauge: str, xp=None):
+    """Radial residuals ``|A (r_i - b)| - F`` for every reading."""
+    xp = xp or _xp(theta)
+    a = matrix(theta, gauge, xp)
+    c = (readings - theta[:3]) @ a.T
+    return xp.sqrt(xp.sum(c * c, axis=-1)) - field
+
+
+def derived(theta, gauge: str, xp=None) -> dict:
+    """``offset``, ``scale``, ``misalignment`` and ``matrix`` from ``theta``."""
+    xp = xp or _xp(theta)
+    a = matrix(theta, gauge, xp)
+    diag = xp.diagonal(a)
+    scale = 1.0 / diag
+    misalignment = a * scale[None, :]
+    return {"offset": theta[:3], "scale": scale, "misalignment": misalignment, "matrix": a}
+
+
+def derived_flat(theta, gauge: str, xp=None):
+    """:func:`derived` as one flat vector (3 + 3 + 9 + 9 = 24), for the delta method."""
+    xp = xp or _xp(theta)
+    d = derived(theta, gauge, xp)
+    return xp.concatenate([d["offset"], d["scale"], d["misalignment"].ravel(), d["matrix"].ravel()])
+
+
+def unflatten_derived(flat) -> dict:
+    flat = np.asarray(flat)
+    return {
+        "offset": flat[0:3],
+        "scale": flat[3:6],
+        "misalignment": flat[6:15].reshape(3, 3),
+        "matrix": flat[15:24].reshape(3, 3),
+    }
+
+
+def theta_from(offset, a, gauge: str) -> np.ndarray:
+    """The parameter vector of ``gauge`` whose ``AᵀA`` equals that of ``a``.
+
+    ``a`` may be any invertible 3×3 matrix (for instance from an algebraic
+    ellipsoid fit); only ``AᵀA`` is kept, which is all the data determines.
+    For ``diagonal`` the off-diagonal part of ``AᵀA`` is dropped.
+    """
+    check_gauge(gauge)
+    b = np.asarray(offset, dtype=float).reshape(3)
+    s = np.asarray(a, dtype=float).T @ np.asarray(a, dtype=float)
+    s = 0.5 * (s + s.T)
+    if gauge == "diagonal":
+        return np.concatenate([b, 1.0 / np.sqrt(np.diag(s))])
+    if gauge == "symmetric":
+        w, v = np.linalg.eigh(s)
+        root = (v * np.sqrt(np.clip(w, 1e-300, None))) @ v.T
+        return np.concatenate([b, [root[i, j] for i, j in _SYM_INDEX]])
+    # triangular: S = LᵀL with L lower triangular, via a Cholesky of the reversed matrix.
+    p = np.eye(3)[::-1]
+    upper = np.linalg.cholesky(p @ s @ p).T
+    low = p @ upper @ p
+    k = 1.0 / np.diag(low)
+    m = low * k[None, :]
+    return np.concatenate([b, k, [m[1, 0], m[2, 0], m[2, 1]]])
+
+
+def apply(readings, offset, a) -> np.ndarray:
+    """Calibrated readings ``c_i = A (r_i - b)``, row by row."""
+    return (np.asarray(readings, dtype=float) - np.asarray(offset, dtype=float)) @ np.asarray(a, dtype=float).T
+
+
+def _xp(x):
+    if isinstance(x, np.ndarray) or np.isscalar(x):
+        return np
+    import jax.numpy as jnp
+
+    return jnp
