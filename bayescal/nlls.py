@@ -1,0 +1,156 @@
+"""Nonlinear least squares for the radial residual, with optimistix, and its Laplace covariance.
+
+The solve runs in normalised coordinates: readings centred by ``mu`` and divided
+by their spread ``s``, the field scaled to 1. Offsets in counts and coupling
+terms in radians differ by 10⁶ in size; after normalising every parameter is of
+order one, so one tolerance serves them all. :func:`to_normalised` and
+:func:`from_normalised` map parameter vectors between the two coordinates (an
+affine map, diagonal in each entry), so covariances transform as ``D Σ' D``.
+
+Importing this module imports jax (with float64 on); import it lazily.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+from . import model
+
+jax.config.update("jax_enable_x64", True)
+
+RTOL = 1e-10
+ATOL = 1e-12
+MAX_STEPS = 256
+
+
+@dataclass(frozen=True)
+class Normaliser:
+    """``r' = (r − mu) / s`` and ``F' = 1``."""
+
+    mu: np.ndarray
+    s: float
+    field: float
+
+    @classmethod
+    def of(cls, readings, field: float) -> "Normaliser":
+        r = np.asarray(readings, dtype=float)
+        mu = r.mean(axis=0)
+        s = float(np.sqrt(np.mean(np.sum((r - mu) ** 2, axis=1))))
+        return cls(mu, s if s > 0 else 1.0, float(field))
+
+    def readings(self, readings) -> np.ndarray:
+        return (np.asarray(readings, dtype=float) - self.mu) / self.s
+
+    def diag(self, gauge: str) -> np.ndarray:
+        """``D`` with ``theta = shift + D · theta'``."""
+        d = np.ones(model.n_params(gauge))
+        d[:3] = self.s
+        if gauge == "symmetric":
+            d[3:] = self.field / self.s
+        else:
+            d[3:6] = self.s / self.field
+        return d
+
+    def shift(self, gauge: str) -> np.ndarray:
+        out = np.zeros(model.n_params(gauge))
+        out[:3] = self.mu
+        return out
+
+    def to_normalised(self, theta, gauge: str) -> np.ndarray:
+        return (np.asarray(theta, dtype=float) - self.shift(gauge)) / self.diag(gauge)
+
+    def from_normalised(self, theta_n, gauge: str) -> np.ndarray:
+        return self.shift(gauge) + self.diag(gauge) * np.asarray(theta_n, dtype=float)
+
+
+def _residual_fn(gauge: str):
+    def fn(theta, args):
+        r, mask = args
+        return model.residuals(theta, r, 1.0, gauge) * mask
+
+    return fn
+
+
+@partial(jax.jit, static_argnames=("gauge", "max_steps"))
+def solve_normalised(theta0, readings, mask, gauge: str, max_steps: int = MAX_STEPS):
+    """Levenberg–Marquardt from ``theta0`` on normalised ``readings`` (rows with ``mask`` 0 ignored).
+
+    Returns ``(theta, converged, steps, cost)`` with ``cost = Σ mask·e²``; never
+    the optimistix ``Solution`` itself (it cannot leave ``jit``/``vmap``).
+    Works under ``jax.vmap`` over sensors (``throw=False``).
+    """
+    fn = _residual_fn(gauge)
+    solver = optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL)
+    sol = optx.least_squares(fn, solver, theta0, args=(readings, mask), max_steps=max_steps, throw=False)
+    e = fn(sol.value, (readings, mask))
+    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
+    return sol.value, ok, sol.stats["num_steps"], jnp.sum(e * e)
+
+
+@partial(jax.jit, static_argnames=("gauge",))
+def jacobian_normalised(theta, readings, mask, gauge: str):
+    """``J = ∂e/∂theta'`` (n×p) at ``theta`` in normalised coordinates."""
+    fn = _residual_fn(gauge)
+    return jax.jacfwd(lambda t: fn(t, (readings, mask)))(theta)
+
+
+@dataclass
+class Solve:
+    """One nonlinear fit: ``theta`` in sensor units and what came with it."""
+
+    theta: np.ndarray
+    converged: bool
+    steps: int
+    cost: float  # Σ e² in normalised units (field = 1)
+    start: str
+
+
+def solve(readings, field: float, gauge: str, theta0, start: str = "", norm: Normaliser | None = None) -> Solve:
+    """Fit ``theta`` (sensor units) from ``theta0`` (sensor units)."""
+    norm = norm or Normaliser.of(readings, field)
+    r = jnp.asarray(norm.readings(readings))
+    th0 = jnp.asarray(norm.to_normalised(theta0, gauge))
+    th, ok, steps, cost = solve_normalised(th0, r, jnp.ones(len(r)), gauge)
+    return Solve(norm.from_normalised(np.asarray(th), gauge), bool(ok), int(steps), float(cost), start)
+
+
+def laplace(theta, readings, field: float, gauge: str, norm: Normaliser | None = None):
+    """``(cov, sigma)``: ``σ̂² (JᵀJ)⁻¹`` in sensor units and σ̂ in field units.
+
+    σ̂² = Σe² / (n − p). An undetermined direction gives a huge or infinite
+    variance rather than an error; the caller reads it as "undetermined".
+    """
+    norm = norm or Normaliser.of(readings, field)
+    r = jnp.asarray(norm.readings(readings))
+    th_n = norm.to_normalised(theta, gauge)
+    mask = jnp.ones(len(r))
+    jac = np.asarray(jacobian_normalised(jnp.asarray(th_n), r, mask, gauge))
+    e = np.asarray(model.residuals(th_n, np.asarray(r), 1.0, gauge))
+    n, p = jac.shape
+    sigma2 = float(e @ e) / max(n - p, 1)
+    cov_n = sigma2 * _inverse_psd(jac.T @ jac)
+    d = norm.diag(gauge)
+    return cov_n * np.outer(d, d), float(np.sqrt(sigma2)) * field
+
+
+def _inverse_psd(h: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric PSD matrix; directions with no information get infinite variance."""
+    w, v = np.linalg.eigh(0.5 * (h + h.T))
+    tiny = w.max() * 1e-14 if w.max() > 0 else 1.0
+    inv_w = np.where(w > tiny, 1.0 / np.where(w > tiny, w, 1.0), np.inf)
+    with np.errstate(invalid="ignore"):
+        out = (v * inv_w) @ v.T
+    # a direction with infinite variance makes every parameter it touches infinite
+    bad = ~np.isfinite(inv_w)
+    if bad.any():
+        touched = np.any(np.abs(v[:, bad]) > 1e-8, axis=1)
+        out[touched, :] = np.inf
+        out[:, touched] = np.inf
+        out[np.ix_(touched, touched)] = np.inf
+    return out
