@@ -89,7 +89,8 @@ class Calibration:
             },
         }
         for k, v in self.extra.items():
-            out[k] = _plain(v)
+            if not k.startswith("_"):  # "_..." keys are in-memory only (report lines, arviz objects)
+                out[k] = _plain(v)
         return out
 
     @classmethod

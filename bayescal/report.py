@@ -46,6 +46,6 @@ def summary(cal) -> str:
         from .quality import advice
 
         lines.append(f"  WARNING: {advice(cal.undetermined)}")
-    for extra in cal.extra.get("report_lines", []):
+    for extra in cal.extra.get("_report_lines", []):
         lines.append(extra)
     return "\n".join(lines)
