@@ -125,7 +125,12 @@ def derived_uncertainty(theta, cov, gauge: str) -> dict:
     var = np.einsum("ja,ab,jb->j", g, finite_cov, g)
     touches_inf = np.any((np.abs(g) > 0) & inf_param[None, :], axis=1)
     sd = np.where(touches_inf, np.inf, np.sqrt(np.clip(var, 0, None)))
-    return _model.unflatten_derived(sd)
+    out = _model.unflatten_derived(sd)
+    fixed = np.ones((3, 3), bool)
+    for i, j in _model.FREE_MISALIGNMENT[gauge]:
+        fixed[i, j] = False
+    out["misalignment"][fixed] = 0.0  # exactly 0 where the gauge fixes the entry (not 1e-17 of rounding)
+    return out
 
 
 def _starts(r, field, gauge, ols):

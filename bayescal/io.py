@@ -4,7 +4,7 @@ Every problem is an :class:`~bayescal.errors.InputError` naming the file and the
 line. With ``skip_bad_rows=True`` unparsable rows are skipped and counted
 instead (``Readings.skipped``, ``Readings.skipped_lines``).
 
-Recognised column names (case-insensitive): ``ax ay az`` (accelerometer),
+Recognised column names (case-insensitive; units in a name are ignored, so ``x_gauss`` is ``x``): ``ax ay az`` (accelerometer),
 ``mx my mz`` (magnetometer), ``gx gy gz`` (gyro), ``x y z`` (one sensor), and a
 time column ``t``, ``time``, ``t_s``, ``t_host`` or ``timestamp``. Lines before
 the header that are not data (``Fs,50.00``) are kept as ``preamble``.
@@ -155,6 +155,18 @@ def _delimiter(line: str) -> str | None:
     return None
 
 
+_KNOWN = {n for t in TRIPLES.values() for n in t} | set(TIME_NAMES)
+
+
+def canonical_name(name: str) -> str:
+    """``"X_gauss"``, ``"ax [g]"``, ``"mx(uT)"`` -> ``"x"``, ``"ax"``, ``"mx"``: units in a name are ignored."""
+    n = re.sub(r"[\[(].*?[\])]", "", name).strip().lower()
+    if n in _KNOWN:
+        return n
+    head = re.split(r"[_ ]", n, maxsplit=1)[0]
+    return head if head in _KNOWN else n
+
+
 def _is_numeric_line(fields) -> bool:
     return bool(fields) and all(_NUM.match(f) for f in fields)
 
@@ -180,7 +192,7 @@ def _read_table(lines, path, cols, skip_bad_rows) -> Readings:
         raise InputError("no numeric rows after the header", path=path, line=header[0] + 1,
                          hint="the file holds a header only: record readings")
     if header is not None:
-        names = [n.lower() for n in _split(header[1], header[2])]
+        names = [canonical_name(n) for n in _split(header[1], header[2])]
         if header[2] != delim:
             raise InputError("the header and the first data row use different delimiters", path=path,
                              line=start + 1, hint="use one delimiter (comma) throughout")

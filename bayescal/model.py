@@ -83,7 +83,7 @@ def residuals(theta, readings, field, gauge: str, xp=None):
     """Radial residuals ``|A (r_i - b)| - F`` for every reading."""
     xp = xp or _xp(theta)
     a = matrix(theta, gauge, xp)
-    c = (readings - theta[:3]) @ a.T
+    c = (readings - theta[None, :3]) @ a.T
     return xp.sqrt(xp.sum(c * c, axis=-1)) - field
 
 
