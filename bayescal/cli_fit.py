@@ -21,6 +21,8 @@ def register(sub) -> None:
     p.add_argument("--skip-bad-rows", action="store_true", help="skip and count rows that cannot be parsed")
     p.add_argument("--out", default=None, help="write the calibration JSON here (atomically)")
     p.add_argument("--json", action="store_true", help="print the calibration JSON to stdout instead of the table")
+    p.add_argument("--plot", default=None, metavar="PNG",
+                   help="also write a summary figure (clouds before/after, residual histogram) as a PNG")
     p.set_defaults(func=run_fit)
 
     a = sub.add_parser("apply", help="write calibrated readings as CSV",
@@ -90,6 +92,10 @@ def run_fit(args) -> int:
         cal.quality["skipped_rows"] = readings.skipped
     if args.out:
         cal.save(args.out)
+    if args.plot:
+        from .plots import summary_figure
+
+        summary_figure(data, cal, source=Path(args.file).name, path=args.plot)
     if args.json:
         print(json.dumps(cal.to_json(), indent=2))
     else:
@@ -97,6 +103,8 @@ def run_fit(args) -> int:
         print(cal.summary())
         if args.out:
             print(f"calibration written to {args.out}")
+        if args.plot:
+            print(f"figure written to {args.plot}")
     if not cal.converged:
         print(f"bayescal fit: error: {args.file}: the fit did not converge"
               + (f" ({', '.join(cal.undetermined)} undetermined)" if cal.undetermined else "")
