@@ -1,0 +1,107 @@
+"""Issue 2: the fit / apply / simulate command line through main([...])."""
+
+import json
+
+import numpy as np
+import pytest
+
+from bayescal.cli import main
+from bayescal.simulate import simulate
+
+
+@pytest.fixture(scope="module")
+def accel_csv(tmp_path_factory):
+    p = tmp_path_factory.mktemp("s") / "accel.csv"
+    simulate("accel", n=600, noise=0.01, seed=21).to_csv(p)
+    return p
+
+
+def test_fit_prints_table_and_writes_calibration(accel_csv, tmp_path, capsys):
+    out = tmp_path / "cal.json"
+    assert main(["fit", str(accel_csv), "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    for word in ("offset b_x", "scale  k_z", "misalign M_zy", "residual", "converged: yes"):
+        assert word in text
+    cal = json.loads(out.read_text())
+    assert cal["format"] == "bayescal.calibration" and cal["version"] == 1
+    assert cal["sensor"] == "accel" and cal["model"] == "triangular"
+    assert cal["field"]["magnitude"] == 1.0
+    assert np.shape(cal["uncertainty"]["offset"]) == (3,)
+    assert np.shape(cal["uncertainty"]["misalignment"]) == (3, 3)
+    assert cal["uncertainty"]["misalignment"][0][1] == 0
+    assert cal["quality"]["residual_percent"] < cal["quality"]["residual_percent_raw"]
+    truth = json.loads(accel_csv.with_suffix(".truth.json").read_text())
+    assert np.allclose(cal["offset"], truth["offset"], atol=4 * np.max(cal["uncertainty"]["offset"]))
+
+
+def test_fit_json_to_stdout(accel_csv, capsys):
+    assert main(["fit", str(accel_csv), "--json", "--model", "diagonal", "--field", "9.81"]) == 0
+    cal = json.loads(capsys.readouterr().out)
+    assert cal["model"] == "diagonal" and cal["field"]["magnitude"] == 9.81
+    assert cal["misalignment"] == [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+
+
+def test_apply_round_trip(accel_csv, tmp_path, capsys):
+    cal = tmp_path / "cal.json"
+    assert main(["fit", str(accel_csv), "--out", str(cal)]) == 0
+    out = tmp_path / "calibrated.csv"
+    assert main(["apply", str(cal), str(accel_csv), "--out", str(out)]) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0] == "ax,ay,az"
+    c = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert c.shape == (600, 3)
+    assert abs(np.mean(np.linalg.norm(c, axis=1)) - 1) < 0.002
+
+
+def test_simulate_command(tmp_path, capsys):
+    out = tmp_path / "m.csv"
+    assert main(["simulate", "--sensor", "mag", "--n", "300", "--coverage", "band", "--out", str(out)]) == 0
+    assert out.with_suffix(".truth.json").exists()
+    assert np.loadtxt(out, delimiter=",", skiprows=1).shape == (300, 3)
+
+
+def test_cap_session_does_not_converge_and_names_parameters(tmp_path, capsys):
+    p = tmp_path / "cap.csv"
+    simulate("mag", n=1000, coverage="cap", seed=3).to_csv(p)
+    assert main(["fit", str(p)]) == 1
+    captured = capsys.readouterr()
+    assert "did not converge" in captured.err and "z-offset" in captured.err
+    assert "Traceback" not in captured.err
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["fit", "missing.csv"], "missing.csv: no such file"),
+    (["fit", "{accel}", "--sensor", "gyro"], "unknown --sensor 'gyro'"),
+    (["fit", "{accel}", "--model", "cubic"], "unknown --model 'cubic'"),
+    (["fit", "{accel}", "--columns", "0,1"], "--columns needs three columns"),
+    (["fit", "{accel}", "--field", "-1"], "field must be a positive number"),
+    (["fit", "{accel}", "--out", "/no/such/folder/cal.json"], "output folder does not exist"),
+    (["apply", "{accel}", "{accel}"], "not valid JSON"),
+])
+def test_bad_input_exit_2_one_line(argv, message, accel_csv, capsys):
+    argv = [a.replace("{accel}", str(accel_csv)) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_short_file_plane_and_stuck(tmp_path, capsys):
+    short = tmp_path / "short.csv"
+    short.write_text("x,y,z\n" + "1,2,3\n4,5,7\n" * 3)
+    assert main(["fit", str(short)]) == 2
+    assert "at least 10" in capsys.readouterr().err
+    flat = tmp_path / "flat.csv"
+    t = np.linspace(0, 2 * np.pi, 200)
+    np.savetxt(flat, np.c_[np.cos(t), np.sin(t), np.zeros_like(t)], delimiter=",", header="x,y,z", comments="")
+    assert main(["fit", str(flat)]) == 2
+    assert "rotate the sensor about a second axis" in capsys.readouterr().err
+    stuck = tmp_path / "stuck.csv"
+    np.savetxt(stuck, np.ones((50, 3)), delimiter=",", header="x,y,z", comments="")
+    assert main(["fit", str(stuck)]) == 2
+    assert "stuck" in capsys.readouterr().err
+
+
+def test_usage_error_exit_2(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["fit"])
+    assert e.value.code == 2
