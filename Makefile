@@ -19,7 +19,6 @@ venv: $(VENV)/.installed
 
 demo: venv
 	$(VENV)/bin/bayescal fit data/mpu9265_accel_full.csv --out /tmp/bayescal-demo-cal.json
-	@echo "calibration written to /tmp/bayescal-demo-cal.json"
 
 test: venv
 	$(PY) -m pytest -n 2 tests
