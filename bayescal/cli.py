@@ -13,6 +13,7 @@ import sys
 
 COMMAND_MODULES = [
     "bayescal.cli_fit",
+    "bayescal.cli_serial",
 ]
 
 
