@@ -128,6 +128,7 @@ class Alignment:
     converged: bool = True
     steps: int = 0
     undetermined: list = dc_field(default_factory=list)
+    extra: dict = dc_field(default_factory=dict, repr=False)  # in memory only (e.g. the joint fit's R·A_m sd)
 
     @property
     def rotation_vector_deg(self) -> np.ndarray:
@@ -274,6 +275,21 @@ def _describe_axis(v) -> str:
     return "the accelerometer direction (" + ", ".join(f"{c:+.2f}" for c in v) + ")"
 
 
+def rotation_undetermined(cov_r, max_sd_deg: float = MAX_SD_DEG) -> list[str]:
+    """Messages for the eigen-directions of a rotation covariance (rad²) whose sd exceeds ``max_sd_deg``."""
+    cov_r = np.asarray(cov_r, dtype=float)
+    wr, qr = np.linalg.eigh(np.where(np.isfinite(cov_r), cov_r, 0.0))
+    out = []
+    for k in range(3):
+        sd_k = float(np.degrees(np.sqrt(max(wr[k], 0.0))))
+        if sd_k > max_sd_deg:
+            out.append(
+                f"rotation about {_describe_axis(qr[:, k])} (sd {sd_k:.1f} deg): the accelerometer directions "
+                "span too little; tilt the board through more orientations (onto its sides and ends)"
+            )
+    return out
+
+
 def _laplace(ah, mh, rot, dip, max_sd_deg):
     """Covariance of ``(ε, I)`` (left perturbation ``exp([ε]×) R``), σ̂², residuals, undetermined directions.
 
@@ -290,15 +306,7 @@ def _laplace(ah, mh, rot, dip, max_sd_deg):
     cov = (q[:, ~null] * (sigma2 / w[~null])) @ q[:, ~null].T
     for k in np.flatnonzero(null):
         cov[np.abs(q[:, k]) > 1e-6, np.abs(q[:, k]) > 1e-6] = np.inf
-    undetermined = []
-    wr, qr = np.linalg.eigh(np.where(np.isfinite(cov[:3, :3]), cov[:3, :3], 0.0))
-    for k in range(3):
-        sd_k = float(np.degrees(np.sqrt(max(wr[k], 0.0))))
-        if sd_k > max_sd_deg:
-            undetermined.append(
-                f"rotation about {_describe_axis(qr[:, k])} (sd {sd_k:.1f} deg): the accelerometer directions "
-                "span too little; tilt the board through more orientations (onto its sides and ends)"
-            )
+    undetermined = rotation_undetermined(cov[:3, :3], max_sd_deg)
     for k in np.flatnonzero(null):
         if np.linalg.norm(q[:3, k]) > 0.5:
             undetermined.append(
