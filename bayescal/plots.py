@@ -381,10 +381,12 @@ def intervals(cal, *, truth=None, raw_unit=None, prob=None, title=None, path=Non
         handles.append(Line2D([], [], color=CAL_COLOUR, linewidth=3.5, label=f"posterior {prob:.0%} HDI"))
     if truth is not None:
         handles.append(Line2D([], [], color="k", linestyle="--", label="true value"))
-    fig.legend(handles=handles, loc="upper right", ncol=len(handles), fontsize=9, framealpha=0.9)
-    fig.suptitle(title or f"{_sensor_name(cal).capitalize()} parameters ({cal.model} model)", fontsize=13, x=0.02,
-                 ha="left")
-    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    top = 1 - 0.5 / figsize[1]  # room for the title and the legend, in inches
+    fig.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, 1 - 0.38 / figsize[1]), ncol=len(handles),
+               fontsize=9, framealpha=0.9)
+    fig.suptitle(title or f"{_sensor_name(cal).capitalize()} parameters ({cal.model} model)", fontsize=13,
+                 y=1 - 0.05 / figsize[1], va="top")
+    fig.tight_layout(rect=(0, 0, 1, top))
     return _finish(fig, path, dpi)
 
 
