@@ -38,6 +38,8 @@ import errno
 import fcntl
 import json
 import os
+import signal
+import threading
 import time
 import tty
 from pathlib import Path
@@ -202,10 +204,12 @@ def run(emu: Emulator, truth_path=None, duration: float | None = None, announce=
     """Stream ``emu`` on a new pseudo-terminal until ``duration`` s pass or Ctrl-C; returns counts.
 
     ``announce(path)`` is called once the terminal exists (and the truth file is
-    written); ``log(message)`` reports received calibration packets.
+    written); ``log(message)`` reports received calibration packets. SIGTERM
+    stops it like Ctrl-C.
     """
     from .motioncal import PacketReceiver
 
+    restore = _stop_on_sigterm()
     master, slave, path = open_pty()
     if truth_path is not None:
         write_truth(emu, truth_path)
@@ -269,8 +273,21 @@ def run(emu: Emulator, truth_path=None, duration: float | None = None, announce=
     finally:
         os.close(master)
         os.close(slave)
+        if restore is not None:
+            signal.signal(signal.SIGTERM, restore)
     return {"path": path, "lines": sent - dropped, "dropped": dropped, "elapsed": time.monotonic() - t0,
             "bad_packets": receiver.bad}
+
+
+def _stop_on_sigterm():
+    """SIGTERM ends the stream like Ctrl-C (main thread only); returns the old handler."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, handler)
 
 
 def write_truth(emu: Emulator, path) -> Path:

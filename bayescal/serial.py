@@ -64,7 +64,7 @@ MIN_SAMPLES_COVERED = 50
 
 _INT = re.compile(r"^[+-]?\d+$")
 _NUM = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
-_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.()/-]*$")
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_ .()\[\]/%^-]*$")
 _TAGGED = re.compile(r"^[A-Za-z][A-Za-z0-9]{0,11}:")  # Uni:, Cal1:, Ori: ... lines of the sketches
 _PROSE = re.compile(r"^[A-Za-z*][^,;\t]*[A-Za-z]{3,}[^,;\t]* [^,;\t]*$")  # "Wrote calibration", "Failed to find sensors"
 _ALIASES = {}
@@ -73,7 +73,8 @@ for _p, _words in (("a", ("acc", "accel", "a")), ("g", ("gyr", "gyro", "g")), ("
         for _ax in "xyz":
             for _sep in ("", "_", "."):
                 _ALIASES[f"{_w}{_sep}{_ax}"] = _p + _ax
-_KNOWN = set(RAW_COLUMNS) | {"x", "y", "z", "t", "time", "t_s", "timestamp", "time_s", "ms", "millis", "us"}
+_AXES = set(RAW_COLUMNS) | {"x", "y", "z"}
+_KNOWN = _AXES | {"t", "time", "t_s", "timestamp", "time_s", "ms", "millis", "us"}
 
 
 class DeviceError(BayescalError):
@@ -96,7 +97,20 @@ def _fields(line: str) -> list[str]:
 
 
 def _normalise(name: str) -> str:
-    n = name.strip().lower()
+    """Axis names made canonical (``"Acc_X"``, ``"ax [g]"``, ``"mag_x_uT"`` -> ``"ax"``, ``"ax"``, ``"mx"``);
+    other names (``time_ms``) only lower-cased."""
+    n = _canonical(name)
+    return n if n in _AXES else name.strip().lower()
+
+
+def _canonical(name: str) -> str:
+    n = re.sub(r"[\[(].*?[\])]", "", name).strip().lower()
+    parts = re.split(r"[_ ]+", n)
+    for k in range(len(parts), 0, -1):  # drop trailing unit words: mag_x_ut -> mag_x -> mx
+        cand = "_".join(parts[:k])
+        cand = _ALIASES.get(cand, cand)
+        if cand in _KNOWN:
+            return cand
     return _ALIASES.get(n, n)
 
 
@@ -137,6 +151,7 @@ class LineParser:
         self.header: list[str] | None = None
         self.wrong_count = self.unreadable = self.ignored = 0
         self.examples: list[str] = []  # a few skipped lines, for the summary
+        self.last_text: str | None = None  # the last message the sketch printed (Failed to find sensors...)
         self._pending: list[tuple[float, list[str]]] = []
 
     # bookkeeping
@@ -164,14 +179,16 @@ class LineParser:
             return self._numeric(fields, t, s)
         return self._text(fields, s)
 
-    def _ignore(self):
+    def _ignore(self, text: str | None = None):
         self.ignored += 1
+        if text is not None:
+            self.last_text = text[:60]
         return []
 
     def _other(self, s: str):
         """A line that is not a row: a sketch's message or labelled line is ignored, anything else skipped."""
         if _TAGGED.match(s) or _PROSE.match(s):
-            return self._ignore()
+            return self._ignore(s if _PROSE.match(s) else None)
         return self._skip("unreadable", s)
 
     def _raw(self, s: str, t: float):
@@ -191,7 +208,7 @@ class LineParser:
         """A non-numeric line: a header, a repeated header, a message, or junk."""
         names = [_normalise(f) for f in fields]
         looks_header = (len(names) >= 2 and all(_NAME.match(f) for f in fields) and len(set(names)) == len(names)
-                        and sum(n in _KNOWN for n in names) >= 2)
+                        and sum(_canonical(f) in _KNOWN for f in fields) >= 2)
         if looks_header and self.kind is None and self.names is None:
             if "t_host" in names:
                 raise InputError("the device's header has a t_host column", hint="rename it in the sketch")
@@ -200,12 +217,14 @@ class LineParser:
                     and not set(TRIPLES[self.sensor]) & set(names):
                 names = [dict(zip(TRIPLES["xyz"], TRIPLES[self.sensor])).get(n, n) for n in names]  # x -> ax / mx
             self._lock("csv", names)
-            self._pending.clear()  # numbers before the header belonged to something else
+            for _, f in self._pending:  # numbers before the header: of unknown layout, not written
+                self._skip("unreadable", ",".join(f))
+            self._pending.clear()
             return []
         if looks_header and (self.header is None or names == self.header):
             return self._ignore()  # a repeated header (the board reset), or one the user's --columns replace
         if self.kind is None:
-            return self._ignore()  # a banner before the data
+            return self._ignore(s)  # a banner before the data
         return self._other(s)
 
     def _numeric(self, fields, t, s):
@@ -498,7 +517,8 @@ def record(port: str, out, *, baud: int = DEFAULT_BAUD, fmt: str = "auto", senso
                 break
             if not writer.started and now - t_open >= wait:
                 alt = 9600 if int(baud) != 9600 else 115200
-                raise InputError(f"no readable lines at {int(baud)} baud", path=port,
+                said = f" (the device printed {parser.last_text!r})" if parser.last_text else ""
+                raise InputError(f"no readable lines at {int(baud)} baud{said}", path=port,
                                  hint=f"try --baud {alt} or check the sketch")
             if tracker is not None and (until_covered is not None or progress is not None) and (
                     last_cov is None or now - last_cov >= (0.5 if until_covered is not None else 1.0)):
@@ -637,7 +657,8 @@ def _install_signals(stop: list) -> dict:
 
     old = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
-        old[sig] = signal.signal(sig, handler)
+        if signal.getsignal(sig) is not signal.SIG_IGN:  # a shell's background job ignores SIGINT: keep that
+            old[sig] = signal.signal(sig, handler)
     return old
 
 

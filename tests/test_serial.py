@@ -332,6 +332,15 @@ def test_no_readable_lines_stops_with_the_baud_rate_hint(pty, tmp_path):
     assert not out.exists()
 
 
+def test_a_sketch_that_prints_only_messages_is_quoted(pty, tmp_path):
+    master, path = pty
+    rec = Recorder(path, tmp_path / "m.csv", wait=0.8, baud=9600).start()
+    os.write(master, b"Adafruit AHRS - IMU Calibration!\r\nFailed to find sensors\r\n")
+    rec.join()
+    assert str(rec.error).endswith("no readable lines at 9600 baud (the device printed 'Failed to find sensors'); "
+                                   "try --baud 115200 or check the sketch")
+
+
 def test_absent_and_busy_ports_give_one_line_errors(pty, tmp_path, capsys):
     import serial
 
@@ -411,6 +420,8 @@ def _parse(lines, **kw):
 
 @pytest.mark.parametrize("lines, kw, columns", [
     (["Acc_X;Acc_Y;Acc_Z;Mag_X;Mag_Y;Mag_Z", "1;2;3;4;5;6"], {}, ["ax", "ay", "az", "mx", "my", "mz"]),
+    (["time_ms,mag_x_uT,mag_y_uT,mag_z_uT", "5,1,2,3"], {}, ["time_ms", "mx", "my", "mz"]),
+    (["ax [g],ay [g],az [g]", "1,2,3"], {}, ["ax", "ay", "az"]),
     (["x y z", "1 2 3"], {"sensor": "mag"}, ["mx", "my", "mz"]),
     (["t,x,y,z", "0.1,1,2,3"], {}, ["t", "x", "y", "z"]),
     (["1,2,3"] * 3, {}, ["x", "y", "z"]),
