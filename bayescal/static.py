@@ -202,7 +202,7 @@ def require_poses(sp: StaticPoses, minimum: int = MIN_POSES, path=None) -> Stati
             hint=(
                 "hold the board still for 2-3 s in each of 12 or more different orientations "
                 "(faces up and down, on each edge, tilted between), moving it between pauses; "
-                "or pass --static rows if every row is already a static pose"
+                "or pass --static all if every row is already a static pose"
             ),
         )
     return sp

@@ -1,0 +1,215 @@
+"""Accelerometer + magnetometer together (issue 5): joint fit, alignment, references, heading, CLI."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bayescal import model
+from bayescal.align import heading, heading_error, rotation_vector
+from bayescal.calibration import Calibration
+from bayescal.cli import main
+from bayescal.errors import InputError
+from bayescal.joint import accel_of, alignment_of, fit_pair, is_pair
+from bayescal.ols import paper_ols
+from bayescal.simulate_pair import simulate_pair
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "ckexplorer-accmag" / "acc_mag_log.csv"
+N = 1500
+
+
+def _rms(x):
+    return float(np.sqrt(np.mean(np.square(x))))
+
+
+def _held_out(s, seed):
+    """Noise-free readings of the same board in 2000 new near-level attitudes (tilt up to 30°).
+
+    Noise free so that the heading error measures the calibration, not the sensor noise
+    of single samples (0.5 % noise alone gives about 0.6° per sample at 60° dip).
+    """
+    return simulate_pair(n=2000, seed=seed, truth=s.truth, orientation="level", tilt_deg=30.0,
+                         noise_accel=0.0, noise_mag=0.0)
+
+
+@pytest.fixture(scope="module")
+def sessions():
+    out = []
+    for seed in (11, 12):
+        s = simulate_pair(n=N, seed=seed, rotation_deg=3.0, dip_deg=62.0)
+        out.append((s, fit_pair(s.accel, s.mag)))
+    return out
+
+
+def test_rotation_and_dip_recovered_within_4_sd(sessions):
+    for s, cal in sessions:
+        al = alignment_of(cal)
+        assert al.converged and al.determined and cal.extra["alignment"]["method"] == "joint"
+        err = np.degrees(rotation_vector(s.truth["rotation"] @ al.rotation.T))
+        assert np.all(np.abs(err) <= 4 * al.rotation_sd_deg), (err, al.rotation_sd_deg)
+        assert abs(al.dip_deg - 62.0) <= 4 * al.dip_sd_deg, (al.dip_deg, al.dip_sd_deg)
+        assert 2.8 < al.angle_deg < 3.2
+        # The invariant's spread shrinks from the misalignment to the noise.
+        assert al.rms_after < 0.3 * al.rms_before
+
+
+def test_heading_after_calibration_vs_paper_ols(sessions):
+    for k, (s, cal) in enumerate(sessions):
+        h = _held_out(s, 500 + k)
+        ours = heading_error(cal.heading(h.accel, h.mag), h.truth["heading_deg"])
+        # The paper's OLS alone: each sensor centred by its mean, axis-aligned scales, no alignment.
+        ba, aa = paper_ols(s.accel)
+        bm, am = paper_ols(s.mag)
+        paper = heading_error(heading(model.apply(h.accel, ba, aa), model.apply(h.mag, bm, am)), h.truth["heading_deg"])
+        assert _rms(ours) <= 0.5, _rms(ours)
+        assert _rms(paper) >= 2.0, _rms(paper)  # several degrees (about 4-7° in these sessions)
+
+
+def test_mag_matrix_in_accel_frame(sessions):
+    s, cal = sessions[0]
+    a = cal.extra["alignment"]
+    rm = np.asarray(a["mag_matrix_in_accel_frame"])
+    np.testing.assert_allclose(rm, alignment_of(cal).rotation @ cal.matrix)
+    truth = s.truth["rotation"] @ s.truth["mag"]["matrix"]
+    sd = np.asarray(a["mag_matrix_in_accel_frame_sd"])
+    assert np.all(np.abs(rm - truth) <= 4 * sd + 1e-12)
+
+
+def test_timed_session_uses_static_poses():
+    s = simulate_pair(seed=21, pauses=24, rotation_deg=[2.0, -1.0, 1.5], dip_deg=55.0)
+    cal = fit_pair(s.accel, s.mag, s.t)
+    st = cal.extra["static"]
+    assert st["mode"] == "time" and st["poses"] == 24 and len(st["intervals"]) == 24
+    acc = accel_of(cal)
+    assert acc.n == 24 and cal.n == len(s.t)  # accelerometer: one pose per pause; magnetometer: every row
+    for (a, b), (c, d) in zip(s.truth["intervals"], st["intervals"]):
+        assert a <= c + 5 and d <= b + 5
+    al = alignment_of(cal)
+    err = np.degrees(rotation_vector(s.truth["rotation"] @ al.rotation.T))
+    assert np.all(np.abs(err) <= 4 * al.rotation_sd_deg)
+    assert abs(al.dip_deg - 55.0) <= 4 * al.dip_sd_deg
+    # With only 6 pauses the accelerometer cannot be fitted: a clear error.
+    few = simulate_pair(seed=22, pauses=6)
+    with pytest.raises(InputError, match="distinct static poses"):
+        fit_pair(few.accel, few.mag, few.t)
+
+
+def test_location_sets_units_dip_comparison_and_true_north(sessions):
+    s, _ = sessions[0]
+    cal = fit_pair(s.accel, s.mag, location={"lat": 52.2, "lon": 0.12, "alt_m": 30.0, "date": "2025-06-01"})
+    ref = cal.extra["reference"]
+    assert ref["model"]["edition"] == "WMM-2025"
+    assert cal.field == pytest.approx(ref["model"]["total_uT"]) and cal.field_unit == "uT"
+    acc = accel_of(cal)
+    assert acc.field == pytest.approx(9.8126, abs=1e-3) and acc.field_unit == "m/s^2"
+    # the simulated dip is 62°, the model's about 67°: the difference and its sd are reported
+    al = alignment_of(cal)
+    assert ref["dip_minus_model_deg"] == pytest.approx(al.dip_deg - ref["model"]["inclination_deg"])
+    assert ref["dip_minus_model_sd_deg"] >= 0.2
+    h = _held_out(s, 7)
+    dec = ref["model"]["declination_deg"]
+    true_h = cal.heading(h.accel, h.mag)
+    mag_h = cal.heading(h.accel, h.mag, declination_deg=0.0)
+    assert _rms(heading_error(true_h, mag_h + dec)) < 1e-9
+    assert _rms(heading_error(true_h, h.truth["heading_deg"] + dec)) <= 0.5
+
+
+def test_calibration_file_round_trip(tmp_path, sessions):
+    s, cal = sessions[0]
+    path = cal.save(tmp_path / "pair.json")
+    back = Calibration.load(path)
+    assert is_pair(back) and back.sensor == "mag"
+    data = json.loads(path.read_text())
+    assert data["sensors"] == "both" and data["accel"]["sensor"] == "accel"
+    assert "rotation" in data["alignment"] and "_accel" not in data
+    h = _held_out(s, 8)
+    np.testing.assert_allclose(back.heading(h.accel, h.mag), cal.heading(h.accel, h.mag), atol=1e-9)
+    np.testing.assert_allclose(accel_of(back).matrix, accel_of(cal).matrix)
+    np.testing.assert_allclose(alignment_of(back).rotation, alignment_of(cal).rotation)
+
+
+def test_single_sensor_calibration_has_no_heading(sessions):
+    s, _ = sessions[0]
+    from bayescal import fit
+
+    cal = fit(s.mag, "mag")
+    with pytest.raises(InputError, match="--sensor both"):
+        cal.heading(s.accel, s.mag)
+
+
+# -- command line --------------------------------------------------------------------------------
+
+
+def test_cli_fit_both_heading_apply(tmp_path, capsys, sessions):
+    s, _ = sessions[1]
+    csv = s.to_csv(tmp_path / "pair.csv")
+    out = tmp_path / "cal.json"
+    rc = main(["fit", str(csv), "--sensor", "both", "--lat", "48.1", "--lon", "11.6", "--alt", "520",
+               "--date", "2026-03-01", "--out", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0, text
+    assert "alignment magnetometer -> accelerometer" in text and "R·A_m" in text
+    assert "estimated dip - model inclination" in text and "WMM-2025" in text
+    cal = Calibration.load(out)
+    use = _held_out(s, 9)
+    h_csv = use.to_csv(tmp_path / "use.csv")
+    assert main(["heading", str(out), str(h_csv)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0] == "heading_true_deg" and len(lines) == 2001
+    hh = np.array([float(v) for v in lines[1:]])
+    truth = use.truth["heading_deg"] + cal.extra["reference"]["model"]["declination_deg"]
+    assert _rms(heading_error(hh, truth)) <= 0.5
+    assert main(["heading", str(out), str(h_csv), "--magnetic"]) == 0
+    assert capsys.readouterr().out.startswith("heading_magnetic_deg\n")
+    assert main(["apply", str(out), str(h_csv)]) == 0
+    applied = capsys.readouterr().out.strip().splitlines()
+    assert applied[0] == "ax,ay,az,mx,my,mz" and len(applied) == 2001
+
+
+def test_cli_static_and_errors(tmp_path, capsys):
+    s = simulate_pair(seed=31, pauses=12, rotation_deg=2.0)
+    csv = s.to_csv(tmp_path / "timed.csv")
+    # single-sensor accelerometer fit from a timed file: static poses only
+    assert main(["fit", str(csv), "--sensor", "accel", "--out", str(tmp_path / "a.json")]) == 0
+    out = capsys.readouterr().out
+    assert "static poses: 12 detected (time)" in out
+    assert Calibration.load(tmp_path / "a.json").n == 12
+    # --columns is for one sensor
+    assert main(["fit", str(csv), "--sensor", "both", "--columns", "0,1,2"]) == 2
+    assert "--columns" in capsys.readouterr().err
+    # a date outside every model edition
+    assert main(["fit", str(csv), "--sensor", "both", "--lat", "1", "--lon", "2", "--date", "2031-01-01"]) == 2
+    err = capsys.readouterr().err
+    assert "outside every World Magnetic Model edition" in err and "Traceback" not in err
+    # --static time without a time column
+    plain = simulate_pair(n=200, seed=32).to_csv(tmp_path / "plain.csv")
+    assert main(["fit", str(plain), "--sensor", "both", "--static", "time"]) == 2
+    assert "needs a time column" in capsys.readouterr().err
+    # heading with a single-sensor calibration
+    assert main(["heading", str(tmp_path / "a.json"), str(csv)]) == 2
+    assert "--sensor both" in capsys.readouterr().err
+
+
+def test_cli_help_says_metres(capsys):
+    with pytest.raises(SystemExit):
+        main(["fit", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--alt METRES" in text and "in METRES, not km" in text
+
+
+# -- real data -------------------------------------------------------------------------------------
+
+
+@pytest.mark.skipif(not REAL.exists(), reason=f"real data not present at {REAL}")
+def test_real_paired_data(capsys):
+    # CK-Explorer's acc_mag_log.csv: 12000 paired rows, accelerometer already calibrated (g),
+    # magnetometer raw (gauss) with a large hard-iron offset; hand-held, mostly moving.
+    x = np.loadtxt(REAL, delimiter=",", skiprows=1)[::2]
+    cal = fit_pair(x[:, :3], x[:, 3:], static="all")
+    al = alignment_of(cal)
+    assert al.converged
+    assert al.rms_after < al.rms_before
+    with capsys.disabled():
+        print(f"\nreal data ({len(x)} rows): {al.summary()}")
+    assert np.all(np.isfinite(al.rotation_sd_deg)) and al.dip_sd_deg < 0.5
