@@ -12,6 +12,7 @@ notebook, so the functions work on a headless machine and inside Jupyter alike.
 - :func:`intervals` — per-parameter least-squares intervals and, when sampled, posterior HDIs
 - :func:`corner` — the posterior pair plot (arviz) from ``cal.extra["_idata"]``
 - :func:`summary_figure` — one page for ``bayescal fit FILE --plot out.png``
+- :func:`pair_summary_figure` — the same for an accelerometer + magnetometer pair (``--sensor both``)
 
 ``raw`` is always the (n, 3) array that was fitted, ``cal`` the
 :class:`~bayescal.calibration.Calibration`.
@@ -497,4 +498,35 @@ def summary_figure(raw, cal, *, raw_unit=None, source=None, title=None, path=Non
     head = f"bayescal fit {source}" if source else "bayescal"
     fig.suptitle(title or f"{head}: {_sensor_name(cal)}, model {cal.model}, n = {cal.n}, {verdict}", fontsize=13)
     fig.subplots_adjust(left=0.05, right=0.98, bottom=0.06, top=0.91, wspace=0.28, hspace=0.3)
+    return _finish(fig, path, dpi)
+
+
+def pair_summary_figure(accel, mag, cal, *, accel_unit=None, mag_unit=None, source=None, title=None, path=None,
+                        figsize=(15, 9.5), dpi=DEFAULT_DPI):
+    """One page for a pair calibration (``bayescal fit FILE --sensor both``, :func:`bayescal.joint.fit_pair`):
+    a row per sensor with its raw cloud on the fitted ellipsoid, the calibrated cloud on the reference sphere
+    and the residual histogram; the title gives the alignment (rotation, dip)."""
+    from .joint import accel_of, alignment_of
+
+    plt = pyplot()
+    acc, al = accel_of(cal), alignment_of(cal)
+    fig = plt.figure(figsize=figsize)
+    for row, (raw, c, unit) in enumerate(((accel, acc, accel_unit), (mag, cal, mag_unit))):
+        raw = np.asarray(raw, dtype=float)
+        ru, fu = _units(c, unit)
+        q = c.quality
+        name = _sensor_name(c)
+        ax1 = fig.add_subplot(2, 3, 3 * row + 1, projection="3d")
+        ax2 = fig.add_subplot(2, 3, 3 * row + 2, projection="3d")
+        ax3 = fig.add_subplot(2, 3, 3 * row + 3)
+        _draw_raw_3d(ax1, raw, c, ru, f"{name}, raw: {q.get('residual_percent_raw', float('nan')):.2f} % about best sphere")
+        _draw_cal_3d(ax2, c.apply(raw), c, fu, f"{name}, calibrated: {q.get('residual_percent', float('nan')):.2f} %")
+        residual_histogram(raw, c, ax=ax3, title=f"{name}: |c| − F, before and after")
+    head = f"bayescal fit {source}" if source else "bayescal"
+    flags = [*(f"accel {u}" for u in acc.undetermined), *(f"mag {u}" for u in cal.undetermined),
+             *(["rotation partly undetermined"] if al.undetermined else [])]
+    fig.suptitle(title or f"{head}: accelerometer + magnetometer; rotation {al.angle_deg:.2f}°, dip "
+                 f"{al.dip_deg:.2f} ± {al.dip_sd_deg:.2f}°" + ("; undetermined: " + ", ".join(flags) if flags else ""),
+                 fontsize=12)
+    fig.subplots_adjust(left=0.03, right=0.98, bottom=0.06, top=0.91, wspace=0.2, hspace=0.3)
     return _finish(fig, path, dpi)

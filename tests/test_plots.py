@@ -150,3 +150,15 @@ def test_fit_plot_cli_bad_folder(tmp_path, capsys):
     assert main(["fit", str(data), "--plot", str(tmp_path / "nope" / "fit.png")]) == 2
     err = capsys.readouterr().err
     assert "output folder does not exist" in err and "Traceback" not in err
+
+
+def test_pair_summary_figure(tmp_path):
+    joint = pytest.importorskip("bayescal.joint")
+    from bayescal.simulate_pair import simulate_pair
+
+    s = simulate_pair(n=300, seed=1)
+    cal = joint.fit_pair(s.accel, s.mag)
+    out = tmp_path / "pair.png"
+    fig = plots.pair_summary_figure(s.accel, s.mag, cal, source="pair.csv", path=out)
+    assert_png(out, (15, 9.5))
+    assert "rotation" in fig._suptitle.get_text() and "dip" in fig._suptitle.get_text()
