@@ -109,22 +109,27 @@ def run_fit_both(args) -> int:
     cal = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, static=mode,
                    accel_model=args.accel_model, mag_model=args.mag_model, location=location_of(args),
                    source=args.file)
+    from .joint import accel_of
+
+    acc = accel_of(cal)
+    converged = cal.converged and acc.converged
     if readings.skipped:
         cal.quality["skipped_rows"] = readings.skipped
-    if args.out:
+    written = bool(args.out) and converged  # never a calibration that ran off
+    if written:
         cal.save(args.out)
     if args.json:
         print(json.dumps(cal.to_json(), indent=2))
     else:
         print(f"{args.file}: {readings.n} paired readings" + (f" ({readings.skipped} bad rows skipped)" if readings.skipped else ""))
         print(report_pair(cal))
-        if args.out:
+        if written:
             print(f"calibration written to {args.out}")
-    from .joint import accel_of
-
-    acc = accel_of(cal)
-    if not (cal.converged and acc.converged):
-        print(f"bayescal fit: error: {args.file}: the fit did not converge; record more orientations", file=sys.stderr)
+    if not converged:
+        which = " and ".join(n for n, c in (("accelerometer", acc.converged), ("magnetometer", cal.converged)) if not c)
+        print(f"bayescal fit: error: {args.file}: the {which} fit did not converge"
+              + (f"; no calibration written to {args.out}" if args.out else "") + "; record more orientations",
+              file=sys.stderr)
         return 1
     al = cal.extra["_alignment"]
     warnings = [*(f"accelerometer: {u}" for u in acc.undetermined), *(f"magnetometer: {u}" for u in cal.undetermined),
