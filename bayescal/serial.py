@@ -533,13 +533,16 @@ def record(port: str, out, *, baud: int = DEFAULT_BAUD, fmt: str = "auto", senso
                 progress(_status(summary, writer, parser, now - t_open))
     except _Gone as e:
         summary.stopped = "disconnected"
+        _finish(summary, writer, parser, splitter, tracker, t_open, samples)
         writer.close()
-        _finish(summary, writer, parser, splitter, tracker, t_open)
         kept = (f"{out} holds the {writer.rows} complete rows received" if writer.started
                 else "nothing was written")
         raise DeviceError(f"{port}: the device disconnected ({e})", hint=kept, summary=summary) from None
     except KeyboardInterrupt:  # outside the read, without our handler
         summary.stopped = "interrupted"
+        _finish(summary, writer, parser, splitter, tracker, t_open, samples)
+    else:
+        _finish(summary, writer, parser, splitter, tracker, t_open, samples)
     finally:
         _restore_signals(restore)
         try:
@@ -547,7 +550,6 @@ def record(port: str, out, *, baud: int = DEFAULT_BAUD, fmt: str = "auto", senso
         except Exception:  # a vanished device may fail to close
             pass
         writer.close()
-    _finish(summary, writer, parser, splitter, tracker, t_open)
     return summary
 
 
@@ -571,9 +573,13 @@ def _read(ser, drain: bool = False) -> bytes:
         raise _Gone("read failed" if "readiness to read" in text else text.replace("read failed: ", "")) from None
 
 
-def _finish(summary, writer, parser, splitter, tracker, t_open):
-    rows = parser.finish()
-    if rows and writer.started:
+def _finish(summary, writer, parser, splitter, tracker, t_open, samples):
+    rows = parser.finish()  # lines still waiting for the column count to settle
+    if samples is not None:
+        rows = rows[: max(0, samples - writer.rows)]
+    if rows:
+        if not writer.started:
+            writer.start(parser.columns)
         writer.write(rows)
     summary.samples = writer.rows
     summary.elapsed = time.monotonic() - t_open

@@ -486,3 +486,47 @@ def test_emulate_record_fit_recovers_the_truth(tmp_path):
             mask = se > 0  # entries fixed by the gauge have no error
             assert np.all(err[mask] < 4 * se[mask]), (sensor, key, err / np.where(mask, se, 1))
             assert np.all(err[~mask] < 1e-9)
+
+
+@pytest.mark.parametrize("fmt, sensor, header", [
+    ("raw", "accel", ["t_host", *bs.RAW_COLUMNS]),
+    ("csv", "mag", ["t_host", "mx", "my", "mz"]),
+    ("csv", "both", ["t_host", "ax", "ay", "az", "mx", "my", "mz"]),
+])
+def test_the_emulator_streams_what_its_truth_says(tmp_path, fmt, sensor, header):
+    truth_path = tmp_path / "truth.json"
+    emu = spawn(["-m", "bayescal.cli", "emulate", "--format", fmt, "--sensor", sensor, "--rate", "400",
+                 "--seed", "9", "--truth", str(truth_path), "--duration", "30"])
+    try:
+        port = readline(emu.stdout).strip()
+        # the header printed before the port opened is gone: --sensor names 3 headerless columns
+        s = bs.record(port, tmp_path / "e.csv", samples=300, sensor=None if sensor == "accel" else sensor)
+    finally:
+        emu.terminate()  # SIGTERM ends it cleanly too
+        _, err = emu.communicate(timeout=20)
+    assert emu.returncode == 0 and "sent" in err
+    got, rows = read_csv(tmp_path / "e.csv")
+    assert got == header and len(rows) == 300 and s.skipped == 0
+    data = np.array([[float(x) for x in r[1:]] for r in rows])
+    truth = json.loads(truth_path.read_text())
+    for name, cols in (("accel", ["ax", "ay", "az"]), ("mag", ["mx", "my", "mz"])):
+        idx = [header.index(c) - 1 for c in cols if c in header]
+        if not idx:
+            continue
+        if name not in truth:  # not emulated: a sketch without that sensor prints zeros
+            assert np.all(data[:, idx] == 0) and name not in s.coverage
+            continue
+        t = truth[name]
+        c = (data[:, idx] - np.asarray(t["offset"])) @ np.asarray(t["matrix"]).T
+        norm = np.linalg.norm(c, axis=1)
+        assert abs(norm.mean() - 1) < 0.003 and 0.007 < norm.std() < 0.013  # noise 0.01 of the field
+
+
+def test_two_headerless_lines_are_still_written_at_the_end(pty, tmp_path):
+    master, path = pty
+    rec = Recorder(path, tmp_path / "two.csv", duration=0.8, sensor="accel").start()
+    os.write(master, b"1,2,3\r\n4,5,6\r\n")  # too few to settle the column count while recording
+    rec.join()
+    assert rec.error is None, rec.error
+    header, rows = read_csv(tmp_path / "two.csv")
+    assert header == ["t_host", "ax", "ay", "az"] and [r[1:] for r in rows] == [["1", "2", "3"], ["4", "5", "6"]]
