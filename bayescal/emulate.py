@@ -27,9 +27,11 @@ The emulator also listens: a MotionCal calibration packet written to the port
 (``bayescal send``) is checked as the sketches check it; a good one is echoed
 with "Wrote calibration" and shows in the following ``Cal1:``/``Cal2:`` lines.
 
-The emulator keeps the slave side open and in raw mode, so nothing written is
-lost before a recorder opens it; while nobody reads, the terminal's buffer
-fills and later lines are dropped whole, as a board with no host would.
+The emulator keeps the slave side open and in raw mode, so the terminal stays
+configured and readable between recorders (a pseudo-terminal whose slave is
+not open drops what is written to it). While nobody reads, the terminal's
+buffer fills and later lines are dropped whole, as a board with no host would;
+a recorder flushes what is waiting when it opens the port.
 """
 
 from __future__ import annotations

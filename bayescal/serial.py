@@ -4,9 +4,10 @@ Line formats (``fmt="auto"`` detects them):
 
 - ``raw``: MotionCal ``Raw:`` lines as the Adafruit and PJRC calibration
   sketches print them, 9 integers ``ax,ay,az,gx,gy,gz,mx,my,mz`` in units of
-  1/8192 g, 1/16 °/s and 0.1 µT. They are written converted to g, °/s and µT,
-  exactly as :func:`bayescal.io.read_readings` reads a ``Raw:`` log, so a
-  recording and a raw log of the same session fit to the same numbers. The
+  1/8192 g, 1/16 °/s and 0.1 µT. They are written converted to g, °/s and µT
+  (``int / 8192``, ``int / 16``, ``int / 10``, exactly invertible), as
+  :func:`bayescal.io.read_readings` converts a ``Raw:`` log, so a recording and
+  a raw log of the same session fit to the same numbers. The
   sketches' other lines (``Uni:``, ``Cal1:``, ``Cal2:``) are ignored.
 - ``csv``: a header line naming the columns (``ax,ay,az``, ``mx,my,mz``,
   ``x,y,z``, ``t``...; comma, tab, semicolon or space separated) followed by
@@ -57,7 +58,6 @@ FORMATS = ("auto", "raw", "csv")
 SENSORS = ("accel", "mag", "both")
 DEFAULT_BAUD = 115200
 DEFAULT_WAIT = 5.0
-DEFAULT_COVERAGE = 0.9
 READ_TIMEOUT = 0.1  # s; a read that times out before the first byte shows the first line was not cut
 MAX_LINE = 4096  # bytes; a longer run without a newline is garbage
 MIN_SAMPLES_COVERED = 50
