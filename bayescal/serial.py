@@ -521,7 +521,7 @@ def record(port: str, out, *, baud: int = DEFAULT_BAUD, fmt: str = "auto", senso
                 raise InputError(f"no readable lines at {int(baud)} baud{said}", path=port,
                                  hint=f"try --baud {alt} or check the sketch")
             if tracker is not None and (until_covered is not None or progress is not None) and (
-                    last_cov is None or now - last_cov >= (0.5 if until_covered is not None else 1.0)):
+                    last_cov is None or now - last_cov >= 0.5):
                 last_cov = now
                 summary.coverage = tracker.coverage()
                 if (until_covered is not None and writer.rows >= MIN_SAMPLES_COVERED and summary.coverage
