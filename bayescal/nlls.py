@@ -17,6 +17,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 
@@ -72,9 +73,58 @@ class Normaliser:
 def _residual_fn(gauge: str):
     def fn(theta, args):
         r, mask = args
-        return model.residuals(theta, r, 1.0, gauge) * mask
+        return masked_residuals(gauge, theta, r, mask)
 
     return fn
+
+
+def residuals_and_jacobian(theta, readings, gauge: str):
+    """``(e, ∂e/∂theta, ∂e/∂r)`` of ``e = |A(r − b)| − 1`` in closed form.
+
+    With ``c = A (r − b)`` and ``u = c/|c|``: ``∂e/∂b = −uᵀA``, ``∂e/∂A_jk = u_j (r − b)_k``
+    (chained through the 3×3×p derivative of ``A(theta)``, which does not depend on n),
+    ``∂e/∂r = uᵀA``. One pass over the readings instead of p forward-mode passes.
+    """
+    a = model.matrix(theta, gauge, jnp)
+    da = jax.jacfwd(lambda t: model.matrix(t, gauge, jnp))(theta)  # (3, 3, p)
+    d = readings - theta[None, :3]
+    c = d @ a.T
+    rho = jnp.sqrt(jnp.sum(c * c, axis=-1))
+    u = c / jnp.where(rho > 0, rho, 1.0)[:, None]
+    ua = u @ a
+    outer = (u[:, :, None] * d[:, None, :]).reshape(-1, 9)
+    jac = (outer @ da.reshape(9, -1)).at[:, :3].add(-ua)
+    return rho - 1.0, jac, ua
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0,))
+def masked_residuals(gauge: str, theta, readings, mask):
+    """``mask · (|A(r − b)| − 1)`` with a closed-form derivative (see :func:`residuals_and_jacobian`).
+
+    The analytic rule makes each Levenberg–Marquardt step one pass over the readings:
+    about 25× cheaper than forward-mode autodiff through ``A(theta)`` at n = 10⁵.
+    """
+    return model.residuals(theta, readings, 1.0, gauge) * mask
+
+
+def _masked_residuals_jvp(gauge, primals, tangents):
+    from jax.custom_derivatives import SymbolicZero
+
+    theta, readings, mask = primals
+    t_theta, t_r, t_mask = tangents
+    e, jac, ua = residuals_and_jacobian(theta, readings, gauge)
+    de = jnp.zeros_like(e)
+    if type(t_theta) is not SymbolicZero:
+        de = de + jac @ t_theta
+    if type(t_r) is not SymbolicZero:
+        de = de + jnp.sum(ua * t_r, axis=-1)
+    out, dout = e * mask, de * mask
+    if type(t_mask) is not SymbolicZero:
+        dout = dout + e * t_mask
+    return out, dout
+
+
+masked_residuals.defjvp(_masked_residuals_jvp, symbolic_zeros=True)
 
 
 @partial(jax.jit, static_argnames=("gauge", "max_steps"))
@@ -86,7 +136,10 @@ def solve_normalised(theta0, readings, mask, gauge: str, max_steps: int = MAX_ST
     Works under ``jax.vmap`` over sensors (``throw=False``).
     """
     fn = _residual_fn(gauge)
-    solver = optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL)
+    # Damped normal equations (JᵀJ + λI) δ = Jᵀe by Cholesky: p = 9 columns, so forming
+    # JᵀJ is one pass over n rows, far cheaper than a QR of the (n+p)×p damped system;
+    # results agree with QR to 1e-8 relative (benchmarks/speed.py, tests/test_benchmarks.py).
+    solver = optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL, linear_solver=lx.Normal(lx.Cholesky()))
     sol = optx.least_squares(fn, solver, theta0, args=(readings, mask), max_steps=max_steps, throw=False)
     e = fn(sol.value, (readings, mask))
     ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))

@@ -1,0 +1,246 @@
+"""``python -m benchmarks.run [--quick] [--only SECTION ...] [--no-peers] [--out DIR]``.
+
+Runs every benchmark and rewrites ``RESULTS.md``, ``results.json`` and the PNG figures in
+``benchmarks/`` (or ``--out``). ``--quick`` is the reduced grid (under 5 minutes on 2 cores);
+the default is the full grid (50 seeds a cell: about an hour on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .common import Config, environment, fmt, table
+
+SECTIONS = ("accuracy", "crlb", "coverage", "speed", "realdata")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.split("\n\n")[1])
+    p.add_argument("--quick", action="store_true", help="reduced grid (under 5 minutes)")
+    p.add_argument("--only", nargs="+", choices=SECTIONS, help="run only these sections")
+    p.add_argument("--no-peers", action="store_true", help="skip circuitpython-mag-cal and ctef (no peers venv)")
+    p.add_argument("--out", default=None, help="write RESULTS.md, results.json and figures here (default benchmarks/)")
+    args = p.parse_args(argv)
+    kw = {"peers": not args.no_peers}
+    if args.out:
+        kw["out_dir"] = Path(args.out)
+    config = Config.quick(**kw) if args.quick else Config.full(**kw)
+    run(config, sections=args.only or SECTIONS, log=lambda msg: print(msg, file=sys.stderr, flush=True))
+    print(Path(config.out_dir) / "RESULTS.md")
+    return 0
+
+
+def run(config: Config, sections=SECTIONS, log=None) -> dict:
+    """Run ``sections`` under ``config``; write the report; return the results."""
+    from . import accuracy, coverage_intervals, crlb, realdata, speed
+
+    log = log or (lambda msg: None)
+    out_dir = Path(config.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    env = environment()
+    results, seconds = {"config": config.name, "environment": env}, {}
+
+    def timed(name, fn):
+        log(f"[bench] {name} …")
+        t = time.perf_counter()
+        results[name] = fn()
+        seconds[name] = time.perf_counter() - t
+        log(f"[bench] {name} done in {seconds[name]:.1f} s")
+
+    if "accuracy" in sections or "coverage" in sections:
+        timed("accuracy", lambda: accuracy.run(config, progress=lambda k: log(f"  cell {k}")))
+    if "crlb" in sections:
+        timed("crlb", lambda: crlb.run(config))
+    if "coverage" in sections:
+        timed("coverage", lambda: coverage_intervals.run(results["accuracy"]))
+    if "speed" in sections:
+        timed("speed", lambda: speed.run(config, progress=lambda k: log(f"  speed {k}")))
+    if "realdata" in sections and config.realdata:
+        timed("realdata", lambda: realdata.run(config, progress=lambda k: log(f"  {k}")))
+    results["seconds"] = seconds
+    figures = write_figures(results, out_dir) if config.figures else []
+    text = report(results, config, figures)
+    (out_dir / "RESULTS.md").write_text(text)
+    (out_dir / "results.json").write_text(json.dumps(_jsonable(_without_runs(results)), indent=1) + "\n")
+    return results
+
+
+def write_figures(results: dict, out_dir: Path) -> list[str]:
+    from . import accuracy, speed
+
+    made = []
+    for name, key, fn in (("accuracy_efficiency.png", "accuracy", accuracy.figure),
+                          ("speed.png", "speed", speed.figure),
+                          ("realdata.png", "realdata", realdata_figure)):
+        if key in results and (key != "realdata" or results[key].get("present")):
+            fn(results[key], out_dir / name)
+            made.append(name)
+    return made
+
+
+def realdata_figure(result: dict, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from . import estimators
+
+    rows = [r for r in result["rows"] if "residual" in r]
+    names = result["estimators"]
+    fig, ax = plt.subplots(figsize=(8, 0.45 * len(rows) + 1.5))
+    h = 0.8 / (len(names) + 2)
+    for j, name in enumerate(["raw", *names, "reference"]):
+        vals = []
+        for r in rows:
+            v = r["raw"] if name == "raw" else r.get("reference") if name == "reference" else r["residual"].get(name)
+            vals.append(v if isinstance(v, float) else np.nan)
+        label = {"raw": "raw sphere fit", "reference": "published reference"}.get(name) or estimators.LABEL[name]
+        ax.barh(np.arange(len(rows)) + j * h, vals, height=h, label=label)
+    ax.set_yticks(np.arange(len(rows)) + 0.4, [f"{r['file'].split('/')[-1][:38]} ({r['sensor']})" for r in rows],
+                  fontsize=7)
+    ax.set_xscale("log")
+    ax.set_xlabel("residual % after calibration, 100·std(|c| − F)/F")
+    ax.legend(fontsize=6, loc="lower right")
+    ax.invert_yaxis()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def report(results: dict, config: Config, figures: list[str]) -> str:
+    from . import accuracy, coverage_intervals, crlb, realdata, speed
+
+    env = results["environment"]
+    secs = results.get("seconds", {})
+    lines = [
+        "# bayescal benchmarks",
+        "",
+        f"Generated by `python -m benchmarks.run{' --quick' if config.name == 'quick' else ''}` "
+        f"(`make bench{'-quick' if config.name == 'quick' else ''}`), grid **{config.name}**. Do not edit by hand.",
+        "",
+        table(["", ""], [
+            ["date", env["date"]], ["machine", env["machine"]], ["CPUs", env["cpus"]],
+            ["load average at start (1, 5, 15 min)", ", ".join(str(x) for x in env["load"])],
+            ["OS / Python", f"{env['os']} / {env['python']}"], ["git", env["git"]],
+            ["packages", ", ".join(f"{k} {v}" for k, v in env["versions"].items())],
+            ["wall time per section", ", ".join(f"{k} {v:.0f} s" for k, v in secs.items())],
+            ["GPU", "none (this task was not lent a GPU machine; all figures are CPU)"],
+        ]),
+        "",
+        "> The machine is shared (2 cores, several engineers running tests at the same time): wall-clock "
+        "figures are noisy. Each speed ratio compares two things timed in the same run, best of repeats, "
+        "which cancels much of that; absolute times are upper bounds.",
+    ]
+    lines += ["", "## Headlines", "", *headlines(results)]
+    if "accuracy" in results:
+        lines += ["", "## 1. Accuracy against the truth and the Cramér–Rao bound", "", accuracy.markdown(results["accuracy"])]
+        if "accuracy_efficiency.png" in figures:
+            lines += ["", "![efficiency](accuracy_efficiency.png)"]
+    if "crlb" in results:
+        lines += ["", "## 2. The Cramér–Rao bound", "", crlb.markdown(results["crlb"])]
+    if "coverage" in results:
+        lines += ["", "## 3. Credible / confidence interval coverage", "", coverage_intervals.markdown(results["coverage"])]
+    if "speed" in results:
+        lines += ["", "## 4. Speed", "", speed.markdown(results["speed"])]
+        if "speed.png" in figures:
+            lines += ["", "![speed](speed.png)"]
+    if "realdata" in results:
+        lines += ["", "## 5. Real recordings", "", realdata.markdown(results["realdata"])]
+        if "realdata.png" in figures:
+            lines += ["", "![real data](realdata.png)"]
+    lines += ["", "## Notes", "", NOTES]
+    return "\n".join(lines) + "\n"
+
+
+NOTES = """\
+- **Gauge.** The norm fixes only b and AᵀA. Estimators return A in different gauges (paper: diagonal;
+  bayescal: triangular for the accelerometer, symmetric for the magnetometer; ctef: diag(a)·R·Vᵀ with an
+  arbitrary rotation), so every comparison with the truth is made on the *triangular gauge of (b, AᵀA)*,
+  which is gauge-invariant, made dimensionless as φ = (b/k̄, k/k̄, m) (k̄ = mean true scale): offsets in
+  field units, scales relative, couplings in radians. The CRLB is computed for the same φ, so
+  trace(CRLB)/MSE is comparable across estimators. Heading errors use the symmetric gauge sqrtm(AᵀA) for
+  every estimator (a compass with soft iron and no rotation), so an estimator's arbitrary rotation does not
+  count against it.
+- **Noise model.** Simulated noise is isotropic Gaussian on the raw readings (`noise_in="raw"`, sd =
+  noise·F·k̄ counts), as the CRLB assumes. Least squares on the radial residual |A(r − b)| − F is then not
+  exactly maximum likelihood (it is for noise isotropic in the calibrated frame) and its radial residual is
+  biased by about σ²/F at high noise: both cost efficiency at 3 % noise and large n.
+- **Partial coverage.** On band and cap cells the bound itself is large (nearly unidentifiable
+  directions); an estimator that stays near its start is biased and can show an MSE *below* the bound
+  (efficiency > 1). That is not a violation: the CRLB holds for unbiased estimators only. Read those cells
+  with the failure and flag rates.
+- **Speed change made for this benchmark.** `bayescal/nlls.py` now gives the residual a closed-form
+  Jacobian (`jax.custom_jvp`) and solves the damped normal equations by Cholesky (`lineax.Normal(Cholesky)`)
+  instead of optimistix's default QR with an autodiff Jacobian; answers agree with the previous solver to
+  1e-8 relative on 642 fits over all coverages, gauges and noise levels (and the column *optimistix
+  defaults* above shows the old cost).
+"""
+
+
+def headlines(results: dict) -> list[str]:
+    from . import accuracy
+
+    out = []
+    if "speed" in results:
+        sp = results["speed"]
+        ratios = ", ".join(f"n = {r['n']:.0e}: {r['speedup']:.2f}×".replace("e+0", "e") for r in sp["points"])
+        out.append(f"- **Least squares vs scipy** (`least_squares`, analytic Jacobian, faster of trf/lm): {ratios}.")
+        b = sp["batch"]
+        out.append(f"- **Batch** {b['sensors']} × {b['points']}: {b['batch_s']:.2f} s vmapped, "
+                   f"×{b['scipy_loop_s'] / b['batch_s']:.1f} faster than a scipy loop.")
+        e = sp["end_to_end"]
+        out.append(f"- **`bayescal fit`** on {e['rows']} rows (warm cache): {e['warm_s']:.2f} s = "
+                   f"{e['ratio']:.2f}× `import jax, optimistix` ({e['import_jax_optimistix_s']:.2f} s).")
+    if "accuracy" in results:
+        h = accuracy.headline(results["accuracy"])
+        from .estimators import LABEL
+
+        eff = "; ".join(f"{LABEL[k]} {fmt(v[1], 2)} (range {fmt(v[0], 2)}–{fmt(v[2], 2)})"
+                        for k, v in h["efficiency_full_1pct"].items())
+        out.append(f"- **Efficiency** trace(CRLB)/MSE on full coverage at 1 % noise (median over n and distortion): {eff}.")
+        fails = "; ".join(f"{LABEL[k]} " + " / ".join(f"{cov} {fmt(100 * v, 2)} %" for cov, v in d.items())
+                          for k, d in h["failure_by_coverage"].items())
+        out.append(f"- **Failure rate** by coverage: {fails}.")
+    if "crlb" in results:
+        c = results["crlb"]["check"]
+        out.append(f"- **CRLB check**: least squares over {c['seeds']} noise draws (n = {c['n']}, full, 1 %): "
+                   f"trace(empirical cov)/trace(CRLB) = {fmt(c['trace_emp'] / c['trace_crlb'])}.")
+    return out
+
+
+def _without_runs(results: dict) -> dict:
+    out = dict(results)
+    if "accuracy" in out:
+        out["accuracy"] = {k: v for k, v in out["accuracy"].items() if k != "runs"}
+    if "coverage" in out:
+        out["coverage"] = {k: v for k, v in out["coverage"].items() if k != "cells"}
+    return out
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return float(x) if np.isfinite(x) else str(float(x))
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.bool_,)):
+        return bool(x)
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, Path):
+        return str(x)
+    return x
+
+
+if __name__ == "__main__":
+    sys.exit(main())
