@@ -46,6 +46,9 @@ def summary(cal) -> str:
         from .quality import advice
 
         lines.append(f"  WARNING: {advice(cal.undetermined)}")
+    from .clean import notes
+
+    lines.extend(f"  note: {note}" for note in notes(q, cal.n))  # saturated rows dropped, thinning, repeats
     for extra in cal.extra.get("_report_lines", []):
         lines.append(extra)
     return "\n".join(lines)
