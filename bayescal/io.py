@@ -189,14 +189,16 @@ def _max_rows() -> int:
 
 
 def _capacity(path, limit: int, part: "Readings") -> int:
-    """An upper bound on the rows in the file (each row takes at least two bytes a field); numpy's
-    ``empty`` only reserves the memory, so a generous bound costs nothing until rows arrive."""
+    """Rows to reserve: the file's size over the mean line length of its first 64 KiB, with a margin
+    (the arrays grow if that was short, and numpy only reserves the memory until rows arrive)."""
     try:
         size = os.stat(path).st_size
+        with open(path, "rb") as f:
+            head = f.read(SNIFF_BYTES)
     except OSError:
-        size = 0
-    fields = 9 if part.format == "raw" else max(len(part.columns), 1)
-    return max(min(limit, size // (2 * fields) + 1), part.n, 1)
+        return max(part.n, 1)
+    per_line = len(head) / max(head.count(b"\n"), 1)
+    return max(min(limit, int(1.1 * size / per_line) + 1024), part.n, 1)
 
 
 class _Store:
