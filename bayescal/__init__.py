@@ -8,7 +8,7 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-__all__ = ["fit", "Calibration", "simulate", "read_readings", "BayescalError", "InputError", "NotConverged"]
+__all__ = ["fit", "fit_many", "Calibration", "simulate", "read_readings", "BayescalError", "InputError", "NotConverged"]
 
 
 def __getattr__(name):  # lazy: `import bayescal` stays fast
@@ -16,6 +16,10 @@ def __getattr__(name):  # lazy: `import bayescal` stays fast
         from .fitting import fit
 
         return fit
+    if name == "fit_many":
+        from .fleet import fit_many
+
+        return fit_many
     if name == "Calibration":
         from .calibration import Calibration
 

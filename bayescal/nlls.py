@@ -28,6 +28,8 @@ jax.config.update("jax_enable_x64", True)
 RTOL = 1e-10
 ATOL = 1e-12
 MAX_STEPS = 256
+POLISH_STEPS = 3  # Gauss–Newton steps after a converged LM solve (see _polish)
+POLISH_MAX_STEP = 1e-6
 
 
 @dataclass(frozen=True)
@@ -141,9 +143,33 @@ def solve_normalised(theta0, readings, mask, gauge: str, max_steps: int = MAX_ST
     # results agree with QR to 1e-8 relative (benchmarks/speed.py, tests/test_benchmarks.py).
     solver = optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL, linear_solver=lx.Normal(lx.Cholesky()))
     sol = optx.least_squares(fn, solver, theta0, args=(readings, mask), max_steps=max_steps, throw=False)
-    e = fn(sol.value, (readings, mask))
     ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-    return sol.value, ok, sol.stats["num_steps"], jnp.sum(e * e)
+    theta = _polish(fn, sol.value, (readings, mask), ok)
+    e = fn(theta, (readings, mask))
+    return theta, ok, sol.stats["num_steps"], jnp.sum(e * e)
+
+
+def _polish(fn, theta, args, converged):
+    """:data:`POLISH_STEPS` Gauss–Newton steps from a converged Levenberg–Marquardt point.
+
+    LM accepts or rejects its last steps on the difference of two nearly equal
+    costs, which is rounding noise: where it stops inside its tolerance (about
+    1e-9 relative) depends on the order of summation, so a batched solve, another
+    BLAS or another start stop at different points. A Gauss–Newton step solves
+    for the minimum directly, with no cost comparison, so after a few of them
+    every such run agrees to about 1e-13 (the fleet fit relies on this to match
+    :func:`bayescal.fit`). A step larger than :data:`POLISH_MAX_STEP` (relative)
+    is not polishing and is not taken; nor is anything from an unconverged point.
+    """
+
+    def step(t, _):
+        e = fn(t, args)
+        jac = jax.jacfwd(lambda u: fn(u, args))(t)
+        return t - jnp.linalg.solve(jac.T @ jac, jac.T @ e), None
+
+    polished = jax.lax.scan(step, theta, None, length=POLISH_STEPS)[0]
+    small = jnp.max(jnp.abs(polished - theta)) <= POLISH_MAX_STEP * (1.0 + jnp.max(jnp.abs(theta)))
+    return jnp.where(converged & small & jnp.all(jnp.isfinite(polished)), polished, theta)
 
 
 @partial(jax.jit, static_argnames=("gauge",))
@@ -185,9 +211,18 @@ def laplace(theta, readings, field: float, gauge: str, norm: Normaliser | None =
     mask = jnp.ones(len(r))
     jac = np.asarray(jacobian_normalised(jnp.asarray(th_n), r, mask, gauge))
     e = np.asarray(model.residuals(th_n, np.asarray(r), 1.0, gauge))
-    n, p = jac.shape
-    sigma2 = float(e @ e) / max(n - p, 1)
-    cov_n = sigma2 * _inverse_psd(jac.T @ jac)
+    return covariance_from(jac.T @ jac, float(e @ e), len(e), field, gauge, norm)
+
+
+def covariance_from(jtj, sum_e2: float, n: int, field: float, gauge: str, norm: Normaliser):
+    """``(cov, sigma)`` of :func:`laplace` from ``JᵀJ`` and ``Σe²`` in normalised coordinates over ``n`` readings.
+
+    Shared by :func:`laplace` and the batched fleet fit (:mod:`bayescal.fleet`), which computes
+    the Jacobians of many sensors at once.
+    """
+    p = model.n_params(gauge)
+    sigma2 = float(sum_e2) / max(n - p, 1)
+    cov_n = sigma2 * _inverse_psd(np.asarray(jtj))
     d = norm.diag(gauge)
     return cov_n * np.outer(d, d), float(np.sqrt(sigma2)) * field
 

@@ -1,0 +1,285 @@
+"""Fleet calibration (issue 9): fit_many against fit, limits, the fit-many command, Dask.
+
+The tray: 200 simulated accelerometer sessions of five lengths (160 to 500 rows,
+padded to 256 and 512), 150 good boards and 50 with one planted limit
+violation each (10 of each kind), plus 2 corrupted files. Every calibration is
+compared with one-at-a-time ``bayescal.fit`` on the same file: all 200 (five
+distinct lengths keep fit's per-shape compilation to five).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+
+import numpy as np
+import pytest
+
+from bayescal import fit, model, simulate as sim
+from bayescal.cli import main
+from bayescal.errors import InputError
+from bayescal.fleet import COLUMNS, fit_many, table
+from bayescal.io import read_readings
+from bayescal.limits import Limits
+
+LSB = sim.ACCEL_LSB_PER_G
+LENGTHS = (160, 250, 330, 410, 500)
+KINDS = ("offset", "scale", "misalignment", "residual", "undetermined")
+EXPECTED = {  # planted violation -> its reason (the planted values: 800 counts, +8 %, 0.09, noise 2.5 %)
+    "offset": r"z-offset [78]\d\d outside ±600$",
+    "scale": r"x-scale deviation \+[78](\.\d+)?% beyond ±5%$",
+    "misalignment": r"misalignment zy 0\.0[89]\d* outside ±0\.05$",
+    "residual": r"residual [2-4]\.\d+% > 2%$",
+    "undetermined": r"z-offset undetermined \(sd \d+(\.\d+)? > 40\)$",
+}
+LIMITS = """\
+# limits for the simulated tray (counts, 16384 per g)
+[offset]
+max = 600
+[scale]
+nominal = 16384
+max_deviation = 0.05
+[misalignment]
+max = 0.05
+[residual]
+max_percent = 2.0
+[sd]
+offset = 40.0
+scale = 0.01
+misalignment = 0.01
+"""
+REL = 1e-8
+
+
+def _truth(rng, kind):
+    """A board well inside the limits, with one quantity pushed outside for a planted ``kind``."""
+    b = rng.uniform(-300, 300, 3)
+    k = LSB * (1 + rng.uniform(-0.02, 0.02, 3))
+    m = np.eye(3)
+    m[1, 0], m[2, 0], m[2, 1] = np.clip(rng.normal(0, np.deg2rad(0.5), 3), -0.025, 0.025)
+    if kind == "offset":
+        b[2] = 800.0
+    if kind == "scale":
+        k[0] = LSB * 1.08
+    if kind == "misalignment":
+        m[2, 1] = 0.09
+    theta = model.theta_from(b, m / k[None, :], "triangular")
+    return {**model.derived(theta, "triangular", np), "theta": theta, "model": "triangular"}
+
+
+def _directions(rng, n, upper_only):
+    v = rng.normal(size=(4 * n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    if upper_only:  # the board never turned over: z-offset and z-scale trade off
+        v = v[v[:, 2] > 0]
+    return v[:n]
+
+
+def _write_tray(folder):
+    rng = np.random.default_rng(20240609)
+    kinds = [None] * 150 + [k for k in KINDS for _ in range(10)]
+    rng.shuffle(kinds)
+    expected = {}
+    for i, kind in enumerate(kinds):
+        n = 500 if kind == "residual" else LENGTHS[i % len(LENGTHS)]  # long: only the residual is off
+        c = _directions(rng, n, kind == "undetermined")
+        noise = 0.025 if kind == "residual" else 0.005
+        raw = sim.distort(c + rng.normal(0, noise, c.shape), _truth(rng, kind))
+        path = folder / f"board_{i:03d}.csv"
+        np.savetxt(path, raw, delimiter=",", header="ax,ay,az", comments="", fmt="%.6f")
+        expected[str(path)] = kind
+    binary = folder / "board_200.csv"
+    binary.write_bytes(b"ax,ay,az\n\x00\x17\x99garbage from a flaky SD card\x00\n")
+    expected[str(binary)] = "binary"
+    cut = folder / "board_201.csv"
+    cut.write_text("ax,ay,az\n100.5,200.25,16000\n101.0,201.0,16010\n101.5,20")
+    expected[str(cut)] = "truncated"
+    return expected
+
+
+@pytest.fixture(scope="module")
+def tray(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("tray")
+    expected = _write_tray(folder)
+    limits = folder / "limits.toml"
+    limits.write_text(LIMITS)
+    rows = fit_many(list(expected), limits=limits)
+    return folder, expected, limits, rows
+
+
+def _read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _close(a, b, rel=REL):
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    same_inf = np.array_equal(np.isinf(a), np.isinf(b)) and np.array_equal(a[np.isinf(a)], b[np.isinf(b)])
+    fin = np.isfinite(b)
+    return same_inf and np.all(np.abs(a[fin] - b[fin]) <= rel * np.maximum(np.abs(b[fin]), 1e-12))
+
+
+def test_every_session_is_a_row_with_the_right_verdict(tray):
+    _, expected, _, rows = tray
+    assert len(rows) == 202
+    assert [r.id for r in rows] == list(expected)
+    for row in rows:
+        kind = expected[row.id]
+        if kind is None:
+            assert row.passed and row.error is None and row.failures == [], (row.id, row.failures)
+        elif kind in EXPECTED:
+            assert not row.passed and row.error is None, row.id
+            assert re.match(EXPECTED[kind], row.failures[0]), (row.id, kind, row.failures)
+            if kind != "undetermined":  # one planted violation, one reason
+                assert len(row.failures) == 1, (row.id, row.failures)
+        else:
+            assert not row.passed and row.calibration is None
+    by_kind = {k: [r for r in rows if expected[r.id] == k] for k in (None, *KINDS)}
+    assert len(by_kind[None]) == 150 and all(len(by_kind[k]) == 10 for k in KINDS)
+    errors = {expected[r.id]: r.error for r in rows if r.error}
+    assert set(errors) == {"binary", "truncated"}
+    assert "board_200.csv" in errors["binary"] and "binary data" in errors["binary"]
+    assert "board_201.csv:4" in errors["truncated"]  # the file and the line of the cut row
+
+
+def test_every_calibration_matches_fit_on_the_same_file(tray):
+    _, expected, _, rows = tray
+    checked = 0
+    for row in rows:
+        if row.calibration is None:
+            continue
+        readings = read_readings(row.id)
+        one = fit(readings.data("accel"), sensor="accel", source=row.id, lines=readings.lines,
+                  rails=readings.rails("accel"))
+        cal = row.calibration
+        assert cal.converged == one.converged and cal.undetermined == one.undetermined, row.id
+        assert cal.n == one.n
+        for key in ("theta", "offset", "scale", "misalignment", "matrix"):
+            assert _close(getattr(cal, key), getattr(one, key)), (row.id, key)
+        for key in ("offset", "scale", "misalignment", "matrix"):
+            assert _close(cal.uncertainty[key], one.uncertainty[key]), (row.id, "sd", key)
+        assert _close(cal.cov, one.cov) and _close(cal.sigma, one.sigma), row.id
+        for key in ("residual_percent", "residual_percent_raw", "coverage"):
+            assert _close(cal.quality[key], one.quality[key]), (row.id, key)
+        checked += 1
+    assert checked == 200
+
+
+def test_the_command_writes_the_same_table(tray, tmp_path, capsys):
+    folder, expected, limits, rows = tray
+    out = tmp_path / "results.csv"
+    code = main(["fit-many", str(folder), "--limits", str(limits), "--out", str(out), "--workers", "1",
+                 "--no-progress"])
+    assert code == 0  # completed, although 52 boards did not pass
+    err = capsys.readouterr().err
+    assert "202 files: 150 passed, 50 failed the limits, 2 could not be fitted" in err
+    got = _read_csv(out)
+    assert list(got[0]) == COLUMNS
+    _assert_same_table(got, table(rows))
+
+
+def _assert_same_table(got, want, rel=REL):
+    assert [g["id"] for g in got] == [w["id"] for w in want]
+    for g, w in zip(got, want):
+        for key in COLUMNS:
+            gv, wv = g[key], w[key]
+            if isinstance(wv, float):
+                assert gv != "" and (math.isclose(float(gv), wv, rel_tol=rel, abs_tol=1e-12)
+                                     or (math.isinf(wv) and float(gv) == wv)), (w["id"], key, gv, wv)
+            elif wv is None:
+                assert gv == "", (w["id"], key, gv)
+            else:
+                assert gv == str(wv), (w["id"], key, gv, wv)
+
+
+def test_the_same_run_through_a_local_dask_cluster(tray, tmp_path, capsys):
+    distributed = pytest.importorskip("distributed")
+    folder, expected, limits, rows = tray
+    out = tmp_path / "dask.csv"
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=False, protocol="tcp",
+                                  host="127.0.0.1", dashboard_address=None) as cluster:
+        code = main(["fit-many", str(folder / "board_*.csv"), "--limits", str(limits), "--out", str(out),
+                     "--scheduler", cluster.scheduler_address, "--batch-files", "30", "--no-progress"])
+    assert code == 0
+    capsys.readouterr()
+    _assert_same_table(_read_csv(out), table(rows))
+
+
+def test_parquet_holds_the_same_rows(tray, tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    from bayescal.fleet import write_table
+
+    folder, expected, limits, rows = tray
+    want = table(rows)
+    out = write_table(want, tmp_path / "results.parquet")
+    got = pq.read_table(out).to_pylist()
+    assert [g["id"] for g in got] == [w["id"] for w in want]
+    for g, w in zip(got, want):
+        assert {k: g[k] for k in COLUMNS} == w
+
+
+def test_a_straggler_does_not_change_the_others(tmp_path):
+    """A partial-coverage session that runs off (256 steps) among quick ones: each still matches fit."""
+    cap = sim.simulate("accel", n=250, seed=3, coverage="cap", noise=0.005).readings
+    quick = [sim.simulate("accel", n=250, seed=s, noise=0.005).readings for s in (4, 5, 6)]
+    rows = fit_many({"cap": cap, "a": quick[0], "b": quick[1], "c": quick[2], "stuck": np.ones((50, 3))})
+    assert [r.id for r in rows] == ["cap", "a", "b", "c", "stuck"]
+    assert "identical" in rows[4].error
+    assert not rows[0].calibration.converged and rows[0].calibration.steps == 256
+    assert "did not converge" in rows[0].failures
+    for row, readings in zip(rows[:4], [cap, *quick]):
+        one = fit(readings)
+        assert row.calibration.converged == one.converged and row.calibration.undetermined == one.undetermined
+        for key in ("theta", "offset", "scale", "misalignment"):
+            assert _close(getattr(row.calibration, key), getattr(one, key)), (row.id, key)
+    for row in rows[1:4]:
+        assert row.passed and row.calibration.steps < 32
+
+
+# -- limits -----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("text, message, line", [
+    ("[offset]\nmax = \n", "not valid TOML", 2),
+    ("[offset]\nmaximum = 400\n", "unknown key 'maximum' in [offset]", 2),
+    ("[offsets]\nmax = 400\n", "unknown table [offsets]", 1),
+    ("[scale]\nnominal = 0\n", "[scale] nominal must be a positive finite number", 2),
+    ("[residual]\n\nmax_percent = \"1%\"\n", "[residual] max_percent must be a number", 3),
+    ("[sd]\noffset = [1, 2]\n", "[sd] offset must be one number or [x, y, z]", 2),
+    ("[fit]\nrequire_converged = 1\n", "[fit] require_converged must be true or false", 2),
+    ("max = 3\n", "'max' is outside any table", 1),
+])
+def test_bad_limits_files_say_what_and_where(tmp_path, text, message, line):
+    path = tmp_path / "limits.toml"
+    path.write_text(text)
+    with pytest.raises(InputError) as e:
+        Limits.load(path)
+    assert message in str(e.value) and e.value.line == line and e.value.path == str(path)
+
+
+def test_limits_file_errors_stop_the_command_before_fitting(tmp_path, capsys):
+    session = tmp_path / "s.csv"
+    sim.simulate("accel", n=50, seed=1).to_csv(session)
+    assert main(["fit-many", str(session), "--limits", str(tmp_path / "none.toml")]) == 2
+    assert "no such limits file" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b"[offset]\nmax = 4\xff00\n")
+    assert main(["fit-many", str(session), "--limits", str(bad)]) == 2
+    assert "not UTF-8" in capsys.readouterr().err
+    assert main(["fit-many", str(tmp_path / "nothing_*.csv")]) == 2
+    assert "no session files" in capsys.readouterr().err
+    assert main(["fit-many", str(session), "--out", str(tmp_path / "t.xlsx")]) == 2
+    assert "unknown table format" in capsys.readouterr().err
+
+
+def test_limits_per_axis_and_without_a_nominal_scale():
+    limits = Limits.from_dict({"offset": {"max": [100, 100, 1000]}, "scale": {"max_deviation": 0.01}})
+    assert limits.offset_max == (100.0, 100.0, 1000.0) and limits.scale_nominal is None
+    s = sim.simulate("accel", n=400, seed=2, noise=0.005)
+    cal = fit(s.readings)
+    reasons = limits.check(cal)
+    k = cal.scale / cal.scale.mean() - 1  # no nominal: each axis against the mean of the three
+    for i, ax in enumerate("xyz"):
+        assert any(r.startswith(f"{ax}-scale deviation") for r in reasons) == (abs(k[i]) > 0.01)
+        assert any(r.startswith(f"{ax}-offset") for r in reasons) == (abs(cal.offset[i]) > limits.offset_max[i])
+    assert Limits().check(cal) == []  # no limits: converged and determined passes
