@@ -419,15 +419,27 @@ def corner(cal, *, var_names=None, coords=None, reference=None, title=None, path
         ds = ds.isel(draw=slice(None, None, step))
     import xarray as xr
 
-    tree = xr.DataTree.from_dict({"posterior": ds[names]})
-    pc = arviz_plots.plot_pair(tree, coords=coords, backend="matplotlib", marginal_kind="hist",
-                               visuals={"scatter": {"alpha": 0.15, "s": 4}},
-                               figure_kwargs={"figsize": figsize})
+    import arviz_base
+
+    sel = ds[names] if coords is None else ds[names].sel(coords)
+    tree = xr.DataTree.from_dict({"posterior": sel})
+    panels = int(sum(np.prod([sel[v].sizes[d] for d in sel[v].dims if d not in ("chain", "draw")]) for v in names))
+    with arviz_base.rc_context({"plot.max_subplots": max(40, panels * panels)}):
+        pc = arviz_plots.plot_pair(tree, backend="matplotlib", marginal_kind="hist",
+                                   visuals={"scatter": {"alpha": 0.15, "s": 4}},
+                                   figure_kwargs={"figsize": figsize})
     fig = pc.viz["figure"].item()
     if reference:
         _corner_reference(pc, reference, ds)
-    for ax in fig.axes:
-        ax.tick_params(labelsize=7)
+    grid = pc.viz["plot"].values
+    for r in range(grid.shape[0]):
+        for c in range(grid.shape[1]):
+            ax = grid[r, c]
+            if ax is None:
+                continue
+            ax.tick_params(labelsize=7)
+            if c > 0 or r == c:  # inner panels share the first column's scale; a marginal's density has no unit
+                ax.tick_params(labelleft=False)
     fig.suptitle(title or f"{_sensor_name(cal).capitalize()} posterior ({cal.model} model): pairs of parameters",
                  fontsize=13)
     return _finish(fig, path, dpi)
