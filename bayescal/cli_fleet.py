@@ -9,8 +9,10 @@ file, no session files found, an output that cannot be written, a Dask scheduler
 that cannot be reached. **130** on Ctrl-C (nothing is written).
 
 Without ``--scheduler`` the files are fitted on this machine: in this process
-with ``--workers 1``, else in ``--workers`` local processes (default: the CPU
-count); with ``--scheduler tcp://HOST:PORT`` on the workers of that Dask cluster.
+with ``--workers 1``, else in ``--workers`` local processes (default: this
+process below :data:`LOCAL_PROCESSES_FROM` files, the CPU count from there; the
+measurements behind this are beside it); with ``--scheduler tcp://HOST:PORT`` on
+the workers of that Dask cluster.
 Either way the files are cut into batches (``--batch-files``), each batch is one
 :func:`bayescal.fleet.fit_batch` call (vmapped), and the rows come back in the
 order of the files.
@@ -25,6 +27,14 @@ import sys
 from pathlib import Path
 
 SESSION_SUFFIXES = (".csv", ".txt", ".tsv", ".dat", ".log")
+# Without --workers, local processes are used from this many files on. Measured on the 2-core
+# machine (benchmarks/RESULTS.md, fleet section): a worker process costs about 3 s of CPU to
+# start (importing JAX, loading the compiled batch shapes), as much as fitting ~500 files, so
+# for 200 files one process took 3.0-5.2 s, two processes 3.2-10.7 s and a 2-process Dask
+# LocalCluster 6.9-8.3 s (the scheduler and nannies on top); at 1000 files one and two
+# processes were even (11-14 s against 12 s) on the shared machine. A process pool
+# (spawn) is used rather than a LocalCluster: same work, less overhead.
+LOCAL_PROCESSES_FROM = 1000
 
 
 def register(sub) -> None:
@@ -50,7 +60,8 @@ def register(sub) -> None:
                    help="fit on a Dask cluster, e.g. tcp://10.0.0.5:8786 (start it with 'dask scheduler' and "
                         "'dask worker ADDRESS')")
     p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="local worker processes without --scheduler (default: the CPU count; 1 = this process)")
+                   help="local worker processes without --scheduler (1 = this process; default: 1 below "
+                        f"{LOCAL_PROCESSES_FROM} files, else the CPU count)")
     p.add_argument("--batch-files", type=int, default=None, metavar="N",
                    help="files per batch (default: the files spread over 4 batches per worker, 16 to 256 each)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -80,7 +91,10 @@ def run_fit_many(args) -> int:
                                  hint="pip install 'bayescal[fleet]', or name the output .csv") from None
         check_output(args.out)
     files = expand_paths(args.paths)
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    if args.workers is not None:
+        workers = args.workers
+    else:
+        workers = (os.cpu_count() or 1) if len(files) >= LOCAL_PROCESSES_FROM else 1
     if workers < 1:
         raise InputError(f"--workers must be at least 1, not {workers}")
     if args.batch_files is not None and args.batch_files < 1:
@@ -202,7 +216,9 @@ def _run_dask(files, options, args) -> list[dict]:
         n_workers = max(1, len(client.nthreads()))
         parts = batches(files, n_workers, args.batch_files)
         results = [None] * len(parts)
-        futures = [client.submit(fit_batch, batch, **options, pure=False) for batch in parts]
+        # the workers read the files: absolute paths, so a worker in another folder finds them
+        futures = [client.submit(fit_batch, [os.path.abspath(f) for f in batch], **options, ids=batch, pure=False)
+                   for batch in parts]
         index = {f.key: k for k, f in enumerate(futures)}
         with _progress(len(files), args) as bar:
             for fut in as_completed(futures):

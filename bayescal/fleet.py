@@ -32,7 +32,10 @@ How the batch runs
    only those are solved again, from the same start with the full ``MAX_STEPS``,
    batched with each other. ``max_steps`` only decides where the loop stops, so
    a solve that converged within the budget is the solve ``fit`` computes, and a
-   solve that did not is recomputed exactly as ``fit`` computes it.
+   solve that did not is recomputed exactly as ``fit`` computes it. (Batched sums
+   round differently from single ones, so LM's last accepted steps differ; the
+   Gauss–Newton polish that ends every converged solve, ``nlls._polish``, makes
+   the answers agree to about 1e-13 all the same, whatever the batching.)
 4. ``fitting.best_solve`` picks the start as ``fit`` does; a best solve that did
    not converge is continued once (batched, as in 3) to see what runs off.
 5. The Laplace covariance: the masked Jacobian at every best solve is computed
@@ -178,17 +181,22 @@ def table(rows) -> list[dict]:
 
 
 def fit_batch(paths, sensor=None, model=None, field=None, limits=None, columns=None,
-              skip_bad_rows: bool = False, batch_size: int = BATCH_SIZE, cache: bool = True) -> list[dict]:
+              skip_bad_rows: bool = False, batch_size: int = BATCH_SIZE, cache: bool = True,
+              ids=None) -> list[dict]:
     """:func:`fit_many` on ``paths`` returning table rows: the unit of work of a Dask worker.
 
-    With ``cache`` JAX's persistent compilation cache is on (as for ``bayescal fit``),
-    so a worker process does not compile a batch shape another process compiled before.
+    The worker reads the files, so ``paths`` must be visible to it (absolute paths on a
+    shared folder); ``ids`` (default: the paths) name the rows. With ``cache`` JAX's
+    persistent compilation cache is on (as for ``bayescal fit``), so a worker process
+    does not compile a batch shape another process compiled before.
     """
     if cache:
         from .cli_fit import enable_compilation_cache
 
         enable_compilation_cache()
-    rows = fit_many([str(p) for p in paths], sensor=sensor, model=model, field=field, limits=limits,
+    paths = [str(p) for p in paths]
+    sessions = dict(zip([str(i) for i in ids], paths)) if ids is not None else paths
+    rows = fit_many(sessions, sensor=sensor, model=model, field=field, limits=limits,
                     columns=columns, skip_bad_rows=skip_bad_rows, batch_size=batch_size)
     return table(rows)
 
@@ -267,13 +275,22 @@ def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_mo
 # -- the batched numerical work -------------------------------------------------------------------
 
 def _fit_prepared(prepared: list, batch_size: int) -> None:
-    from . import nlls
-    from .fitting import best_solve, calibration_from
+    _solve_starts(prepared, batch_size)
+    _finish(prepared, batch_size)
 
-    # multi-start least squares
+
+def _solve_starts(prepared: list, batch_size: int) -> None:
+    """The multi-start least squares: every start of every session, batched; fills ``tried``."""
     jobs = [(p, name, p.norm.to_normalised(theta0, p.gauge)) for p in prepared for name, theta0 in p.starts]
     for (p, name, _), res in zip(jobs, _solve(jobs, batch_size)):
         p.tried.append(_as_solve(p, name, res))
+
+
+def _finish(prepared: list, batch_size: int) -> None:
+    """Choose the start, continue what did not converge, Laplace, delta method, Calibration (fit's steps)."""
+    from . import nlls
+    from .fitting import best_solve, calibration_from, uncertainty_from_jacobian
+
     live = []
     for p in prepared:
         try:
@@ -298,8 +315,6 @@ def _fit_prepared(prepared: list, batch_size: int) -> None:
     grads = _batched(live, [(p.best.theta,) for p in live], lambda g, n: _derived_jacobian_fn(g), batch_size)
     for p, (g,) in zip(live, grads):
         try:
-            from .fitting import uncertainty_from_jacobian
-
             unc = uncertainty_from_jacobian(g, p.cov, p.gauge)
             p.row.calibration = calibration_from(p.r, p.sensor, p.gauge, p.field, p.tried, p.best, p.cov,
                                                  p.sigma, continued=p.continued, cleaning=p.cleaning, unc=unc)
@@ -349,7 +364,7 @@ def _solve_pass(jobs, max_steps: int, batch_size: int) -> list:
 
 def _batched(prepared: list, args: list, make_fn, batch_size: int, with_readings: bool = False) -> list:
     """Call a vmapped, jitted function on item ``k``'s ``args[k]`` (and, ``with_readings``, its padded
-    readings and mask), grouped by (gauge, padded length) and cut into power-of-two batches.
+    readings and mask), grouped by (gauge, padded length) and cut into batches.
     Returns one tuple of numpy arrays per item, in order."""
     out = [None] * len(prepared)
     groups: dict = {}

@@ -1,0 +1,226 @@
+"""Fleet calibration speed (issue 9): sensors per second, batched against one-at-a-time, in one run.
+
+    .venv/bin/python -m benchmarks.bench_fleet                 # 1000 sensors × 500 points
+    .venv/bin/python -m benchmarks.bench_fleet --write         # also into benchmarks/RESULTS.md
+
+The problem: accelerometers, full coverage, 1 % noise, 500 points each, triangular gauge.
+Every figure is measured after a warm-up run of the same shapes (compilation excluded),
+once, in this process; CPU seconds are given beside wall seconds because the machine
+may be shared. The rows:
+
+- ``fit_many`` — :func:`bayescal.fleet.fit_many`: the whole of ``bayescal.fit`` for every
+  sensor (cleaning, three starts, batched LM, Laplace, quality, Calibration objects);
+- its parts: the per-sensor preparation (cleaning, normalising, the three closed-form
+  starts), the batched multi-start LM (vmap), and the rest (Laplace, delta method, quality);
+- ``vmap LM, one start`` — one batched LM per sensor from the paper's start: the least
+  squares alone, the figure comparable to a scipy loop;
+- ``loop of bayescal.fit`` — timed on ``--loop-sensors`` sensors and scaled;
+- ``loop of scipy`` — ``scipy.optimize.least_squares`` (``lm``, analytic Jacobian,
+  tolerances 1e-10) from the paper's start, one start per sensor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+MARK_BEGIN, MARK_END = "<!-- fleet -->", "<!-- /fleet -->"
+RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
+
+
+def _clock(fn):
+    w, c = time.perf_counter(), time.process_time()
+    out = fn()
+    return time.perf_counter() - w, time.process_time() - c, out
+
+
+def sessions(n_sensors: int, n_points: int):
+    from bayescal import simulate
+
+    return [simulate.simulate("accel", n=n_points, noise=0.01, seed=i).readings for i in range(n_sensors)]
+
+
+def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, batch_size: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from bayescal import fleet, fit, model, nlls, ols
+    from bayescal.fitting import DEFAULT_MODEL
+
+    from .speed import scipy_fit
+
+    data = sessions(n_sensors, n_points)
+    out = {"sensors": n_sensors, "points": n_points, "batch_size": batch_size,
+           "cpus": os.cpu_count(), "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+           "jax": jax.__version__, "device": str(jax.devices()[0]), "first_pass_steps": fleet.FIRST_PASS_STEPS}
+
+    # fit_many, whole pipeline (warm-up run of the same shapes first)
+    fleet.fit_many(data, batch_size=batch_size)
+    out["fit_many"] = _clock(lambda: fleet.fit_many(data, batch_size=batch_size))[:2]
+
+    # its parts, with the same functions fit_many runs
+    def prepare():
+        rows = [fleet.FleetRow(str(i)) for i in range(n_sensors)]
+        return [fleet._prepare(r, d, None, None, 1.0, None, False, DEFAULT_MODEL) for r, d in zip(rows, data)]
+
+    w, c, prepared = _clock(prepare)
+    out["prepare"] = (w, c)
+    w, c, _ = _clock(lambda: fleet._solve_starts(prepared, batch_size))
+    out["multistart_lm"] = (w, c)
+    steps = [s.steps for p in prepared for s in p.tried]
+    out["solves"] = len(steps)
+    out["steps_mean"] = float(np.mean(steps))
+    out["stragglers"] = int(sum(1 for s in steps if s > fleet.FIRST_PASS_STEPS))
+    out["rest"] = _clock(lambda: fleet._finish(prepared, batch_size))[:2]
+
+    # one start per sensor: the least squares alone
+    starts = [next(iter(p.starts)) for p in prepared]
+    th0 = np.stack([p.norm.to_normalised(t, p.gauge) for p, (_, t) in zip(prepared, starts)])
+    r = np.stack([p.padded for p in prepared])
+    mask = np.stack([p.mask for p in prepared])
+    solve = fleet._solver_fn("triangular", nlls.MAX_STEPS)
+
+    def one_start():
+        res = []
+        for lo in range(0, n_sensors, batch_size):
+            res.append(solve(th0[lo:lo + batch_size], r[lo:lo + batch_size], mask[lo:lo + batch_size]))
+        return jax.block_until_ready(res)
+
+    one_start()
+    w, c, res = _clock(one_start)
+    out["vmap_one_start"] = (w, c)
+    theta_vmap = np.concatenate([np.asarray(x[0]) for x in res])
+    out["one_start_converged"] = int(sum(int(np.sum(np.asarray(x[1]))) for x in res))
+
+    # a loop of bayescal.fit (same compiled shape after the first)
+    fit(data[0])
+    w, c, _ = _clock(lambda: [fit(d) for d in data[:loop_sensors]])
+    out["fit_loop"] = (w * n_sensors / loop_sensors, c * n_sensors / loop_sensors)
+    out["fit_loop_timed_on"] = loop_sensors
+
+    # a loop of scipy from the same start, in the same normalised coordinates
+    scipy_fit(th0[0], r[0][: n_points])
+    w, c, xs = _clock(lambda: [scipy_fit(th0[i], prepared[i].padded[: n_points], "lm")[0]
+                               for i in range(scipy_sensors)])
+    out["scipy_loop"] = (w * n_sensors / scipy_sensors, c * n_sensors / scipy_sensors)
+    out["scipy_timed_on"] = scipy_sensors
+    xs = np.array(xs)
+    out["scipy_vs_vmap_maxrel"] = float(np.max(np.abs(xs - theta_vmap[:scipy_sensors])
+                                               / np.maximum(np.abs(theta_vmap[:scipy_sensors]), 1.0)))
+    del jnp, model, ols
+    out.update(stragglers(batch_size))
+    return out
+
+
+def stragglers(batch_size: int, n_sensors: int = 192, n_runoff: int = 8, n_points: int = 500) -> dict:
+    """The multi-start LM on a tray where a few sessions cover only a cap (they run off: 256 steps),
+    with the two-pass step budget and with one pass (every batch runs as long as its slowest solve)."""
+    from bayescal import fleet, nlls, simulate
+    from bayescal.fitting import DEFAULT_MODEL
+
+    data = [simulate.simulate("accel", n=n_points, noise=0.01, seed=10_000 + i,
+                              coverage="cap" if i % (n_sensors // n_runoff) == 0 else "full").readings
+            for i in range(n_sensors)]
+
+    def run(budget):
+        old = fleet.FIRST_PASS_STEPS
+        fleet.FIRST_PASS_STEPS = budget
+        try:
+            prepared = [fleet._prepare(fleet.FleetRow(str(i)), d, None, None, 1.0, None, False, DEFAULT_MODEL)
+                        for i, d in enumerate(data)]
+            return _clock(lambda: fleet._solve_starts(prepared, batch_size))[:2]
+        finally:
+            fleet.FIRST_PASS_STEPS = old
+
+    out = {"straggler_tray": (n_sensors, n_runoff)}
+    for name, budget in (("two_pass", fleet.FIRST_PASS_STEPS), ("one_pass", nlls.MAX_STEPS)):
+        run(budget)  # compile
+        out[f"straggler_{name}"] = run(budget)
+    return out
+
+
+def markdown(res: dict) -> str:
+    n = res["sensors"]
+
+    def line(name, key, note=""):
+        w, c = res[key]
+        return f"| {name} | {w:.3f} | {c:.3f} | {n / w:,.0f} | {note} |"
+
+    rows = [
+        f"Fleet calibration, {n} accelerometers × {res['points']} points (full coverage, 1 % noise), "
+        f"after compilation, one run; {res['cpus']} CPUs ({res['machine']}), JAX {res['jax']} on {res['device']}, "
+        f"vmapped batches of {res['batch_size']} solves. `python -m benchmarks.bench_fleet`.",
+        "",
+        "| what | wall s | CPU s | sensors/s (wall) | note |",
+        "|---|---:|---:|---:|---|",
+        line("`fit_many` (all of `fit`, batched)", "fit_many", "3 starts, Laplace, quality, Calibration objects"),
+        line("— preparation (clean, normalise, 3 starts)", "prepare", "numpy, per sensor"),
+        line("— multi-start LM, vmapped", "multistart_lm",
+             f"{res['solves']} solves, mean {res['steps_mean']:.1f} steps, {res['stragglers']} past the "
+             f"first-pass budget"),
+        line("— the rest (choice, Laplace, delta method, quality)", "rest", "batched Jacobians, per-sensor numpy"),
+        line("vmapped LM, one start per sensor", "vmap_one_start", f"{res['one_start_converged']} of {n} converged"),
+        line("loop of `bayescal.fit`", "fit_loop", f"timed on {res['fit_loop_timed_on']}, scaled"),
+        line("loop of scipy `least_squares` (lm)", "scipy_loop",
+             f"timed on {res['scipy_timed_on']}, scaled; one start; max rel. diff. from vmap "
+             f"{res['scipy_vs_vmap_maxrel']:.1e}"),
+    ]
+    ns, nr = res["straggler_tray"]
+    rows += [
+        "",
+        f"A slow sensor and the batch: multi-start LM on {ns} sessions of which {nr} cover only a 60° cap "
+        "(they run off, 256 steps from every start):",
+        "",
+        "| LM passes | wall s | CPU s | sensors/s (wall) |",
+        "|---|---:|---:|---:|",
+    ]
+    for key, text in (("straggler_two_pass", f"first pass capped at {res['first_pass_steps']} steps, "
+                                             "then the stragglers alone (fit_many)"),
+                      ("straggler_one_pass", "one pass: each batch runs as long as its slowest solve")):
+        w, c = res[key]
+        rows.append(f"| {text} | {w:.3f} | {c:.3f} | {ns / w:,.0f} |")
+    return "\n".join(rows) + "\n"
+
+
+def write_results(text: str, path: Path = RESULTS) -> bool:
+    """Replace the text between the fleet markers of RESULTS.md (which another script owns); False if absent."""
+    if not path.exists():
+        return False
+    old = path.read_text()
+    block = f"{MARK_BEGIN}\n{text}{MARK_END}"
+    if MARK_BEGIN in old and MARK_END in old:
+        head, rest = old.split(MARK_BEGIN, 1)
+        new = head + block + rest.split(MARK_END, 1)[1]
+    else:
+        new = old.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(new)
+    return True
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--sensors", type=int, default=1000)
+    p.add_argument("--points", type=int, default=500)
+    p.add_argument("--loop-sensors", type=int, default=100, help="sensors the loop of fit is timed on")
+    p.add_argument("--scipy-sensors", type=int, default=1000, help="sensors the scipy loop is timed on")
+    p.add_argument("--batch-size", type=int, default=None, help="solves per vmapped call (default fleet.BATCH_SIZE)")
+    p.add_argument("--write", action="store_true", help="write the table into benchmarks/RESULTS.md (if it exists)")
+    args = p.parse_args(argv)
+    from bayescal import fleet
+
+    res = bench(args.sensors, args.points, min(args.loop_sensors, args.sensors),
+                min(args.scipy_sensors, args.sensors), args.batch_size or fleet.BATCH_SIZE)
+    text = markdown(res)
+    print(text)
+    if args.write and not write_results(text):
+        print(f"{RESULTS} does not exist: not written")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
