@@ -64,6 +64,7 @@ from .errors import BayescalError
 FIRST_PASS_STEPS = 32  # LM steps every solve gets before the stragglers are split off (see step 3)
 BATCH_SIZE = 32  # solves per vmapped call (measured in benchmarks/bench_fleet.py)
 MIN_ROWS_PADDED = 16
+CHUNK_SESSIONS = 1024  # sessions prepared and fitted together (memory: their padded readings and Jacobians)
 
 AXES = ("x", "y", "z")
 OFF_DIAGONAL = [(i, j) for i in range(3) for j in range(3) if i != j]
@@ -156,22 +157,23 @@ def fit_many(sessions, sensor: str | None = None, model: str | None = None, fiel
     limits = as_limits(limits)
 
     items = list(sessions.items()) if isinstance(sessions, Mapping) else [(None, s) for s in sessions]
-    rows, prepared = [], []
-    for k, (key, item) in enumerate(items):
-        ident = str(key) if key is not None else _default_id(item, k)
-        row = FleetRow(ident)
-        rows.append(row)
-        try:
-            prepared.append(_prepare(row, item, sensor, model, field, columns, skip_bad_rows, DEFAULT_MODEL))
-        except Exception as e:  # noqa: BLE001 - one bad session is a row, never the end of the run
-            row.error = _message(e)
-    _fit_prepared(prepared, int(batch_size))
-    for p in prepared:
-        if p.row.error is None and p.row.calibration is not None:
+    rows = []
+    for lo in range(0, len(items), CHUNK_SESSIONS):  # bounded memory: a chunk of sessions at a time
+        prepared = []
+        for k, (key, item) in enumerate(items[lo:lo + CHUNK_SESSIONS], lo):
+            row = FleetRow(str(key) if key is not None else _default_id(item, k))
+            rows.append(row)
             try:
-                p.row.failures = limits.check(p.row.calibration)
-            except Exception as e:  # noqa: BLE001
-                p.row.error = _message(e)
+                prepared.append(_prepare(row, item, sensor, model, field, columns, skip_bad_rows, DEFAULT_MODEL))
+            except Exception as e:  # noqa: BLE001 - one bad session is a row, never the end of the run
+                row.error = _message(e)
+        _fit_prepared(prepared, int(batch_size))
+        for p in prepared:
+            if p.row.error is None and p.row.calibration is not None:
+                try:
+                    p.row.failures = limits.check(p.row.calibration)
+                except Exception as e:  # noqa: BLE001
+                    p.row.error = _message(e)
     return rows
 
 
