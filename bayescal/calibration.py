@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import stat
 import tempfile
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
@@ -59,6 +60,14 @@ class Calibration:
     def determined(self) -> bool:
         return not self.undetermined
 
+    def heading(self, accel, mag, declination_deg: float | None = None) -> np.ndarray:
+        """Tilt-compensated heading (degrees, [0, 360)) of raw paired readings, for a calibration from
+        ``fit --sensor both`` (:func:`bayescal.joint.fit_pair`): true north when a declination is known
+        (given, or from the fit's location), magnetic otherwise. See :mod:`bayescal.joint`."""
+        from .joint import heading_of_calibration
+
+        return heading_of_calibration(self, accel, mag, declination_deg)
+
     # -- file ----------------------------------------------------------------
     def to_json(self) -> dict:
         """The calibration file's content as a dict (plain lists and floats)."""
@@ -106,35 +115,45 @@ class Calibration:
         values = {}
         for key, shape in SHAPES.items():
             values[key] = _array(data, key, shape, where)
+        _check_consistent(values, where)
+        uncertainty = _section(data, "uncertainty", where)
         unc = {}
         for key, shape in SHAPES.items():
-            if key in data.get("uncertainty", {}):
-                unc[key] = _array(data["uncertainty"], key, shape, where, prefix="uncertainty.", allow_inf=True)
+            if key in uncertainty:
+                unc[key] = _array(uncertainty, key, shape, where, prefix="uncertainty.", allow_inf=True)
         fld = data.get("field", {})
         magnitude = fld.get("magnitude") if isinstance(fld, dict) else None
-        if not isinstance(magnitude, (int, float)) or not math.isfinite(magnitude) or magnitude <= 0:
-            raise InputError("field.magnitude must be a positive number", path=where)
+        if (isinstance(magnitude, bool) or not isinstance(magnitude, (int, float)) or not math.isfinite(magnitude)
+                or magnitude <= 0):
+            raise InputError("field.magnitude must be a positive number", path=where, hint=_DAMAGED)
         gauge = data.get("model")
         if gauge not in _model.GAUGES:
             raise InputError(f"unknown model {gauge!r}", path=where, hint=f"expected one of {', '.join(_model.GAUGES)}")
-        fit = data.get("fit", {}) or {}
+        sensor = data.get("sensor", "")
+        if sensor not in ("accel", "mag", ""):
+            raise InputError(f"unknown sensor {sensor!r}", path=where, hint="expected accel or mag; " + _DAMAGED)
+        fit = _section(data, "fit", where)
         known = {"format", "version", "bayescal_version", "sensor", "model", "field", "uncertainty", "quality", "fit", *SHAPES}
-        theta = fit.get("theta")
-        cov = fit.get("covariance")
+        p = _model.n_params(gauge)
+        theta = _optional_array(fit, "theta", (p,), where)
+        cov = _optional_array(fit, "covariance", (p, p), where)
+        undetermined = fit.get("undetermined", [])
+        if not isinstance(undetermined, list) or not all(isinstance(u, str) for u in undetermined):
+            raise InputError("fit.undetermined must be a list of parameter names", path=where, hint=_DAMAGED)
         return cls(
-            sensor=str(data.get("sensor", "")),
+            sensor=sensor,
             model=gauge,
             field=float(magnitude),
             field_unit=str(fld.get("unit", "")),
             uncertainty=unc,
-            quality=dict(data.get("quality", {})),
+            quality=_section(data, "quality", where),
             converged=bool(fit.get("converged", True)),
-            steps=int(fit.get("steps", 0)),
-            n=int(fit.get("n", 0)),
-            sigma=float(fit["sigma"]) if fit.get("sigma") is not None else float("nan"),
-            undetermined=list(fit.get("undetermined", [])),
-            theta=None if theta is None else np.asarray(theta, dtype=float),
-            cov=None if cov is None else np.asarray(cov, dtype=float),
+            steps=_count(fit, "steps", where),
+            n=_count(fit, "n", where),
+            sigma=_optional_float(fit, "sigma", where),
+            undetermined=list(undetermined),
+            theta=theta,
+            cov=cov,
             extra={k: v for k, v in data.items() if k not in known},
             **values,
         )
@@ -143,20 +162,35 @@ class Calibration:
         """Write the calibration file atomically (temporary file, then rename)."""
         data = self.to_json()
         _check_finite(data, path)
-        return write_atomic(path, json.dumps(data, indent=2) + "\n")
+        try:
+            text = json.dumps(data, indent=2, allow_nan=False) + "\n"  # NaN/inf never reach the file
+        except ValueError:
+            raise InputError("refusing to write a calibration holding a NaN or infinite value", path=path,
+                             hint="this is a bug: rerun with --debug and report it") from None
+        return write_atomic(path, text)
 
     @classmethod
     def load(cls, path) -> "Calibration":
         path = Path(path)
+        hint = "pass a file written by 'bayescal fit --out'"
         try:
+            if path.stat().st_size > MAX_FILE_BYTES:
+                raise InputError(f"too large for a calibration file ({path.stat().st_size:,} bytes)", path=path, hint=hint)
             text = path.read_text(encoding="utf-8")
+        except FileNotFoundError:
+            raise InputError("no such file", path=path, hint="check the path of the calibration file") from None
+        except IsADirectoryError:
+            raise InputError("is a folder, not a calibration file", path=path, hint=hint) from None
+        except PermissionError:
+            raise InputError("cannot read the file (permission denied)", path=path, hint="check its permissions") from None
         except UnicodeDecodeError:
-            raise InputError("not a calibration file (not UTF-8 text)", path=path) from None
+            raise InputError("not a calibration file (not UTF-8 text)", path=path, hint=hint) from None
         try:
             data = json.loads(text)
         except json.JSONDecodeError as e:
-            raise InputError(f"not valid JSON ({e.msg})", path=path, line=e.lineno,
-                             hint="pass a file written by 'bayescal fit --out'") from None
+            raise InputError(f"not valid JSON ({e.msg})", path=path, line=e.lineno, hint=hint) from None
+        except RecursionError:
+            raise InputError("not valid JSON (nested too deeply)", path=path, hint=hint) from None
         return cls.from_json(data, path=path)
 
     # -- report --------------------------------------------------------------
@@ -172,29 +206,92 @@ class Calibration:
                 f"residual={self.quality.get('residual_percent', float('nan')):.3g}%, converged={self.converged})")
 
 
-def write_atomic(path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename."""
+def write_atomic(path, text) -> Path:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and a rename.
+
+    ``text`` is a str, bytes, or an iterable of str (or bytes) chunks, written as
+    they come (memory stays at one chunk). Until the rename a file already at
+    ``path`` is untouched, so an error or an interruption, even SIGKILL, leaves it
+    as it was (at worst a hidden ``.NAME.*.tmp`` stays beside it). The new file
+    gets the permissions of the one it replaces, or those a plain ``open`` gives.
+    """
     path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise InputError("the output folder does not exist", path=path, hint="create it or choose another --out")
+    folder = _output_folder(path)
+    fd, tmp = _temporary(path, folder)
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    except PermissionError:
-        raise InputError("cannot write here (permission denied)", path=path, hint="choose a writable folder") from None
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
+        try:
+            os.fchmod(fd, _mode_for(path))
+        except OSError:
+            pass
+        with os.fdopen(fd, "wb") as f:
+            for chunk in ([text] if isinstance(text, (str, bytes, bytearray)) else text):
+                f.write(chunk.encode("utf-8") if isinstance(chunk, str) else chunk)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(e, OSError):
+            raise InputError(f"could not write the file ({e.strerror or e}); a previous file there is unchanged",
+                             path=path, hint="free some space or choose another --out") from None
         raise
+    try:  # make the rename itself durable
+        dfd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
     return path
+
+
+def check_output(path, inputs=()) -> Path:
+    """Fail early, before any work, when ``path`` cannot be written or is one of ``inputs``."""
+    path = Path(path)
+    for other in inputs:
+        try:
+            same = other is not None and path.exists() and os.path.samefile(path, other)
+        except OSError:
+            same = False
+        if same:
+            raise InputError("--out names an input file, which would be overwritten", path=path,
+                             hint="choose another --out")
+    fd, tmp = _temporary(path, _output_folder(path))
+    os.close(fd)
+    os.unlink(tmp)
+    return path
+
+
+def _output_folder(path: Path) -> Path:
+    folder = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        raise InputError("is a folder", path=path, hint="give a file name, e.g. --out cal.json")
+    if not folder.exists():
+        raise InputError("the output folder does not exist", path=path, hint="create it or choose another --out")
+    if not folder.is_dir():
+        raise InputError(f"the output folder {folder} is a file, not a folder", path=path, hint="choose another --out")
+    return folder
+
+
+def _temporary(path: Path, folder: Path):
+    try:
+        return tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as e:
+        raise InputError(f"cannot create a file in {folder} ({e.strerror or e})", path=path,
+                         hint="choose a writable folder for --out") from None
+
+
+def _mode_for(path: Path) -> int:
+    try:
+        return stat.S_IMODE(os.stat(path).st_mode)
+    except OSError:
+        mask = os.umask(0o022)
+        os.umask(mask)
+        return 0o666 & ~mask
 
 
 def _array(data, key, shape, where, prefix="", allow_inf=False):
@@ -204,11 +301,11 @@ def _array(data, key, shape, where, prefix="", allow_inf=False):
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise InputError(f"{prefix}{key} is not numeric", path=where) from None
+        raise InputError(f"{prefix}{key} is not numeric", path=where, hint=_DAMAGED) from None
     if a.shape != shape:
-        raise InputError(f"{prefix}{key} has shape {a.shape}, expected {shape}", path=where)
+        raise InputError(f"{prefix}{key} has shape {a.shape}, expected {shape}", path=where, hint=_DAMAGED)
     if not (np.all(np.isfinite(a)) or (allow_inf and not np.any(np.isnan(a)))):
-        raise InputError(f"{prefix}{key} holds a NaN or infinite value", path=where)
+        raise InputError(f"{prefix}{key} holds a NaN or infinite value", path=where, hint=_DAMAGED)
     return a
 
 
@@ -219,10 +316,62 @@ def _none_to_inf(v):
     return math.inf if v is None else v
 
 
+_DAMAGED = "the file is damaged or not from bayescal: refit with 'bayescal fit --out'"
+MAX_FILE_BYTES = 64 << 20
+
+
+def _section(data: dict, key: str, where) -> dict:
+    value = data.get(key, {})
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise InputError(f"{key} must be an object, not {type(value).__name__}", path=where, hint=_DAMAGED)
+    return dict(value)
+
+
+def _count(fit: dict, key: str, where) -> int:
+    v = fit.get(key, 0)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or v != int(v):
+        raise InputError(f"fit.{key} must be a whole number, not {v!r}", path=where, hint=_DAMAGED)
+    return int(v)
+
+
+def _optional_float(fit: dict, key: str, where) -> float:
+    v = fit.get(key)
+    if v is None:
+        return float("nan")
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise InputError(f"fit.{key} must be a number, not {v!r}", path=where, hint=_DAMAGED)
+    return float(v)
+
+
+def _optional_array(fit: dict, key: str, shape, where):
+    if fit.get(key) is None:
+        return None
+    try:
+        a = np.asarray(_none_to_inf(fit[key]), dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"fit.{key} is not numeric", path=where, hint=_DAMAGED) from None
+    if a.shape != shape:
+        raise InputError(f"fit.{key} has shape {a.shape}, expected {shape}", path=where, hint=_DAMAGED)
+    return a
+
+
+def _check_consistent(values: dict, where) -> None:
+    """``matrix`` is what ``apply`` uses: it must be invertible and agree with ``misalignment · diag(1/scale)``."""
+    a, k, m = values["matrix"], values["scale"], values["misalignment"]
+    if np.any(k == 0) or not np.allclose(a * k[None, :], m, rtol=1e-6, atol=1e-9 * max(np.abs(m).max(), 1.0)):
+        raise InputError("matrix does not agree with scale and misalignment (A = M · diag(1/k))", path=where, hint=_DAMAGED)
+    sv = np.linalg.svd(a, compute_uv=False)
+    if not sv[-1] > 1e-12 * sv[0]:
+        raise InputError("matrix is singular", path=where, hint=_DAMAGED)
+
+
 def _check_finite(data: dict, path) -> None:
     for key in SHAPES:
         if not np.all(np.isfinite(np.asarray(data[key], dtype=float))):
-            raise InputError(f"refusing to write a calibration whose {key} is not finite", path=path)
+            raise InputError(f"refusing to write a calibration whose {key} is not finite", path=path,
+                             hint="the fit failed: record more orientations and refit")
 
 
 def _num(x):

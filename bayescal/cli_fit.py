@@ -13,7 +13,8 @@ def register(sub) -> None:
                        description="Fit offset, scale and misalignment (c = A (r - b)) to a file of raw readings.")
     p.add_argument("file", help="CSV with a header, headerless numeric columns, or MotionCal Raw: lines")
     p.add_argument("--sensor", default=None,
-                   help="accel or mag (default: from the column names, else accel)")
+                   help="accel, mag, or both (paired ax..az,mx..mz: the two calibrations and their alignment); "
+                        "default: from the column names, else accel")
     p.add_argument("--model", default=None,
                    help="gauge: triangular (accel default), symmetric (mag default) or diagonal (the paper's model)")
     p.add_argument("--field", type=float, default=None, help="magnitude of the reference field (default 1: g or normalised)")
@@ -23,6 +24,9 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the calibration JSON to stdout instead of the table")
     p.add_argument("--plot", default=None, metavar="PNG",
                    help="also write a summary figure (clouds before/after, residual histogram) as a PNG")
+    from .cli_joint import add_fit_arguments
+
+    add_fit_arguments(p)  # --lat/--lon/--alt/--date, --static, --accel-model/--mag-model (issue 5)
     p.set_defaults(func=run_fit)
 
     a = sub.add_parser("apply", help="write calibrated readings as CSV",
@@ -79,18 +83,35 @@ def load_session(args, sensor=None):
 
 def run_fit(args) -> int:
     from . import model as _model
+    from .calibration import check_output
     from .fitting import SENSORS
 
-    _check_choice(args.sensor, SENSORS, "--sensor")
+    for out in (args.out, getattr(args, "plot", None)):  # fail before the fit, not after it
+        if out:
+            check_output(out, inputs=[args.file])
+    if args.sensor == "both":
+        from .cli_joint import run_fit_both
+
+        return run_fit_both(args)
+    _check_choice(args.sensor, SENSORS + ("both",), "--sensor")
     _check_choice(args.model, _model.GAUGES, "--model")
     readings, data, sensor = load_session(args, args.sensor)
+    from .cli_joint import prepare_single
+
+    data, field, unit, extra = prepare_single(args, readings, data, sensor)  # location, static poses
     enable_compilation_cache()
     from .fitting import fit
 
-    cal = fit(data, sensor=sensor, model=args.model, field=args.field, source=args.file)
+    same_rows = data is readings.data(sensor)  # static poses are means: their rows have no line
+    cal = fit(data, sensor=sensor, model=args.model, field=field, source=args.file,
+              lines=readings.lines if same_rows else None, rails=readings.rails(sensor))
+    if unit:
+        cal.field_unit = unit
+    cal.extra.update(extra)
     if readings.skipped:
         cal.quality["skipped_rows"] = readings.skipped
-    if args.out:
+    written = bool(args.out) and (cal.converged or "posterior" in cal.extra)  # never a calibration that ran off
+    if written:
         cal.save(args.out)
     if args.plot:
         from .plots import summary_figure
@@ -101,13 +122,18 @@ def run_fit(args) -> int:
     else:
         print(f"{args.file}: {readings.n} readings" + (f" ({readings.skipped} bad rows skipped)" if readings.skipped else ""))
         print(cal.summary())
-        if args.out:
+        if written:
             print(f"calibration written to {args.out}")
         if args.plot:
             print(f"figure written to {args.plot}")
+    from .clean import notes
+
+    for note in notes(cal.quality, cal.n, warnings_only=True):
+        print(f"bayescal fit: warning: {args.file}: {note}", file=sys.stderr)
     if not cal.converged:
         print(f"bayescal fit: error: {args.file}: the fit did not converge"
               + (f" ({', '.join(cal.undetermined)} undetermined)" if cal.undetermined else "")
+              + (f"; no calibration written to {args.out}" if args.out and not written else "")
               + "; record more orientations", file=sys.stderr)
         return 1
     if cal.undetermined:
@@ -118,30 +144,53 @@ def run_fit(args) -> int:
 
 
 def run_apply(args) -> int:
-    from .calibration import Calibration, write_atomic
+    from .calibration import Calibration, check_output, write_atomic
 
+    if args.out:
+        check_output(args.out, inputs=[args.file, args.calibration])
     cal = Calibration.load(args.calibration)
-    _, data, _ = load_session(args, cal.sensor or None)
-    out = cal.apply(data)
+    from .joint import is_pair
+
+    if is_pair(cal):  # accelerometer + magnetometer: both, in the accelerometer frame
+        from .cli_joint import run_apply_both
+
+        return run_apply_both(args, cal)
     p = "a" if cal.sensor == "accel" else "m" if cal.sensor == "mag" else ""
     header = ",".join(p + ax for ax in "xyz")
-    lines = [header] + [",".join(f"{v:.9g}" for v in row) for row in out]
-    text = "\n".join(lines) + "\n"
+
+    def chunks():  # block by block: memory stays bounded whatever the length of the file
+        from .io import iter_readings
+
+        yield header + "\n"
+        for part in iter_readings(args.file, columns=args.columns, skip_bad_rows=args.skip_bad_rows):
+            out = cal.apply(part.data(cal.sensor or part.guess_sensor() or "accel"))
+            yield "".join(["%.9g,%.9g,%.9g\n" % row for row in map(tuple, out.tolist())])
+
     if args.out:
-        write_atomic(Path(args.out), text)
+        write_atomic(Path(args.out), chunks())  # a temporary file, renamed when complete
     else:
-        sys.stdout.write(text)
+        for chunk in chunks():
+            sys.stdout.write(chunk)
     return 0
 
 
 def run_simulate(args) -> int:
+    from . import model as _model
+    from .calibration import check_output
     from .errors import InputError
+    from .io import MAX_ROWS
     from .simulate import COVERAGES, SENSORS, simulate
 
     _check_choice(args.sensor, SENSORS, "--sensor")
     _check_choice(args.coverage, COVERAGES, "--coverage")
-    if args.n < 1:
-        raise InputError("--n must be at least 1")
+    _check_choice(args.model, _model.GAUGES, "--model")
+    if not 1 <= args.n <= MAX_ROWS:
+        raise InputError(f"--n must be at least 1 and at most {MAX_ROWS:,}, not {args.n}", hint="e.g. --n 2000")
+    if not (args.noise >= 0 and args.noise < 1):  # also refuses nan
+        raise InputError(f"--noise is a fraction of the field, from 0 to below 1, not {args.noise}", hint="e.g. --noise 0.01")
+    if args.seed < 0:
+        raise InputError(f"--seed must be 0 or more, not {args.seed}", hint="e.g. --seed 1")
+    check_output(args.out)
     session = simulate(args.sensor, n=args.n, noise=args.noise, coverage=args.coverage, model=args.model, seed=args.seed)
     if not Path(args.out).parent.is_dir():
         raise InputError("the output folder does not exist", path=args.out)

@@ -174,8 +174,9 @@ def run_send(args) -> int:
           + "; ".join(", ".join(f"{v:.4f}" for v in row) for row in w)
           + ("; accel offsets (m/s^2): " + ", ".join(f"{v:.4f}" for v in values["accel_offset"]) if accel else ""))
     if args.packet_out:
-        with open(args.packet_out, "wb") as f:
-            f.write(packet)
+        from .calibration import write_atomic
+
+        write_atomic(args.packet_out, packet)  # a calibration too: never half-written
     if not args.port:
         if args.packet_out:
             return 0
