@@ -26,7 +26,11 @@ from . import model
 jax.config.update("jax_enable_x64", True)
 
 RTOL = 1e-10
-ATOL = 1e-12
+# LM stops when |Δθ'_j| < ATOL + RTOL·|θ'_j| (and likewise for each residual). Normalised offsets and
+# couplings sit near 0, so ATOL is their tolerance: 1e-12 asked for more than rounding gives and cost
+# 5–10 rejected steps after convergence; 1e-10 matches scipy's xtol. The answers agree with 1e-12 to
+# 1e-8 relative, converged flags identical, on 642 fits of every coverage and gauge (benchmarks/speed.py).
+ATOL = 1e-10
 MAX_STEPS = 256
 POLISH_STEPS = 3  # Gauss–Newton steps after a converged LM solve (see _polish)
 POLISH_MAX_STEP = 1e-6

@@ -143,24 +143,23 @@ def run(config: Config, progress=None) -> dict:
 
 
 def _posterior_z(cal, truth):
-    """The posterior's own 90 % intervals, if it records them as ``extra["posterior"]["interval90"]``;
-    else its standard deviations as z-scores (``cal.uncertainty`` filled from the posterior)."""
-    post = (cal.extra or {}).get("posterior") or {}
-    iv = post.get("interval90") if isinstance(post, dict) else None
-    if isinstance(iv, dict):
-        from bayescal import model
+    """Whether the posterior's 90 % equal-tailed interval holds the truth, per free parameter, in the fit's gauge."""
+    from bayescal import model
 
-        gauge = cal.model
-        true = model.derived(model.theta_from(truth["offset"], truth["matrix"], gauge), gauge, np)
-        hits = {}
-        for key in ("offset", "scale", "misalignment"):
-            if key in iv:
-                lo, hi = np.asarray(iv[key][0], dtype=float), np.asarray(iv[key][1], dtype=float)
-                t = np.asarray(true[key], dtype=float)
-                free = hi > lo
-                hits[key] = ((t >= lo) & (t <= hi))[free].astype(float).tolist()
-        return {"hits": hits}
-    return {"z": interval_z(cal, truth)}
+    gauge = cal.model
+    true = model.derived(model.theta_from(truth["offset"], truth["matrix"], gauge), gauge, np)
+    hits = {}
+    for key in ("offset", "scale", "misalignment"):
+        lo, hi = estimators.posterior_interval(cal, key)
+        t = np.asarray(true[key], dtype=float)
+        if key == "misalignment":
+            entries = [(i, j) for i, j in model.FREE_MISALIGNMENT[gauge] if not (gauge == "symmetric" and i < j)]
+            vals = [float(lo[i, j] <= t[i, j] <= hi[i, j]) for i, j in entries]
+        else:
+            vals = ((t >= lo) & (t <= hi)).astype(float).tolist()
+        if vals:
+            hits[key] = vals
+    return {"hits": hits}
 
 
 def summarise(recs: list, trace_bound: float, group_bound: dict) -> dict:
@@ -180,13 +179,19 @@ def summarise(recs: list, trace_bound: float, group_bound: dict) -> dict:
             rmse_scale_pct=100 * float(np.sqrt(np.mean(err[:, 3:6] ** 2))),
             rmse_misalignment_deg=float(np.degrees(np.sqrt(np.mean(err[:, 6:9] ** 2)))),
             residual_pct=float(np.median([r["residual"] for r in good])),
-            mse=mse, efficiency=trace_bound / mse if mse > 0 else float("nan"),
-            efficiency_groups={g: group_bound[g] / float(np.mean(np.sum(err[:, sl] ** 2, axis=1)))
+            mse=mse, efficiency=_ratio(trace_bound, mse),
+            efficiency_groups={g: _ratio(group_bound[g], float(np.mean(np.sum(err[:, sl] ** 2, axis=1))))
                                for g, sl in PHI_GROUPS.items()},
         )
         if "heading" in good[0]:
             out["heading_rms_deg"] = float(np.sqrt(np.mean([r["heading"] ** 2 for r in good])))
     return out
+
+
+def _ratio(bound: float, mse: float) -> float:
+    """``bound / mse``; an error of exactly 0 (the paper's diagonal A on an aligned sensor: m = 0 by
+    construction) gives ∞."""
+    return bound / mse if mse > 0 else float("inf")
 
 
 # ----------------------------------------------------------------------------- report
@@ -246,11 +251,17 @@ def headline(result: dict) -> dict:
             if c["coverage"] == "full" and c["noise"] == 0.01:
                 out["efficiency_full_1pct"].setdefault(name, []).append(e.get("efficiency", float("nan")))
             out["failure_by_coverage"].setdefault(name, {}).setdefault(c["coverage"], []).append(e["failure_rate"])
-    out["efficiency_full_1pct"] = {k: [float(np.nanmin(v)), float(np.nanmedian(v)), float(np.nanmax(v))]
-                                   for k, v in out["efficiency_full_1pct"].items()}
+    out["efficiency_full_1pct"] = {k: _spread(v) for k, v in out["efficiency_full_1pct"].items()}
     out["failure_by_coverage"] = {k: {cov: float(np.mean(v)) for cov, v in d.items()}
                                   for k, d in out["failure_by_coverage"].items()}
     return out
+
+
+def _spread(values) -> list[float]:
+    """``[min, median, max]`` of the finite values (NaN when there are none)."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    return [float(np.min(v)), float(np.median(v)), float(np.max(v))] if len(v) else [float("nan")] * 3
 
 
 def figure(result: dict, path) -> None:

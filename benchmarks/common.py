@@ -63,7 +63,8 @@ class Config:
     batch_scipy_sensors: int = 1000  # scipy loop measured on this many and scaled
     cli_rows: int = 10_000
     cli_repeats: int = 5
-    realdata_subsample: dict = dc_field(default_factory=lambda: {"ctef": 2000})
+    # slow estimators fit an evenly spaced subsample of a real recording (None: not run on real data)
+    realdata_subsample: dict = dc_field(default_factory=lambda: {"ctef": 2000, "posterior": 2000})
     realdata: bool = True
     out_dir: Path = HERE
     figures: bool = True
@@ -78,7 +79,7 @@ class Config:
             name="quick", noises=(0.01,), ns=(200, 1000), seeds=4,
             limits={"ctef": (1, 200), "posterior": (1, 1000)}, posterior_samples=300,
             crlb_seeds=200, speed_ns=(1_000, 10_000, 100_000), speed_repeats=3, batch=(1000, 500),
-            batch_scipy_sensors=100, cli_repeats=3, realdata_subsample={"ctef": 1000},
+            batch_scipy_sensors=100, cli_repeats=3, realdata_subsample={"ctef": 1000, "posterior": None},
         )
         base.update(kw)
         return cls(**base)
@@ -90,7 +91,7 @@ class Config:
             seeds=2, limits={"ctef": (1, 60), "posterior": (1, 60)}, posterior_samples=100, crlb_seeds=8,
             crlb_n=60, speed_ns=(500,), speed_repeats=1, batch=(8, 60), batch_scipy_sensors=4, cli_rows=200,
             cli_repeats=1, realdata=False, out_dir=Path(out_dir), figures=True, install_peers=False,
-            realdata_subsample={"ctef": 300},
+            realdata_subsample={"ctef": 300, "posterior": None},
         )
         base.update(kw)
         return cls(**base)

@@ -88,19 +88,35 @@ def _ls(r, sensor, field, samples):
 def _posterior(r, sensor, field, samples):
     import bayescal
 
-    cal = bayescal.fit(r, sensor=sensor, field=field, samples=samples)
+    cal = fit_posterior(bayescal, r, sensor, field, samples)
     b, a = posterior_mean(cal)
     return Estimate(b, a, flagged=bool(not cal.converged or cal.undetermined), extra={"cal": cal})
 
 
+def fit_posterior(bayescal, r, sensor, field, samples):
+    """``bayescal.fit(..., samples=N)`` without the diagonal-model comparison (not needed for a point
+    estimate) and without arviz's chain/draw shape warning on short runs."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Found chain dimension to be longer than draw dimension")
+        return bayescal.fit(r, sensor=sensor, field=field, samples=samples, compare=False, progress=False)
+
+
 def posterior_mean(cal) -> tuple[np.ndarray, np.ndarray]:
-    """``(offset, matrix)`` of the posterior mean: from ``cal.extra["posterior"]["mean"]`` when the
-    posterior module records it there, else the calibration's own values (filled in place)."""
-    post = (cal.extra or {}).get("posterior") or {}
-    mean = post.get("mean") if isinstance(post, dict) else None
-    if isinstance(mean, dict) and "offset" in mean and "matrix" in mean:
-        return np.asarray(mean["offset"], dtype=float), np.asarray(mean["matrix"], dtype=float)
-    return np.asarray(cal.offset, dtype=float), np.asarray(cal.matrix, dtype=float)
+    """``(offset, matrix)`` of the posterior mean, ``cal.extra["posterior"][key]["mean"]``
+    (:mod:`bayescal.posterior`; the calibration's own values stay the least-squares ones)."""
+    post = cal.extra["posterior"]
+    return np.asarray(post["offset"]["mean"], dtype=float), np.asarray(post["matrix"]["mean"], dtype=float)
+
+
+def posterior_interval(cal, key: str, prob: float = 0.90) -> tuple[np.ndarray, np.ndarray]:
+    """Equal-tailed ``prob`` interval of ``key`` (offset, scale, misalignment) from the posterior draws
+    (``cal.extra["_idata"]``, an ArviZ DataTree with dims chain, draw, …)."""
+    draws = np.asarray(cal.extra["_idata"]["posterior"][key].values, dtype=float)
+    flat = draws.reshape((-1,) + draws.shape[2:])
+    lo, hi = np.quantile(flat, [(1 - prob) / 2, (1 + prob) / 2], axis=0)
+    return lo, hi
 
 
 _FITS = {"paper": _paper, "algebraic": _algebraic, "ls": _ls, "posterior": _posterior}

@@ -81,7 +81,10 @@ def run(config: Config, progress=None) -> dict:
         row["raw"] = ols.sphere_residual_percent(r)
         res = {}
         for name in names:
-            est = estimators.run(name, r, sensor, 1.0, config.posterior_samples)
+            take = _rows(config, name, len(r))
+            if take is None:
+                continue
+            est = estimators.run(name, r[take], sensor, 1.0, config.posterior_samples)
             res[name] = (quality.residual_percent(model.apply(r, est.offset, est.matrix), 1.0) if est.ok
                          else est.error or "failed")
         ref = reference(path)
@@ -90,10 +93,10 @@ def run(config: Config, progress=None) -> dict:
         row["residual"] = res
         rows.append(row)
         if peer_ok:
-            sub = {p: config.realdata_subsample.get(p) for p in _peers.PEERS}
             for p in _peers.PEERS:
-                k = sub[p]
-                take = np.linspace(0, len(r) - 1, k).astype(int) if k and k < len(r) else slice(None)
+                take = _rows(config, p, len(r))
+                if take is None:
+                    continue
                 arrays.append(r[take])
                 jobs.append([p])
                 idx.append((len(rows) - 1, p, r))
@@ -105,6 +108,17 @@ def run(config: Config, progress=None) -> dict:
                                   else est.error or "failed")
     return {"present": True, "folder": str(REALDATA), "rows": rows, "estimators": names + (list(_peers.PEERS) if peer_ok else []),
             "peers": peer_note, "subsample": dict(config.realdata_subsample)}
+
+
+def _rows(config: Config, name: str, n: int):
+    """The rows ``name`` fits: all, an evenly spaced subsample, or None (not run on real data)."""
+    sub = config.realdata_subsample
+    if name not in sub:
+        return slice(None)
+    k = sub[name]
+    if k is None:
+        return None
+    return np.linspace(0, n - 1, k).astype(int) if k < n else slice(None)
 
 
 def markdown(result: dict) -> str:
@@ -127,9 +141,11 @@ def markdown(result: dict) -> str:
                 cells.append("fail" if v != "–" else "–")
         rows.append([r["file"] + (f" ({r['note']})" if r["note"] else ""), r["sensor"], r["n"], fmt(r["raw"]), *cells,
                      fmt(r.get("reference"))])
-    sub = ", ".join(f"{estimators.LABEL[k]} fits {v} evenly spaced rows" for k, v in result["subsample"].items() if v)
+    sub = "; ".join(f"{estimators.LABEL[k]} fits {v} evenly spaced rows" if v else f"{estimators.LABEL[k]} not run"
+                    for k, v in result["subsample"].items())
     return "\n".join([
-        f"Residual `100·std(|c| − F)/F` in % on all rows (lowest in bold). {sub}, scored on all rows. "
+        f"Residual `100·std(|c| − F)/F` in % on all rows (lowest in bold). Subsamples: {sub} "
+        "(a subsampled fit is scored on all rows). "
         f"Peers: {result['peers']}. A failed fit shows *fail*.",
         "",
         table(header, rows),

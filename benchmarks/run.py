@@ -176,11 +176,14 @@ NOTES = """\
   directions); an estimator that stays near its start is biased and can show an MSE *below* the bound
   (efficiency > 1). That is not a violation: the CRLB holds for unbiased estimators only. Read those cells
   with the failure and flag rates.
-- **Speed change made for this benchmark.** `bayescal/nlls.py` now gives the residual a closed-form
-  Jacobian (`jax.custom_jvp`) and solves the damped normal equations by Cholesky (`lineax.Normal(Cholesky)`)
-  instead of optimistix's default QR with an autodiff Jacobian; answers agree with the previous solver to
-  1e-8 relative on 642 fits over all coverages, gauges and noise levels (and the column *optimistix
-  defaults* above shows the old cost).
+- **Speed changes made for this benchmark** (`bayescal/nlls.py`): the residual has a closed-form
+  Jacobian (`jax.custom_jvp`, one pass over the readings instead of 9 forward-mode passes through A(θ)); the
+  damped normal equations are solved by Cholesky (`lineax.Normal(Cholesky)`) instead of optimistix's default
+  QR of the (n+9)×9 system; and the LM absolute tolerance is 1e-10 instead of 1e-12 (in normalised
+  coordinates offsets and couplings sit near 0, where 1e-12 asked for more than rounding gives: 5–10
+  rejected steps after convergence). Answers agree with the previous solver to 1e-8 relative with identical
+  converged flags on 642 fits over every coverage, gauge and noise level; the column *optimistix defaults*
+  shows the previous solver's cost.
 """
 
 

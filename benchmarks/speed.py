@@ -96,7 +96,7 @@ def _optimistix_defaults():
 
     @jax.jit
     def solve(theta0, r, mask):
-        sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=nlls.RTOL, atol=nlls.ATOL), theta0, args=(r, mask),
+        sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12), theta0, args=(r, mask),
                                  max_steps=nlls.MAX_STEPS, throw=False)
         return sol.value, sol.stats["num_steps"]
 
@@ -104,11 +104,13 @@ def _optimistix_defaults():
 
 
 def point_fits(config: Config) -> list[dict]:
+    import jax
     import jax.numpy as jnp
 
     from bayescal import nlls
 
     old = _optimistix_defaults()
+    jax.clear_caches()  # so that "first call" is a compile even where another section used the same shape
     rows = []
     for n in config.speed_ns:
         r, th0, _ = problem(n)
@@ -277,10 +279,13 @@ def sampler(config: Config) -> dict | None:
     from bayescal import simulate
 
     s = simulate.simulate("accel", n=2000, noise=0.01, seed=9)
-    bayescal.fit(s.readings[:200], sensor="accel", samples=max(100, config.posterior_samples // 5))  # compile
-    t = time.perf_counter()
-    cal = bayescal.fit(s.readings, sensor="accel", samples=config.posterior_samples)
-    seconds = time.perf_counter() - t
+    try:
+        estimators.fit_posterior(bayescal, s.readings, "accel", 1.0, 50)  # compile for this shape
+        t = time.perf_counter()
+        cal = estimators.fit_posterior(bayescal, s.readings, "accel", 1.0, config.posterior_samples)
+        seconds = time.perf_counter() - t
+    except Exception as e:  # the sampler failing is a result of the benchmark, reported as such
+        return {"error": f"{type(e).__name__}: {e}"[:200]}
     ess = _find(cal.extra.get("posterior"), "ess")
     return {"samples": config.posterior_samples, "seconds": seconds, "min_ess": min(ess) if ess else None,
             "ess_per_s": (min(ess) / seconds) if ess else None}
@@ -356,7 +361,9 @@ def markdown(result: dict) -> str:
                for k, v in st["first_call"].items()]),
     ]
     sp = result.get("sampler")
-    if sp:
+    if sp and "error" in sp:
+        parts += ["", f"**Sampler**: failed ({sp['error']})."]
+    elif sp:
         parts += ["", f"**Sampler**: {sp['samples']} samples in {sp['seconds']:.2f} s; min ESS "
                       f"{fmt(sp['min_ess'])}, **{fmt(sp['ess_per_s'])} effective samples / s**."]
     else:

@@ -119,11 +119,11 @@ def test_closed_form_jacobian_matches_autodiff_for_every_gauge():
 
 @partial(jax.jit, static_argnames=("gauge",))
 def _reference_solve(theta0, r, mask, gauge):
-    """optimistix's LM as it comes (QR, autodiff Jacobian): what nlls used before the speed work."""
+    """optimistix's LM as it comes (QR, autodiff Jacobian) at the tolerances nlls used before the speed work."""
     import optimistix as optx
 
     fn = lambda t, args: model.residuals(t, args[0], 1.0, gauge) * args[1]  # noqa: E731
-    sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=nlls.RTOL, atol=nlls.ATOL), theta0, args=(r, mask),
+    sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12), theta0, args=(r, mask),
                              max_steps=nlls.MAX_STEPS, throw=False)
     return sol.value, sol.result == optx.RESULTS.successful
 
