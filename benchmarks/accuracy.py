@@ -279,6 +279,7 @@ def figure(result: dict, path) -> None:
     styles = {"aligned": "-", "misaligned": "--", "soft_iron": ":"}
     for ax, cov in zip(axes[0], covs):
         for name in result["estimators"]:
+            labelled = False
             for distortion in styles:
                 pts = sorted((c["n"], c["estimators"].get(name, {}).get("efficiency", np.nan)) for c in cs
                              if c["coverage"] == cov and c["noise"] == noise and c["distortion"] == distortion)
@@ -286,7 +287,8 @@ def figure(result: dict, path) -> None:
                     x, y = zip(*pts)
                     ax.plot(x, y, styles[distortion], marker="o", ms=3,
                             color=f"C{result['estimators'].index(name)}",
-                            label=estimators.LABEL[name] if distortion == "misaligned" else None)
+                            label=None if labelled else estimators.LABEL[name])
+                    labelled = True
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.axhline(1.0, color="k", lw=0.6)

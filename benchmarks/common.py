@@ -51,8 +51,8 @@ class Config:
     distortions: tuple = tuple(DISTORTIONS)
     seeds: int = 50
     # slow estimators run on fewer seeds / smaller n (name -> (max seeds a cell, max n))
-    limits: dict = dc_field(default_factory=lambda: {"ctef": (5, 1000), "posterior": (5, 5000)})
-    posterior_samples: int = 1000
+    limits: dict = dc_field(default_factory=lambda: {"ctef": (3, 1000), "posterior": (3, 1000)})
+    posterior_samples: int = 500
     peers: bool = True
     install_peers: bool = True  # create benchmarks/.peers-venv from PyPI when missing
     crlb_seeds: int = 200

@@ -26,18 +26,25 @@ def main(argv=None) -> int:
     p.add_argument("--only", nargs="+", choices=SECTIONS, help="run only these sections")
     p.add_argument("--no-peers", action="store_true", help="skip circuitpython-mag-cal and ctef (no peers venv)")
     p.add_argument("--out", default=None, help="write RESULTS.md, results.json and figures here (default benchmarks/)")
+    p.add_argument("--merge", action="store_true",
+                   help="keep the sections not run from the existing results.json (e.g. rerun --only speed when the "
+                        "machine is quiet) and rewrite the report from both")
     args = p.parse_args(argv)
     kw = {"peers": not args.no_peers}
     if args.out:
         kw["out_dir"] = Path(args.out)
     config = Config.quick(**kw) if args.quick else Config.full(**kw)
-    run(config, sections=args.only or SECTIONS, log=lambda msg: print(msg, file=sys.stderr, flush=True))
+    run(config, sections=args.only or SECTIONS, log=lambda msg: print(msg, file=sys.stderr, flush=True),
+        merge=args.merge)
     print(Path(config.out_dir) / "RESULTS.md")
     return 0
 
 
-def run(config: Config, sections=SECTIONS, log=None) -> dict:
-    """Run ``sections`` under ``config``; write the report; return the results."""
+def run(config: Config, sections=SECTIONS, log=None, merge: bool = False) -> dict:
+    """Run ``sections`` under ``config``; write the report; return the results.
+
+    With ``merge``, sections not run now are taken from the ``results.json`` already in ``out_dir``
+    (their environment and timing lines are kept as they were measured)."""
     from . import accuracy, coverage_intervals, crlb, realdata, speed
 
     log = log or (lambda msg: None)
@@ -64,6 +71,8 @@ def run(config: Config, sections=SECTIONS, log=None) -> dict:
     if "realdata" in sections and config.realdata:
         timed("realdata", lambda: realdata.run(config, progress=lambda k: log(f"  {k}")))
     results["seconds"] = seconds
+    if merge and (out_dir / "results.json").exists():
+        results = _merged(json.loads((out_dir / "results.json").read_text()), results, sections)
     figures = write_figures(results, out_dir) if config.figures else []
     text = report(results, config, figures)
     (out_dir / "RESULTS.md").write_text(text)
@@ -138,6 +147,11 @@ def report(results: dict, config: Config, figures: list[str]) -> str:
         "figures are noisy. Each speed ratio compares two things timed in the same run, best of repeats, "
         "which cancels much of that; absolute times are upper bounds.",
     ]
+    if results.get("merged_from"):
+        m = results["merged_from"]
+        lines += ["", f"> Sections {', '.join(m['sections rerun'])} were rerun on {env['date']} (load "
+                      f"{', '.join(str(x) for x in env['load'])}); the others come from the run of {m['earlier run']} "
+                      f"(load {', '.join(str(x) for x in m['earlier load'] or [])})."]
     lines += ["", "## Headlines", "", *headlines(results)]
     if "accuracy" in results:
         lines += ["", "## 1. Accuracy against the truth and the Cramér–Rao bound", "", accuracy.markdown(results["accuracy"])]
@@ -216,6 +230,35 @@ def headlines(results: dict) -> list[str]:
         out.append(f"- **CRLB check**: least squares over {c['seeds']} noise draws (n = {c['n']}, full, 1 %): "
                    f"trace(empirical cov)/trace(CRLB) = {fmt(c['trace_emp'] / c['trace_crlb'])}.")
     return out
+
+
+def _merged(old: dict, new: dict, sections) -> dict:
+    """``old`` (from results.json) with the sections in ``new`` replaced; notes which run gave which."""
+    old = _restore(old)
+    out = dict(old)
+    for key in ("accuracy", "crlb", "coverage", "speed", "realdata"):
+        if key in new:
+            out[key] = new[key]
+    if "coverage" in out and "accuracy" in out:
+        out["coverage"] = dict(out["coverage"], cells=out["accuracy"]["cells"])
+    out["seconds"] = {**old.get("seconds", {}), **new.get("seconds", {})}
+    out["environment"] = new["environment"]
+    out["merged_from"] = {"earlier run": old.get("environment", {}).get("date"),
+                          "sections rerun": [k for k in new if k in ("accuracy", "crlb", "coverage", "speed",
+                                                                      "realdata")],
+                          "earlier load": old.get("environment", {}).get("load")}
+    return out
+
+
+def _restore(x):
+    """Undo :func:`_jsonable`'s strings for non-finite floats."""
+    if isinstance(x, dict):
+        return {k: _restore(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_restore(v) for v in x]
+    if x in ("inf", "-inf", "nan"):
+        return float(x)
+    return x
 
 
 def _without_runs(results: dict) -> dict:
