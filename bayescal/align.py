@@ -29,6 +29,17 @@ gauge rotation from ``R``: ``R`` is relative to whatever frame the
 magnetometer calibration chose (the symmetric gauge), and ``R·A_m`` is the
 magnetometer matrix in the accelerometer frame.
 
+**Conditional on the calibrations.** :func:`align` takes the calibrated
+vectors as exact, so its sds are those of ``R`` and ``I`` *given* the two
+calibrations. They are honest only when the calibrations are good; a level
+board (a cap of directions) is also the case where the two sensor fits run off,
+and an alignment computed on calibrations that ran off is a precise answer to
+the wrong question (17° off with a 1° sd). :func:`bayescal.joint.fit_pair`
+therefore carries the calibrations' uncertainty into the sds (the joint
+Laplace covariance) and, when a calibration did not converge, reports every
+component as undetermined (:func:`not_determined`). A dip whose sd exceeds
+:data:`MAX_DIP_SD_DEG` is reported undetermined too.
+
 The start comes from a linear solve: ``âᵀ W m̂ + c = 0`` is linear in
 ``(W, c)``; its least-squares null vector is ``λ(R, sin I)`` for rich data, and
 the nearest rotation to ``W/λ`` (SVD) starts the fit, so a large ``R`` (axes
@@ -40,6 +51,7 @@ Importing this module imports only numpy; jax and optimistix load in :func:`alig
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field as dc_field
 
 import numpy as np
@@ -47,7 +59,9 @@ import numpy as np
 from .errors import InputError
 
 AXES = ("x", "y", "z")
+_COMPONENT = re.compile(r"^(rotation about the accelerometer (?:[xyz] axis|direction \([^)]*\))|dip)")
 MAX_SD_DEG = 2.0  # a rotation direction with a larger sd is reported undetermined
+MAX_DIP_SD_DEG = 2.0  # a dip with a larger sd is reported undetermined
 
 
 # -- rotations (numpy) -----------------------------------------------------------------------
@@ -142,6 +156,27 @@ class Alignment:
     def determined(self) -> bool:
         return not self.undetermined
 
+    @property
+    def rotation_determined(self) -> bool:
+        return not any(u.startswith("rotation") for u in self.undetermined)
+
+    @property
+    def dip_determined(self) -> bool:
+        return not any(u.startswith("dip") for u in self.undetermined)
+
+    @property
+    def undetermined_components(self) -> list[str]:
+        """Short names of what is undetermined: ``"rotation about z"``, ``"rotation about (+0.71, +0.71, +0.00)"``,
+        ``"dip"`` (the messages in ``undetermined`` start with them)."""
+        out = []
+        for u in self.undetermined:
+            m = _COMPONENT.match(u)
+            name = (m.group(1) if m else u.split(":")[0]).replace("the accelerometer ", "")
+            name = name.replace(" axis", "").replace("direction ", "")
+            if name not in out:
+                out.append(name)
+        return out
+
     def residuals(self, a, m) -> np.ndarray:
         """The invariant ``â·(R m̂) + sin I`` for each row."""
         ah, mh = _unit_rows(a, "a"), _unit_rows(m, "m")
@@ -154,7 +189,7 @@ class Alignment:
             "rotation_sd_deg": [float(c) if np.isfinite(c) else None for c in self.rotation_sd_deg],
             "angle_deg": self.angle_deg,
             "dip_deg": self.dip_deg,
-            "dip_sd_deg": self.dip_sd_deg,
+            "dip_sd_deg": self.dip_sd_deg if np.isfinite(self.dip_sd_deg) else None,  # null: undetermined
             "cov": [[float(c) if np.isfinite(c) else None for c in row] for row in np.asarray(self.cov)],
             "sigma": self.sigma,
             "rms_before": self.rms_before,
@@ -163,6 +198,7 @@ class Alignment:
             "converged": self.converged,
             "steps": self.steps,
             "undetermined": list(self.undetermined),
+            "undetermined_components": self.undetermined_components,
         }
 
     @classmethod
@@ -176,7 +212,8 @@ class Alignment:
             if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-6) or np.linalg.det(rot) < 0:
                 raise ValueError("rotation is not a rotation")
             return cls(
-                rotation=rot, dip_deg=float(d["dip_deg"]), dip_sd_deg=float(d["dip_sd_deg"]), rotation_sd_deg=sd,
+                rotation=rot, dip_deg=float(d["dip_deg"]),
+                dip_sd_deg=np.inf if d["dip_sd_deg"] is None else float(d["dip_sd_deg"]), rotation_sd_deg=sd,
                 cov=cov, sigma=float(d["sigma"]), rms_before=float(d["rms_before"]), rms_after=float(d["rms_after"]),
                 n=int(d["n"]), converged=bool(d.get("converged", True)), steps=int(d.get("steps", 0)),
                 undetermined=list(d.get("undetermined", [])),
@@ -186,12 +223,19 @@ class Alignment:
 
     def summary(self) -> str:
         rv, sd = self.rotation_vector_deg, self.rotation_sd_deg
+        rot_sd = " ".join(f"{v:.3f}" if np.isfinite(v) else "unknown" for v in sd)
+        dip = (f"dip {self.dip_deg:.3f} ± {self.dip_sd_deg:.3f} deg" if np.isfinite(self.dip_sd_deg)
+               else f"dip {self.dip_deg:.3f} deg, sd unknown")
         lines = [
             f"alignment magnetometer -> accelerometer: {self.angle_deg:.3f} deg "
-            f"(rotation vector {rv[0]:+.3f} {rv[1]:+.3f} {rv[2]:+.3f} deg, sd {sd[0]:.3f} {sd[1]:.3f} {sd[2]:.3f})",
-            f"dip {self.dip_deg:.3f} ± {self.dip_sd_deg:.3f} deg from {self.n} paired samples",
+            f"(rotation vector {rv[0]:+.3f} {rv[1]:+.3f} {rv[2]:+.3f} deg, sd {rot_sd})",
+            f"{dip} from {self.n} paired samples" + ("" if self.dip_determined else " (NOT DETERMINED)"),
             f"invariant residual RMS {self.rms_before:.5f} before alignment, {self.rms_after:.5f} after",
         ]
+        if not (self.rotation_determined and self.dip_determined):
+            parts = [*(["the rotation"] if not self.rotation_determined else []), *(["the dip"] if not self.dip_determined else [])]
+            lines.append(f"WARNING: {' and '.join(parts)} {'are' if len(parts) > 1 else 'is'} not determined by these "
+                         "data: do not use the numbers above (headings from this calibration are unreliable)")
         for u in self.undetermined:
             lines.append(f"undetermined: {u}")
         return "\n".join(lines)
@@ -290,6 +334,37 @@ def rotation_undetermined(cov_r, max_sd_deg: float = MAX_SD_DEG) -> list[str]:
     return out
 
 
+def dip_undetermined(dip_sd_deg, max_sd_deg: float = MAX_DIP_SD_DEG) -> list[str]:
+    """A message when the dip's sd (degrees) exceeds ``max_sd_deg`` (or is unknown), else nothing."""
+    sd = float(dip_sd_deg)
+    if np.isfinite(sd) and sd <= max_sd_deg:
+        return []
+    return [f"dip (sd {sd:.1f} deg): the data do not pin down the angle between gravity and the field; "
+            "record poses over more of the sphere (turn the board onto its sides and ends)"]
+
+
+def alignment_undetermined(cov, max_sd_deg: float = MAX_SD_DEG, max_dip_sd_deg: float = MAX_DIP_SD_DEG) -> list[str]:
+    """Messages for the rotation directions and the dip of a 4×4 ``(ε, I)`` covariance (rad²) that are undetermined."""
+    cov = np.asarray(cov, dtype=float)
+    return rotation_undetermined(cov[:3, :3], max_sd_deg) + dip_undetermined(
+        np.degrees(np.sqrt(cov[3, 3])) if cov[3, 3] >= 0 else np.inf, max_dip_sd_deg)
+
+
+def not_determined(al: "Alignment", reason: str, advice: str = "") -> "Alignment":
+    """``al`` with every component reported undetermined for ``reason`` and every sd unknown (infinite).
+
+    For an alignment computed on calibrations that did not converge: its own
+    Laplace sd is conditional on them and says nothing about the truth.
+    ``advice`` (what to record instead) ends the last message.
+    """
+    import dataclasses
+
+    msgs = [f"rotation about the accelerometer {ax} axis: not determined ({reason})" for ax in AXES]
+    msgs.append(f"dip: not determined ({reason})" + (f"; {advice}" if advice else ""))
+    return dataclasses.replace(al, rotation_sd_deg=np.full(3, np.inf), dip_sd_deg=np.inf, cov=np.full((4, 4), np.inf),
+                               undetermined=msgs, extra={**al.extra, "rm_sd": np.full((3, 3), np.inf)})
+
+
 def _laplace(ah, mh, rot, dip, max_sd_deg):
     """Covariance of ``(ε, I)`` (left perturbation ``exp([ε]×) R``), σ̂², residuals, undetermined directions.
 
@@ -307,6 +382,7 @@ def _laplace(ah, mh, rot, dip, max_sd_deg):
     for k in np.flatnonzero(null):
         cov[np.abs(q[:, k]) > 1e-6, np.abs(q[:, k]) > 1e-6] = np.inf
     undetermined = rotation_undetermined(cov[:3, :3], max_sd_deg)
+    undetermined += dip_undetermined(np.degrees(np.sqrt(cov[3, 3])))
     for k in np.flatnonzero(null):
         if np.linalg.norm(q[:3, k]) > 0.5:
             undetermined.append(

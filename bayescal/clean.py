@@ -46,9 +46,7 @@ def clean(readings, source=None, lines=None, rails=INT16_RAILS, max_rows: int | 
     _check_values(r, source, lines)
     info: dict = {}
     if rails and n_read:
-        at_rail = np.zeros(n_read, dtype=bool)
-        for v in rails:
-            at_rail |= np.any(r == v, axis=1)
+        at_rail = saturated(r, rails)
         count = int(at_rail.sum())
         if count:
             info["saturated_rows"] = count
@@ -76,6 +74,17 @@ def clean(readings, source=None, lines=None, rails=INT16_RAILS, max_rows: int | 
                          path=source, hint="the rows repeat: record a live session while turning the sensor")
     check_readings(r, source)
     return r, info
+
+
+def saturated(readings, rails=INT16_RAILS) -> np.ndarray:
+    """A bool mask of the rows with a component at one of the ADC ``rails`` (none when ``rails`` is empty):
+    the rows :func:`clean` drops. For callers that must drop the same rows from paired data first
+    (:func:`bayescal.joint.fit_pair` averages static poses before the fit sees them)."""
+    r = np.asarray(readings, dtype=float)
+    at_rail = np.zeros(len(r), dtype=bool)
+    for v in rails or ():
+        at_rail |= np.any(r == v, axis=1)
+    return at_rail
 
 
 def _check_values(r: np.ndarray, source, lines) -> None:

@@ -8,6 +8,7 @@ The ``fit`` parser itself lives in :mod:`bayescal.cli_fit`; it calls
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -66,7 +67,7 @@ def prepare_single(args, readings, data, sensor):
     to one pose per static interval; a location sets the field (normal gravity
     in m/s² or the model's µT) unless ``--field`` is given.
     """
-    from .joint import references, select_static, _pose_means
+    from .joint import drop_saturated, original_intervals, references, select_static, _pose_means
 
     extra = {}
     field, unit = args.field, None
@@ -77,11 +78,20 @@ def prepare_single(args, readings, data, sensor):
             field, unit = (ref["gravity_m_s2"], "m/s^2") if sensor == "accel" else (ref["model"]["total_uT"], "uT")
     mode = _check_static(args)
     if sensor == "accel" and not (mode == "auto" and readings.time is None):
-        mode, intervals = select_static(data, readings.time, mode, source=args.file)
+        # readings at the ADC rails go before the poses are averaged (the fit only sees the means)
+        arrays, t, _, sat, rows = drop_saturated({"accel": data}, {"accel": readings.rails(sensor)}, readings.time,
+                                           readings.lines)
+        kept = arrays["accel"]
+        mode, intervals = select_static(kept, t, mode, source=args.file)
         if intervals is not None:
-            extra["static"] = {"mode": mode, "poses": len(intervals), "intervals": [list(map(int, iv)) for iv in intervals]}
+            extra["static"] = {"mode": mode, "poses": len(intervals),
+                               "intervals": [list(iv) for iv in original_intervals(intervals, rows)]}
             extra["_report_lines"] = [f"  static poses: {len(intervals)} detected ({mode})"]
-            data = _pose_means(data, intervals)
+            if sat:
+                k = sat["accel"]["saturated_rows"]
+                extra["static"]["saturated_rows_dropped"] = k
+                extra["_report_lines"].append(f"  {k} readings at the ADC rails dropped before averaging the poses")
+            data = _pose_means(kept, intervals)
     return data, field, unit, extra
 
 
@@ -108,7 +118,8 @@ def run_fit_both(args) -> int:
 
     cal = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, static=mode,
                    accel_model=args.accel_model, mag_model=args.mag_model, location=location_of(args),
-                   source=args.file)
+                   source=args.file, rails={k: readings.rails(k) for k in ("accel", "mag")}, lines=readings.lines)
+    from .clean import notes
     from .joint import accel_of
 
     acc = accel_of(cal)
@@ -118,6 +129,12 @@ def run_fit_both(args) -> int:
     written = bool(args.out) and converged  # never a calibration that ran off
     if written:
         cal.save(args.out)
+    if args.plot:
+        from .plots import pair_summary_figure
+
+        rows = cal.extra.get("_fit_rows", {})  # the rows each sensor was fitted to (static poses, no rails)
+        pair_summary_figure(rows.get("accel", readings.arrays["accel"]), rows.get("mag", readings.arrays["mag"]), cal,
+                            source=Path(args.file).name, path=args.plot, title=_undetermined_title(cal, args.file))
     if args.json:
         print(json.dumps(cal.to_json(), indent=2))
     else:
@@ -125,18 +142,46 @@ def run_fit_both(args) -> int:
         print(report_pair(cal))
         if written:
             print(f"calibration written to {args.out}")
-    if not converged:
-        which = " and ".join(n for n, c in (("accelerometer", acc.converged), ("magnetometer", cal.converged)) if not c)
-        print(f"bayescal fit: error: {args.file}: the {which} fit did not converge"
-              + (f"; no calibration written to {args.out}" if args.out else "") + "; record more orientations",
-              file=sys.stderr)
-        return 1
+        if args.plot:
+            print(f"figure written to {args.plot}")
     al = cal.extra["_alignment"]
-    warnings = [*(f"accelerometer: {u}" for u in acc.undetermined), *(f"magnetometer: {u}" for u in cal.undetermined),
-                *al.undetermined]
-    for w in warnings:
+    warnings = [*(f"accelerometer: {n}" for n in notes(acc.quality, acc.n, warnings_only=True)),
+                *(f"magnetometer: {n}" for n in notes(cal.quality, cal.n, warnings_only=True)),
+                *([f"accelerometer: {', '.join(acc.undetermined)} undetermined"] if acc.undetermined else []),
+                *([f"magnetometer: {', '.join(cal.undetermined)} undetermined"] if cal.undetermined else []),
+                *(f"alignment: {u}" for u in al.undetermined)]
+    for w in warnings:  # also when a fit did not converge: say what is not determined
         print(f"bayescal fit: warning: {args.file}: {w}", file=sys.stderr)
+    if not converged:
+        failed = [n for n, c in (("accelerometer", acc.converged), ("magnetometer", cal.converged)) if not c]
+        print(f"bayescal fit: error: {args.file}: the {' and '.join(failed)} fit{'s' if len(failed) > 1 else ''} "
+              "did not converge, so neither the rotation nor the "
+              "dip is determined" + (f"; no calibration written to {args.out}" if args.out else "")
+              + "; record more orientations", file=sys.stderr)
+        return 1
     return 0
+
+
+def _undetermined_title(cal, file):
+    """A one-line figure title naming what is undetermined (None: the figure's own title, when all is determined)."""
+    from .joint import accel_of
+
+    acc, al = accel_of(cal), cal.extra["_alignment"]
+    if not (al.undetermined or acc.undetermined or cal.undetermined):
+        return None
+    comps = al.undetermined_components
+    rot = [c.replace("rotation about ", "") for c in comps if c.startswith("rotation")]
+    named = ([f"rotation about {', '.join(rot)}"] if rot else []) + [c for c in comps if not c.startswith("rotation")]
+    parts = [f"alignment NOT DETERMINED ({'; '.join(named)})"] if named else []
+    for name, c in (("accel", acc), ("mag", cal)):
+        if c.undetermined:
+            parts.append(f"{name}: {len(c.undetermined)} parameters undetermined" + ("" if c.converged else " (ran off)"))
+    return f"bayescal fit {Path(file).name}: " + "; ".join(parts)
+
+
+def _sd(v, fmt=".3f") -> str:
+    """An sd for the report: ``unknown`` when infinite (in memory) or null (from a file)."""
+    return "unknown" if v is None or not math.isfinite(v) else format(v, fmt)
 
 
 def report_pair(cal) -> str:
@@ -154,9 +199,13 @@ def report_pair(cal) -> str:
     lines += ["alignment (paper §4)", "--------------------", al.summary()]
     rm = cal.extra["alignment"].get("mag_matrix_in_accel_frame")
     rm_sd = cal.extra["alignment"].get("mag_matrix_in_accel_frame_sd")
-    lines.append("magnetometer matrix in the accelerometer frame, R·A_m" + (" (± sd)" if rm_sd else "") + ":")
+    if rm_sd and all(v is None or not math.isfinite(v) for row in rm_sd for v in row):
+        rm_sd = None  # nothing known: say so once
+        lines.append("magnetometer matrix in the accelerometer frame, R·A_m (sd unknown: the alignment is not determined):")
+    else:
+        lines.append("magnetometer matrix in the accelerometer frame, R·A_m" + (" (± sd)" if rm_sd else "") + ":")
     for i, row in enumerate(rm):
-        cells = [f"{v:>13.6g}" + (f" ± {rm_sd[i][j]:.2g}" if rm_sd else "") for j, v in enumerate(row)]
+        cells = [f"{v:>13.6g}" + (f" ± {_sd(rm_sd[i][j], '.2g')}" if rm_sd else "") for j, v in enumerate(row)]
         lines.append("  [" + "  ".join(cells) + "]")
     ref = cal.extra.get("reference")
     if isinstance(ref, dict):
@@ -164,7 +213,8 @@ def report_pair(cal) -> str:
         lines += ["", f"reference at {loc['lat']:.5f}, {loc['lon']:.5f}, {loc['alt_m']:.0f} m ({mdl['edition']}, {mdl['decimal_year']:.2f}):",
                   f"  field {mdl['total_uT']:.3f} µT, inclination {mdl['inclination_deg']:.3f} ± {mdl.get('inclination_sd_deg') or 0:.2f} deg, "
                   f"declination {mdl['declination_deg']:.3f} deg; gravity {ref['gravity_m_s2']:.6f} m/s²",
-                  f"  estimated dip - model inclination: {ref['dip_minus_model_deg']:+.3f} ± {ref['dip_minus_model_sd_deg']:.3f} deg"]
+                  f"  estimated dip - model inclination: {ref['dip_minus_model_deg']:+.3f} ± {_sd(ref['dip_minus_model_sd_deg'])} deg"
+                  + ("" if al.dip_determined else " (the dip is not determined: no comparison)")]
         if mdl.get("warning"):
             lines.append(f"  WARNING: {mdl['warning']}")
         if ref["dip_minus_model_deg"] * mdl["inclination_deg"] < 0 and abs(al.dip_deg + mdl["inclination_deg"]) < abs(ref["dip_minus_model_deg"]):
@@ -206,9 +256,13 @@ def _paired(path, skip_bad_rows):
 
 def run_heading(args) -> int:
     from .calibration import Calibration, write_atomic
-    from .joint import declination_of, heading_of_calibration
+    from .joint import alignment_of, declination_of, heading_of_calibration, is_pair
 
     cal = Calibration.load(args.calibration)
+    if is_pair(cal) and alignment_of(cal).undetermined:
+        for u in alignment_of(cal).undetermined:
+            print(f"bayescal heading: warning: {args.calibration}: alignment: {u}; headings may be off by it",
+                  file=sys.stderr)
     readings = _paired(args.file, args.skip_bad_rows)
     if args.magnetic:
         dec, north = 0.0, "magnetic"

@@ -6,20 +6,37 @@
    declination from the World Magnetic Model and WGS-84 normal gravity
    (:mod:`bayescal.geomag`); the magnetometer is then calibrated in µT and the
    accelerometer in m/s²;
-2. **static selection** — with a time column, static intervals are detected
-   (:mod:`bayescal.static`) and each becomes one accelerometer pose; without
-   one, ``static="all"`` takes every row as a pose and ``static="rows"``
-   detects pauses by row index;
-3. **accelerometer**, then **magnetometer** (all rows), each with
-   :func:`bayescal.fit`;
-4. **alignment** — ``R`` (magnetometer → accelerometer frame) and the dip ``I``
+2. **saturation** — paired rows where either sensor reads an ADC rail
+   (:func:`bayescal.clean.saturated`, the rows the fit itself would drop) go
+   first, so that no clipped sample is averaged into a pose or paired in the
+   invariant; the counts go to each sensor's ``quality["saturated_rows"]``;
+3. **static selection** — with a time column, static intervals are detected
+   (:mod:`bayescal.static`, block-wise: bounded memory on long files) and each
+   becomes one accelerometer pose; without one, ``static="all"`` takes every
+   row as a pose and ``static="rows"`` detects pauses by row index; more than
+   ``bayescal.clean.FIT_MAX_ROWS`` rows are thinned as the fit would;
+4. **accelerometer**, then **magnetometer**, each with :func:`bayescal.fit`;
+5. **alignment** — ``R`` (magnetometer → accelerometer frame) and the dip ``I``
    from the invariant on the static pairs (:func:`bayescal.align.align`);
-5. **joint refinement** — one least-squares problem over both sensors'
+6. **joint refinement** — one least-squares problem over both sensors'
    parameters, ``R`` and ``I``: the two radial residuals and the invariant,
    each divided by its stage's residual sd. Its Laplace covariance carries the
    sensors' calibration uncertainty into the sd of ``R`` and ``I`` (the
    invariant alone would understate them), and the invariant in turn sharpens
-   the magnetometer's shape.
+   the magnetometer's shape. When the refinement does not converge, the same
+   covariance is taken at the sequential estimate (``method = "sequential"``).
+
+**Honesty.** The sd of ``R`` and ``I`` means something only when both sensor
+calibrations converged. A board kept level (turned in heading, tilted 30° or
+less) shows each sensor a cap of directions; both fits run off, and the
+invariant then compares the wrong directions: on a simulated level board the
+rotation came out 17.5° off and the dip 80.1° (true 65.6°) with sds of 0.1–1°
+and 0.06°, because those sds were conditional on the run-off calibrations. Such
+an alignment is reported with every component undetermined
+(``method = "none"``, sds infinite, null in the file; rotation about x, y, z
+and the dip named in ``undetermined``). Otherwise a rotation direction whose sd
+exceeds :data:`bayescal.align.MAX_SD_DEG`, or a dip whose sd exceeds
+:data:`bayescal.align.MAX_DIP_SD_DEG`, is named undetermined.
 
 The result is the magnetometer's :class:`~bayescal.calibration.Calibration`
 (symmetric gauge, its own frame) carrying the rest in ``extra``: ``"accel"``
@@ -32,6 +49,8 @@ loaded file; :func:`heading_of_calibration` is ``Calibration.heading``.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -126,7 +145,12 @@ def references(location: dict | None) -> dict | None:
 
 
 def select_static(accel, t, static: str = "auto", minimum: int = 9, source=None, **options):
-    """``(mode, intervals or None)``: ``None`` means every row is a pose."""
+    """``(mode, intervals or None)``: ``None`` means every row is a pose.
+
+    Drop saturated rows first (:func:`drop_saturated`): a reading at an ADC rail
+    must not be averaged into a pose. Memory and time stay proportional to the
+    rows with small constants (:mod:`bayescal.static` works block by block).
+    """
     from .static import detect_static, detect_static_rows, poses_from_intervals, require_poses
 
     if static not in STATIC_MODES:
@@ -152,19 +176,70 @@ def _pose_means(x, intervals):
     return np.array([x[a:b].mean(axis=0) for a, b in intervals]).reshape(-1, 3)
 
 
+def drop_saturated(arrays: dict, rails: dict, t=None, lines=None):
+    """Drop the rows where any sensor reads an ADC rail, before static poses are averaged.
+
+    ``arrays``: ``{"accel": (n, 3), "mag": (n, 3)}`` (paired rows; one sensor
+    is fine); ``rails``: the rail values of each sensor in its units
+    (:meth:`bayescal.io.Readings.rails`; ``None`` or ``()`` keeps them).
+    The mask is :func:`bayescal.clean.saturated`, the rows ``clean`` itself
+    drops. Returns ``(arrays, t, lines, info, rows)`` with ``info[sensor] =
+    {"saturated_rows": k[, "saturated_first_line": line]}`` for each sensor
+    that had any, in the form of ``Calibration.quality``, and ``rows`` the
+    original index of each kept row (None when none was dropped).
+    """
+    from .clean import saturated
+
+    n = len(next(iter(arrays.values())))
+    lines = None if lines is None or len(lines) != n else np.asarray(lines)
+    drop = np.zeros(n, dtype=bool)
+    info = {}
+    for name, x in arrays.items():
+        at = saturated(x, rails.get(name))
+        if at.any():
+            info[name] = {"saturated_rows": int(at.sum())}
+            if lines is not None:
+                info[name]["saturated_first_line"] = int(lines[np.argmax(at)])
+            drop |= at
+    if not drop.any():
+        return arrays, t, lines, info, None
+    keep = ~drop
+    return ({k: x[keep] for k, x in arrays.items()}, None if t is None else np.asarray(t)[keep],
+            None if lines is None else lines[keep], info, np.flatnonzero(keep))
+
+
+def original_intervals(intervals, rows):
+    """Intervals in kept rows ``[(a, b)]`` as rows of the file (``rows``: from :func:`drop_saturated`)."""
+    if rows is None:
+        return [(int(a), int(b)) for a, b in intervals]
+    return [(int(rows[a]), int(rows[b - 1]) + 1) for a, b in intervals]
+
+
+def _thin(n: int) -> slice:
+    """Every k-th row so that at most ``bayescal.clean.FIT_MAX_ROWS`` remain (the fit's own thinning)."""
+    from .clean import FIT_MAX_ROWS
+
+    return slice(None, None, max(1, math.ceil(n / FIT_MAX_ROWS)))
+
+
 def fit_pair(accel, mag, t=None, *, static: str = "auto", accel_model: str | None = None, mag_model: str | None = None,
              accel_field: float | None = None, mag_field: float | None = None, location: dict | None = None,
-             refine: bool = True, source=None, min_poses: int = 9, static_options: dict | None = None):
+             refine: bool = True, source=None, min_poses: int = 9, static_options: dict | None = None,
+             rails=None, lines=None):
     """Calibrate a board's accelerometer and magnetometer together; see the module docstring.
 
     ``accel``, ``mag``: raw paired readings (n×3 each, row ``i`` taken at the
     same moment); ``t``: optional time column (s). ``location``: ``{"lat",
     "lon", "alt_m" (metres), "date"}``; it sets both fields unless
-    ``accel_field``/``mag_field`` are given. Returns the magnetometer's
+    ``accel_field``/``mag_field`` are given. ``rails``: ``{"accel": values,
+    "mag": values}`` that mean a saturated ADC (default ±32767/−32768 counts for
+    both; ``{}`` keeps every row); ``lines``: each row's line in the file (for
+    messages). Returns the magnetometer's
     :class:`~bayescal.calibration.Calibration` with the accelerometer, the
     alignment and the references in ``extra``.
     """
-    from .align import align
+    from .align import align, not_determined
+    from .clean import INT16_RAILS
     from .fitting import fit
 
     accel = np.asarray(accel, dtype=float)
@@ -187,49 +262,81 @@ def fit_pair(accel, mag, t=None, *, static: str = "auto", accel_model: str | Non
         if m_field is None:
             m_field, m_unit = ref["model"]["total_uT"], "uT"
 
+    # 1. rows at an ADC rail go before anything is averaged or paired
+    rails = {"accel": INT16_RAILS, "mag": INT16_RAILS} if rails is None else rails
+    arrays, t, lines, saturation, kept_rows = drop_saturated({"accel": accel, "mag": mag}, rails, t, lines)
+    accel, mag = arrays["accel"], arrays["mag"]
+    # 2. static poses; a long session is thinned as the fit would thin it (pairs, joint refinement)
     mode, intervals = select_static(accel, t, static, min_poses, source, **(static_options or {}))
+    every = _thin(len(mag))
+    m_fit = mag[every]
     if intervals is None:
-        a_fit, pairs_a, pairs_m = accel, accel, mag
+        a_fit, pairs_a, pairs_m = accel[every], accel[every], m_fit
+        a_lines = None if lines is None else lines[every]
     else:
         a_fit = _pose_means(accel, intervals)
-        pairs_a, pairs_m = a_fit, _pose_means(mag, intervals)
+        pairs_a, pairs_m, a_lines = a_fit, _pose_means(mag, intervals), None
 
-    acc = fit(a_fit, "accel", accel_model, a_field, source=source)
-    magc = fit(mag, "mag", mag_model, m_field, source=source)
+    # 3. each sensor alone (rails already dropped, thinning already done)
+    acc = fit(a_fit, "accel", accel_model, a_field, source=source, lines=a_lines, rails=None)
+    magc = fit(m_fit, "mag", mag_model, m_field, source=source, lines=None if lines is None else lines[every],
+               rails=None)
     if a_unit:
         acc.field_unit = a_unit
     if m_unit:
         magc.field_unit = m_unit
+    # 4. alignment, and its honest uncertainty
     al = align(acc.apply(pairs_a), magc.apply(pairs_m))
     sequential = al
-    method = "sequential"
-    if refine:
+    failed = [name for name, c in (("accelerometer", acc), ("magnetometer", magc)) if not c.converged]
+    if failed:
+        # A calibration that ran off makes the invariant compare the wrong directions: the alignment's
+        # sd given that calibration is small and meaningless (a level board: 17° off with 1° sd).
+        method = "none"
+        al = not_determined(al, f"the {' and '.join(failed)} calibration{'s' if len(failed) > 1 else ''} did not "
+                                "converge", "record poses with the board turned onto its sides and ends (a board "
+                                "kept level shows each sensor only a cap of directions)")
+    else:
+        method = "sequential"
         try:
-            acc, magc, al = _refine(acc, magc, al, a_fit, mag, pairs_a, pairs_m)
-            method = "joint"
+            if refine:
+                acc, magc, al = _joint(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m, solve=True)
+                method = "joint"
         except np.linalg.LinAlgError:
             pass
-    _attach(magc, acc, al, sequential, method, ref, mode, intervals, accel, a_fit)
+        if method == "sequential":  # sd given the calibrations would understate: carry their covariance in
+            al = _joint(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m, solve=False)[2]
+    every_n = every.step or 1
+    for c, name, n_rows in ((acc, "accel", len(accel)), (magc, "mag", len(mag))):
+        c.quality.update(saturation.get(name, {}))
+        if every_n > 1 and (name == "mag" or intervals is None):
+            c.quality["thinned"] = {"rows": int(n_rows), "every": int(every_n)}
+    _attach(magc, acc, al, sequential, method, ref, mode, intervals, accel, a_fit, saturation, kept_rows)
+    magc.extra["_fit_rows"] = {"accel": a_fit, "mag": m_fit}  # in memory: what each sensor was fitted to (plots)
     return magc
 
 
-def _attach(magc, acc, al, sequential, method, ref, mode, intervals, accel, a_fit):
+def _attach(magc, acc, al, sequential, method, ref, mode, intervals, accel, a_fit, saturation, kept_rows):
     rm = al.rotation @ magc.matrix
     align_json = al.to_json()
     align_json.update({
         "method": method,
         "mag_matrix_in_accel_frame": rm.tolist(),
         "mag_matrix_in_accel_frame_sd": None if "rm_sd" not in al.extra else np.asarray(al.extra["rm_sd"]).tolist(),
+        # the invariant alone, taking the calibrations as exact: its sds are conditional on them
         "sequential": {"rotation_vector_deg": sequential.rotation_vector_deg.tolist(),
-                       "rotation_sd_deg": np.asarray(sequential.rotation_sd_deg).tolist(),
-                       "dip_deg": sequential.dip_deg, "dip_sd_deg": sequential.dip_sd_deg},
+                       "rotation_sd_deg_given_calibrations": np.asarray(sequential.rotation_sd_deg).tolist(),
+                       "dip_deg": sequential.dip_deg, "dip_sd_deg_given_calibrations": sequential.dip_sd_deg},
     })
     static_json = {"mode": mode, "poses": int(len(a_fit))}
+    if saturation:
+        static_json["saturated_rows_dropped"] = {k: v["saturated_rows"] for k, v in saturation.items()}
     if intervals is not None:
         from .static import distinct_poses, poses_from_intervals
 
         sp = poses_from_intervals(accel, intervals)
-        static_json.update({"distinct": distinct_poses(sp.poses), "intervals": [list(map(int, iv)) for iv in intervals],
+        static_json.update({"distinct": distinct_poses(sp.poses),  # intervals: rows of the input, saturated ones skipped
+                            "intervals": [list(iv) for iv in original_intervals(intervals, kept_rows)],
                             "pose_sd": sp.sd.tolist(), "pose_samples": sp.counts.tolist()})
     extra = {"sensors": PAIR_MARK, "accel": acc.to_json(), "alignment": align_json, "static": static_json,
              "_accel": acc, "_alignment": al}
@@ -241,8 +348,14 @@ def _attach(magc, acc, al, sequential, method, ref, mode, intervals, accel, a_fi
     magc.extra.update(extra)
 
 
-def _refine(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m):
-    """Joint least squares over (θ_a, θ_m, δ, I); returns updated accel, mag calibrations and alignment."""
+def _joint(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m, solve: bool = True):
+    """The joint least-squares problem over (θ_a, θ_m, δ, I): updated accel, mag calibrations and alignment.
+
+    ``solve``: refine all of them together (raises ``LinAlgError`` when that does
+    not converge); without it, only the Laplace covariance of the joint problem
+    at the sequential estimate, so that the alignment's sd carries the two
+    calibrations' uncertainty (the calibrations are returned unchanged).
+    """
     import dataclasses
 
     import jax
@@ -250,7 +363,7 @@ def _refine(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m):
 
     from . import model as _model
     from . import nlls, quality
-    from .align import Alignment, rotation_from_vector, rotation_undetermined
+    from .align import Alignment, alignment_undetermined, rotation_from_vector
     from .fitting import derived_uncertainty
 
     ga, gm = acc.model, magc.model
@@ -261,22 +374,26 @@ def _refine(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m):
     r0 = jnp.asarray(al.rotation)
     sig = jnp.asarray([max(acc.sigma / acc.field, 1e-12), max(magc.sigma / magc.field, 1e-12), max(al.sigma, 1e-12)])
 
-    solve, jacobian, fn, expm = _joint_functions(ga, gm)
+    solver, jacobian, fn, expm = _joint_functions(ga, gm)
     y0 = jnp.asarray(np.concatenate([na_.to_normalised(acc.theta, ga), nm_.to_normalised(magc.theta, gm),
                                      np.zeros(3), [np.radians(al.dip_deg)]]))
     args = (ra, rm, qa, qm, r0, sig)
-    y, ok, steps = solve(y0, args)
-    y = np.asarray(y)
-    converged = bool(ok) and bool(np.all(np.isfinite(y)))
-    if not converged:
-        raise np.linalg.LinAlgError("joint refinement did not converge")
+    if solve:
+        y, ok, steps = solver(y0, args)
+        y = np.asarray(y)
+        converged = bool(ok) and bool(np.all(np.isfinite(y)))
+        if not converged:
+            raise np.linalg.LinAlgError("joint refinement did not converge")
+    else:
+        y, steps, converged = np.asarray(y0), 0, al.converged
     jac = np.asarray(jacobian(jnp.asarray(y), args))
     e = np.asarray(fn(jnp.asarray(y), args))
     dof = max(len(e) - len(y), 1)
     chi2 = float(e @ e) / dof
     cov_n = chi2 * nlls._inverse_psd(jac.T @ jac)
     d = np.concatenate([na_.diag(ga), nm_.diag(gm), np.ones(4)])
-    cov = cov_n * np.outer(d, d)
+    with np.errstate(invalid="ignore"):
+        cov = cov_n * np.outer(d, d)
     theta_a = na_.from_normalised(y[:pa], ga)
     theta_m = nm_.from_normalised(y[pa:pa + pm], gm)
     sa, sm = slice(0, pa), slice(pa, pa + pm)
@@ -293,17 +410,19 @@ def _refine(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m):
         return dataclasses.replace(cal, theta=theta, cov=cov_t, uncertainty=unc, sigma=sigma, quality=q,
                                    undetermined=und, **values)
 
-    acc2 = rebuild(acc, theta_a, cov[sa, sa], a_fit, ga)
-    mag2 = rebuild(magc, theta_m, cov[sm, sm], m_fit, gm)
-
-    rot = rotation_from_vector(y[pa + pm:pa + pm + 3]) @ al.rotation
+    if solve:
+        acc2 = rebuild(acc, theta_a, cov[sa, sa], a_fit, ga)
+        mag2 = rebuild(magc, theta_m, cov[sm, sm], m_fit, gm)
+        rot = rotation_from_vector(y[pa + pm:pa + pm + 3]) @ al.rotation
+    else:
+        acc2, mag2, rot = acc, magc, al.rotation
     dip = float(np.arctan2(np.sin(y[-1]), abs(np.cos(y[-1]))))
     ah, mh = acc2.apply(pairs_a), mag2.apply(pairs_m)
     ah = ah / np.linalg.norm(ah, axis=1, keepdims=True)
     mh = mh / np.linalg.norm(mh, axis=1, keepdims=True)
     e_inv = np.einsum("ni,ni->n", ah, mh @ rot.T) + np.sin(dip)
     cov_o = cov[so, so]
-    undetermined = rotation_undetermined(cov_o[:3, :3])
+    undetermined = alignment_undetermined(cov_o)
     sd_r = np.degrees(np.sqrt(np.clip(np.diag(cov_o)[:3], 0, None)))
 
     # R·A_m and its sd by the delta method over (θ_m, δ).
@@ -315,10 +434,14 @@ def _refine(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m):
 
     g = np.asarray(jax.jacfwd(rm_flat)(jnp.concatenate([th_m_j, jnp.zeros(3)])))
     c = cov[np.ix_(idx, idx)]
-    rm_sd = np.sqrt(np.clip(np.einsum("ja,ab,jb->j", g, np.where(np.isfinite(c), c, 0.0), g), 0, None)).reshape(3, 3)
+    with np.errstate(invalid="ignore"):
+        rm_sd = np.sqrt(np.clip(np.einsum("ja,ab,jb->j", g, np.where(np.isfinite(c), c, 0.0), g), 0, None)).reshape(3, 3)
+    touched = np.abs(g) > 1e-12  # an entry that depends on a parameter of infinite variance is unknown
+    rm_sd[(touched & ~np.isfinite(np.diag(c))[None, :]).any(axis=1).reshape(3, 3)] = np.inf
 
     al2 = Alignment(
-        rotation=rot, dip_deg=float(np.degrees(dip)), dip_sd_deg=float(np.degrees(np.sqrt(max(cov_o[3, 3], 0.0)))),
+        rotation=rot, dip_deg=float(np.degrees(dip)),
+        dip_sd_deg=float(np.degrees(np.sqrt(cov_o[3, 3]))) if cov_o[3, 3] >= 0 else np.inf,
         rotation_sd_deg=sd_r, cov=cov_o, sigma=float(np.sqrt(np.mean(e_inv**2))), rms_before=al.rms_before,
         rms_after=float(np.sqrt(np.mean(e_inv**2))), n=al.n, converged=converged,
         steps=int(steps), undetermined=undetermined, extra={"rm_sd": rm_sd, "chi2": chi2},

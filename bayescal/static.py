@@ -24,6 +24,14 @@ differences understate the noise.
 
 Each interval becomes one pose: the mean reading, and the per-sample noise sd
 within the interval (pooled over the axes); the pose mean has sd ``sd/√len``.
+
+Memory stays bounded for long files (10 million rows at 1 kHz is under three
+hours): the sliding variance is computed block by block (:data:`BLOCK_ROWS`
+rows, with half a window either side) from cumulative sums that are centred per
+block, so no temporary is larger than a block and the sums never grow with the
+file; the noise and quantisation estimates use at most :data:`SAMPLE_ROWS`
+evenly spaced rows. What grows with the file is the variance itself (one float
+a row) and the static mask (one byte a row).
 """
 
 from __future__ import annotations
@@ -35,6 +43,8 @@ import numpy as np
 from .errors import InputError
 
 MIN_POSES = 9
+BLOCK_ROWS = 1 << 16  # rows per block of the sliding variance
+SAMPLE_ROWS = 1 << 20  # at most this many differences / rows for the noise and quantisation estimates
 
 
 class StaticPoses(NamedTuple):
@@ -58,36 +68,71 @@ def _as_readings(accel) -> np.ndarray:
     return x
 
 
-def sliding_variance(x, window: int) -> tuple[np.ndarray, np.ndarray]:
+def sliding_variance(x, window: int, block: int = BLOCK_ROWS) -> tuple[np.ndarray, np.ndarray]:
     """Sum over axes of the variance in a centred window of ``window`` rows, and a mask of full windows.
 
-    Near the ends the window is truncated (at least half of it is used).
+    Near the ends the window is truncated (at least half of it is used). Computed
+    ``block`` rows at a time from cumulative sums of the block (plus half a window
+    either side) centred on its own mean: temporaries of a block's size, and no
+    loss of precision from sums that grow over a long file.
     """
+    x = np.asarray(x, dtype=float)
     n = len(x)
     h = window // 2
-    xc = x - x.mean(axis=0)
-    c1 = np.vstack([np.zeros((1, 3)), np.cumsum(xc, axis=0)])
-    c2 = np.vstack([np.zeros((1, 3)), np.cumsum(xc * xc, axis=0)])
-    i = np.arange(n)
-    lo, hi = np.clip(i - h, 0, n), np.clip(i + h + 1, 0, n)
-    cnt = (hi - lo)[:, None].astype(float)
-    s1, s2 = c1[hi] - c1[lo], c2[hi] - c2[lo]
-    var = (s2 - s1 * s1 / cnt) / np.maximum(cnt - 1, 1)
-    return np.clip(var, 0, None).sum(axis=1), (hi - lo) == 2 * h + 1
+    block = max(int(block), 1)
+    v = np.empty(n)
+    for start in range(0, n, block):
+        stop = min(start + block, n)
+        lo0, hi0 = max(start - h, 0), min(stop + h, n)  # the rows any window of this block touches
+        seg = x[lo0:hi0]
+        seg = seg - seg.mean(axis=0)
+        c1 = np.zeros((len(seg) + 1, 3))
+        c2 = np.zeros((len(seg) + 1, 3))
+        np.cumsum(seg, axis=0, out=c1[1:])
+        np.cumsum(seg * seg, axis=0, out=c2[1:])
+        i = np.arange(start, stop)
+        lo, hi = np.maximum(i - h, 0) - lo0, np.minimum(i + h + 1, n) - lo0
+        cnt = (hi - lo)[:, None].astype(float)
+        s1, s2 = c1[hi] - c1[lo], c2[hi] - c2[lo]
+        var = (s2 - s1 * s1 / cnt) / np.maximum(cnt - 1, 1)
+        v[start:stop] = np.clip(var, 0, None).sum(axis=1)
+    full = np.zeros(n, dtype=bool)
+    full[h:n - h] = True  # rows whose window lies inside the file
+    return v, full
+
+
+def _sample_rows(n: int, limit: int = SAMPLE_ROWS):
+    """All of ``range(n)`` (a slice) up to ``limit`` rows, else ``limit`` evenly spaced row indices."""
+    return slice(0, n) if n <= limit else np.linspace(0, n - 1, limit).astype(np.int64)
 
 
 def noise_variance_from_differences(x) -> float:
-    """Robust white-noise variance (summed over axes) from first differences: ``(1.4826·MAD(Δ))² / 2``."""
-    d = np.diff(x, axis=0)
-    mad = np.median(np.abs(d - np.median(d, axis=0)), axis=0)
-    return float(np.sum((1.4826 * mad) ** 2 / 2.0))
+    """Robust white-noise variance (summed over axes) from first differences: ``(1.4826·MAD(Δ))² / 2``.
+
+    A long file uses :data:`SAMPLE_ROWS` evenly spaced differences (the median of a
+    million is as good as the median of all).
+    """
+    x = np.asarray(x, dtype=float)
+    i = _sample_rows(len(x) - 1)
+    total = 0.0
+    for k in range(3):  # one axis at a time: temporaries of one column
+        d = np.diff(x[:, k]) if isinstance(i, slice) else x[i + 1, k] - x[i, k]
+        d -= np.median(d)
+        np.abs(d, out=d)
+        total += (1.4826 * float(np.median(d))) ** 2 / 2.0
+    return total
 
 
 def _quantisation_variance(x) -> float:
-    """``q²/12`` summed over axes, ``q`` the smallest nonzero step of each axis (0 if none)."""
+    """``q²/12`` summed over axes, ``q`` the smallest nonzero step of each axis (0 if none).
+
+    A long file looks at :data:`SAMPLE_ROWS` evenly spaced rows: for quantised
+    readings that is the same step; for unquantised ones both are negligible.
+    """
     out = 0.0
+    rows = _sample_rows(len(x))
     for k in range(3):
-        d = np.abs(np.diff(np.unique(x[:, k])))
+        d = np.abs(np.diff(np.unique(x[rows, k])))
         d = d[d > 0]
         if d.size:
             out += float(d.min()) ** 2 / 12.0
@@ -116,9 +161,10 @@ def detect_static_rows(accel, window: int = 101, threshold: float = 6.0, min_row
             f"only {n} rows, fewer than one static window ({window} rows)",
             hint="record longer, or pass --static rows to use every row as a pose",
         )
-    v, full = sliding_variance(x, window)
+    v, _ = sliding_variance(x, window)
     floor = _quantisation_variance(x)
-    v_ref = max(float(v[full].min()), floor)
+    h = window // 2
+    v_ref = max(float(v[h:n - h].min()), floor)  # the full windows (n >= window), without a masked copy
     noise = max(noise_variance_from_differences(x), floor)
     if v_ref <= 0 or noise <= 0 or v_ref > max_quiet_ratio * noise:
         return []
@@ -133,11 +179,14 @@ def sample_interval(t) -> float:
     t = np.asarray(t, dtype=float)
     if t.ndim != 1 or len(t) < 2 or not np.all(np.isfinite(t)):
         raise InputError("the time column must be finite numbers, one per row")
-    d = np.diff(t)
-    if np.any(d <= 0):
-        i = int(np.flatnonzero(d <= 0)[0])
-        raise InputError(f"time does not increase at row {i + 2} ({t[i]} then {t[i + 1]})", hint="sort the rows by time or drop repeats")
-    return float(np.median(d))
+    for start in range(0, len(t) - 1, SAMPLE_ROWS):  # block by block: no n-long temporaries
+        d = np.diff(t[start:start + SAMPLE_ROWS + 1])
+        if np.any(d <= 0):
+            i = start + int(np.flatnonzero(d <= 0)[0])
+            raise InputError(f"time does not increase at row {i + 2} ({t[i]} then {t[i + 1]})",
+                             hint="sort the rows by time or drop repeats")
+    i = _sample_rows(len(t) - 1)
+    return float(np.median(np.diff(t) if isinstance(i, slice) else t[i + 1] - t[i]))
 
 
 def detect_static(t, accel, window_s: float = 1.0, threshold: float = 6.0, min_duration_s: float = 0.5,

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from bayescal import model
-from bayescal.align import heading, heading_error, rotation_vector
+from bayescal.align import MAX_DIP_SD_DEG, MAX_SD_DEG, heading, heading_error, rotation_vector
 from bayescal.calibration import Calibration
 from bayescal.cli import main
 from bayescal.errors import InputError
-from bayescal.joint import accel_of, alignment_of, fit_pair, is_pair
+from bayescal.joint import accel_of, alignment_of, fit_pair, is_pair, select_static
 from bayescal.ols import paper_ols
 from bayescal.simulate_pair import simulate_pair
 
@@ -21,6 +21,12 @@ N = 1500
 
 def _rms(x):
     return float(np.sqrt(np.mean(np.square(x))))
+
+
+def _png_size(path):
+    head = Path(path).read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
 
 
 def _held_out(s, seed):
@@ -145,11 +151,15 @@ def test_cli_fit_both_heading_apply(tmp_path, capsys, sessions):
     s, _ = sessions[1]
     csv = s.to_csv(tmp_path / "pair.csv")
     out = tmp_path / "cal.json"
+    png = tmp_path / "pair.png"
     rc = main(["fit", str(csv), "--sensor", "both", "--lat", "48.1", "--lon", "11.6", "--alt", "520",
-               "--date", "2026-03-01", "--out", str(out)])
+               "--date", "2026-03-01", "--out", str(out), "--plot", str(png)])
     text = capsys.readouterr().out
     assert rc == 0, text
     assert "alignment magnetometer -> accelerometer" in text and "R·A_m" in text
+    # the figure (plots.pair_summary_figure): 15 x 9.5 in at 100 dpi, with content
+    assert f"figure written to {png}" in text
+    assert _png_size(png) == (1500, 950) and png.stat().st_size > 50_000
     assert "estimated dip - model inclination" in text and "WMM-2025" in text
     cal = Calibration.load(out)
     use = _held_out(s, 9)
@@ -213,3 +223,148 @@ def test_real_paired_data(capsys):
     with capsys.disabled():
         print(f"\nreal data ({len(x)} rows): {al.summary()}")
     assert np.all(np.isfinite(al.rotation_sd_deg)) and al.dip_sd_deg < 0.5
+
+
+# -- a board kept level: the alignment is flagged, never invented (notebook 05, section 5) ----------
+
+
+def _honest(al, s):
+    """Each rotation axis and the dip: within 4 sd of the truth, or named undetermined with no small sd."""
+    err = np.degrees(rotation_vector(s.truth["rotation"] @ al.rotation.T))
+    comps = al.undetermined_components
+    for k, ax in enumerate("xyz"):
+        if f"rotation about {ax}" in comps:
+            assert al.rotation_sd_deg[k] > MAX_SD_DEG, (ax, al.rotation_sd_deg)
+        else:
+            assert abs(err[k]) <= 4 * al.rotation_sd_deg[k], (ax, err, al.rotation_sd_deg, comps)
+    if "dip" in comps:
+        assert al.dip_sd_deg > MAX_DIP_SD_DEG
+    else:
+        assert abs(al.dip_deg - s.truth["dip_deg"]) <= 4 * al.dip_sd_deg, (al.dip_deg, al.dip_sd_deg)
+    return err
+
+
+@pytest.fixture(scope="module")
+def level_board():
+    # Notebook 05's level board: any heading, tilt up to 30°, a 4° rotation, dip 65.6°. Both sensors see only
+    # a cap of directions and their fits run off; the invariant alone then gave R 17.5° off and a dip of
+    # 80.1° with sds of 0.1-1° and 0.06°.
+    s = simulate_pair(n=2000, seed=22, orientation="level", rotation_deg=4.0, dip_deg=65.6)
+    return s, fit_pair(s.accel, s.mag)
+
+
+def test_level_board_alignment_is_flagged_not_invented(level_board):
+    s, cal = level_board
+    al, acc = alignment_of(cal), accel_of(cal)
+    assert not acc.converged and acc.undetermined  # the cause: the accelerometer calibration ran off
+    err = _honest(al, s)
+    assert np.max(np.abs(err)) > 5.0 and abs(al.dip_deg - 65.6) > 5.0  # the estimate is wrong here...
+    # ...so every component is named, with no sd at all rather than a small one
+    assert al.undetermined_components == ["rotation about x", "rotation about y", "rotation about z", "dip"]
+    assert np.all(np.isinf(al.rotation_sd_deg)) and np.isinf(al.dip_sd_deg)
+    assert not al.rotation_determined and not al.dip_determined
+    a = cal.extra["alignment"]
+    assert a["method"] == "none" and a["undetermined_components"] == al.undetermined_components
+    data = cal.to_json()  # the file: null sds, the components named
+    assert data["alignment"]["rotation_sd_deg"] == [None, None, None] and data["alignment"]["dip_sd_deg"] is None
+    assert all(v is None for row in data["alignment"]["mag_matrix_in_accel_frame_sd"] for v in row)
+    back = alignment_of(Calibration.from_json(json.loads(json.dumps(data))))
+    assert back.undetermined_components == al.undetermined_components and np.isinf(back.dip_sd_deg)
+    # the report
+    from bayescal.cli_joint import report_pair
+
+    text = report_pair(cal).split("alignment (paper §4)")[1]
+    assert "(NOT DETERMINED)" in text and "sd unknown unknown unknown" in text and "±" not in text
+    assert "rotation about the accelerometer z axis: not determined" in text
+
+
+def test_cli_names_what_the_level_board_leaves_undetermined(tmp_path, capsys, level_board):
+    s, _ = level_board
+    csv = s.to_csv(tmp_path / "level.csv")
+    png, out = tmp_path / "level.png", tmp_path / "level.json"
+    rc = main(["fit", str(csv), "--sensor", "both", "--plot", str(png), "--out", str(out)])
+    cap = capsys.readouterr()
+    assert rc == 1 and not out.exists()  # never a calibration that ran off
+    for ax in "xyz":
+        assert f"warning: {csv}: alignment: rotation about the accelerometer {ax} axis: not determined" in cap.err
+    assert f"warning: {csv}: alignment: dip: not determined" in cap.err
+    assert "neither the rotation nor the dip is determined" in cap.err and "Traceback" not in cap.err
+    assert "dip 80." in cap.out and "sd unknown" in cap.out
+    assert _png_size(png) == (1500, 950)  # the figure is written for a failed fit too (it shows why)
+
+
+def test_tilted_enough_board_is_right_within_its_sd():
+    # Tilted up to 60°, both calibrations converge; the joint Laplace sd carries their uncertainty.
+    s = simulate_pair(n=600, seed=0, orientation="level", tilt_deg=60.0, rotation_deg=4.0, dip_deg=65.6)
+    cal = fit_pair(s.accel, s.mag)
+    al = alignment_of(cal)
+    assert cal.extra["alignment"]["method"] == "joint" and al.determined
+    _honest(al, s)
+
+
+# -- saturated readings, and long sessions -------------------------------------------------------------
+
+
+def test_rail_readings_are_dropped_before_poses_are_averaged(tmp_path, capsys):
+    s = simulate_pair(seed=31, pauses=12, rotation_deg=2.0)
+    accel, mag = s.accel.copy(), s.mag.copy()
+    (a3, b3), (a7, b7) = s.truth["intervals"][3], s.truth["intervals"][7]
+    mid3, mid7 = (a3 + b3) // 2, (a7 + b7) // 2
+    accel[mid3:mid3 + 3, 0] = 32767.0  # a knock clips the accelerometer inside pause 3
+    mag[mid7:mid7 + 2, 2] = -32768.0  # a magnet saturates the magnetometer inside pause 7
+    cal = fit_pair(accel, mag, s.t)
+    acc = accel_of(cal)
+    assert acc.quality["saturated_rows"] == 3 and cal.quality["saturated_rows"] == 2
+    st = cal.extra["static"]
+    assert st["poses"] == 12 and st["saturated_rows_dropped"] == {"accel": 3, "mag": 2}
+    bad = np.zeros(len(accel), bool)
+    bad[mid3:mid3 + 3] = bad[mid7:mid7 + 2] = True
+    poses = cal.extra["_fit_rows"]["accel"]
+    for k, (c, d) in enumerate(st["intervals"]):  # rows of the input; each pose averages its clean rows only
+        rows = np.arange(c, d)
+        np.testing.assert_allclose(poses[k], accel[rows[~bad[rows]]].mean(axis=0), rtol=1e-12)
+    assert np.abs(poses).max() < 25_000
+    # the same for a single accelerometer from the command line
+    csv = simulate_pair(seed=31, pauses=12, rotation_deg=2.0).to_csv(tmp_path / "timed.csv")
+    lines = csv.read_text().splitlines()
+    row = mid3 + 1  # after the header
+    cells = lines[row].split(",")
+    cells[1] = "32767.000000"
+    lines[row] = ",".join(cells)
+    csv.write_text("\n".join(lines) + "\n")
+    assert main(["fit", str(csv), "--sensor", "accel"]) == 0
+    out = capsys.readouterr().out
+    assert "static poses: 12 detected (time)" in out and "1 readings at the ADC rails dropped before averaging" in out
+
+
+def test_static_selection_is_bounded_on_long_sessions():
+    """1M rows with a time column and no pause: a clear error, with temporaries well below the input's size."""
+    import tracemalloc
+
+    from bayescal.static import sliding_variance
+
+    n = 1_000_000
+    rng = np.random.default_rng(0)
+    t = np.arange(n) / 100.0
+    th, ph = np.pi / 2 + 1.2 * np.sin(0.3 * t), 0.8 * t + 0.5 * np.sin(0.11 * t)  # always turning
+    g = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], axis=1)
+    raw = np.round(16384.0 * g + 200.0 + rng.normal(0, 50.0, g.shape))
+    del th, ph, g
+    tracemalloc.start()
+    try:
+        with pytest.raises(InputError, match="only 0 distinct static poses"):
+            select_static(raw, t, "time")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    # one float a row for the variance, one byte for the mask, and blocks of fixed size
+    # (the whole-array version took 8.7 times the input here)
+    assert peak < 1.5 * raw.nbytes, peak / raw.nbytes
+    # block by block gives the same variance as one block, and as the direct sum
+    x = raw[:5000]
+    v1, full1 = sliding_variance(x, 101, block=777)
+    v2, full2 = sliding_variance(x, 101, block=10**7)
+    np.testing.assert_allclose(v1, v2, rtol=1e-9)
+    assert np.array_equal(full1, full2) and full1[50] and not full1[49] and not full1[-50]
+    i = 2500
+    assert v1[i] == pytest.approx(x[i - 50:i + 51].var(axis=0, ddof=1).sum(), rel=1e-9)
