@@ -339,15 +339,23 @@ def dip_undetermined(dip_sd_deg, max_sd_deg: float = MAX_DIP_SD_DEG) -> list[str
     sd = float(dip_sd_deg)
     if np.isfinite(sd) and sd <= max_sd_deg:
         return []
-    return [f"dip (sd {sd:.1f} deg): the data do not pin down the angle between gravity and the field; "
+    return [f"dip ({f'sd {sd:.1f} deg' if np.isfinite(sd) else 'sd unknown'}): the data do not pin down the angle between gravity and the field; "
             "record poses over more of the sphere (turn the board onto its sides and ends)"]
 
 
 def alignment_undetermined(cov, max_sd_deg: float = MAX_SD_DEG, max_dip_sd_deg: float = MAX_DIP_SD_DEG) -> list[str]:
     """Messages for the rotation directions and the dip of a 4×4 ``(ε, I)`` covariance (rad²) that are undetermined."""
     cov = np.asarray(cov, dtype=float)
-    return rotation_undetermined(cov[:3, :3], max_sd_deg) + dip_undetermined(
-        np.degrees(np.sqrt(cov[3, 3])) if cov[3, 3] >= 0 else np.inf, max_dip_sd_deg)
+    cov_r = cov[:3, :3]
+    unknown = ~np.isfinite(np.diag(cov_r))  # no information at all (infinite variance)
+    out = [f"rotation about the accelerometer {AXES[k]} axis (not constrained at all): the data say nothing about it; "
+           "record poses over more of the sphere (turn the board onto its sides and ends)" for k in np.flatnonzero(unknown)]
+    known = np.flatnonzero(~unknown)
+    if known.size:
+        sub = np.zeros((3, 3))
+        sub[np.ix_(known, known)] = cov_r[np.ix_(known, known)]
+        out += rotation_undetermined(sub, max_sd_deg)
+    return out + dip_undetermined(np.degrees(np.sqrt(cov[3, 3])) if cov[3, 3] >= 0 else np.inf, max_dip_sd_deg)
 
 
 def not_determined(al: "Alignment", reason: str, advice: str = "") -> "Alignment":

@@ -293,6 +293,18 @@ def test_cli_names_what_the_level_board_leaves_undetermined(tmp_path, capsys, le
     assert _png_size(png) == (1500, 950)  # the figure is written for a failed fit too (it shows why)
 
 
+def test_heading_warns_when_the_alignment_is_undetermined(tmp_path, capsys, sessions):
+    s, cal = sessions[0]
+    data = cal.to_json()
+    data["alignment"]["undetermined"] = ["dip (sd 3.0 deg): the data do not pin down the angle"]
+    path = tmp_path / "flagged.json"
+    path.write_text(json.dumps(data))
+    csv = _held_out(s, 10).to_csv(tmp_path / "use.csv")
+    assert main(["heading", str(path), str(csv)]) == 0
+    err = capsys.readouterr().err
+    assert "warning" in err and "alignment: dip (sd 3.0 deg)" in err
+
+
 def test_tilted_enough_board_is_right_within_its_sd():
     # Tilted up to 60°, both calibrations converge; the joint Laplace sd carries their uncertainty.
     s = simulate_pair(n=600, seed=0, orientation="level", tilt_deg=60.0, rotation_deg=4.0, dip_deg=65.6)
