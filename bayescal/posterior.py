@@ -73,6 +73,7 @@ intervals are the plain Bayesian ones (see the coverage test).
 from __future__ import annotations
 
 import math
+import os
 import sys
 import warnings
 from dataclasses import dataclass, field as dc_field
@@ -91,8 +92,10 @@ BLOCKS = 10  # batch means
 LJUNG_BOX_LAGS = 10
 ALPHA = 0.01  # level of both model checks
 LR_CRIT = 6.635  # χ²₁ 99 %
-LOO_DRAWS = 400  # draws used for PSIS-LOO (memory: draws × n)
+LOO_DRAWS = 240  # draws used for PSIS-LOO (memory and time: draws × n)
+LOO_MAX_ROWS = 20000  # ... and at most this many (evenly spaced) readings
 PRIOR_DOMINATED = 0.5  # posterior sd above this fraction of the prior sd: "from the prior"
+PRIOR_SHARE = 0.5  # ... or the prior carries more than this fraction of the posterior precision
 NU_DEFAULT = 4.0
 LIKELIHOODS = ("gaussian", "student-t")
 
@@ -106,7 +109,7 @@ def sample(cal, readings, samples: int = 2000, walkers: int | None = None, robus
     """Sample the posterior of ``cal``'s parameters from ``readings`` and fill ``cal`` in place (returned too).
 
     ``samples`` is the number of ensemble steps (each walker takes that many);
-    ``walkers`` defaults to 32 (at least twice the number of dimensions plus 2).
+    ``walkers`` defaults to twice the number of dimensions plus 4 (24 for 9 parameters and σ).
     ``prior``: None (defaults), a dict of settings, a :class:`~bayescal.priors.Prior`
     or the path of a TOML/JSON file (:mod:`bayescal.priors`). ``progress``:
     None shows a bar only when stdout is a terminal. ``chain``: a path to save
@@ -255,8 +258,11 @@ def _compiled():
 
     @partial(jax.jit, static_argnames=("gauge", "kind"))
     def batch(z, mean, chol, a, gauge, kind):
-        phis = mean + z @ chol.T
-        return jax.vmap(lambda ph: _log_post(ph, a, gauge, kind))(phis)
+        """The log posterior of walkers at whitened ``z``, computed in float32 (twice as fast as float64 on a
+        CPU; the residuals keep about 5 significant digits, the log posterior an error far below 0.01)."""
+        phis = (mean + z @ chol.T).astype(jnp.float32)
+        a32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), a)
+        return jax.vmap(lambda ph: _log_post(ph, a32, gauge, kind))(phis).astype(jnp.float64)
 
     @partial(jax.jit, static_argnames=("gauge", "kind"))
     def value_grad_hess(phi, a, gauge, kind):
@@ -311,6 +317,8 @@ class Run:
     thin: int
     acceptance: float
     moves: str
+    mode: np.ndarray | None = None  # the posterior mode the walkers started from
+    kept_steps: int = 0  # steps after adaptation: the chain whose autocorrelation time is measured
 
 
 @dataclass
@@ -482,37 +490,67 @@ class Problem:
 
     # -- sampling ------------------------------------------------------------
     def run_emcee(self, phi, steps, walkers, seed, progress) -> Run:
+        """emcee from the Laplace approximation at the mode ``phi``, in two stages.
+
+        The first fifth of the steps (at least 50) is adaptation: it starts in coordinates whitened by
+        the Laplace covariance, then the coordinates are whitened again by the covariance of its second
+        half (a curved posterior, as under partial coverage, is wider than its Laplace approximation).
+        The rest is the chain that is kept, less a burn-in of two autocorrelation times.
+        """
         import emcee
         import jax.numpy as jnp
 
         ndim = self.p + 1
         walkers = _walkers(walkers, ndim)
-        cov = self.laplace(phi)
-        chol = np.linalg.cholesky(0.5 * (cov + cov.T))
-        mean_j, chol_j = jnp.asarray(phi), jnp.asarray(chol)
+        half = walkers // 2
         batch = _fn("batch")
         args, gauge, kind = self.args, self.gauge, self.kind
-
-        def log_prob(z):
-            return np.asarray(batch(jnp.asarray(z), mean_j, chol_j, args, gauge, kind))
-
         rng = np.random.default_rng(seed)
-        z0 = rng.normal(size=(walkers, ndim))
-        moves = make_moves(emcee, MOVES)
-        sampler = emcee.EnsembleSampler(walkers, ndim, log_prob, vectorize=True, moves=moves)
-        sampler.random_state = np.random.RandomState(seed).get_state()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # -inf proposals outside the prior's domain
-            sampler.run_mcmc(z0, steps, progress=bool(progress))
+        state = np.random.RandomState(seed).get_state()
+        adapt = min(max(50, steps // 5), steps // 2)
+        main = steps - adapt
+
+        cov = self.laplace(phi)
+        mean, chol = np.asarray(phi, dtype=float), np.linalg.cholesky(0.5 * (cov + cov.T))
+        positions = mean + rng.normal(size=(walkers, ndim)) @ chol.T
+        accepted = 0.0
+        for stage, length in (("adapt", adapt), ("main", main)):
+            mean_j, chol_j = jnp.asarray(mean), jnp.asarray(chol)
+
+            def log_prob(z, mean_j=mean_j, chol_j=chol_j):
+                # always half the ensemble per call (what emcee's red-blue moves pass): one compiled shape
+                out = [np.asarray(batch(jnp.asarray(z[i:i + half]), mean_j, chol_j, args, gauge, kind))
+                       for i in range(0, len(z), half)]
+                return np.concatenate(out)
+
+            sampler = emcee.EnsembleSampler(walkers, ndim, log_prob, vectorize=True, moves=make_moves(emcee, MOVES))
+            sampler.random_state = state
+            z0 = np.linalg.solve(chol, (positions - mean).T).T
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # -inf proposals outside the prior's domain
+                sampler.run_mcmc(z0, length, progress=bool(progress))
+            state = sampler.random_state
+            chain = mean + sampler.get_chain() @ chol.T  # (steps, walkers, ndim)
+            positions = chain[-1]
+            accepted += float(np.sum(sampler.acceptance_fraction)) * length
+            if stage == "adapt":
+                tail = chain[length // 2:].reshape(-1, ndim)
+                sample_cov = np.cov(tail, rowvar=False)
+                mix = 0.9 * sample_cov + 0.1 * cov  # keep the Laplace shape where the pilot saw little
+                try:
+                    chol = np.linalg.cholesky(0.5 * (mix + mix.T))
+                    mean = tail.mean(axis=0)
+                except np.linalg.LinAlgError:
+                    pass
         tau = np.asarray(sampler.get_autocorr_time(tol=0, quiet=True), dtype=float)
-        tau = np.where(np.isfinite(tau), tau, steps)
-        burn = min(int(math.ceil(2 * tau.max())), steps // 2)
+        tau = np.where(np.isfinite(tau), tau, main)
+        burn = min(int(math.ceil(2 * tau.max())), main // 2)
         thin = max(1, int(0.5 * tau.min()))
         z = sampler.get_chain(discard=burn, thin=thin)  # (draws, walkers, ndim)
         lp = sampler.get_log_prob(discard=burn, thin=thin)
-        phis = np.asarray(phi) + z @ chol.T
-        return Run(np.swapaxes(phis, 0, 1), np.swapaxes(lp, 0, 1), tau, walkers, steps, burn, thin,
-                   float(np.mean(sampler.acceptance_fraction)), describe_moves(MOVES))
+        phis = mean + z @ chol.T
+        return Run(np.swapaxes(phis, 0, 1), np.swapaxes(lp, 0, 1), tau, walkers, steps, adapt + burn, thin,
+                   accepted / (walkers * steps), describe_moves(MOVES), np.asarray(phi), main)
 
     def pointwise(self, phis, chunk: int = 64):
         """Per-reading log-likelihood for draws ``phis`` (k, p + 1) -> (k, n), in chunks of one compiled size."""
@@ -601,9 +639,15 @@ def padded_size(n: int) -> int:
     return size
 
 
+def steps_needed(run) -> int:
+    """``--samples`` for a kept chain of 50 autocorrelation times (emcee's rule), adaptation included."""
+    kept = TAU_FACTOR * float(np.max(run.tau))
+    return int(math.ceil(max(kept + 50, 1.25 * kept)))
+
+
 def _walkers(walkers, ndim):
     if walkers is None:
-        walkers = max(32, 2 * ndim + 2)
+        walkers = max(16, 2 * ndim + 4)
     walkers = _check_int(walkers, "walkers", 2 * ndim + 2)
     return walkers + (walkers % 2)
 
@@ -666,7 +710,7 @@ def discrepancy_ml(e, basis) -> tuple[float, float]:
 
 def ljung_box(e, lags: int) -> tuple[float, float]:
     """Ljung–Box statistic of ``e`` (in row order) over ``lags`` lags and its p-value."""
-    from scipy.stats import chi2
+    from scipy.special import chdtrc  # χ² survival function, without importing scipy.stats
 
     e = np.asarray(e, dtype=float) - np.mean(e)
     n = len(e)
@@ -676,7 +720,7 @@ def ljung_box(e, lags: int) -> tuple[float, float]:
         return 0.0, 1.0
     rho = np.array([float(e[:-k] @ e[k:]) / denom for k in range(1, lags + 1)])
     q = float(n * (n + 2) * np.sum(rho ** 2 / (n - np.arange(1, lags + 1))))
-    return q, float(chi2.sf(q, lags))
+    return q, float(chdtrc(lags, q))
 
 
 def batch_means_ratio(scores, h_lik, h_prior, blocks: int) -> np.ndarray:
@@ -733,7 +777,9 @@ def to_datatree(prob, run):
     post = _derived_draws(prob, run.phis)
     dims = {"offset": ["axis"], "scale": ["axis"], "misalignment": ["axis", "column"], "matrix": ["axis", "column"]}
     coords = {"axis": list(_model.AXES), "column": list(_model.AXES)}
-    return az.from_dict({"posterior": post, "sample_stats": {"lp": run.lp}}, dims=dims, coords=coords)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Found chain dimension")  # walkers are the chains
+        return az.from_dict({"posterior": post, "sample_stats": {"lp": run.lp}}, dims=dims, coords=coords)
 
 
 def _az_summary(idata):
@@ -767,8 +813,9 @@ def summarise(idata, prob, run, checks) -> dict:
         "acceptance": run.acceptance,
         "autocorr_time": float(np.max(run.tau)),
         "autocorr_time_per_dim": run.tau.tolist(),
-        "converged": bool(run.steps >= TAU_FACTOR * np.max(run.tau)),
-        "steps_needed": int(math.ceil(TAU_FACTOR * np.max(run.tau))),
+        "adaptation_steps": run.steps - run.kept_steps,
+        "converged": bool(run.kept_steps >= TAU_FACTOR * np.max(run.tau)),
+        "steps_needed": steps_needed(run),
         "ci_prob": CI_PROB,
         "likelihood": {
             "kind": prob.kind,
@@ -794,6 +841,7 @@ def summarise(idata, prob, run, checks) -> dict:
     # which parameters the prior, not the data, determines
     draws = _priors.sample_prior(prob.prior, prob.gauge, 4000, seed=1)
     out["prior_sd"] = {k: np.std(v, axis=0) for k, v in _prior_derived(draws, prob.gauge).items()}
+    out["prior_share"] = prior_share(prob, run.mode)
     out["from_prior"] = _from_prior(out, prob.gauge)
     return out
 
@@ -814,11 +862,50 @@ def parameter_names(gauge):
     return out
 
 
+def prior_share(prob, phi) -> dict:
+    """Per derived entry, the fraction of the posterior precision that comes from the prior (Laplace at ``phi``).
+
+    ``1 − var_post / var_lik``, with ``var_lik`` from the likelihood's Hessian alone (infinite where the
+    data carry no information): 0 when the data decide, 1 when only the prior does.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    p = prob.p
+    th_n = np.asarray(phi[:p])
+    a = prob.args
+    h_post = prob.neg_log_post(phi)[2]
+    h_pri = np.asarray(_fn("prior_hess")(jnp.asarray(th_n), a["shift"], a["diag"], a["prior"], prob.gauge))
+    h_post_t = h_post[:p, :p] - np.outer(h_post[:p, p], h_post[p, :p]) / h_post[p, p]  # σ profiled out
+    h_lik_t = h_post_t - h_pri
+    shift, diag = np.asarray(a["shift"]), np.asarray(a["diag"])
+    g = np.asarray(jax.jacfwd(lambda t: _model.derived_flat(jnp.asarray(shift) + jnp.asarray(diag) * t,
+                                                            prob.gauge, jnp))(jnp.asarray(th_n)))
+    var_post = np.einsum("ja,ab,jb->j", g, _pinv_psd(h_post_t), g)
+    w, v = np.linalg.eigh(0.5 * (h_lik_t + h_lik_t.T))
+    tiny = max(float(np.max(np.abs(w))), 1e-300) * 1e-10
+    proj = g @ v  # derived entries on the eigenvectors of the likelihood's information
+    var_lik = np.where(np.any((np.abs(proj) > 1e-12 * np.abs(proj).max()) & (w <= tiny)[None, :], axis=1), np.inf,
+                       np.sum(proj ** 2 / np.where(w > tiny, w, np.inf), axis=1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        share = np.where(var_post > 0, 1.0 - var_post / var_lik, 0.0)
+    return _model.unflatten_derived(np.clip(np.nan_to_num(share, nan=0.0), 0.0, 1.0))
+
+
+def _pinv_psd(h):
+    w, v = np.linalg.eigh(0.5 * (h + h.T))
+    w = np.where(w > max(w.max(), 1e-300) * 1e-14, w, np.inf)
+    return (v / w) @ v.T
+
+
 def _from_prior(post, gauge):
+    """Parameters whose uncertainty comes from the prior: the prior carries more than half the precision,
+    or the posterior sd is above half the prior sd."""
     names = []
     for key, idx, label in parameter_names(gauge):
         sd, prior_sd = post[key]["sd"][idx], post["prior_sd"][key][idx]
-        if prior_sd > 0 and sd > PRIOR_DOMINATED * prior_sd:
+        share = post["prior_share"][key][idx]
+        if share > PRIOR_SHARE or (prior_sd > 0 and sd > PRIOR_DOMINATED * prior_sd):
             names.append(label)
     return names
 
@@ -856,17 +943,19 @@ def compare_diagonal(prob, run, samples, seed) -> dict:
     start = _model.theta_from(d["offset"], d["matrix"], "diagonal")
     sigma = float(np.median(prob.sigma_of(run.phis)))
     phi = diag.find_mode([diag.to_phi(start, sigma)] + diag.starts(None))
-    steps = min(samples, max(300, samples // 4))
+    steps = min(samples, max(300, samples // 10))  # enough for LOO_DRAWS draws of a well-mixed chain
     drun = diag.run_emcee(phi, steps, None, seed + 1, False)
 
+    rows = np.unique(np.linspace(0, prob.n - 1, min(prob.n, LOO_MAX_ROWS)).astype(int))  # memory: draws × rows
+    factor = prob.n / len(rows)  # LOO on evenly spaced readings when there are many: sums scale up
     elpd = {}
     for name, pr, rn in ((prob.gauge, prob, run), ("diagonal", diag, drun)):
         phis = _subsample(rn.phis, LOO_DRAWS)
-        ll = np.stack([pr.pointwise(c) for c in phis])  # (chain, draw, n)
-        tree = az.from_dict({"posterior": {"sigma": pr.sigma_of(phis)}, "log_likelihood": {"e": ll}},
-                            dims={"e": ["reading"]})
+        ll = np.stack([pr.pointwise(c)[:, rows] for c in phis])  # (chain, draw, reading)
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+            warnings.simplefilter("ignore")  # walkers are the chains: more chains than draws is expected here
+            tree = az.from_dict({"posterior": {"sigma": pr.sigma_of(phis)}, "log_likelihood": {"e": ll}},
+                                dims={"e": ["reading"]})
             elpd[name] = az.loo(tree, pointwise=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -874,14 +963,14 @@ def compare_diagonal(prob, run, samples, seed) -> dict:
     w = float(prob.args["w"])
     other = [k for k in table.index if str(k) != str(table.index[0])][0]
     dse = float(table.loc[other, "dse"])
-    diff = float(elpd[prob.gauge].elpd - elpd["diagonal"].elpd)
-    se = dse / math.sqrt(w)  # correlated readings: the pointwise differences are not independent
+    diff = factor * float(elpd[prob.gauge].elpd - elpd["diagonal"].elpd)
+    se = factor * dse / math.sqrt(w)  # correlated readings: the pointwise differences are not independent
     k_bad = int(sum(np.sum(np.asarray(e.pareto_k) > 0.7) for e in elpd.values()))
     return {
         "model": prob.gauge, "against": "diagonal", "elpd_diff": diff, "se": se,
         "supported": bool(diff > 2 * se and diff > 2.0),
-        "elpd": {k: float(v.elpd) for k, v in elpd.items()},
-        "pareto_k_above_0.7": k_bad, "diagonal_steps": steps,
+        "elpd": {k: factor * float(v.elpd) for k, v in elpd.items()},
+        "pareto_k_above_0.7": k_bad, "diagonal_steps": steps, "readings_used": int(len(rows)),
     }
 
 
@@ -936,8 +1025,9 @@ def report_lines(cal, post, sig) -> list[str]:
     lines.append(f"  likelihood: {like} on |A(r-b)|-F" + ("; " + "; ".join(extra) if extra else ""))
     lines.append("  " + _describe_prior(post["prior"]))
     if not post["converged"]:
-        lines.append(f"  WARNING: the chain ({post['steps']} steps) is shorter than {TAU_FACTOR} autocorrelation times "
-                     f"({post['steps_needed']} steps): the intervals are not reliable; run --samples {post['steps_needed']} or more")
+        lines.append(f"  WARNING: the chain ({post['steps'] - post['adaptation_steps']} steps after {post['adaptation_steps']} "
+                     f"of adaptation) is shorter than {TAU_FACTOR} autocorrelation times ({TAU_FACTOR} x "
+                     f"{post['autocorr_time']:.1f}): the intervals are not reliable; run --samples {post['steps_needed']} or more")
     lines.append("")
     lines.append(f"  {'parameter':<18}{'mean':>13}{'sd':>11}   {'94% HDI':^25}{'ess_bulk':>9}{'r_hat':>7}")
     bad_rhat, bad_ess = [], []
@@ -981,6 +1071,15 @@ def _describe_prior(p) -> str:
             f"coupling ~ N(0, {p['coupling_sd']:g}); flat in log sigma")
 
 
+def _netcdf_engine(path) -> str:
+    import importlib.util
+
+    for module, engine in (("h5netcdf", "h5netcdf"), ("netCDF4", "netcdf4")):
+        if importlib.util.find_spec(module) is not None:
+            return engine
+    raise InputError("saving the chain needs the h5netcdf package", path=path, hint="pip install h5netcdf")
+
+
 def save_chain(idata, path) -> None:
     """Write the DataTree to netCDF (needs h5netcdf or netCDF4)."""
     from pathlib import Path
@@ -988,14 +1087,64 @@ def save_chain(idata, path) -> None:
     path = Path(path)
     if not (path.parent if str(path.parent) else Path(".")).is_dir():
         raise InputError("the folder for --chain does not exist", path=path)
-    engine = None
-    for mod, name in (("h5netcdf", "h5netcdf"), ("netCDF4", "netcdf4")):
-        try:
-            __import__(mod)
-            engine = name
-            break
-        except ImportError:
-            continue
-    if engine is None:
-        raise InputError("saving the chain needs the h5netcdf package", path=path, hint="pip install h5netcdf")
-    idata.to_netcdf(path, engine=engine)
+    engine = _netcdf_engine(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        idata.to_netcdf(tmp, engine=engine)
+        os.replace(tmp, path)  # atomic: a reader never sees half a file
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+# ---------------------------------------------------------------------------
+# command line (bayescal fit --samples N ...); nothing heavy is imported here
+# ---------------------------------------------------------------------------
+
+def add_arguments(p) -> None:
+    """The posterior options of ``bayescal fit``."""
+    g = p.add_argument_group("posterior (emcee; see bayescal.posterior)",
+                             "With --samples N the posterior of every parameter and the noise is sampled: the table "
+                             "gains mean, sd, 94% HDI, ess_bulk and r_hat, and the significance of the offset and "
+                             "coupling terms.")
+    g.add_argument("--samples", type=int, default=None, metavar="N",
+                   help="sample the posterior: N steps of every walker (a few thousand; the report says when more "
+                        "are needed)")
+    g.add_argument("--walkers", type=int, default=None, metavar="W", help="emcee walkers (default 2 x dimensions + 4: 24 for 10 parameters)")
+    g.add_argument("--robust", action="store_true",
+                   help="Student-t likelihood (nu 4) instead of Gaussian: for outliers such as motion")
+    g.add_argument("--prior", default=None, metavar="FILE",
+                   help="TOML or JSON prior settings (nominal_scale, scale_sd, coupling_sd, offset_sd, gain_sd, nu)")
+    g.add_argument("--chain", default=None, metavar="FILE", help="save the posterior draws as netCDF (ArviZ DataTree)")
+    g.add_argument("--seed", type=int, default=0, help="random seed of the sampler (default 0)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar (none either when stdout is not a terminal)")
+
+
+def options_from_args(args) -> dict:
+    """Keyword arguments for ``bayescal.fit`` from the parsed options: ``{}`` without ``--samples``."""
+    samples = getattr(args, "samples", None)
+    if samples is None:
+        for flag in ("walkers", "prior", "chain"):
+            if getattr(args, flag, None) is not None:
+                raise InputError(f"--{flag} needs --samples N", hint="add --samples 2000, for example")
+        if getattr(args, "robust", False):
+            raise InputError("--robust needs --samples N", hint="add --samples 2000, for example")
+        return {}
+    if getattr(args, "sensor", None) == "both":
+        raise InputError("--samples is not available with --sensor both", hint="fit each sensor with --sensor accel or mag")
+    if args.chain:
+        from .calibration import check_output
+
+        check_output(args.chain, inputs=[args.file])
+        if not str(args.chain).lower().endswith((".nc", ".netcdf", ".h5", ".hdf5")):
+            raise InputError("--chain writes netCDF: give the file a .nc name", path=args.chain)
+        _netcdf_engine(args.chain)
+    if args.prior is not None:
+        from .priors import prior_for
+
+        prior_for("accel", args.prior)  # read and check the file now, before the fit
+    return {
+        "samples": _check_int(samples, "samples", 20), "walkers": args.walkers, "robust": bool(args.robust),
+        "prior": args.prior, "seed": args.seed, "chain": args.chain,
+        "progress": (not args.quiet) and bool(getattr(sys.stdout, "isatty", lambda: False)()),
+    }
