@@ -260,7 +260,7 @@ def _compiled():
     def batch(z, mean, chol, a, gauge, kind):
         """The log posterior of walkers at whitened ``z``, computed in float32 (twice as fast as float64 on a
         CPU; the residuals keep about 5 significant digits, the log posterior an error far below 0.01)."""
-        phis = (mean + z @ chol.T).astype(jnp.float32)
+        phis = (mean[None, :] + z @ chol.T).astype(jnp.float32)
         a32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), a)
         return jax.vmap(lambda ph: _log_post(ph, a32, gauge, kind))(phis).astype(jnp.float64)
 
@@ -767,7 +767,10 @@ def derived_batch(theta, gauge) -> dict:
             m[..., 1, 0], m[..., 2, 0], m[..., 2, 1] = t[..., 6], t[..., 7], t[..., 8]
         a = m * inv_k[..., None, :]
     scale = 1.0 / np.diagonal(a, axis1=-2, axis2=-1)
-    return {"offset": t[..., :3].copy(), "scale": scale, "misalignment": a * scale[..., None, :], "matrix": a}
+    misalignment = a * scale[..., None, :]
+    for i in range(3):
+        misalignment[..., i, i] = 1.0  # exactly, not 1 ± 1e-16
+    return {"offset": t[..., :3].copy(), "scale": scale, "misalignment": misalignment, "matrix": a}
 
 
 def to_datatree(prob, run):
