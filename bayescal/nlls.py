@@ -119,12 +119,14 @@ def _masked_residuals_jvp(gauge, primals, tangents):
     theta, readings, mask = primals
     t_theta, t_r, t_mask = tangents
     e, jac, ua = residuals_and_jacobian(theta, readings, gauge)
-    de = jnp.zeros_like(e)
+    out = e * mask
+    # the mask goes into the (primal) Jacobian once, so that the linear part that
+    # optimistix applies to each of the p basis vectors is one matrix product
+    dout = jnp.zeros_like(out)
     if type(t_theta) is not SymbolicZero:
-        de = de + jac @ t_theta
+        dout = (jac * mask[:, None]) @ t_theta
     if type(t_r) is not SymbolicZero:
-        de = de + jnp.sum(ua * t_r, axis=-1)
-    out, dout = e * mask, de * mask
+        dout = dout + jnp.sum((ua * mask[:, None]) * t_r, axis=-1)
     if type(t_mask) is not SymbolicZero:
         dout = dout + e * t_mask
     return out, dout

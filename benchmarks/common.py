@@ -79,7 +79,7 @@ class Config:
             name="quick", noises=(0.01,), ns=(200, 1000), seeds=4,
             limits={"ctef": (1, 200), "posterior": (1, 1000)}, posterior_samples=300,
             crlb_seeds=200, speed_ns=(1_000, 10_000, 100_000), speed_repeats=3, batch=(1000, 500),
-            batch_scipy_sensors=100, cli_repeats=3, realdata_subsample={"ctef": 1000, "posterior": None},
+            batch_scipy_sensors=100, cli_repeats=2, realdata_subsample={"ctef": 1000, "posterior": None},
         )
         base.update(kw)
         return cls(**base)

@@ -103,7 +103,7 @@ def realdata_figure(result: dict, path) -> None:
 
     rows = [r for r in result["rows"] if "residual" in r]
     names = result["estimators"]
-    fig, ax = plt.subplots(figsize=(8, 0.45 * len(rows) + 1.5))
+    fig, ax = plt.subplots(figsize=(10, 0.5 * len(rows) + 1.5))
     h = 0.8 / (len(names) + 2)
     for j, name in enumerate(["raw", *names, "reference"]):
         vals = []
@@ -116,7 +116,7 @@ def realdata_figure(result: dict, path) -> None:
                   fontsize=7)
     ax.set_xscale("log")
     ax.set_xlabel("residual % after calibration, 100·std(|c| − F)/F")
-    ax.legend(fontsize=6, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.invert_yaxis()
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -118,19 +118,31 @@ def point_fits(config: Config) -> list[dict]:
         t_compile = time.perf_counter()
         nlls.solve_normalised(t0, rj, mask, GAUGE)[0].block_until_ready()
         t_compile = time.perf_counter() - t_compile
-        t_bc, out = best_time(lambda: nlls.solve_normalised(t0, rj, mask, GAUGE), config.speed_repeats)
-        th_bc = np.asarray(out[0])
-        reps = config.speed_repeats if n <= 100_000 else max(1, min(config.speed_repeats, 2))
-        row = {"n": n, "bayescal_s": t_bc, "compile_s": t_compile, "steps": int(out[2]), "converged": bool(out[1])}
-        for method in ("trf", "lm"):
-            if n == config.speed_ns[0]:
+        reps = config.speed_repeats if n <= 100_000 else max(1, min(config.speed_repeats, 3))
+        if n == config.speed_ns[0]:
+            for method in ("trf", "lm"):
                 scipy_fit(th0, r, method)  # warm-up: first-call imports inside scipy
-            t_sp, (x, nfev) = _wall(lambda: scipy_fit(th0, r, method), reps)
-            row[f"scipy_{method}_s"] = t_sp
-            row[f"scipy_{method}_nfev"] = int(nfev)
-            row[f"scipy_{method}_maxrel"] = float(np.max(np.abs(x - th_bc) / np.maximum(np.abs(th_bc), 1.0)))
+        # interleaved repeats: bayescal, scipy trf, scipy lm, so that a burst of load on the shared
+        # machine hits both sides; best of each, and the median of the per-repeat ratios
+        times, last = {"bayescal": [], "trf": [], "lm": []}, {}
+        for _ in range(reps):
+            t, out = best_time(lambda: nlls.solve_normalised(t0, rj, mask, GAUGE), 1)
+            times["bayescal"].append(t)
+            for method in ("trf", "lm"):
+                t, last[method] = _wall(lambda: scipy_fit(th0, r, method), 1)
+                times[method].append(t)
+        th_bc = np.asarray(out[0])
+        t_bc = min(times["bayescal"])
+        row = {"n": n, "bayescal_s": t_bc, "compile_s": t_compile, "steps": int(out[2]), "converged": bool(out[1]),
+               "repeats": reps}
+        for method, (xm, nf) in last.items():
+            row[f"scipy_{method}_s"] = min(times[method])
+            row[f"scipy_{method}_nfev"] = int(nf)
+            row[f"scipy_{method}_maxrel"] = float(np.max(np.abs(xm - th_bc) / np.maximum(np.abs(th_bc), 1.0)))
         row["scipy_best_s"] = min(row["scipy_trf_s"], row["scipy_lm_s"])
         row["speedup"] = row["scipy_best_s"] / t_bc
+        row["speedup_median_pairs"] = float(np.median([min(a, b) / c for a, b, c in
+                                                       zip(times["trf"], times["lm"], times["bayescal"])]))
         if n <= 100_000:
             old(t0, rj, mask)[0].block_until_ready()
             t_old, out_old = best_time(lambda: old(t0, rj, mask), reps)
@@ -331,16 +343,20 @@ def markdown(result: dict) -> str:
     for r in result["points"]:
         rows.append([f"{r['n']:.0e}".replace("e+0", "e"), f"{1e3 * r['bayescal_s']:.1f}", r["steps"],
                      f"{1e3 * r['scipy_trf_s']:.1f}", f"{1e3 * r['scipy_lm_s']:.1f}",
-                     f"**{r['speedup']:.2f}×**",
+                     f"**{r['speedup']:.2f}×**", f"{r.get('speedup_median_pairs', float('nan')):.2f}×",
                      fmt(max(r["scipy_trf_maxrel"], r["scipy_lm_maxrel"]), 2),
                      f"{1e3 * r['optimistix_default_s']:.1f}" if "optimistix_default_s" in r else "–",
                      f"{1e3 * r['compile_s']:.0f}"])
     b, e, st = result["batch"], result["end_to_end"], result["startup"]
     parts = [
-        "Point fits (warm, best of repeats; times in ms). *speed-up* = best scipy / bayescal. Goal (issue 2): "
-        "> 1 at every n ≥ 1e4 and ≥ 2 at 1e6.",
+        "Point fits (warm; times in ms, best of 3–5 interleaved repeats). *speed-up* = best "
+        "scipy (faster of trf and lm) / bayescal, best against best; *median of paired ratios* compares the runs "
+        "made back to back, which is steadier when the shared machine's load changes during the run. "
+        "Goal (issue 2): > 1 at every n ≥ 1e4 and ≥ 2 at 1e6. bayescal's time includes 3 Gauss–Newton polishing "
+        "steps after LM converges (`nlls._polish`).",
         "",
-        table(["n", "bayescal LM", "LM steps", "scipy trf", "scipy lm", "speed-up", "max rel. diff vs scipy",
+        table(["n", "bayescal LM", "LM steps", "scipy trf", "scipy lm", "speed-up (best vs best)",
+               "median of paired ratios", "max rel. diff vs scipy",
                "optimistix defaults (QR, autodiff)", "first call (compile) ms"], rows),
         "",
         f"**Batch** {b['sensors']} sensors × {b['points']} points: one vmapped solve {b['batch_s']:.3f} s "
