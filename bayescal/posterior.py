@@ -19,24 +19,40 @@ Model
 -----
 ``e_i = |A(θ)(r_i − b)| − F``. The likelihood is Gaussian with unknown σ, or
 Student-t with ``nu`` = 4 (``robust=True``) for outliers such as motion during
-an accelerometer capture. Priors: :mod:`bayescal.priors`.
+an accelerometer capture, on the radial residual expressed in reading units,
+``d_i = e_i / |Aᵀ ĉ_i|`` (ĉ the calibrated direction): to first order the
+distance of the reading from the ellipsoid. On ``e_i`` itself an unknown σ
+lets the posterior shrink the noise by compressing ``A`` along the covered
+direction, and under partial coverage it runs off exactly like least squares;
+with ``d_i`` the metric does not depend on θ. Where ``A`` is a multiple of a
+rotation the two are the same up to that multiple. σ is reported in field
+units. Priors: :mod:`bayescal.priors`.
 
 Sampling
 --------
 Everything runs in the normalised coordinates of :mod:`bayescal.nlls` (every
 parameter of order one) with ``log σ`` as the last coordinate. The walkers
-start from the least-squares optimum, moved to the posterior mode by a few
-damped Newton steps (the two coincide when the data determine every parameter;
-under partial coverage least squares runs off and the prior holds the mode),
-and the sampler works in coordinates whitened by the Laplace covariance there
-(the inverse Hessian of the log posterior, finite even where least squares is
-not). In whitened coordinates the posterior is close to a standard normal, so
-emcee's differential-evolution moves (not affine-invariant, so they profit
-from the whitening) mix in a few steps. The log-probability is jitted and
-vmapped over walkers (``vectorize=True``: emcee passes half the ensemble at a
-time). Burn-in is two autocorrelation times and the thinning half of one;
-a chain shorter than 50 autocorrelation times (emcee's rule) is reported with
-the number of steps that would suffice.
+start from the least-squares optimum, moved to the posterior mode by damped
+Newton steps (the two coincide when the data determine every parameter; under
+partial coverage least squares runs off, so a sphere fit is tried as a second
+start and the prior holds the mode), and the sampler works in coordinates
+whitened by the Laplace covariance there (the inverse Hessian of the log
+posterior, finite even where least squares is not). The first fifth of the
+steps adapts: the coordinates are whitened again by the covariance of that
+pilot, which matters where the posterior is curved. In whitened coordinates
+the posterior is close to a standard normal, so the moves are not emcee's
+affine-invariant stretch but an independence proposal from a multivariate t
+(5 degrees of freedom) on the whitened Laplace approximation, mixed 0.7 / 0.3
+with differential-evolution moves that follow the ensemble where the
+approximation is poor (autocorrelation time about 3 steps on well-determined
+data, against about 90 for the stretch move; ``benchmarks/bench_posterior.py``).
+The log-probability is jitted and vmapped over walkers (``vectorize=True``:
+emcee passes half the ensemble at a time; the independence move is split into
+halves too, so one compiled shape serves both), evaluated in float32, and the
+readings are padded (masked) to a few sizes so one compilation serves many
+sessions. Burn-in is two autocorrelation times after the adaptation and the
+thinning half of one; a chain shorter than 50 autocorrelation times (emcee's
+rule) is reported with the number of steps that would suffice.
 
 Honest on real data (correlated residuals)
 ------------------------------------------
@@ -45,7 +61,7 @@ intervals far too narrow: residuals are correlated in time (slow hand motion,
 vibration) and part of them is model error, a smooth function of direction
 that biases the parameters differently for different coverage. Measured on the
 recordings in ``shared/realdata``, the offsets of the first and second half of
-one recording differ by 3 to 46 of their i.i.d. standard deviations. Two
+one recording differ by up to 47 of their i.i.d. standard deviations. Two
 model checks, each applied only when the data fail it (``dependence="auto"``;
 ``"iid"`` turns both off):
 
@@ -60,14 +76,20 @@ model checks, each applied only when the data fail it (``dependence="auto"``;
    the parameters that the uncovered directions would need.
 2. **Correlation in time.** If the Ljung–Box test (10 lags) on the remaining
    residuals in row order rejects at 1 %, the variance of the score is
-   estimated by batch means over 20 contiguous blocks, and the likelihood is
+   estimated by batch means over 10 contiguous blocks, and the likelihood is
    raised to the power ``w = 1 / max_j r_j``, where ``r_j`` is the ratio of
    the batch-means (sandwich) variance of parameter ``j`` to the model-based
    one. ``w·n`` is the effective number of independent readings; it is
    reported.
 
 Simulated sessions (i.i.d. rows) pass both checks almost always, and their
-intervals are the plain Bayesian ones (see the coverage test).
+intervals are the plain Bayesian ones (see the coverage test). On the real
+recordings (9, 27 offsets) the split-halves z-scores fall from RMS 15.0
+(max 46.8) with the i.i.d. likelihood to RMS 1.25 (max 3.5), while the offset
+sd of the whole full-coverage recordings stays below 0.5 % of the field.
+(Block methods alone, the residual autocorrelation time or batch means, left
+values of 5 to 7 on the sunsided set-1 magnetometer, whose first half lacks
+the ±x directions: the discrepancy term is what widens that half's x offset.)
 """
 
 from __future__ import annotations
@@ -96,8 +118,6 @@ LOO_DRAWS = 240  # draws used for PSIS-LOO (memory and time: draws × n)
 LOO_MAX_ROWS = 20000  # ... and at most this many (evenly spaced) readings
 PRIOR_DOMINATED = 0.5  # posterior sd above this fraction of the prior sd: "from the prior"
 PRIOR_SHARE = 0.5  # ... or the prior carries more than this fraction of the posterior precision
-NU_DEFAULT = 4.0
-LIKELIHOODS = ("gaussian", "student-t")
 
 
 # ---------------------------------------------------------------------------
@@ -1025,7 +1045,8 @@ def report_lines(cal, post, sig) -> list[str]:
     if lk["weight"] < 1:
         extra.append(f"residuals correlated in time: likelihood weight {lk['weight']:.3g} "
                      f"(effective readings {lk['n_eff']:.0f} of {cal.n})")
-    lines.append(f"  likelihood: {like} on |A(r-b)|-F" + ("; " + "; ".join(extra) if extra else ""))
+    lines.append(f"  likelihood: {like} on the distance to the ellipsoid, (|A(r-b)|-F) / |A^T c_hat|"
+                 + ("; " + "; ".join(extra) if extra else ""))
     lines.append("  " + _describe_prior(post["prior"]))
     if not post["converged"]:
         lines.append(f"  WARNING: the chain ({post['steps'] - post['adaptation_steps']} steps after {post['adaptation_steps']} "

@@ -84,16 +84,6 @@ class Prior:
         d["scale_centre"] = None if self.log_k_mean is None else [float(np.exp(v)) for v in self.log_k_mean]
         return d
 
-    def describe(self) -> str:
-        if self.nominal_scale is not None:
-            scale = f"log k ~ N(log nominal, {self.scale_sd:g})"
-        else:
-            centre = math.exp(self.log_k_mean[0]) if self.log_k_mean is not None else float("nan")
-            scale = (f"scale ratios sd {self.scale_sd:g}, overall gain log-normal sd {self.gain_sd:g} about "
-                     f"{centre:.4g} ({self.gain_source})")
-        return (f"priors: offset/gain ~ N(0, {self.offset_sd:g}) field units; {scale}; "
-                f"coupling ~ N(0, {self.coupling_sd:g}); flat in log sigma")
-
 
 def prior_for(sensor: str, prior=None) -> Prior:
     """The default prior for ``sensor``, updated by ``prior`` (None, a dict, a :class:`Prior`, or a file path)."""

@@ -348,7 +348,9 @@ def split_halves(steps, dependence="auto"):
 
 
 def test_real_data_split_halves_agree_within_their_uncertainty():
-    """RMS of the offset z-scores over all recordings and axes ≤ 1.5, none above 4.5 (i.i.d.: 3 to 46)."""
+    """RMS of the offset z-scores over all recordings and axes ≤ 1.5, none above 4.5.
+
+    Measured: RMS 1.25, max 3.5 (with ``dependence="iid"``: RMS 15.0, max 46.8)."""
     results = split_halves(steps=150)
     z = np.concatenate([r["z"] for r in results])
     assert math.sqrt(np.mean(z ** 2)) <= 1.5, [(r["recording"], np.round(r["z"], 2)) for r in results]
