@@ -71,6 +71,8 @@ def run(config: Config, sections=SECTIONS, log=None, merge: bool = False) -> dic
     if "realdata" in sections and config.realdata:
         timed("realdata", lambda: realdata.run(config, progress=lambda k: log(f"  {k}")))
     results["seconds"] = seconds
+    results["provenance"] = {k: {"date": env["date"], "load": env["load"], "config": config.name}
+                             for k in results if k in SECTIONS}
     if merge and (out_dir / "results.json").exists():
         results = _merged(json.loads((out_dir / "results.json").read_text()), results, sections)
     figures = write_figures(results, out_dir) if config.figures else []
@@ -147,11 +149,11 @@ def report(results: dict, config: Config, figures: list[str]) -> str:
         "figures are noisy. Each speed ratio compares two things timed in the same run, best of repeats, "
         "which cancels much of that; absolute times are upper bounds.",
     ]
-    if results.get("merged_from"):
-        m = results["merged_from"]
-        lines += ["", f"> Sections {', '.join(m['sections rerun'])} were rerun on {env['date']} (load "
-                      f"{', '.join(str(x) for x in env['load'])}); the others come from the run of {m['earlier run']} "
-                      f"(load {', '.join(str(x) for x in m['earlier load'] or [])})."]
+    prov = results.get("provenance", {})
+    if len({v["date"] for v in prov.values()}) > 1:
+        lines += ["", "> Sections come from different runs (`--merge`): " + "; ".join(
+            f"{k} {v['date']} ({v.get('config') or '?'} grid, load {', '.join(str(x) for x in v['load'])})"
+            for k, v in prov.items()) + "."]
     lines += ["", "## Headlines", "", *headlines(results)]
     if "accuracy" in results:
         lines += ["", "## 1. Accuracy against the truth and the Cramér–Rao bound", "", accuracy.markdown(results["accuracy"])]
@@ -190,6 +192,14 @@ NOTES = """\
   directions); an estimator that stays near its start is biased and can show an MSE *below* the bound
   (efficiency > 1). That is not a violation: the CRLB holds for unbiased estimators only. Read those cells
   with the failure and flag rates.
+- **Sampling error of the efficiency.** With 50 seeds a cell, trace(CRLB)/MSE has a sampling error of
+  roughly ±10–15 % (the squared errors are correlated across parameters); the 1.1–1.25 seen for least
+  squares at n = 200 is within about 2σ of 1. The one-session check in §2 (200 noise draws) gives 1.02.
+  Slow estimators (posterior, ctef: 3 seeds a cell) have efficiencies good to a factor of about 1.5 only.
+- **Speed noise.** On this shared machine scipy's MINPACK `lm` at n = 10⁶ took between 1.2 s and 7 s in
+  repeats minutes apart, bayescal between 1.0 s and 1.7 s; the ratios in §4 move by a factor of two from run
+  to run. bayescal's solve is 5–7 LM steps plus 3 Gauss–Newton polishing steps (`nlls._polish`, which makes
+  batched and single fits agree to 1e-13), each a pass over the n×9 Jacobian; scipy's is 4–5 Jacobians.
 - **Speed changes made for this benchmark** (`bayescal/nlls.py`): the residual has a closed-form
   Jacobian (`jax.custom_jvp`, one pass over the readings instead of 9 forward-mode passes through A(θ)); the
   damped normal equations are solved by Cholesky (`lineax.Normal(Cholesky)`) instead of optimistix's default
@@ -243,10 +253,10 @@ def _merged(old: dict, new: dict, sections) -> dict:
         out["coverage"] = dict(out["coverage"], cells=out["accuracy"]["cells"])
     out["seconds"] = {**old.get("seconds", {}), **new.get("seconds", {})}
     out["environment"] = new["environment"]
-    out["merged_from"] = {"earlier run": old.get("environment", {}).get("date"),
-                          "sections rerun": [k for k in new if k in ("accuracy", "crlb", "coverage", "speed",
-                                                                      "realdata")],
-                          "earlier load": old.get("environment", {}).get("load")}
+    earlier = {k: {"date": old["environment"]["date"], "load": old["environment"]["load"], "config": old.get("config")}
+               for k in old if k in SECTIONS}
+    out["provenance"] = {**earlier, **old.get("provenance", {}), **new["provenance"]}
+    out.pop("merged_from", None)
     return out
 
 
