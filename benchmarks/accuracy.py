@@ -267,6 +267,7 @@ def _spread(values) -> list[float]:
 def figure(result: dict, path) -> None:
     """Efficiency per estimator against n, one panel per coverage, at 1 % noise (or the run's middle noise)."""
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -290,6 +291,9 @@ def figure(result: dict, path) -> None:
                             label=None if labelled else estimators.LABEL[name])
                     labelled = True
         ax.set_xscale("log")
+        ns = sorted({c["n"] for c in cs})
+        ax.set_xticks(ns, [str(n) for n in ns])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_yscale("log")
         ax.axhline(1.0, color="k", lw=0.6)
         ax.set_title(f"{cov} coverage, noise {100 * noise:g} %")
