@@ -870,8 +870,8 @@ def summarise(idata, prob, run, checks) -> dict:
 
 
 def _prior_derived(draws, gauge):
-    rows = [_model.derived(t, gauge, np) for t in draws]
-    return {k: np.array([r[k] for r in rows]) for k in ("offset", "scale", "misalignment")}
+    d = derived_batch(draws, gauge)
+    return {k: d[k] for k in ("offset", "scale", "misalignment")}
 
 
 def parameter_names(gauge):

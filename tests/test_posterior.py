@@ -333,10 +333,10 @@ def _recording(rel, sensor):
     return read_readings(path).data(sensor)
 
 
-def split_halves(steps, dependence="auto"):
+def split_halves(steps, dependence="auto", recordings=RECORDINGS):
     """Per recording: offsets of the two halves, their posterior sd, and the z-scores of the difference."""
     out = []
-    for rel, sensor, full in RECORDINGS:
+    for rel, sensor, full in recordings:
         r = _recording(rel, sensor)
         h = len(r) // 2
         halves = [_fit(part, sensor=sensor, samples=steps, compare=False, dependence=dependence).extra["posterior"]
@@ -347,8 +347,18 @@ def split_halves(steps, dependence="auto"):
     return out
 
 
+def test_real_data_split_halves_hardest_recordings():
+    """Fast version: the two sunsided magnetometer recordings, the worst under an i.i.d. likelihood (z up to 47
+    and 32) and the hardest after the model checks (measured max 2.6 and 3.5): no z-score above 4.5."""
+    results = split_halves(150, recordings=[r for r in RECORDINGS if "hmc5883l" in r[0]])
+    for r in results:
+        assert np.max(np.abs(r["z"])) <= 4.5, (r["recording"], np.round(r["z"], 2))
+        assert all(h["likelihood"]["weight"] < 1 for h in r["halves"]), r["recording"]
+
+
+@pytest.mark.slow
 def test_real_data_split_halves_agree_within_their_uncertainty():
-    """RMS of the offset z-scores over all recordings and axes ≤ 1.5, none above 4.5.
+    """All nine recordings: RMS of the offset z-scores over recordings and axes ≤ 1.5, none above 4.5.
 
     Measured: RMS 1.25, max 3.5 (with ``dependence="iid"``: RMS 15.0, max 46.8)."""
     results = split_halves(steps=150)
