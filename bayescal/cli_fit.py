@@ -27,6 +27,9 @@ def register(sub) -> None:
     from .cli_joint import add_fit_arguments
 
     add_fit_arguments(p)  # --lat/--lon/--alt/--date, --static, --accel-model/--mag-model (issue 5)
+    from .posterior import add_arguments as add_posterior_arguments
+
+    add_posterior_arguments(p)  # --samples, --walkers, --robust, --prior, --chain, --seed, --quiet (issue 3)
     p.set_defaults(func=run_fit)
 
     a = sub.add_parser("apply", help="write calibrated readings as CSV",
@@ -40,7 +43,10 @@ def register(sub) -> None:
 
     s = sub.add_parser("simulate", help="write a simulated session with known truth",
                        description="Simulate a session; the truth goes beside it as NAME.truth.json.")
-    s.add_argument("--sensor", default="accel", help="accel or mag")
+    s.add_argument("--sensor", default="accel",
+                   help="accel, mag, or both (a board's paired ax..az,mx..mz; the magnetometer 3° off the accelerometer, dip 60°)")
+    s.add_argument("--pauses", type=int, default=None,
+                   help="with --sensor both: a timed session (t column) of this many static pauses with motion between")
     s.add_argument("--n", type=int, default=2000, help="number of readings")
     s.add_argument("--noise", type=float, default=0.01, help="noise sd as a fraction of the field")
     s.add_argument("--coverage", default="full", help="full, band or cap")
@@ -89,6 +95,9 @@ def run_fit(args) -> int:
     for out in (args.out, getattr(args, "plot", None)):  # fail before the fit, not after it
         if out:
             check_output(out, inputs=[args.file])
+    from .posterior import options_from_args
+
+    posterior_options = options_from_args(args)  # checks --prior and --chain before the fit
     if args.sensor == "both":
         from .cli_joint import run_fit_both
 
@@ -104,10 +113,13 @@ def run_fit(args) -> int:
 
     same_rows = data is readings.data(sensor)  # static poses are means: their rows have no line
     cal = fit(data, sensor=sensor, model=args.model, field=field, source=args.file,
-              lines=readings.lines if same_rows else None, rails=readings.rails(sensor))
+              lines=readings.lines if same_rows else None, rails=readings.rails(sensor), **posterior_options)
     if unit:
         cal.field_unit = unit
+    lines = extra.pop("_report_lines", []) + cal.extra.get("_report_lines", [])  # static poses, then the posterior
     cal.extra.update(extra)
+    if lines:
+        cal.extra["_report_lines"] = lines
     if readings.skipped:
         cal.quality["skipped_rows"] = readings.skipped
     written = bool(args.out) and (cal.converged or "posterior" in cal.extra)  # never a calibration that ran off
@@ -181,9 +193,11 @@ def run_simulate(args) -> int:
     from .io import MAX_ROWS
     from .simulate import COVERAGES, SENSORS, simulate
 
-    _check_choice(args.sensor, SENSORS, "--sensor")
+    _check_choice(args.sensor, SENSORS + ("both",), "--sensor")
     _check_choice(args.coverage, COVERAGES, "--coverage")
     _check_choice(args.model, _model.GAUGES, "--model")
+    if args.pauses is not None and (args.sensor != "both" or args.pauses < 9):
+        raise InputError("--pauses needs --sensor both and at least 9 pauses", hint="e.g. --sensor both --pauses 24")
     if not 1 <= args.n <= MAX_ROWS:
         raise InputError(f"--n must be at least 1 and at most {MAX_ROWS:,}, not {args.n}", hint="e.g. --n 2000")
     if not (args.noise >= 0 and args.noise < 1):  # also refuses nan
@@ -191,9 +205,15 @@ def run_simulate(args) -> int:
     if args.seed < 0:
         raise InputError(f"--seed must be 0 or more, not {args.seed}", hint="e.g. --seed 1")
     check_output(args.out)
-    session = simulate(args.sensor, n=args.n, noise=args.noise, coverage=args.coverage, model=args.model, seed=args.seed)
+    if args.sensor == "both":
+        from .simulate_pair import simulate_pair
+
+        session = simulate_pair(n=args.n, seed=args.seed, pauses=args.pauses)
+    else:
+        session = simulate(args.sensor, n=args.n, noise=args.noise, coverage=args.coverage, model=args.model, seed=args.seed)
     if not Path(args.out).parent.is_dir():
         raise InputError("the output folder does not exist", path=args.out)
     session.to_csv(args.out)
-    print(f"wrote {args.n} {args.sensor} readings to {args.out} (truth in {Path(args.out).with_suffix('.truth.json')})")
+    print(f"wrote {len(session.table() if args.sensor == 'both' else session.readings)} {args.sensor} readings to "
+          f"{args.out} (truth in {Path(args.out).with_suffix('.truth.json')})")
     return 0

@@ -105,3 +105,14 @@ def test_usage_error_exit_2(capsys):
     with pytest.raises(SystemExit) as e:
         main(["fit"])
     assert e.value.code == 2
+
+
+def test_simulate_paired_session(tmp_path, capsys):
+    out = tmp_path / "pair.csv"
+    assert main(["simulate", "--sensor", "both", "--n", "200", "--out", str(out)]) == 0
+    assert out.read_text().splitlines()[0] == "ax,ay,az,mx,my,mz"
+    timed = tmp_path / "timed.csv"
+    assert main(["simulate", "--sensor", "both", "--pauses", "12", "--out", str(timed)]) == 0
+    assert timed.read_text().splitlines()[0] == "t,ax,ay,az,mx,my,mz"
+    assert main(["simulate", "--sensor", "mag", "--pauses", "12", "--out", str(timed)]) == 2
+    assert "--pauses needs --sensor both" in capsys.readouterr().err
