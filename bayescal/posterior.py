@@ -48,7 +48,7 @@ approximation is poor (autocorrelation time about 3 steps on well-determined
 data, against about 90 for the stretch move; ``benchmarks/bench_posterior.py``).
 The log-probability is jitted and vmapped over walkers (``vectorize=True``:
 emcee passes half the ensemble at a time; the independence move is split into
-halves too, so one compiled shape serves both), evaluated in float32, and the
+halves too, so one compiled shape serves both), evaluated in float64, and the
 readings are padded (masked) to a few sizes so one compilation serves many
 sessions. Burn-in is two autocorrelation times after the adaptation and the
 thinning half of one; a chain shorter than 50 autocorrelation times (emcee's
@@ -278,11 +278,11 @@ def _compiled():
 
     @partial(jax.jit, static_argnames=("gauge", "kind"))
     def batch(z, mean, chol, a, gauge, kind):
-        """The log posterior of walkers at whitened ``z``, computed in float32 (twice as fast as float64 on a
-        CPU; the residuals keep about 5 significant digits, the log posterior an error far below 0.01)."""
-        phis = (mean[None, :] + z @ chol.T).astype(jnp.float32)
-        a32 = jax.tree_util.tree_map(lambda x: x.astype(jnp.float32), a)
-        return jax.vmap(lambda ph: _log_post(ph, a32, gauge, kind))(phis).astype(jnp.float64)
+        """The log posterior of walkers at whitened ``z``, in float64 like everything else (float32 would be
+        about twice as fast on a CPU, but its rounding in a sum over 10⁵ readings reaches the size of the
+        differences the sampler's accept/reject step compares)."""
+        phis = mean[None, :] + z @ chol.T
+        return jax.vmap(lambda ph: _log_post(ph, a, gauge, kind))(phis)
 
     @partial(jax.jit, static_argnames=("gauge", "kind"))
     def value_grad_hess(phi, a, gauge, kind):
