@@ -265,15 +265,7 @@ def _jax_solver():
 
     jax.config.update("jax_enable_x64", True)
 
-    def expm(w):
-        th2 = jnp.dot(w, w)
-        small = th2 < 1e-12
-        th2s = jnp.where(small, 1.0, th2)
-        th = jnp.sqrt(th2s)
-        a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
-        b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
-        k = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-        return jnp.eye(3) + a * k + b * (k @ k)
+    expm = rotation_from_vector
 
     # The cost Σ (âᵢᵀ R m̂ᵢ + sin I)² = |X x|² with X = [âᵢ ⊗ m̂ᵢ, 1] and x = [vec R, sin I]
     # equals |U x|² for the 10×10 triangular factor U of X (X = QU). Solving on U makes the
@@ -492,3 +484,17 @@ def heading(a, m, declination_deg: float = 0.0) -> np.ndarray:
 def heading_error(h, h_true) -> np.ndarray:
     """Signed heading difference wrapped into ``[-180, 180)`` degrees."""
     return np.mod(np.asarray(h) - np.asarray(h_true) + 180.0, 360.0) - 180.0
+
+
+def rotation_from_vector(w):
+    """Rodrigues' formula in JAX: the rotation matrix of rotation vector ``w`` (radians), smooth at 0."""
+    import jax.numpy as jnp
+
+    th2 = jnp.dot(w, w)
+    small = th2 < 1e-12
+    th2s = jnp.where(small, 1.0, th2)
+    th = jnp.sqrt(th2s)
+    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
+    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
+    k = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    return jnp.eye(3) + a * k + b * (k @ k)

@@ -465,15 +465,7 @@ def _joint_functions(ga: str, gm: str):
 
     pa, pm = _model.n_params(ga), _model.n_params(gm)
 
-    def expm(w):
-        th2 = jnp.dot(w, w)
-        small = th2 < 1e-12
-        th2s = jnp.where(small, 1.0, th2)
-        th = jnp.sqrt(th2s)
-        a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
-        b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
-        k = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-        return jnp.eye(3) + a * k + b * (k @ k)
+    from .align import rotation_from_vector as expm
 
     def unit(x):
         return x / jnp.sqrt(jnp.sum(x * x, axis=1, keepdims=True))
