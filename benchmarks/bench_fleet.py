@@ -188,18 +188,10 @@ def markdown(res: dict) -> str:
 
 
 def write_results(text: str, path: Path = RESULTS) -> bool:
-    """Replace the text between the fleet markers of RESULTS.md (which another script owns); False if absent."""
-    if not path.exists():
-        return False
-    old = path.read_text()
-    block = f"{MARK_BEGIN}\n{text}{MARK_END}"
-    if MARK_BEGIN in old and MARK_END in old:
-        head, rest = old.split(MARK_BEGIN, 1)
-        new = head + block + rest.split(MARK_END, 1)[1]
-    else:
-        new = old.rstrip("\n") + "\n\n" + block + "\n"
-    path.write_text(new)
-    return True
+    """Replace the text between the fleet markers of RESULTS.md; False if the file does not exist."""
+    from benchmarks.common import write_block
+
+    return write_block(path, MARK_BEGIN, MARK_END, text)
 
 
 def main(argv=None) -> int:

@@ -257,3 +257,22 @@ def table(header: list, rows: list) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def write_block(path: Path, begin: str, end: str, text: str) -> bool:
+    """Replace the text between the markers ``begin`` and ``end`` of ``path`` (append the block if absent).
+
+    The section scripts (fleet, posterior) own their blocks of RESULTS.md; ``run.py`` owns the rest.
+    Returns False if the file does not exist.
+    """
+    if not path.exists():
+        return False
+    old = path.read_text()
+    block = f"{begin}\n{text}{end}"
+    if begin in old and end in old:
+        head, rest = old.split(begin, 1)
+        new = head + block + rest.split(end, 1)[1]
+    else:
+        new = old.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(new)
+    return True
