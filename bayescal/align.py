@@ -265,7 +265,7 @@ def _jax_solver():
 
     jax.config.update("jax_enable_x64", True)
 
-    expm = rotation_from_vector
+    expm = rotation_from_vector_jax
 
     # The cost Σ (âᵢᵀ R m̂ᵢ + sin I)² = |X x|² with X = [âᵢ ⊗ m̂ᵢ, 1] and x = [vec R, sin I]
     # equals |U x|² for the 10×10 triangular factor U of X (X = QU). Solving on U makes the
@@ -486,8 +486,8 @@ def heading_error(h, h_true) -> np.ndarray:
     return np.mod(np.asarray(h) - np.asarray(h_true) + 180.0, 360.0) - 180.0
 
 
-def rotation_from_vector(w):
-    """Rodrigues' formula in JAX: the rotation matrix of rotation vector ``w`` (radians), smooth at 0."""
+def rotation_from_vector_jax(w):
+    """:func:`rotation_from_vector` in JAX, traceable and smooth at 0 (for the jitted alignment fits)."""
     import jax.numpy as jnp
 
     th2 = jnp.dot(w, w)

@@ -206,6 +206,17 @@ class Calibration:
                 f"residual={self.quality.get('residual_percent', float('nan')):.3g}%, converged={self.converged})")
 
 
+def write_output(out, text) -> None:
+    """Write ``text`` (str or an iterable of str chunks) atomically to ``out``, or to stdout when ``out`` is None."""
+    import sys
+
+    if out:
+        write_atomic(out, text)
+        return
+    for chunk in [text] if isinstance(text, str) else text:
+        sys.stdout.write(chunk)
+
+
 def write_atomic(path, text) -> Path:
     """Write ``text`` to ``path`` through a temporary file in the same folder and a rename.
 

@@ -156,7 +156,7 @@ def run_fit(args) -> int:
 
 
 def run_apply(args) -> int:
-    from .calibration import Calibration, check_output, write_atomic
+    from .calibration import Calibration, check_output, write_output
 
     if args.out:
         check_output(args.out, inputs=[args.file, args.calibration])
@@ -178,11 +178,7 @@ def run_apply(args) -> int:
             out = cal.apply(part.data(cal.sensor or part.guess_sensor() or "accel"))
             yield "".join(["%.9g,%.9g,%.9g\n" % row for row in map(tuple, out.tolist())])
 
-    if args.out:
-        write_atomic(Path(args.out), chunks())  # a temporary file, renamed when complete
-    else:
-        for chunk in chunks():
-            sys.stdout.write(chunk)
+    write_output(args.out, chunks())  # to --out: a temporary file, renamed when complete
     return 0
 
 

@@ -255,7 +255,7 @@ def _paired(path, skip_bad_rows):
 
 
 def run_heading(args) -> int:
-    from .calibration import Calibration, write_atomic
+    from .calibration import Calibration, write_output
     from .joint import alignment_of, declination_of, heading_of_calibration, is_pair
 
     cal = Calibration.load(args.calibration)
@@ -277,17 +277,13 @@ def run_heading(args) -> int:
     for i, v in enumerate(h):
         cell = "nan" if v != v else f"{v:.4f}"
         lines.append((f"{readings.time[i]:.9g}," if readings.time is not None else "") + cell)
-    text = "\n".join(lines) + "\n"
-    if args.out:
-        write_atomic(Path(args.out), text)
-    else:
-        sys.stdout.write(text)
+    write_output(args.out, "\n".join(lines) + "\n")
     return 0
 
 
 def run_apply_both(args, cal) -> int:
     """``bayescal apply`` with a pair calibration: both sensors, the magnetometer turned into the accelerometer frame."""
-    from .calibration import write_atomic
+    from .calibration import write_output
     from .joint import apply_pair
 
     readings = _paired(args.file, args.skip_bad_rows)
@@ -297,9 +293,5 @@ def run_apply_both(args, cal) -> int:
     for i in range(len(a)):
         vals = ([readings.time[i]] if readings.time is not None else []) + list(a[i]) + list(m[i])
         lines.append(",".join(f"{v:.9g}" for v in vals))
-    text = "\n".join(lines) + "\n"
-    if args.out:
-        write_atomic(Path(args.out), text)
-    else:
-        sys.stdout.write(text)
+    write_output(args.out, "\n".join(lines) + "\n")
     return 0

@@ -465,7 +465,7 @@ def _joint_functions(ga: str, gm: str):
 
     pa, pm = _model.n_params(ga), _model.n_params(gm)
 
-    from .align import rotation_from_vector as expm
+    from .align import rotation_from_vector_jax as expm
 
     def unit(x):
         return x / jnp.sqrt(jnp.sum(x * x, axis=1, keepdims=True))

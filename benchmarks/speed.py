@@ -85,7 +85,6 @@ def scipy_fit(th0, r, method: str = "trf"):
 def _optimistix_defaults():
     """optimistix's LM as it comes (QR, autodiff Jacobian through A(θ)): the starting point of issue 2."""
     import jax
-    import jax.numpy as jnp
     import optimistix as optx
 
     from bayescal import model, nlls

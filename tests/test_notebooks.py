@@ -6,7 +6,6 @@ committed files and their outputs are left as they are (``make notebooks`` refre
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 

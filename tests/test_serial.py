@@ -456,11 +456,8 @@ def test_ports_lists_ports_or_says_there_are_none(capsys):
 # -- emulate -> record -> fit ---------------------------------------------------------
 
 def test_emulate_record_fit_recovers_the_truth(tmp_path):
-    try:
-        from bayescal import fit  # noqa: F401  (the lead's fitter)
-        from bayescal.io import read_readings
-    except ImportError as e:  # pragma: no cover - only before the core lands
-        pytest.skip(f"bayescal.fit is not available yet ({e})")
+    from bayescal.io import read_readings
+
     truth_path = tmp_path / "truth.json"
     emu = spawn(["-m", "bayescal.cli", "emulate", "--rate", "1000", "--turn-rate", "720", "--seed", "3",
                  "--truth", str(truth_path), "--duration", "60"])

@@ -9,7 +9,6 @@ from bayescal.static import (
     detect_static,
     detect_static_rows,
     distinct_poses,
-    poses_from_intervals,
     sliding_variance,
     static_poses,
 )
