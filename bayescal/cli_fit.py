@@ -101,7 +101,7 @@ def run_fit(args) -> int:
     if args.sensor == "both":
         from .cli_joint import run_fit_both
 
-        return run_fit_both(args)
+        return run_fit_both(args, posterior_options)
     _check_choice(args.sensor, SENSORS + ("both",), "--sensor")
     _check_choice(args.model, _model.GAUGES, "--model")
     readings, data, sensor = load_session(args, args.sensor)

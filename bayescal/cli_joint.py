@@ -95,8 +95,12 @@ def prepare_single(args, readings, data, sensor):
     return data, field, unit, extra
 
 
-def run_fit_both(args) -> int:
-    """``bayescal fit FILE --sensor both``."""
+def run_fit_both(args, posterior_options=None) -> int:
+    """``bayescal fit FILE --sensor both`` (with ``--samples N``: the joint posterior, :mod:`bayescal.joint_posterior`).
+
+    When a sensor's fit ran off, the alignment is undetermined and no posterior is sampled: the
+    least-squares report is printed, then one error line, exit code 1 (as without ``--samples``).
+    """
     from .cli_fit import enable_compilation_cache
     from .errors import InputError
     from .io import read_readings
@@ -124,6 +128,10 @@ def run_fit_both(args) -> int:
 
     acc = accel_of(cal)
     converged = cal.converged and acc.converged
+    if posterior_options and converged:
+        from .joint_posterior import sample_pair
+
+        sample_pair(cal, **posterior_options)
     if readings.skipped:
         cal.quality["skipped_rows"] = readings.skipped
     written = bool(args.out) and converged  # never a calibration that ran off
@@ -149,7 +157,8 @@ def run_fit_both(args) -> int:
                 *(f"magnetometer: {n}" for n in notes(cal.quality, cal.n, warnings_only=True)),
                 *([f"accelerometer: {', '.join(acc.undetermined)} undetermined"] if acc.undetermined else []),
                 *([f"magnetometer: {', '.join(cal.undetermined)} undetermined"] if cal.undetermined else []),
-                *(f"alignment: {u}" for u in al.undetermined)]
+                *(f"alignment: {u}" for u in al.undetermined),
+                *(f"alignment (posterior): {u}" for u in cal.extra.get("posterior", {}).get("undetermined", []))]
     for w in warnings:  # also when a fit did not converge: say what is not determined
         print(f"bayescal fit: warning: {args.file}: {w}", file=sys.stderr)
     if not converged:
@@ -157,6 +166,7 @@ def run_fit_both(args) -> int:
         print(f"bayescal fit: error: {args.file}: the {' and '.join(failed)} fit{'s' if len(failed) > 1 else ''} "
               "did not converge, so neither the rotation nor the "
               "dip is determined" + (f"; no calibration written to {args.out}" if args.out else "")
+              + ("; no posterior sampled (--samples)" if posterior_options else "")
               + "; record more orientations", file=sys.stderr)
         return 1
     return 0
@@ -207,14 +217,18 @@ def report_pair(cal) -> str:
     for i, row in enumerate(rm):
         cells = [f"{v:>13.6g}" + (f" ± {_sd(rm_sd[i][j], '.2g')}" if rm_sd else "") for j, v in enumerate(row)]
         lines.append("  [" + "  ".join(cells) + "]")
+    lines += cal.extra.get("_pair_posterior_lines", [])
     ref = cal.extra.get("reference")
     if isinstance(ref, dict):
         mdl, loc = ref["model"], ref["location"]
+        sd_note = ""
+        if ref.get("dip_minus_model_sd_source") == "posterior":
+            sd_note = f" (posterior sd; Laplace {_sd(ref.get('dip_minus_model_laplace_sd_deg'))})"
         lines += ["", f"reference at {loc['lat']:.5f}, {loc['lon']:.5f}, {loc['alt_m']:.0f} m ({mdl['edition']}, {mdl['decimal_year']:.2f}):",
                   f"  field {mdl['total_uT']:.3f} µT, inclination {mdl['inclination_deg']:.3f} ± {mdl.get('inclination_sd_deg') or 0:.2f} deg, "
                   f"declination {mdl['declination_deg']:.3f} deg; gravity {ref['gravity_m_s2']:.6f} m/s²",
                   f"  estimated dip - model inclination: {ref['dip_minus_model_deg']:+.3f} ± {_sd(ref['dip_minus_model_sd_deg'])} deg"
-                  + ("" if al.dip_determined else " (the dip is not determined: no comparison)")]
+                  + sd_note + ("" if al.dip_determined else " (the dip is not determined: no comparison)")]
         if mdl.get("warning"):
             lines.append(f"  WARNING: {mdl['warning']}")
         if ref["dip_minus_model_deg"] * mdl["inclination_deg"] < 0 and abs(al.dip_deg + mdl["inclination_deg"]) < abs(ref["dip_minus_model_deg"]):

@@ -225,7 +225,7 @@ def _thin(n: int) -> slice:
 def fit_pair(accel, mag, t=None, *, static: str = "auto", accel_model: str | None = None, mag_model: str | None = None,
              accel_field: float | None = None, mag_field: float | None = None, location: dict | None = None,
              refine: bool = True, source=None, min_poses: int = 9, static_options: dict | None = None,
-             rails=None, lines=None):
+             rails=None, lines=None, samples: int | None = None, **posterior_options):
     """Calibrate a board's accelerometer and magnetometer together; see the module docstring.
 
     ``accel``, ``mag``: raw paired readings (n×3 each, row ``i`` taken at the
@@ -237,6 +237,12 @@ def fit_pair(accel, mag, t=None, *, static: str = "auto", accel_model: str | Non
     messages). Returns the magnetometer's
     :class:`~bayescal.calibration.Calibration` with the accelerometer, the
     alignment and the references in ``extra``.
+
+    ``samples=N`` also samples the joint posterior (:func:`bayescal.joint_posterior.sample_pair`,
+    which takes the other keyword arguments: ``walkers``, ``robust``, ``prior``, ``seed``,
+    ``progress``, ``chain``, ``dependence``); it raises
+    :class:`~bayescal.errors.NotConverged` when a sensor's fit ran off (the alignment is then
+    undetermined, and no posterior is sampled).
     """
     from .align import align, not_determined
     from .clean import INT16_RAILS
@@ -313,6 +319,11 @@ def fit_pair(accel, mag, t=None, *, static: str = "auto", accel_model: str | Non
             c.quality["thinned"] = {"rows": int(n_rows), "every": int(every_n)}
     _attach(magc, acc, al, sequential, method, ref, mode, intervals, accel, a_fit, saturation, kept_rows)
     magc.extra["_fit_rows"] = {"accel": a_fit, "mag": m_fit}  # in memory: what each sensor was fitted to (plots)
+    magc.extra["_pairs"] = {"accel": pairs_a, "mag": pairs_m}  # in memory: the pairs of the invariant (posterior)
+    if samples is not None:
+        from .joint_posterior import sample_pair
+
+        sample_pair(magc, samples, **posterior_options)
     return magc
 
 

@@ -510,67 +510,14 @@ class Problem:
 
     # -- sampling ------------------------------------------------------------
     def run_emcee(self, phi, steps, walkers, seed, progress) -> Run:
-        """emcee from the Laplace approximation at the mode ``phi``, in two stages.
-
-        The first fifth of the steps (at least 50) is adaptation: it starts in coordinates whitened by
-        the Laplace covariance, then the coordinates are whitened again by the covariance of its second
-        half (a curved posterior, as under partial coverage, is wider than its Laplace approximation).
-        The rest is the chain that is kept, less a burn-in of two autocorrelation times.
-        """
-        import emcee
-        import jax.numpy as jnp
-
-        ndim = self.p + 1
-        walkers = _walkers(walkers, ndim)
-        half = walkers // 2
+        """emcee from the Laplace approximation at the mode ``phi`` (:func:`run_ensemble`)."""
         batch = _fn("batch")
         args, gauge, kind = self.args, self.gauge, self.kind
-        rng = np.random.default_rng(seed)
-        state = np.random.RandomState(seed).get_state()
-        adapt = min(max(50, steps // 5), steps // 2)
-        main = steps - adapt
 
-        cov = self.laplace(phi)
-        mean, chol = np.asarray(phi, dtype=float), np.linalg.cholesky(0.5 * (cov + cov.T))
-        positions = mean + rng.normal(size=(walkers, ndim)) @ chol.T
-        accepted = 0.0
-        for stage, length in (("adapt", adapt), ("main", main)):
-            mean_j, chol_j = jnp.asarray(mean), jnp.asarray(chol)
+        def log_prob_half(z, mean_j, chol_j):
+            return batch(z, mean_j, chol_j, args, gauge, kind)
 
-            def log_prob(z, mean_j=mean_j, chol_j=chol_j):
-                # always half the ensemble per call (what emcee's red-blue moves pass): one compiled shape
-                out = [np.asarray(batch(jnp.asarray(z[i:i + half]), mean_j, chol_j, args, gauge, kind))
-                       for i in range(0, len(z), half)]
-                return np.concatenate(out)
-
-            sampler = emcee.EnsembleSampler(walkers, ndim, log_prob, vectorize=True, moves=make_moves(emcee, MOVES))
-            sampler.random_state = state
-            z0 = np.linalg.solve(chol, (positions - mean).T).T
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)  # -inf proposals outside the prior's domain
-                sampler.run_mcmc(z0, length, progress=bool(progress))
-            state = sampler.random_state
-            chain = mean + sampler.get_chain() @ chol.T  # (steps, walkers, ndim)
-            positions = chain[-1]
-            accepted += float(np.sum(sampler.acceptance_fraction)) * length
-            if stage == "adapt":
-                tail = chain[length // 2:].reshape(-1, ndim)
-                sample_cov = np.cov(tail, rowvar=False)
-                mix = 0.9 * sample_cov + 0.1 * cov  # keep the Laplace shape where the pilot saw little
-                try:
-                    chol = np.linalg.cholesky(0.5 * (mix + mix.T))
-                    mean = tail.mean(axis=0)
-                except np.linalg.LinAlgError:
-                    pass
-        tau = np.asarray(sampler.get_autocorr_time(tol=0, quiet=True), dtype=float)
-        tau = np.where(np.isfinite(tau), tau, main)
-        burn = min(int(math.ceil(2 * tau.max())), main // 2)
-        thin = max(1, int(0.5 * tau.min()))
-        z = sampler.get_chain(discard=burn, thin=thin)  # (draws, walkers, ndim)
-        lp = sampler.get_log_prob(discard=burn, thin=thin)
-        phis = mean + z @ chol.T
-        return Run(np.swapaxes(phis, 0, 1), np.swapaxes(lp, 0, 1), tau, walkers, steps, adapt + burn, thin,
-                   accepted / (walkers * steps), describe_moves(MOVES), np.asarray(phi), main)
+        return run_ensemble(log_prob_half, phi, self.laplace(phi), steps, walkers, seed, progress)
 
     def pointwise(self, phis, chunk: int = 64):
         """Per-reading log-likelihood for draws ``phis`` (k, p + 1) -> (k, n), in chunks of one compiled size."""
@@ -584,6 +531,70 @@ class Problem:
             ll = np.asarray(_fn("pointwise")(jnp.asarray(padded), self.args, self.gauge, self.kind))
             out.append(ll[:len(part), :self.n])
         return np.concatenate(out)
+
+
+def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress) -> Run:
+    """emcee from the Laplace approximation ``N(phi, cov)`` at the mode ``phi``, in two stages.
+
+    ``log_prob_half(z, mean, chol)`` is the (jitted, vmapped) log posterior of half the ensemble at
+    whitened positions ``z`` (``phi = mean + chol z``). The first fifth of the steps (at least 50) is
+    adaptation: it starts in coordinates whitened by ``cov``, then the coordinates are whitened again
+    by the covariance of its second half (a curved posterior, as under partial coverage, is wider
+    than its Laplace approximation). The rest is the chain that is kept, less a burn-in of two
+    autocorrelation times, thinned by half the shortest one. Shared by :class:`Problem` and the joint
+    accelerometer + magnetometer posterior (:mod:`bayescal.joint_posterior`).
+    """
+    import emcee
+    import jax.numpy as jnp
+
+    ndim = len(phi)
+    walkers = _walkers(walkers, ndim)
+    half = walkers // 2
+    rng = np.random.default_rng(seed)
+    state = np.random.RandomState(seed).get_state()
+    adapt = min(max(50, steps // 5), steps // 2)
+    main = steps - adapt
+
+    mean, chol = np.asarray(phi, dtype=float), np.linalg.cholesky(0.5 * (cov + cov.T))
+    positions = mean + rng.normal(size=(walkers, ndim)) @ chol.T
+    accepted = 0.0
+    for stage, length in (("adapt", adapt), ("main", main)):
+        mean_j, chol_j = jnp.asarray(mean), jnp.asarray(chol)
+
+        def log_prob(z, mean_j=mean_j, chol_j=chol_j):
+            # always half the ensemble per call (what emcee's red-blue moves pass): one compiled shape
+            out = [np.asarray(log_prob_half(jnp.asarray(z[i:i + half]), mean_j, chol_j))
+                   for i in range(0, len(z), half)]
+            return np.concatenate(out)
+
+        sampler = emcee.EnsembleSampler(walkers, ndim, log_prob, vectorize=True, moves=make_moves(emcee, MOVES))
+        sampler.random_state = state
+        z0 = np.linalg.solve(chol, (positions - mean).T).T
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # -inf proposals outside the prior's domain
+            sampler.run_mcmc(z0, length, progress=bool(progress))
+        state = sampler.random_state
+        chain = mean + sampler.get_chain() @ chol.T  # (steps, walkers, ndim)
+        positions = chain[-1]
+        accepted += float(np.sum(sampler.acceptance_fraction)) * length
+        if stage == "adapt":
+            tail = chain[length // 2:].reshape(-1, ndim)
+            sample_cov = np.cov(tail, rowvar=False)
+            mix = 0.9 * sample_cov + 0.1 * cov  # keep the Laplace shape where the pilot saw little
+            try:
+                chol = np.linalg.cholesky(0.5 * (mix + mix.T))
+                mean = tail.mean(axis=0)
+            except np.linalg.LinAlgError:
+                pass
+    tau = np.asarray(sampler.get_autocorr_time(tol=0, quiet=True), dtype=float)
+    tau = np.where(np.isfinite(tau), tau, main)
+    burn = min(int(math.ceil(2 * tau.max())), main // 2)
+    thin = max(1, int(0.5 * tau.min()))
+    z = sampler.get_chain(discard=burn, thin=thin)  # (draws, walkers, ndim)
+    lp = sampler.get_log_prob(discard=burn, thin=thin)
+    phis = mean + z @ chol.T
+    return Run(np.swapaxes(phis, 0, 1), np.swapaxes(lp, 0, 1), tau, walkers, steps, adapt + burn, thin,
+               accepted / (walkers * steps), describe_moves(MOVES), np.asarray(phi), main)
 
 
 # Moves, in whitened coordinates where the posterior is close to N(0, I): an independence proposal from a
@@ -817,15 +828,9 @@ def _az_summary(idata):
 STATS = {"mean": "mean", "sd": "sd", "hdi_low": None, "hdi_high": None, "ess_bulk": "ess_bulk", "r_hat": "r_hat"}
 
 
-def summarise(idata, prob, run, checks) -> dict:
-    """``posterior`` for the calibration file (module docstring)."""
-    from . import priors as _priors
-
-    s = _az_summary(idata)
-    labels = [str(v) for v in s.coords["summary"].values]
-    lo_label = next(v for v in labels if v.startswith("hdi") and v.endswith("_lb"))
-    hi_label = next(v for v in labels if v.startswith("hdi") and v.endswith("_ub"))
-    out = {
+def sampler_summary(run) -> dict:
+    """The sampler's settings and diagnostics for ``posterior`` in the calibration file."""
+    return {
         "sampler": "emcee",
         "moves": run.moves,
         "walkers": run.walkers,
@@ -840,17 +845,18 @@ def summarise(idata, prob, run, checks) -> dict:
         "converged": bool(run.kept_steps >= TAU_FACTOR * np.max(run.tau)),
         "steps_needed": steps_needed(run),
         "ci_prob": CI_PROB,
-        "likelihood": {
-            "kind": prob.kind,
-            "nu": float(prob.prior.nu) if prob.kind == "student-t" else None,
-            "weight": float(checks.get("weight", 1.0)),
-            "n_eff": float(checks.get("weight", 1.0) * prob.n),
-            "discrepancy_sd": float(checks.get("discrepancy_sd", 0.0)),
-            "checks": {k: v for k, v in checks.items() if k not in ("weight", "discrepancy_sd")},
-        },
-        "prior": prob.prior.to_json(),
     }
-    for name in ("offset", "scale", "misalignment", "matrix", "sigma"):
+
+
+def summary_stats(idata, names) -> dict:
+    """``{name: {mean, sd, hdi_low, hdi_high (94 %), ess_bulk, r_hat}}`` (arrays of the variable's shape) from
+    ArviZ; ``ess_bulk`` and ``r_hat`` are NaN for entries that do not vary (fixed by the gauge)."""
+    s = _az_summary(idata)
+    labels = [str(v) for v in s.coords["summary"].values]
+    lo_label = next(v for v in labels if v.startswith("hdi") and v.endswith("_lb"))
+    hi_label = next(v for v in labels if v.startswith("hdi") and v.endswith("_ub"))
+    out = {}
+    for name in names:
         da = s[name]
         entry = {}
         for key, label in STATS.items():
@@ -860,6 +866,26 @@ def summarise(idata, prob, run, checks) -> dict:
         entry["ess_bulk"] = np.where(fixed, np.nan, entry["ess_bulk"])
         entry["r_hat"] = np.where(fixed, np.nan, entry["r_hat"])
         out[name] = {k: (float(v) if np.ndim(v) == 0 else v) for k, v in entry.items()}
+    return out
+
+
+def summarise(idata, prob, run, checks) -> dict:
+    """``posterior`` for the calibration file (module docstring)."""
+    from . import priors as _priors
+
+    out = sampler_summary(run)
+    out.update({
+        "likelihood": {
+            "kind": prob.kind,
+            "nu": float(prob.prior.nu) if prob.kind == "student-t" else None,
+            "weight": float(checks.get("weight", 1.0)),
+            "n_eff": float(checks.get("weight", 1.0) * prob.n),
+            "discrepancy_sd": float(checks.get("discrepancy_sd", 0.0)),
+            "checks": {k: v for k, v in checks.items() if k not in ("weight", "discrepancy_sd")},
+        },
+        "prior": prob.prior.to_json(),
+    })
+    out.update(summary_stats(idata, ("offset", "scale", "misalignment", "matrix", "sigma")))
 
     # which parameters the prior, not the data, determines
     draws = _priors.sample_prior(prob.prior, prob.gauge, 4000, seed=1)
@@ -1154,8 +1180,6 @@ def options_from_args(args) -> dict:
         if getattr(args, "robust", False):
             raise InputError("--robust needs --samples N", hint="add --samples 2000, for example")
         return {}
-    if getattr(args, "sensor", None) == "both":
-        raise InputError("--samples is not available with --sensor both", hint="fit each sensor with --sensor accel or mag")
     if args.chain:
         from .calibration import check_output
 
@@ -1164,9 +1188,14 @@ def options_from_args(args) -> dict:
             raise InputError("--chain writes netCDF: give the file a .nc name", path=args.chain)
         _netcdf_engine(args.chain)
     if args.prior is not None:
-        from .priors import prior_for
+        if getattr(args, "sensor", None) == "both":
+            from .joint_posterior import pair_priors
 
-        prior_for("accel", args.prior)  # read and check the file now, before the fit
+            pair_priors(args.prior)  # both sensors' settings, or [accel] and [mag] tables
+        else:
+            from .priors import prior_for
+
+            prior_for("accel", args.prior)  # read and check the file now, before the fit
     return {
         "samples": _check_int(samples, "samples", 20), "walkers": args.walkers, "robust": bool(args.robust),
         "prior": args.prior, "seed": args.seed, "chain": args.chain,
