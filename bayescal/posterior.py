@@ -1160,7 +1160,7 @@ def add_arguments(p) -> None:
     g.add_argument("--samples", type=int, default=None, metavar="N",
                    help="sample the posterior: N steps of every walker (a few thousand; the report says when more "
                         "are needed)")
-    g.add_argument("--walkers", type=int, default=None, metavar="W", help="emcee walkers (default 2 x dimensions + 4: 24 for 10 parameters)")
+    g.add_argument("--walkers", type=int, default=None, metavar="W", help="emcee walkers (default 2 x dimensions + 4: 24 for 10 parameters, 54 with --sensor both)")
     g.add_argument("--robust", action="store_true",
                    help="Student-t likelihood (nu 4) instead of Gaussian: for outliers such as motion")
     g.add_argument("--prior", default=None, metavar="FILE",
