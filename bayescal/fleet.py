@@ -62,7 +62,8 @@ import numpy as np
 from .errors import BayescalError
 
 FIRST_PASS_STEPS = 32  # LM steps every solve gets before the stragglers are split off (see step 3)
-BATCH_SIZE = 32  # solves per vmapped call (measured in benchmarks/bench_fleet.py)
+ROUNDS = (8, 16)  # after these many steps the solves still running are re-batched (see step 3)
+BATCH_SIZE = 64  # solves per batched call (measured in benchmarks/bench_fleet.py)
 MIN_ROWS_PADDED = 16
 CHUNK_SESSIONS = 1024  # sessions prepared and fitted together (memory: their padded readings and Jacobians)
 
@@ -218,6 +219,7 @@ class _Prepared:
     mask: np.ndarray
     starts: list  # [(name, theta0 in sensor units)]
     tried: list = dc_field(default_factory=list)
+    unpolished: list = dc_field(default_factory=list)  # converged solves in tried not yet polished
     best: object = None
     continued: object = None
     cov: np.ndarray | None = None
@@ -284,8 +286,10 @@ def _fit_prepared(prepared: list, batch_size: int) -> None:
 def _solve_starts(prepared: list, batch_size: int) -> None:
     """The multi-start least squares: every start of every session, batched; fills ``tried``."""
     jobs = [(p, name, p.norm.to_normalised(theta0, p.gauge)) for p in prepared for name, theta0 in p.starts]
-    for (p, name, _), res in zip(jobs, _solve(jobs, batch_size)):
+    for (p, name, _), res in zip(jobs, _solve(jobs, batch_size, polish=False)):
         p.tried.append(_as_solve(p, name, res))
+        if res[1] and not res[4]:
+            p.unpolished.append(p.tried[-1])
 
 
 def _finish(prepared: list, batch_size: int) -> None:
@@ -300,6 +304,9 @@ def _finish(prepared: list, batch_size: int) -> None:
             live.append(p)
         except Exception as e:  # noqa: BLE001
             p.row.error = _message(e)
+    # the chosen solve is polished as fit polishes every converged one (the others keep LM's point:
+    # a polish moves a converged solve by < 1e-9 relative, far less than separates two minima)
+    _polish([(p, p.best) for p in live if any(s is p.best for s in p.unpolished)], batch_size)
     # a best that did not converge is continued once, as fit does
     stuck = [p for p in live if not p.best.converged]
     jobs = [(p, "continued", p.norm.to_normalised(p.best.theta, p.gauge)) for p in stuck]
@@ -333,35 +340,116 @@ def _residuals(theta_n, readings_n, gauge):
 def _as_solve(p, name, res):
     from .nlls import Solve
 
-    theta_n, ok, steps, cost = res
+    theta_n, ok, steps, cost, _ = res
     return Solve(p.norm.from_normalised(theta_n, p.gauge), bool(ok), int(steps), float(cost), name)
 
 
-def _solve(jobs, batch_size: int) -> list:
-    """LM for every ``(prepared, start name, theta0 normalised)``: ``(theta_n, ok, steps, cost)`` each.
+def _solve(jobs, batch_size: int, polish: bool = True) -> list:
+    """LM for every ``(prepared, start name, theta0 normalised)``: ``(theta_n, ok, steps, cost, polished)`` each.
 
-    First every solve with a budget of FIRST_PASS_STEPS steps, then the ones that
-    used it up without converging, from the same start, with the full MAX_STEPS.
+    First :mod:`bayescal.batch_lm` with a budget of FIRST_PASS_STEPS steps, the sensors still running
+    re-batched after each of :data:`ROUNDS` (so a batch is not held by its slowest member); then the
+    solves that used the budget up without converging, from the same start, with optimistix and the
+    full MAX_STEPS, exactly as :func:`bayescal.fit` solves them. ``polish``: polish what batch_lm
+    converged here; without it the caller polishes (:func:`_polish`) the solves it keeps.
     """
     from . import nlls
 
     if not jobs:
         return []
     budget = min(FIRST_PASS_STEPS, nlls.MAX_STEPS)
-    out = _solve_pass(jobs, budget, batch_size)
-    if budget < nlls.MAX_STEPS:
-        again = [i for i, (_, ok, steps, _) in enumerate(out) if not ok and steps >= budget]
-        if again:
-            for i, res in zip(again, _solve_pass([jobs[i] for i in again], nlls.MAX_STEPS, batch_size)):
-                out[i] = res
+    out = _solve_batch_lm(jobs, budget, batch_size, polish)
+    again = [i for i, res in enumerate(out) if not res[1]]
+    if again:
+        for i, res in zip(again, _solve_pass([jobs[i] for i in again], nlls.MAX_STEPS, batch_size)):
+            out[i] = res
     return out
+
+
+def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
+    """:mod:`bayescal.batch_lm` on every job, in rounds (see :func:`_solve`); unconverged ones come back
+    with ``ok`` False, to be solved again."""
+    import jax.numpy as jnp
+
+    from . import batch_lm
+
+    out = [None] * len(jobs)
+    groups: dict = {}
+    for k, (p, _, _) in enumerate(jobs):
+        groups.setdefault(p.key, []).append(k)
+    for (gauge, n), idx in groups.items():
+        state = batch_lm.init(jnp.asarray(np.stack([jobs[k][2] for k in idx])), n)
+        state = batch_lm.State(*(np.array(x) for x in state))
+        readings = np.stack([jobs[k][0].padded for k in idx])
+        masks = np.stack([jobs[k][0].mask for k in idx])
+        for until in sorted({min(r, budget) for r in ROUNDS} | {budget}):
+            live = np.flatnonzero(~state.done & (state.steps < until))
+            for lo, chunk, res in _in_batches(live, batch_size, lambda take: batch_lm.run(
+                    batch_lm.State(*(jnp.asarray(x[take]) for x in state)), batch_lm.soa(readings[take]),
+                    jnp.asarray(masks[take]), gauge, until)):
+                for field_, value in zip(state, res):
+                    field_[chunk] = np.asarray(value)[:len(chunk)]
+        done = np.flatnonzero(state.done)
+        theta = state.y.copy()
+        cost = np.sum(state.e * state.e, axis=1)
+        if polish and len(done):
+            theta[done], cost[done] = _polish_arrays(gauge, theta[done], readings[done], masks[done], batch_size)
+        for pos, k in enumerate(idx):
+            out[k] = (theta[pos], bool(state.done[pos]), int(state.steps[pos]), float(cost[pos]),
+                      polish and bool(state.done[pos]))
+    return out
+
+
+def _in_batches(items, batch_size: int, fn):
+    """``fn(take)`` on ``items`` cut into batches of at most ``batch_size``, each padded to
+    :func:`_padded_batch` with copies of its first item (discarded): yields ``(lo, chunk, result)``,
+    every batch dispatched before the first result is read (JAX runs them asynchronously)."""
+    pending = []
+    for lo in range(0, len(items), batch_size):
+        chunk = np.asarray(items[lo:lo + batch_size])
+        size = min(_padded_batch(len(chunk)), max(batch_size, len(chunk)))
+        take = np.concatenate([chunk, np.repeat(chunk[:1], size - len(chunk))])
+        pending.append((lo, chunk, fn(take)))
+    yield from pending
+
+
+def _polish_arrays(gauge, theta_n, readings, masks, batch_size):
+    """``(theta_n, cost)`` after :func:`bayescal.batch_lm.finish`'s polish, batched."""
+    import jax.numpy as jnp
+
+    from . import batch_lm
+
+    theta, cost = theta_n.copy(), np.empty(len(theta_n))
+    for _, chunk, res in _in_batches(np.arange(len(theta_n)), batch_size, lambda take: batch_lm.polish(
+            jnp.asarray(theta_n[take]), batch_lm.soa(readings[take]), jnp.asarray(masks[take]), gauge)):
+        theta[chunk] = np.asarray(res[0])[:len(chunk)]
+        cost[chunk] = np.asarray(res[1])[:len(chunk)]
+    return theta, cost
+
+
+def _polish(solves: list, batch_size: int) -> None:
+    """Polish, in place, the ``(prepared, Solve)`` pairs whose solve converged in batch_lm unpolished."""
+    from .nlls import Solve
+
+    groups: dict = {}
+    for p, s in solves:
+        groups.setdefault(p.key, []).append((p, s))
+    for (gauge, _), items in groups.items():
+        th = np.stack([p.norm.to_normalised(s.theta, gauge) for p, s in items])
+        theta, cost = _polish_arrays(gauge, th, np.stack([p.padded for p, _ in items]),
+                                     np.stack([p.mask for p, _ in items]), batch_size)
+        for (p, s), t, c in zip(items, theta, cost):
+            polished = Solve(p.norm.from_normalised(t, gauge), s.converged, s.steps, float(c), s.start)
+            p.tried = [polished if t is s else t for t in p.tried]
+            if p.best is s:
+                p.best = polished
 
 
 def _solve_pass(jobs, max_steps: int, batch_size: int) -> list:
     prepared = [p for p, _, _ in jobs]
     results = _batched(prepared, [(th0,) for _, _, th0 in jobs], lambda g, n: _solver_fn(g, max_steps),
                        batch_size, with_readings=True)
-    return [(th, bool(ok), int(steps), float(cost)) for th, ok, steps, cost in results]
+    return [(th, bool(ok), int(steps), float(cost), True) for th, ok, steps, cost in results]
 
 
 def _batched(prepared: list, args: list, make_fn, batch_size: int, with_readings: bool = False) -> list:
