@@ -46,6 +46,11 @@ invariant residual before and after), ``"reference"`` (location, model values,
 dip − model inclination ± sd) and ``"static"`` (how poses were chosen, how many).
 :func:`is_pair`, :func:`accel_of`, :func:`alignment_of` read them back from a
 loaded file; :func:`heading_of_calibration` is ``Calibration.heading``.
+
+**Posterior.** ``fit_pair(..., samples=N)`` (``bayescal fit --sensor both --samples N``)
+also samples the joint problem with emcee (:mod:`bayescal.joint_posterior`); the
+results go to ``extra["posterior"]`` beside the least-squares values. It is refused
+(``NotConverged``) when the alignment is undetermined (``method = "none"``).
 """
 
 from __future__ import annotations

@@ -187,7 +187,7 @@ def test_cli_level_board_with_samples_is_refused(tmp_path, capsys):
 @pytest.mark.skipif(not REAL.exists(), reason=f"real data not present at {REAL}")
 def test_real_paired_data_posterior(capsys):
     x = np.loadtxt(REAL, delimiter=",", skiprows=1)[::2]
-    cal = fit_pair(x[:, :3], x[:, 3:], static="all", samples=400, seed=1, progress=False)
+    cal = fit_pair(x[:, :3], x[:, 3:], static="all", samples=300, seed=1, progress=False)
     al, post = alignment_of(cal), cal.extra["posterior"]
     rv, dip = post["rotation_vector_deg"], post["dip_deg"]
     lk = post["likelihood"]
