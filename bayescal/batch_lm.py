@@ -5,11 +5,11 @@ Under ``jax.vmap`` over sensors its damped linear solve (a ``lineax``
 ``FunctionLinearOperator`` materialised column by column, then ``Normal``
 Cholesky) costs 60–80 µs per sensor and step whatever the batch size, which
 makes a tray of 1000 sensors cost seconds where the arithmetic is milliseconds.
-This module computes the same iteration directly on arrays with a leading
-batch axis: the closed-form residuals and Jacobian
-(:func:`bayescal.nlls.residuals_and_jacobian`), ``JᵀJ`` and ``Jᵀe`` per sensor
-(p × p, p ≤ 9), an unrolled batched Cholesky of ``JᵀJ + λI``, and per-sensor
-bookkeeping, so one step of the whole batch is a few passes over its readings.
+This module writes the same iteration out for one sensor — the closed-form
+residuals and Jacobian column by column, ``JᵀJ`` and ``Jᵀe`` (p × p, p ≤ 9), an
+unrolled Cholesky of ``JᵀJ + λI`` and the trust-region bookkeeping — and maps it
+over the sensors of a batch with ``jax.vmap``, so that one step of the whole
+batch is a few passes over its readings.
 
 The iteration is optimistix's, step for step (``optimistix/_solver/gauss_newton.py``,
 ``levenberg_marquardt.py``, ``trust_region.py``, version 0.0.11):
@@ -54,7 +54,7 @@ CHUNK = 8  # sensors per chunk of evaluate (measured: 4–40 within 15 %, the wh
 
 
 class State(NamedTuple):
-    """Per-sensor LM state; every field has the batch axis first."""
+    """LM state of one sensor (of a batch: every field with the batch axis first)."""
 
     y: jax.Array  # last accepted point (p)
     e: jax.Array  # its residuals (n), 0 before the first step
@@ -68,36 +68,37 @@ class State(NamedTuple):
 
 
 def init(theta0, n: int) -> State:
+    """The state of a batch of sensors starting at ``theta0`` (B, p), ``n`` readings each."""
     b, p = theta0.shape
-    return State(theta0, jnp.zeros((b, n)), jnp.zeros((b, p, p)), jnp.zeros((b, p)), theta0,
-                 jnp.ones(b), jnp.zeros(b, jnp.int32), jnp.zeros(b, bool), jnp.ones(b, bool))
+    return State(jnp.asarray(theta0), jnp.zeros((b, n)), jnp.zeros((b, p, p)), jnp.zeros((b, p)),
+                 jnp.asarray(theta0), jnp.ones(b), jnp.zeros(b, jnp.int32), jnp.zeros(b, bool), jnp.ones(b, bool))
 
 
 def columns(theta, xyz, gauge: str):
-    """Residuals ``e`` (B, n) and the columns of ``J = ∂e/∂θ`` (p arrays (B, n)) in closed form, per gauge.
+    """Residuals ``e`` (n) and the p columns (n each) of ``J = ∂e/∂θ`` of one sensor, in closed form.
 
-    ``xyz`` holds the readings' x, y and z as three (B, n) arrays: every quantity
-    is then an elementwise expression XLA fuses into one loop (the (n, 3) layout
-    with 3×3 products per sensor was 10× slower under vmap). With ``d = r − b``,
-    ``c = A d``, ``u = c/|c|`` and ``g = uᵀA``: ``∂e/∂b = −g``; ``∂e/∂A_jk = u_j d_k``,
-    chained through ``A(θ)`` of each gauge (see :mod:`bayescal.model`).
+    ``xyz`` (3, n) holds the readings' x, y and z as rows, so that every quantity is an
+    elementwise expression over the readings that XLA fuses into one loop (with the (n, 3)
+    layout and 3×3 products, as in :func:`bayescal.nlls.residuals_and_jacobian`, a batch was
+    10× slower). With ``d = r − b``, ``c = A d``, ``u = c/|c|`` and ``g = Aᵀu``:
+    ``∂e/∂b = −g`` and ``∂e/∂A_jk = u_j d_k``, chained through ``A(θ)`` of each gauge
+    (:mod:`bayescal.model`).
     """
     from . import model
 
-    a = jax.vmap(lambda t: model.matrix(t, gauge, jnp))(theta)  # (B, 3, 3)
-    aj = [[a[:, j, k][:, None] for k in range(3)] for j in range(3)]
-    d = [xyz[k] - theta[:, k][:, None] for k in range(3)]
-    c = [aj[j][0] * d[0] + aj[j][1] * d[1] + aj[j][2] * d[2] for j in range(3)]
+    a = model.matrix(theta, gauge, jnp)
+    d = [xyz[k] - theta[k] for k in range(3)]
+    c = [a[j, 0] * d[0] + a[j, 1] * d[1] + a[j, 2] * d[2] for j in range(3)]
     rho = jnp.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
     inv = 1.0 / jnp.where(rho > 0, rho, 1.0)
     u = [cj * inv for cj in c]
-    g = [u[0] * aj[0][k] + u[1] * aj[1][k] + u[2] * aj[2][k] for k in range(3)]
+    g = [u[0] * a[0, k] + u[1] * a[1, k] + u[2] * a[2, k] for k in range(3)]
     cols = [-g[0], -g[1], -g[2]]
     if gauge == "symmetric":  # θ[3:] = A_xx, A_xy, A_xz, A_yy, A_yz, A_zz
         cols += [u[0] * d[0], u[0] * d[1] + u[1] * d[0], u[0] * d[2] + u[2] * d[0],
                  u[1] * d[1], u[1] * d[2] + u[2] * d[1], u[2] * d[2]]
     else:  # A = M diag(1/k): ∂A_jk/∂k_k = −A_jk/k_k, so ∂e/∂k_k = −g_k d_k / k_k
-        inv_k = [1.0 / theta[:, 3 + k][:, None] for k in range(3)]
+        inv_k = 1.0 / theta[3:6]
         cols += [-g[k] * d[k] * inv_k[k] for k in range(3)]
         if gauge == "triangular":  # m_yx = M_10, m_zx = M_20, m_zy = M_21; ∂A_jk/∂M_jk = 1/k_k
             cols += [u[1] * d[0] * inv_k[0], u[2] * d[0] * inv_k[0], u[2] * d[1] * inv_k[1]]
@@ -107,83 +108,71 @@ def columns(theta, xyz, gauge: str):
 def _evaluate(theta, xyz, mask, gauge: str):
     e, cols = columns(theta, xyz, gauge)
     e = e * mask
-    k = jnp.stack([cj * mask for cj in cols] + [e], axis=1)  # (B, p + 1, n)
-    ktk = jnp.einsum("bin,bjn->bij", k, k)
-    return e, ktk[:, :-1, :-1], ktk[:, :-1, -1]
+    k = jnp.stack([cj * mask for cj in cols] + [e])  # K = [J, e]ᵀ, (p + 1, n): KKᵀ holds JᵀJ and Jᵀe
+    kkt = k @ k.T
+    return e, kkt[:-1, :-1], kkt[:-1, -1]
 
 
 def evaluate(theta, xyz, mask, gauge: str):
-    """Masked residuals ``e`` (B, n), ``JᵀJ`` (B, p, p), ``Jᵀe`` (B, p): one product ``KᵀK`` of ``K = [J, e]``.
+    """Masked residuals ``e`` (B, n), ``JᵀJ`` (B, p, p) and ``Jᵀe`` (B, p) of a batch.
 
-    Computed :data:`CHUNK` sensors at a time (``lax.map``), so that each chunk's columns stay in
-    cache between being computed and being multiplied: twice as fast as the whole batch at once.
+    ``jax.vmap`` over :data:`CHUNK` sensors at a time (``lax.map`` over the chunks), so that a
+    chunk's columns stay in cache between being computed and being multiplied: twice as fast
+    as the whole batch at once.
     """
+    one = jax.vmap(lambda t, x, m: _evaluate(t, x, m, gauge))
     b, n = mask.shape
-    cs = CHUNK if b % CHUNK == 0 else 1 if b < CHUNK else None
-    if cs is None or cs == b:
-        return _evaluate(theta, xyz, mask, gauge)
-    m = b // cs
-    e, jtj, jte = jax.lax.map(lambda a: _evaluate(*a, gauge),
-                              (theta.reshape(m, cs, -1), xyz.reshape(3, m, cs, n).swapaxes(0, 1), mask.reshape(m, cs, n)))
+    if b <= CHUNK or b % CHUNK:
+        return one(theta, xyz, mask)
+    m = b // CHUNK
+    e, jtj, jte = jax.lax.map(lambda a: one(*a), (theta.reshape(m, CHUNK, -1), xyz.reshape(m, CHUNK, 3, n),
+                                                  mask.reshape(m, CHUNK, n)))
     p = theta.shape[1]
     return e.reshape(b, n), jtj.reshape(b, p, p), jte.reshape(b, p)
 
 
 def _cholesky_solve(a, b):
-    """``a⁻¹ b`` for a batch of small SPD matrices ``a`` (B, p, p), ``b`` (B, p): an unrolled Cholesky
-    on (B,)-vectors, which XLA fuses into a few loops, instead of a LAPACK call per sensor."""
+    """``a⁻¹ b`` for a small SPD matrix ``a`` (p, p): a Cholesky unrolled into scalar operations, which
+    under ``vmap`` become a few fused loops over the batch instead of a LAPACK call per sensor."""
     p = a.shape[-1]
     low = [[None] * p for _ in range(p)]
     for j in range(p):
-        s = a[:, j, j] - sum(low[j][k] * low[j][k] for k in range(j)) if j else a[:, j, j]
-        d = jnp.sqrt(jnp.maximum(s, 0.0))
-        low[j][j] = d
+        low[j][j] = jnp.sqrt(jnp.maximum(a[j, j] - sum(low[j][k] * low[j][k] for k in range(j)), 0.0))
         for i in range(j + 1, p):
-            s = a[:, i, j] - sum(low[i][k] * low[j][k] for k in range(j)) if j else a[:, i, j]
-            low[i][j] = s / d
+            low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
     z = [None] * p
     for i in range(p):
-        s = b[:, i] - sum(low[i][k] * z[k] for k in range(i)) if i else b[:, i]
-        z[i] = s / low[i][i]
+        z[i] = (b[i] - sum(low[i][k] * z[k] for k in range(i))) / low[i][i]
     x = [None] * p
     for i in reversed(range(p)):
-        s = z[i] - sum(low[k][i] * x[k] for k in range(i + 1, p)) if i < p - 1 else z[i]
-        x[i] = s / low[i][i]
-    return jnp.stack(x, axis=-1)
+        x[i] = (z[i] - sum(low[k][i] * x[k] for k in range(i + 1, p))) / low[i][i]
+    return jnp.stack(x)
+
+
+def _update(s: State, e_new, jtj_new, jte_new, rtol: float, atol: float) -> State:
+    """One sensor's LM bookkeeping after its trial point ``s.y_eval`` was evaluated (see the module docstring)."""
+    d = s.y_eval - s.y
+    pred = 0.5 * d @ s.jtj @ d + d @ s.jte  # ½(|J d + e|² − |e|²) by the linear model at the accepted point
+    diff = 0.5 * e_new @ e_new - 0.5 * s.e @ s.e
+    accept = (diff <= LOW_CUTOFF * pred) | s.first
+    good = (diff < HIGH_CUTOFF * pred) & (pred < 0) & ~s.first
+    step_size = jnp.where(accept, jnp.where(good, HIGH_CONSTANT, 1.0), LOW_CONSTANT) * s.step_size
+    y_ok = jnp.max(jnp.abs(d) / (atol + rtol * jnp.abs(s.y_eval))) < 1
+    f_ok = jnp.max(jnp.abs(e_new - s.e) / (atol + rtol * jnp.abs(e_new))) < 1
+    y, e, jtj, jte = (jnp.where(accept, new, old) for new, old in
+                      ((s.y_eval, s.y), (e_new, s.e), (jtj_new, s.jtj), (jte_new, s.jte)))
+    # the next trial point: y − (JᵀJ + λI)⁻¹ Jᵀe with λ = 1/Δ (optimistix: the largest float when Δ ≤ eps)
+    eps = jnp.finfo(step_size.dtype).eps
+    lam = jnp.where(step_size > eps, 1.0 / jnp.where(step_size > eps, step_size, 1.0), jnp.finfo(step_size.dtype).max)
+    y_eval = y - _cholesky_solve(jtj + lam * jnp.eye(len(y)), jte)
+    new = State(y, e, jtj, jte, y_eval, step_size, s.steps + 1, accept & y_ok & f_ok, jnp.zeros_like(s.first))
+    return jax.tree.map(lambda a, b: jnp.where(s.done, b, a), new, s)  # a finished sensor stays as it is
 
 
 def _step(state: State, xyz, mask, gauge: str, rtol: float, atol: float) -> State:
-    """One LM iteration for every sensor not yet finished (finished ones are kept as they are)."""
-    e_new, jtj_new, jte_new = evaluate(state.y_eval, xyz, mask, gauge)
-    d = state.y_eval - state.y
-    # predicted change of the loss ½|e|² by the linear model at the accepted point:
-    # ½(|J d + e|² − |e|²) = ½ dᵀJᵀJ d + dᵀJᵀe
-    pred = 0.5 * jnp.einsum("bi,bij,bj->b", d, state.jtj, d) + jnp.einsum("bi,bi->b", d, state.jte)
-    diff = 0.5 * jnp.sum(e_new * e_new, axis=1) - 0.5 * jnp.sum(state.e * state.e, axis=1)
-    first = state.first
-    accept = (diff <= LOW_CUTOFF * pred) | first
-    good = (diff < HIGH_CUTOFF * pred) & (pred < 0) & ~first
-    mul = jnp.where(accept, jnp.where(good, HIGH_CONSTANT, 1.0), LOW_CONSTANT)
-    step_size = mul * state.step_size
-    y_ok = jnp.max(jnp.abs(d) / (atol + rtol * jnp.abs(state.y_eval)), axis=1) < 1
-    f_ok = jnp.max(jnp.abs(e_new - state.e) / (atol + rtol * jnp.abs(e_new)), axis=1) < 1
-    terminate = accept & y_ok & f_ok
-    keep = accept[:, None]
-    y = jnp.where(keep, state.y_eval, state.y)
-    e = jnp.where(keep, e_new, state.e)
-    jtj = jnp.where(keep[:, :, None], jtj_new, state.jtj)
-    jte = jnp.where(keep, jte_new, state.jte)
-    # the next trial point: δ = −(JᵀJ + λI)⁻¹ Jᵀe, λ = 1/Δ (optimistix: λ = max float when Δ ≤ eps)
-    eps = jnp.finfo(step_size.dtype).eps
-    lam = jnp.where(step_size > eps, 1.0 / jnp.where(step_size > eps, step_size, 1.0), jnp.finfo(step_size.dtype).max)
-    p = y.shape[1]
-    y_eval = y - _cholesky_solve(jtj + lam[:, None, None] * jnp.eye(p)[None], jte)
-    new = State(y, e, jtj, jte, y_eval, step_size, state.steps + 1, terminate, jnp.zeros_like(first))
-    return _where(~state.done, new, state)
-
-
-def _where(cond, a: State, b: State) -> State:
-    return jax.tree.map(lambda x, y: jnp.where(cond.reshape((-1,) + (1,) * (x.ndim - 1)), x, y), a, b)
+    """One LM iteration for every sensor of the batch."""
+    e, jtj, jte = evaluate(state.y_eval, xyz, mask, gauge)
+    return jax.vmap(lambda s, *a: _update(s, *a, rtol, atol))(state, e, jtj, jte)
 
 
 @lru_cache(maxsize=None)
@@ -193,7 +182,9 @@ def _runner(gauge: str, rtol: float, atol: float):
             return jnp.any(~s.done & (s.steps < until))
 
         def body(s):
-            return _where(s.steps < until, _step(s, xyz, mask, gauge, rtol, atol), s)  # at its budget: unchanged
+            nxt = _step(s, xyz, mask, gauge, rtol, atol)
+            at_budget = s.steps >= until  # waits, unchanged, for the others
+            return jax.tree.map(lambda a, b: jnp.where(at_budget.reshape((-1,) + (1,) * (a.ndim - 1)), b, a), nxt, s)
 
         return jax.lax.while_loop(cond, body, state)
 
@@ -205,16 +196,17 @@ def _polisher(gauge: str):
     def polish(theta, xyz, mask):
         def step(t, _):
             _, jtj, jte = evaluate(t, xyz, mask, gauge)
-            return t - jnp.linalg.solve(jtj, jte[..., None])[..., 0], None
+            return t - jax.vmap(jnp.linalg.solve)(jtj, jte), None
 
         polished = jax.lax.scan(step, theta, None, length=POLISH_STEPS)[0]
-        moved = jnp.max(jnp.abs(polished - theta), axis=1)
-        small = moved <= POLISH_MAX_STEP * (1.0 + jnp.max(jnp.abs(theta), axis=1))
-        take = jnp.all(jnp.isfinite(theta), axis=1) & small & jnp.all(jnp.isfinite(polished), axis=1)
-        theta = jnp.where(take[:, None], polished, theta)
-        e, _ = columns(theta, xyz, gauge)
-        e = e * mask
-        return theta, jnp.sum(e * e, axis=1)
+
+        def keep(t, q, x, m):  # nlls._polish's rule, and the cost Σe² at the result
+            small = jnp.max(jnp.abs(q - t)) <= POLISH_MAX_STEP * (1.0 + jnp.max(jnp.abs(t)))
+            t = jnp.where(jnp.all(jnp.isfinite(t)) & small & jnp.all(jnp.isfinite(q)), q, t)
+            e = columns(t, x, gauge)[0] * m
+            return t, e @ e
+
+        return jax.vmap(keep)(theta, polished, xyz, mask)
 
     return jax.jit(polish)
 
@@ -231,5 +223,5 @@ def polish(theta, xyz, mask, gauge: str):
 
 
 def soa(readings):
-    """(B, n, 3) readings as the (3, B, n) array :func:`columns` takes."""
-    return jnp.moveaxis(jnp.asarray(readings), -1, 0)
+    """(B, n, 3) readings as the (B, 3, n) array the functions here take."""
+    return jnp.swapaxes(jnp.asarray(readings), 1, 2)

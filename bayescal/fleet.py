@@ -21,21 +21,26 @@ How the batch runs
    array shape and nothing else), and each batch to a power of four, or to
    ``batch_size`` (copies of its first solve, discarded): every shape compiles
    once, and JAX keeps the compiled code for the next batch of the same shape.
-3. A slow sensor must not hold the batch. ``jax.vmap`` of a ``while_loop`` is one
-   ``while_loop`` that runs while *any* element is still running: a finished
-   sensor's state is frozen (a ``select`` keeps it) but the loop body is still
-   computed for it, so a batch costs (steps of its slowest sensor) × (batch size).
-   A session that runs off under partial coverage takes all
-   ``nlls.MAX_STEPS`` = 256 steps, where a well-covered one converges in 6–30.
-   So the first pass gives every solve a budget of :data:`FIRST_PASS_STEPS` steps
-   (``optimistix`` with ``throw=False`` reports the solves that used it up), and
-   only those are solved again, from the same start with the full ``MAX_STEPS``,
-   batched with each other. ``max_steps`` only decides where the loop stops, so
-   a solve that converged within the budget is the solve ``fit`` computes, and a
-   solve that did not is recomputed exactly as ``fit`` computes it. (Batched sums
-   round differently from single ones, so LM's last accepted steps differ; the
-   Gauss–Newton polish that ends every converged solve, ``nlls._polish``, makes
-   the answers agree to about 1e-13 all the same, whatever the batching.)
+3. The least squares: :mod:`bayescal.batch_lm`, optimistix's Levenberg–Marquardt
+   written out on arrays with a batch axis (under ``jax.vmap`` optimistix's damped
+   solve costs 60–80 µs per sensor and step; written out, a step of a batch is a
+   few passes over its readings). A slow sensor must not hold the batch: a
+   batch runs while any of its sensors is running, so after :data:`ROUNDS` steps
+   the solves still running are gathered into new, smaller batches (a converged
+   sensor is never computed again), up to a budget of :data:`FIRST_PASS_STEPS`
+   steps. A session that runs off under partial coverage takes all
+   ``nlls.MAX_STEPS`` = 256 steps, where a well-covered one converges in 5–30, and
+   where it ends after 256 steps depends on every rounding on the way; so a solve
+   that used up the budget is solved again, from the same start, by optimistix
+   itself (vmapped, ``throw=False``) exactly as ``fit`` computes it. A solve that
+   converged in batch_lm stops inside the same tolerance as optimistix's (same
+   iteration; rounding moves its last accepted steps), and the Gauss–Newton polish
+   that ends every converged solve (``nlls._polish``, batched in
+   ``batch_lm.polish``) takes both to the same point, to about 1e-12 relative.
+   Only the solve that step 4 keeps is polished: a polish moves a converged solve
+   by less than 1e-9 relative, far less than separates two minima, so the choice
+   of start is the same (the other starts' costs in ``quality["starts"]`` are
+   LM's, unpolished).
 4. ``fitting.best_solve`` picks the start as ``fit`` does; a best solve that did
    not converge is continued once (batched, as in 3) to see what runs off.
 5. The Laplace covariance: the masked Jacobian at every best solve is computed
