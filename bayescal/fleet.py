@@ -70,6 +70,7 @@ FIRST_PASS_STEPS = 32  # LM steps every solve gets before the stragglers are spl
 ROUNDS = (8, 16)  # after these many steps the solves still running are re-batched (see step 3)
 BATCH_SIZE = 64  # solves per batched call (measured in benchmarks/bench_fleet.py)
 MIN_ROWS_PADDED = 16
+THREADS = max(1, min(4, os.cpu_count() or 1))  # threads running batches (see _in_batches)
 CHUNK_SESSIONS = 1024  # sessions prepared and fitted together (memory: their padded readings and Jacobians)
 
 AXES = ("x", "y", "z")
@@ -405,17 +406,36 @@ def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
     return out
 
 
-def _in_batches(items, batch_size: int, fn):
+def _in_batches(items, batch_size: int, fn) -> list:
     """``fn(take)`` on ``items`` cut into batches of at most ``batch_size``, each padded to
-    :func:`_padded_batch` with copies of its first item (discarded): yields ``(lo, chunk, result)``,
-    every batch dispatched before the first result is read (JAX runs them asynchronously)."""
-    pending = []
+    :func:`_padded_batch` with copies of its first item (discarded): ``[(lo, chunk, result)]``.
+
+    The batches run on :data:`THREADS` threads: XLA runs a call on the thread that makes it,
+    so two threads keep two cores busy (1.8× on the 2-core machine; one thread dispatching
+    asynchronously gained nothing). The first batch runs alone, so a new shape compiles once.
+    """
+    import jax
+
+    work = []
     for lo in range(0, len(items), batch_size):
         chunk = np.asarray(items[lo:lo + batch_size])
         size = min(_padded_batch(len(chunk)), max(batch_size, len(chunk)))
-        take = np.concatenate([chunk, np.repeat(chunk[:1], size - len(chunk))])
-        pending.append((lo, chunk, fn(take)))
-    yield from pending
+        work.append((lo, chunk, np.concatenate([chunk, np.repeat(chunk[:1], size - len(chunk))])))
+    if not work:
+        return []
+
+    def call(take):
+        return jax.block_until_ready(fn(take))
+
+    first = call(work[0][2])
+    if len(work) == 1 or THREADS < 2:
+        results = [first] + [call(take) for _, _, take in work[1:]]
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(THREADS) as ex:
+            results = [first] + list(ex.map(call, [take for _, _, take in work[1:]]))
+    return [(lo, chunk, res) for (lo, chunk, _), res in zip(work, results)]
 
 
 def _polish_arrays(gauge, theta_n, readings, masks, batch_size):
@@ -465,21 +485,20 @@ def _batched(prepared: list, args: list, make_fn, batch_size: int, with_readings
     groups: dict = {}
     for k, p in enumerate(prepared):
         groups.setdefault(p.key if with_readings else (p.gauge, 0), []).append(k)
-    pending = []
     for (gauge, n), idx in groups.items():
-        fn = make_fn(gauge, n)
-        for lo in range(0, len(idx), batch_size):
-            chunk = idx[lo:lo + batch_size]
-            size = min(_padded_batch(len(chunk)), max(batch_size, len(chunk)))
-            take = chunk + [chunk[0]] * (size - len(chunk))  # padding: copies of the first, discarded
-            arrays = [np.stack([args[k][a] for k in take]) for a in range(len(args[chunk[0]]))]
+        fn, idx = make_fn(gauge, n), np.asarray(idx)
+
+        def call(take, fn=fn, idx=idx):
+            ks = idx[take]
+            arrays = [np.stack([args[k][a] for k in ks]) for a in range(len(args[ks[0]]))]
             if with_readings:
-                arrays += [np.stack([prepared[k].padded for k in take]), np.stack([prepared[k].mask for k in take])]
-            pending.append((chunk, fn(*arrays)))  # dispatched asynchronously; collected below
-    for chunk, result in pending:
-        result = [np.asarray(x) for x in (result if isinstance(result, tuple) else (result,))]
-        for pos, k in enumerate(chunk):
-            out[k] = tuple(x[pos] for x in result)
+                arrays += [np.stack([prepared[k].padded for k in ks]), np.stack([prepared[k].mask for k in ks])]
+            return fn(*arrays)
+
+        for _, chunk, result in _in_batches(np.arange(len(idx)), batch_size, call):
+            result = [np.asarray(x) for x in (result if isinstance(result, tuple) else (result,))]
+            for pos, j in enumerate(chunk):
+                out[idx[j]] = tuple(x[pos] for x in result)
     return out
 
 

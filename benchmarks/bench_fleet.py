@@ -11,9 +11,12 @@ may be shared. The rows:
 - ``fit_many`` — :func:`bayescal.fleet.fit_many`: the whole of ``bayescal.fit`` for every
   sensor (cleaning, three starts, batched LM, Laplace, quality, Calibration objects);
 - its parts: the per-sensor preparation (cleaning, normalising, the three closed-form
-  starts), the batched multi-start LM (vmap), and the rest (Laplace, delta method, quality);
-- ``vmap LM, one start`` — one batched LM per sensor from the paper's start: the least
-  squares alone, the figure comparable to a scipy loop;
+  starts), the batched multi-start LM (:mod:`bayescal.batch_lm`, re-batched after
+  ``fleet.ROUNDS`` steps, stragglers by optimistix), and the rest (Laplace, delta method, quality);
+- ``batched LM, one start`` — the same least squares from the paper's start only, polished:
+  the figure comparable to a scipy loop;
+- ``optimistix vmapped, one start`` — what fit_many ran before batch_lm: optimistix's LM
+  under ``jax.vmap`` in batches of 32 (one while loop per batch);
 - ``loop of bayescal.fit`` — timed on ``--loop-sensors`` sensors and scaled;
 - ``loop of scipy`` — ``scipy.optimize.least_squares`` (``lm``, analytic Jacobian,
   tolerances 1e-10) from the paper's start, one start per sensor.
@@ -45,7 +48,8 @@ def sessions(n_sensors: int, n_points: int):
     return [simulate.simulate("accel", n=n_points, noise=0.01, seed=i).readings for i in range(n_sensors)]
 
 
-def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, batch_size: int) -> dict:
+def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, batch_size: int,
+          straggler_sensors: int = 192) -> dict:
     import jax
     import jax.numpy as jnp
 
@@ -78,24 +82,32 @@ def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, 
     out["stragglers"] = int(sum(1 for s in steps if s > fleet.FIRST_PASS_STEPS))
     out["rest"] = _clock(lambda: fleet._finish(prepared, batch_size))[:2]
 
-    # one start per sensor: the least squares alone
-    starts = [next(iter(p.starts)) for p in prepared]
-    th0 = np.stack([p.norm.to_normalised(t, p.gauge) for p, (_, t) in zip(prepared, starts)])
+    # one start per sensor: the least squares alone, batch_lm as fit_many runs it
+    jobs = [(p, "paper", p.norm.to_normalised(next(iter(p.starts))[1], p.gauge)) for p in prepared]
+    fleet._solve(jobs, batch_size)
+    w, c, res = _clock(lambda: fleet._solve(jobs, batch_size))
+    out["batched_one_start"] = (w, c)
+    out["one_start_converged"] = int(sum(r[1] for r in res))
+    theta_batched = np.stack([r[0] for r in res])
+
+    # the same with optimistix under vmap (what fit_many ran before batch_lm)
+    th0 = np.stack([t for _, _, t in jobs])
     r = np.stack([p.padded for p in prepared])
     mask = np.stack([p.mask for p in prepared])
     solve = fleet._solver_fn("triangular", nlls.MAX_STEPS)
 
     def one_start():
         res = []
-        for lo in range(0, n_sensors, batch_size):
-            res.append(solve(th0[lo:lo + batch_size], r[lo:lo + batch_size], mask[lo:lo + batch_size]))
+        for lo in range(0, n_sensors, 32):
+            res.append(solve(th0[lo:lo + 32], r[lo:lo + 32], mask[lo:lo + 32]))
         return jax.block_until_ready(res)
 
     one_start()
     w, c, res = _clock(one_start)
     out["vmap_one_start"] = (w, c)
     theta_vmap = np.concatenate([np.asarray(x[0]) for x in res])
-    out["one_start_converged"] = int(sum(int(np.sum(np.asarray(x[1]))) for x in res))
+    out["batched_vs_optimistix_maxrel"] = float(np.max(np.abs(theta_batched - theta_vmap)
+                                                       / np.maximum(np.abs(theta_vmap), 1.0)))
 
     # a loop of bayescal.fit (same compiled shape after the first)
     fit(data[0])
@@ -110,37 +122,38 @@ def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, 
     out["scipy_loop"] = (w * n_sensors / scipy_sensors, c * n_sensors / scipy_sensors)
     out["scipy_timed_on"] = scipy_sensors
     xs = np.array(xs)
-    out["scipy_vs_vmap_maxrel"] = float(np.max(np.abs(xs - theta_vmap[:scipy_sensors])
-                                               / np.maximum(np.abs(theta_vmap[:scipy_sensors]), 1.0)))
+    out["scipy_vs_batched_maxrel"] = float(np.max(np.abs(xs - theta_batched[:scipy_sensors])
+                                                  / np.maximum(np.abs(theta_batched[:scipy_sensors]), 1.0)))
     del jnp, model, ols
-    out.update(stragglers(batch_size))
+    out.update(stragglers(batch_size, n_sensors=straggler_sensors, n_runoff=max(1, straggler_sensors // 24)))
     return out
 
 
 def stragglers(batch_size: int, n_sensors: int = 192, n_runoff: int = 8, n_points: int = 500) -> dict:
     """The multi-start LM on a tray where a few sessions cover only a cap (they run off: 256 steps),
-    with the two-pass step budget and with one pass (every batch runs as long as its slowest solve)."""
-    from bayescal import fleet, nlls, simulate
+    with the running solves re-batched after ``fleet.ROUNDS`` steps and without (each batch runs as
+    long as its slowest solve, up to the budget)."""
+    from bayescal import fleet, simulate
     from bayescal.fitting import DEFAULT_MODEL
 
     data = [simulate.simulate("accel", n=n_points, noise=0.01, seed=10_000 + i,
                               coverage="cap" if i % (n_sensors // n_runoff) == 0 else "full").readings
             for i in range(n_sensors)]
 
-    def run(budget):
-        old = fleet.FIRST_PASS_STEPS
-        fleet.FIRST_PASS_STEPS = budget
+    def run(rounds):
+        old = fleet.ROUNDS
+        fleet.ROUNDS = rounds
         try:
             prepared = [fleet._prepare(fleet.FleetRow(str(i)), d, None, None, 1.0, None, False, DEFAULT_MODEL)
                         for i, d in enumerate(data)]
             return _clock(lambda: fleet._solve_starts(prepared, batch_size))[:2]
         finally:
-            fleet.FIRST_PASS_STEPS = old
+            fleet.ROUNDS = old
 
-    out = {"straggler_tray": (n_sensors, n_runoff)}
-    for name, budget in (("two_pass", fleet.FIRST_PASS_STEPS), ("one_pass", nlls.MAX_STEPS)):
-        run(budget)  # compile
-        out[f"straggler_{name}"] = run(budget)
+    out = {"straggler_tray": (n_sensors, n_runoff), "rounds": list(fleet.ROUNDS)}
+    for name, rounds in (("rebatched", fleet.ROUNDS), ("one_pass", ())):
+        run(rounds)  # compile
+        out[f"straggler_{name}"] = run(rounds)
     return out
 
 
@@ -151,24 +164,34 @@ def markdown(res: dict) -> str:
         w, c = res[key]
         return f"| {name} | {w:.3f} | {c:.3f} | {n / w:,.0f} | {note} |"
 
+    ratio = res["scipy_loop"][0] / res["batched_one_start"][0]
     rows = [
         f"Fleet calibration, {n} accelerometers × {res['points']} points (full coverage, 1 % noise), "
         f"after compilation, one run; {res['cpus']} CPUs ({res['machine']}), JAX {res['jax']} on {res['device']}, "
-        f"vmapped batches of {res['batch_size']} solves. `python -m benchmarks.bench_fleet`.",
+        f"batches of {res['batch_size']} solves. `python -m benchmarks.bench_fleet`.",
         "",
         "| what | wall s | CPU s | sensors/s (wall) | note |",
         "|---|---:|---:|---:|---|",
         line("`fit_many` (all of `fit`, batched)", "fit_many", "3 starts, Laplace, quality, Calibration objects"),
         line("— preparation (clean, normalise, 3 starts)", "prepare", "numpy, per sensor"),
-        line("— multi-start LM, vmapped", "multistart_lm",
+        line("— multi-start LM (batch_lm)", "multistart_lm",
              f"{res['solves']} solves, mean {res['steps_mean']:.1f} steps, {res['stragglers']} past the "
-             f"first-pass budget"),
-        line("— the rest (choice, Laplace, delta method, quality)", "rest", "batched Jacobians, per-sensor numpy"),
-        line("vmapped LM, one start per sensor", "vmap_one_start", f"{res['one_start_converged']} of {n} converged"),
+             f"budget of {res['first_pass_steps']} (solved again by optimistix)"),
+        line("— the rest (choice, polish, Laplace, delta method, quality)", "rest",
+             "batched Jacobians, per-sensor numpy"),
+        line("batched LM (batch_lm), one start per sensor", "batched_one_start",
+             f"{res['one_start_converged']} of {n} converged; polished"),
+        line("optimistix LM under `jax.vmap`, one start", "vmap_one_start",
+             f"batches of 32; max rel. diff. from batch_lm {res['batched_vs_optimistix_maxrel']:.1e}"),
         line("loop of `bayescal.fit`", "fit_loop", f"timed on {res['fit_loop_timed_on']}, scaled"),
         line("loop of scipy `least_squares` (lm)", "scipy_loop",
-             f"timed on {res['scipy_timed_on']}, scaled; one start; max rel. diff. from vmap "
-             f"{res['scipy_vs_vmap_maxrel']:.1e}"),
+             f"timed on {res['scipy_timed_on']}, scaled; one start; max rel. diff. from batch_lm "
+             f"{res['scipy_vs_batched_maxrel']:.1e}"),
+        "",
+        f"Least squares alone, one start: batched **{ratio:.2f}×** the speed of the scipy loop "
+        f"({res['batched_one_start'][0]:.3f} s against {res['scipy_loop'][0]:.3f} s; goal: 1000 sensors in ≤ 0.3 s). "
+        f"All of `fit` for every sensor: `fit_many` **{res['fit_loop'][0] / res['fit_many'][0]:.1f}×** the loop of "
+        f"`fit` ({res['fit_many'][0]:.2f} s against {res['fit_loop'][0]:.1f} s).",
     ]
     ns, nr = res["straggler_tray"]
     rows += [
@@ -179,9 +202,9 @@ def markdown(res: dict) -> str:
         "| LM passes | wall s | CPU s | sensors/s (wall) |",
         "|---|---:|---:|---:|",
     ]
-    for key, text in (("straggler_two_pass", f"first pass capped at {res['first_pass_steps']} steps, "
-                                             "then the stragglers alone (fit_many)"),
-                      ("straggler_one_pass", "one pass: each batch runs as long as its slowest solve")):
+    for key, text in (("straggler_rebatched", f"solves still running re-batched after {res['rounds']} steps, "
+                                              f"budget {res['first_pass_steps']}, then optimistix (fit_many)"),
+                      ("straggler_one_pass", "no re-batching: each batch runs as long as its slowest solve")):
         w, c = res[key]
         rows.append(f"| {text} | {w:.3f} | {c:.3f} | {ns / w:,.0f} |")
     return "\n".join(rows) + "\n"
@@ -200,13 +223,14 @@ def main(argv=None) -> int:
     p.add_argument("--points", type=int, default=500)
     p.add_argument("--loop-sensors", type=int, default=100, help="sensors the loop of fit is timed on")
     p.add_argument("--scipy-sensors", type=int, default=1000, help="sensors the scipy loop is timed on")
+    p.add_argument("--straggler-sensors", type=int, default=192, help="sessions of the straggler tray (1 in 24 a cap)")
     p.add_argument("--batch-size", type=int, default=None, help="solves per vmapped call (default fleet.BATCH_SIZE)")
     p.add_argument("--write", action="store_true", help="write the table into benchmarks/RESULTS.md (if it exists)")
     args = p.parse_args(argv)
     from bayescal import fleet
 
     res = bench(args.sensors, args.points, min(args.loop_sensors, args.sensors),
-                min(args.scipy_sensors, args.sensors), args.batch_size or fleet.BATCH_SIZE)
+                min(args.scipy_sensors, args.sensors), args.batch_size or fleet.BATCH_SIZE, args.straggler_sensors)
     text = markdown(res)
     print(text)
     if args.write and not write_results(text):

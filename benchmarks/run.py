@@ -76,7 +76,7 @@ def run(config: Config, sections=SECTIONS, log=None, merge: bool = False) -> dic
     if merge and (out_dir / "results.json").exists():
         results = _merged(json.loads((out_dir / "results.json").read_text()), results, sections)
     figures = write_figures(results, out_dir) if config.figures else []
-    text = report(results, config, figures, kept_block(out_dir / "RESULTS.md"))
+    text = report(results, config, figures, kept_block(out_dir / "RESULTS.md"), kept_block(out_dir / "RESULTS.md", "fleet"))
     (out_dir / "RESULTS.md").write_text(text)
     (out_dir / "results.json").write_text(json.dumps(_jsonable(_without_runs(results)), indent=1) + "\n")
     return results
@@ -126,20 +126,22 @@ def realdata_figure(result: dict, path) -> None:
 
 
 POSTERIOR_BEGIN, POSTERIOR_END = "<!-- posterior -->", "<!-- /posterior -->"
+FLEET_BEGIN, FLEET_END = "<!-- fleet -->", "<!-- /fleet -->"
+BLOCKS = {"posterior": (POSTERIOR_BEGIN, POSTERIOR_END, "bench_posterior"), "fleet": (FLEET_BEGIN, FLEET_END, "bench_fleet")}
 
 
-def kept_block(path: Path) -> str:
-    """The section that ``benchmarks/bench_posterior.py --write`` owns (between its markers), kept as it is."""
+def kept_block(path: Path, name: str = "posterior") -> str:
+    """The section that ``python -m benchmarks.bench_<name> --write`` owns (between its markers), kept as it is."""
+    begin, end, script = BLOCKS[name]
     if path.exists():
         old = path.read_text()
-        if POSTERIOR_BEGIN in old and POSTERIOR_END in old:
-            inner = old.split(POSTERIOR_BEGIN, 1)[1].split(POSTERIOR_END, 1)[0]
-            return f"{POSTERIOR_BEGIN}{inner}{POSTERIOR_END}"
-    return (f"{POSTERIOR_BEGIN}\n_Not run yet: `python benchmarks/bench_posterior.py --write` fills this part._\n"
-            f"{POSTERIOR_END}")
+        if begin in old and end in old:
+            inner = old.split(begin, 1)[1].split(end, 1)[0]
+            return f"{begin}{inner}{end}"
+    return f"{begin}\n_Not run yet: `python -m benchmarks.{script} --write` fills this part._\n{end}"
 
 
-def report(results: dict, config: Config, figures: list[str], posterior_block: str = "") -> str:
+def report(results: dict, config: Config, figures: list[str], posterior_block: str = "", fleet_block: str = "") -> str:
     from . import accuracy, coverage_intervals, crlb, realdata, speed
 
     env = results["environment"]
@@ -183,6 +185,8 @@ def report(results: dict, config: Config, figures: list[str], posterior_block: s
             lines += ["", "![speed](speed.png)"]
     if posterior_block:
         lines += ["", "### Posterior sampler in detail (`benchmarks/bench_posterior.py --write`)", "", posterior_block]
+    if fleet_block:
+        lines += ["", "### Fleet calibration (`python -m benchmarks.bench_fleet --write`)", "", fleet_block]
     if "realdata" in results:
         lines += ["", "## 5. Real recordings", "", realdata.markdown(results["realdata"])]
         if "realdata.png" in figures:

@@ -644,3 +644,14 @@ def test_a_write_that_fails_midway_leaves_the_old_file_and_no_temporary(million,
                           "a previous file there is unchanged", path=out, command="apply")
     assert out.read_text() == "the previous, complete output\n"
     assert [p.name for p in tmp_path.iterdir()] == ["calibrated.csv"]
+
+
+def test_distinct_rows_counts_as_numpy_unique_does():
+    from bayescal.clean import distinct_rows
+
+    rng = np.random.default_rng(7)
+    for trial in range(200):
+        n = int(rng.integers(1, 400))
+        r = rng.integers(-2, 3, size=(n, 3)).astype(float) if trial % 2 else np.round(rng.normal(size=(n, 3)), 1)
+        r[rng.random(n) < 0.2] *= -1.0  # -0.0 where a component is 0: the same row as 0.0
+        assert distinct_rows(r) == len(np.unique(r, axis=0)), trial
