@@ -28,13 +28,13 @@ from pathlib import Path
 
 SESSION_SUFFIXES = (".csv", ".txt", ".tsv", ".dat", ".log")
 # Without --workers, local processes are used from this many files on. Measured on the 2-core
-# machine (benchmarks/RESULTS.md, fleet section): a worker process costs about 3 s of CPU to
-# start (importing JAX, loading the compiled batch shapes), as much as fitting ~500 files, so
-# for 200 files one process took 3.0-5.2 s, two processes 3.2-10.7 s and a 2-process Dask
-# LocalCluster 6.9-8.3 s (the scheduler and nannies on top); at 1000 files one and two
-# processes were even (11-14 s against 12 s) on the shared machine. A process pool
-# (spawn) is used rather than a LocalCluster: same work, less overhead.
-LOCAL_PROCESSES_FROM = 1000
+# machine with 500-row accelerometer files (`bayescal fit-many DIR --workers N`, wall s, two runs
+# each): 250 files 2.6/2.7 (one process) against 3.0/3.0 (two); 500 files 3.2/3.5 against
+# 3.0/3.0; 1000 files 4.7/5.0 against 3.5/3.6, the tables byte-identical. A worker process
+# costs about 2 s to start (importing JAX, loading the compiled batch shapes), about as much
+# as fitting 700 files. A process pool (spawn) is used rather than a LocalCluster: same work,
+# less overhead (earlier, 200 files: a 2-process LocalCluster took 6.9-8.3 s).
+LOCAL_PROCESSES_FROM = 500
 
 
 def register(sub) -> None:
