@@ -283,3 +283,24 @@ def test_limits_per_axis_and_without_a_nominal_scale():
         assert any(r.startswith(f"{ax}-scale deviation") for r in reasons) == (abs(k[i]) > 0.01)
         assert any(r.startswith(f"{ax}-offset") for r in reasons) == (abs(cal.offset[i]) > limits.offset_max[i])
     assert Limits().check(cal) == []  # no limits: converged and determined passes
+
+
+@pytest.mark.parametrize("sensor, gauge", [("mag", "symmetric"), ("accel", "diagonal")])
+def test_other_gauges_match_fit(sensor, gauge):
+    """batch_lm's closed-form Jacobian per gauge: magnetometers (symmetric) and the paper's diagonal
+    model give fit's calibrations too, partial coverage included. A band session runs off (256 steps,
+    solved again by optimistix under vmap): its point matches to 1e-12, but its covariance, at a point
+    that is not a minimum (condition number 1e19), only to about 1e-5 of sd_i·sd_j (batched sums round
+    differently), so the covariance is compared where the fit converged."""
+    sessions = {f"{cov}{s}": sim.simulate(sensor, n=200, seed=s, coverage=cov, noise=0.01, model=gauge).readings
+                for cov in ("full", "band") for s in (1, 2)}
+    rows = fit_many(sessions, sensor=sensor, model=gauge)
+    for row in rows:
+        one = fit(sessions[row.id], sensor=sensor, model=gauge)
+        cal = row.calibration
+        assert cal.converged == one.converged and cal.undetermined == one.undetermined, row.id
+        for key in ("theta", "offset", "scale", "misalignment"):
+            assert _close(getattr(cal, key), getattr(one, key)), (row.id, key)
+        if one.converged:
+            assert _close(cal.cov, one.cov), row.id
+    assert {r.calibration.converged for r in rows} == {True, False}
