@@ -9,10 +9,12 @@ This module writes the same iteration out for one sensor — the closed-form
 residuals and Jacobian column by column, ``JᵀJ`` and ``Jᵀe`` (p × p, p ≤ 9), an
 unrolled Cholesky of ``JᵀJ + λI`` and the trust-region bookkeeping — and maps it
 over the sensors of a batch with ``jax.vmap``, so that one step of the whole
-batch is a few passes over its readings.
+batch is a few passes over its readings: 15–20 µs a sensor for 500 readings on
+the 2-core machine (``benchmarks/bench_fleet.py``).
 
 The iteration is optimistix's, step for step (``optimistix/_solver/gauss_newton.py``,
-``levenberg_marquardt.py``, ``trust_region.py``, version 0.0.11):
+``levenberg_marquardt.py``, ``trust_region.py`` of optimistix 0.1.0; ``tests/test_batch_lm.py``
+checks it against the optimistix installed):
 
 - the step ``δ = −(JᵀJ + I/Δ)⁻¹ Jᵀe`` from the last accepted point, ``Δ`` the
   trust-region "step size", 1 at the start;
@@ -27,14 +29,14 @@ Rounding differs (sums are ordered differently), so the last accepted steps
 can differ from optimistix's and a solve can stop a step earlier or later;
 both stop inside the same tolerance, and the Gauss–Newton polish
 (:func:`bayescal.nlls._polish`) that ends every converged solve takes both to
-the same point to about 1e-13. A solve that does not converge within its
+the same point to about 1e-12 (``tests/test_batch_lm.py``). A solve that does not converge within its
 budget is not reported from here: the caller (:mod:`bayescal.fleet`) solves it
 again with optimistix, exactly as :func:`bayescal.fit` does, because where a
 run-off solve ends after 256 steps depends on every rounding on the way.
 
-The state of every sensor is returned, so a batch can be run a few steps at a
-time and the sensors still running continued in a smaller batch
-(:func:`continue_batch`): a finished sensor is not recomputed with the others.
+:func:`run` returns every sensor's state, so a batch can be run a few steps at a
+time and the sensors still running continued, by :func:`run` again, in a smaller
+batch: a finished sensor is not computed again with the others.
 """
 
 from __future__ import annotations

@@ -22,9 +22,9 @@ How the batch runs
    ``batch_size`` (copies of its first solve, discarded): every shape compiles
    once, and JAX keeps the compiled code for the next batch of the same shape.
 3. The least squares: :mod:`bayescal.batch_lm`, optimistix's Levenberg–Marquardt
-   written out on arrays with a batch axis (under ``jax.vmap`` optimistix's damped
-   solve costs 60–80 µs per sensor and step; written out, a step of a batch is a
-   few passes over its readings). A slow sensor must not hold the batch: a
+   written out for one sensor and ``jax.vmap``'ed over the batch (under ``vmap``
+   optimistix's own damped solve costs 60–80 µs per sensor and step; written out,
+   15–20 µs), the batches on :data:`THREADS` threads. A slow sensor must not hold the batch: a
    batch runs while any of its sensors is running, so after :data:`ROUNDS` steps
    the solves still running are gathered into new, smaller batches (a converged
    sensor is never computed again), up to a budget of :data:`FIRST_PASS_STEPS`
@@ -390,7 +390,7 @@ def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
         masks = np.stack([jobs[k][0].mask for k in idx])
         for until in sorted({min(r, budget) for r in ROUNDS} | {budget}):
             live = np.flatnonzero(~state.done & (state.steps < until))
-            for lo, chunk, res in _in_batches(live, batch_size, lambda take: batch_lm.run(
+            for chunk, res in _in_batches(live, batch_size, lambda take: batch_lm.run(
                     batch_lm.State(*(jnp.asarray(x[take]) for x in state)), batch_lm.soa(readings[take]),
                     jnp.asarray(masks[take]), gauge, until)):
                 for field_, value in zip(state, res):
@@ -408,7 +408,7 @@ def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
 
 def _in_batches(items, batch_size: int, fn) -> list:
     """``fn(take)`` on ``items`` cut into batches of at most ``batch_size``, each padded to
-    :func:`_padded_batch` with copies of its first item (discarded): ``[(lo, chunk, result)]``.
+    :func:`_padded_batch` with copies of its first item (discarded): ``[(chunk, result)]``.
 
     The batches run on :data:`THREADS` threads: XLA runs a call on the thread that makes it,
     so two threads keep two cores busy (1.8× on the 2-core machine; one thread dispatching
@@ -420,32 +420,32 @@ def _in_batches(items, batch_size: int, fn) -> list:
     for lo in range(0, len(items), batch_size):
         chunk = np.asarray(items[lo:lo + batch_size])
         size = min(_padded_batch(len(chunk)), max(batch_size, len(chunk)))
-        work.append((lo, chunk, np.concatenate([chunk, np.repeat(chunk[:1], size - len(chunk))])))
+        work.append((chunk, np.concatenate([chunk, np.repeat(chunk[:1], size - len(chunk))])))
     if not work:
         return []
 
     def call(take):
         return jax.block_until_ready(fn(take))
 
-    first = call(work[0][2])
+    first = call(work[0][1])
     if len(work) == 1 or THREADS < 2:
-        results = [first] + [call(take) for _, _, take in work[1:]]
+        results = [first] + [call(take) for _, take in work[1:]]
     else:
         from concurrent.futures import ThreadPoolExecutor
 
         with ThreadPoolExecutor(THREADS) as ex:
-            results = [first] + list(ex.map(call, [take for _, _, take in work[1:]]))
-    return [(lo, chunk, res) for (lo, chunk, _), res in zip(work, results)]
+            results = [first] + list(ex.map(call, [take for _, take in work[1:]]))
+    return [(chunk, res) for (chunk, _), res in zip(work, results)]
 
 
 def _polish_arrays(gauge, theta_n, readings, masks, batch_size):
-    """``(theta_n, cost)`` after :func:`bayescal.batch_lm.finish`'s polish, batched."""
+    """``(theta_n, cost)`` after :func:`bayescal.batch_lm.polish`, in batches."""
     import jax.numpy as jnp
 
     from . import batch_lm
 
     theta, cost = theta_n.copy(), np.empty(len(theta_n))
-    for _, chunk, res in _in_batches(np.arange(len(theta_n)), batch_size, lambda take: batch_lm.polish(
+    for chunk, res in _in_batches(np.arange(len(theta_n)), batch_size, lambda take: batch_lm.polish(
             jnp.asarray(theta_n[take]), batch_lm.soa(readings[take]), jnp.asarray(masks[take]), gauge)):
         theta[chunk] = np.asarray(res[0])[:len(chunk)]
         cost[chunk] = np.asarray(res[1])[:len(chunk)]
@@ -495,7 +495,7 @@ def _batched(prepared: list, args: list, make_fn, batch_size: int, with_readings
                 arrays += [np.stack([prepared[k].padded for k in ks]), np.stack([prepared[k].mask for k in ks])]
             return fn(*arrays)
 
-        for _, chunk, result in _in_batches(np.arange(len(idx)), batch_size, call):
+        for chunk, result in _in_batches(np.arange(len(idx)), batch_size, call):
             result = [np.asarray(x) for x in (result if isinstance(result, tuple) else (result,))]
             for pos, j in enumerate(chunk):
                 out[idx[j]] = tuple(x[pos] for x in result)
