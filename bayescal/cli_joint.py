@@ -129,9 +129,13 @@ def run_fit_both(args, posterior_options=None) -> int:
     acc = accel_of(cal)
     converged = cal.converged and acc.converged
     if posterior_options and converged:
+        from .errors import NotConverged
         from .joint_posterior import sample_pair
 
-        sample_pair(cal, **posterior_options)
+        try:
+            sample_pair(cal, **posterior_options)
+        except NotConverged as e:  # a degenerate posterior (joint_posterior.check_not_degenerate): name the file
+            raise NotConverged(f"{args.file}: {e}; no calibration written") from None
     if readings.skipped:
         cal.quality["skipped_rows"] = readings.skipped
     written = bool(args.out) and converged  # never a calibration that ran off

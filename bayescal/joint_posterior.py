@@ -20,7 +20,8 @@ stay the least-squares ones; the posterior goes beside them:
     ``R = exp([δ]×) R_LS``: what the Laplace ``rotation_sd_deg`` is the sd of),
     ``rotation`` (3×3), ``dip_deg``, ``mag_matrix_in_accel_frame`` (``R·A_m``)
     and ``invariant_sigma``;
-  - ``laplace``: the joint least-squares sds, for comparison, and
+  - ``laplace``: the joint least-squares sds, for comparison; ``cov``: the
+    posterior covariance of ``(δ_x, δ_y, δ_z, I)`` in radians (4×4); and
     ``undetermined``: the rotation directions / dip whose *posterior* sd exceeds
     :data:`bayescal.align.MAX_SD_DEG` / :data:`~bayescal.align.MAX_DIP_SD_DEG`;
 - ``cal.extra["_idata"]``: the ArviZ ``xarray.DataTree`` (memory only; ``chain=``
@@ -43,8 +44,10 @@ the single sensor's ``log σ``:
   degree-3 discrepancy term and the time-correlation weight, each applied only
   when the data fail it), its prior from :mod:`bayescal.priors` (accelerometer
   and magnetometer defaults, or ``prior``);
-- the invariant ``ĉ_a·(R ĉ_m) + sin I`` on the static pairs, Gaussian (or
-  Student-t) with sd ``σ_i``; when its residuals are correlated in time
+- the invariant ``ĉ_a·(R ĉ_m) + sin I`` on the static pairs, Gaussian with sd
+  ``σ_i`` (Student-t with ``robust`` only when the pairs are rows, not averaged
+  static poses: poses carry no motion outliers, and on a few of them a Student-t
+  invariant can be fitted exactly, ``σ_i → 0``); when its residuals are correlated in time
   (Ljung–Box, 10 lags, 1 %) the invariant's likelihood is raised to the power
   ``1 / max r_j`` of the batch-means variance ratios of ``(δ, I)``, as the
   single-sensor posterior does;
@@ -74,6 +77,11 @@ level), the alignment is undetermined and stays so: :func:`sample_pair`
 command line, which prints the least-squares report and names what is
 undetermined); no posterior is sampled. Sample each sensor alone with
 ``bayescal fit FILE --sensor accel|mag --samples N`` to see what the prior holds.
+
+A degenerate posterior is refused the same way: when the mode puts a noise scale
+below 1/:data:`COLLAPSE` of its least-squares residual sd, the likelihood fits
+the data exactly there (too few poses for the parameters) and every walker would
+sit on that point, reporting sds of 1e-8 as if the data determined everything.
 """
 
 from __future__ import annotations
@@ -88,6 +96,7 @@ import numpy as np
 from . import model as _model
 from .errors import InputError, NotConverged
 
+COLLAPSE = 100.0  # a mode noise scale this many times below the least-squares one: degenerate (check_not_degenerate)
 ALIGN_PRIOR = "flat in the rotation correction delta (rotation vector about the least-squares R) and in the dip on (-90, 90) deg"
 SENSOR_KEYS = ("offset", "scale", "misalignment", "matrix", "sigma")
 ALIGN_KEYS = ("rotation_vector_deg", "rotation_perturbation_deg", "rotation", "dip_deg", "mag_matrix_in_accel_frame",
@@ -166,7 +175,7 @@ def _log_lik_invariant(e, log_s, a, kind):
     return n * c - n * log_s - 0.5 * (nu + 1) * jnp.sum(a["qmask"] * jnp.log1p(e * e / (nu * s2)))
 
 
-def _log_post(phi, a, ga, gm, kind):
+def _log_post(phi, a, ga, gm, kind, kind_i):
     """``log p(θ_a, θ_m, δ, I, log σ_a, log σ_m, log σ_i | data)`` (module docstring)."""
     import jax.numpy as jnp
 
@@ -180,7 +189,7 @@ def _log_post(phi, a, ga, gm, kind):
           + _priors.log_density(mag["shift"] + mag["diag"] * th_m, gm, mag["prior"]))
     ll = acc["w"] * _log_lik(th_a, ls_a, acc, ga, kind) + mag["w"] * _log_lik(th_m, ls_m, mag, gm, kind)
     e = _invariant(th_a, th_m, d, inc, a, ga, gm, jnp)
-    out = lp + ll + a["wi"] * _log_lik_invariant(e, ls_i, a, kind)
+    out = lp + ll + a["wi"] * _log_lik_invariant(e, ls_i, a, kind_i)
     out = jnp.where(jnp.abs(inc) < 0.5 * jnp.pi, out, -jnp.inf)  # flat prior on (-90°, 90°)
     return jnp.where(jnp.isfinite(out), out, -jnp.inf)
 
@@ -194,14 +203,14 @@ def _fn(name):
 
         jax = _jax()  # float64 on
 
-        @partial(jax.jit, static_argnames=("ga", "gm", "kind"))
-        def batch(z, mean, chol, a, ga, gm, kind):
+        @partial(jax.jit, static_argnames=("ga", "gm", "kind", "kind_i"))
+        def batch(z, mean, chol, a, ga, gm, kind, kind_i):
             phis = mean[None, :] + z @ chol.T
-            return jax.vmap(lambda ph: _log_post(ph, a, ga, gm, kind))(phis)
+            return jax.vmap(lambda ph: _log_post(ph, a, ga, gm, kind, kind_i))(phis)
 
-        @partial(jax.jit, static_argnames=("ga", "gm", "kind"))
-        def vgh(phi, a, ga, gm, kind):
-            f = lambda ph: -_log_post(ph, a, ga, gm, kind)  # noqa: E731
+        @partial(jax.jit, static_argnames=("ga", "gm", "kind", "kind_i"))
+        def vgh(phi, a, ga, gm, kind, kind_i):
+            f = lambda ph: -_log_post(ph, a, ga, gm, kind, kind_i)  # noqa: E731
             return f(phi), jax.grad(f)(phi), jax.hessian(f)(phi)
 
         _FUNCS.update({"batch": batch, "vgh": vgh})
@@ -228,6 +237,11 @@ class PairProblem:
                              "not one loaded from a file", hint="bayescal fit FILE --sensor both --samples N")
         prior_a, prior_m = pair_priors(prior)
         self.acc, self.mag, self.al, self.kind = acc, cal, al, kind
+        # Averaged static poses carry no motion outliers, and with few of them a Student-t invariant
+        # lets (δ, I) and the accelerometer fit all but a few pairs exactly: σ_i → 0, an unbounded
+        # density (found on a 14-pose session). So the invariant on poses is Gaussian.
+        self.poses_averaged = "intervals" in (cal.extra.get("static") or {})
+        self.kind_i = "gaussian" if self.poses_averaged else kind
         self.prior_nu = float(prior_a.nu)
         self.ga, self.gm = acc.model, cal.model
         self.pa, self.pm = _model.n_params(self.ga), _model.n_params(self.gm)
@@ -267,7 +281,7 @@ class PairProblem:
         return a
 
     def neg_log_post(self, phi):
-        f, g, h = _fn("vgh")(phi, self._args(), self.ga, self.gm, self.kind)
+        f, g, h = _fn("vgh")(phi, self._args(), self.ga, self.gm, self.kind, self.kind_i)
         return float(f), np.asarray(g), np.asarray(h)
 
     def find_mode(self, phi0, max_iter: int = 200):
@@ -278,6 +292,18 @@ class PairProblem:
             raise InputError("the joint posterior is not finite at the least-squares optimum",
                              hint="check the readings, or widen the prior (--prior)")
         return phi
+
+    def check_not_degenerate(self, phi):
+        """Refuse a mode whose noise scale fell to under 1/:data:`COLLAPSE` of the least-squares residual sd:
+        the likelihood there fits the data exactly and the density is (nearly) unbounded, so the walkers
+        would all sit on one point and report sds of 1e-8 as if the data determined everything."""
+        drop = self.start()[-3:] - np.asarray(phi)[-3:]
+        bad = [name for name, d in zip(("accelerometer", "magnetometer", "invariant"), drop) if d > math.log(COLLAPSE)]
+        if bad:
+            hint = "drop --robust, or record more static poses" if self.kind == "student-t" else "record more static poses"
+            raise NotConverged(f"no posterior sampled: the joint posterior is degenerate (its mode puts the "
+                               f"{' and '.join(bad)} noise below 1/{COLLAPSE:g} of the least-squares residual sd: "
+                               f"{self.n_pairs} pairs are fitted exactly); {hint}")
 
     def laplace(self, phi):
         _, _, h = self.neg_log_post(phi)
@@ -418,11 +444,12 @@ def sample_pair(cal, samples: int = 2000, walkers: int | None = None, robust: bo
     phi = prob.find_mode(prob.start())
     if dependence == "auto" and prob.check_dependence(phi):
         phi = prob.find_mode(phi)
+    prob.check_not_degenerate(phi)
     a, ga, gm = prob._args(), prob.ga, prob.gm
     batch = _fn("batch")
 
     def log_prob_half(z, mean_j, chol_j):
-        return batch(z, mean_j, chol_j, a, ga, gm, kind)
+        return batch(z, mean_j, chol_j, a, ga, gm, kind, prob.kind_i)
 
     run = run_ensemble(log_prob_half, phi, prob.laplace(phi), samples, walkers, seed, progress)
     idata = to_datatree(prob, run)
@@ -478,7 +505,8 @@ def summarise(idata, prob, run, method) -> dict:
     names = [f"{s}_{k}" for s in ("accel", "mag") for k in SENSOR_KEYS] + list(ALIGN_KEYS)
     stats = summary_stats(idata, names)
     out = sampler_summary(run)
-    like = {"kind": prob.kind, "nu": float(prob.prior_nu) if prob.kind == "student-t" else None}
+    like = {"kind": prob.kind, "nu": float(prob.prior_nu) if prob.kind == "student-t" else None,
+            "invariant_kind": prob.kind_i}
     for name, p, n in (("accel", prob.prob_a, prob.prob_a.n), ("mag", prob.prob_m, prob.prob_m.n),
                        ("invariant", None, prob.n_pairs)):
         ch = prob.checks.get(name, {})
@@ -548,8 +576,9 @@ def report_lines(cal, post) -> list[str]:
         if b["weight"] < 1:
             notes.append(f"{name}: residuals correlated in time, likelihood weight {b['weight']:.3g} "
                          f"(effective {b['n_eff']:.0f})")
+    inv = "" if lk.get("invariant_kind", lk["kind"]) == lk["kind"] else " (Gaussian: averaged static poses)"
     lines.append(f"  likelihood: {like}, each sensor on its distance to the ellipsoid, the invariant on "
-                 "c_a.(R c_m) + sin I; three noise scales sampled" + ("; " + "; ".join(notes) if notes else ""))
+                 f"c_a.(R c_m) + sin I{inv}; three noise scales sampled" + ("; " + "; ".join(notes) if notes else ""))
     lines.append(f"  accelerometer {_describe_prior(post['prior']['accel'])}")
     lines.append(f"  magnetometer {_describe_prior(post['prior']['mag'])}")
     lines.append(f"  alignment priors: {ALIGN_PRIOR}")

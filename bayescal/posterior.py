@@ -586,7 +586,9 @@ def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress) -> Run
                 mean = tail.mean(axis=0)
             except np.linalg.LinAlgError:
                 pass
-    tau = np.asarray(sampler.get_autocorr_time(tol=0, quiet=True), dtype=float)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a constant coordinate: 0/0, taken as "main" below
+        tau = np.asarray(sampler.get_autocorr_time(tol=0, quiet=True), dtype=float)
     tau = np.where(np.isfinite(tau), tau, main)
     burn = min(int(math.ceil(2 * tau.max())), main // 2)
     thin = max(1, int(0.5 * tau.min()))

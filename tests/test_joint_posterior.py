@@ -202,3 +202,32 @@ def test_real_paired_data_posterior(capsys):
     # the hand-held recording's residuals are correlated: the posterior is at least as wide as the i.i.d. Laplace
     assert dip["sd"] >= 0.6 * al.dip_sd_deg
     assert abs(dip["mean"] - al.dip_deg) <= 4 * dip["sd"]
+
+
+def test_robust_on_static_poses_is_not_degenerate():
+    """A timed session of 14 pauses with --robust: the invariant on averaged poses stays Gaussian (a Student-t
+    invariant on 14 poses collapsed: sd 1e-8 deg, invariant sigma 3e-16), and the posterior sds are Laplace-sized.
+    Tolerance: sd ratio 0.5-2 (measured 0.82-0.90 at 400 steps; r_hat there is about 1.3, so no tighter)."""
+    s = simulate_pair(n=3000, seed=5, pauses=14)
+    cal = fit_pair(s.accel, s.mag, s.t)
+    assert cal.extra["static"]["poses"] == 14
+    sample_pair(cal, 400, robust=True, seed=2, progress=False)
+    al, post = alignment_of(cal), cal.extra["posterior"]
+    assert post["likelihood"]["kind"] == "student-t" and post["likelihood"]["invariant_kind"] == "gaussian"
+    ratio = np.append(np.asarray(post["rotation_perturbation_deg"]["sd"]) / al.rotation_sd_deg,
+                      post["dip_deg"]["sd"] / al.dip_sd_deg)
+    assert np.all((ratio > 0.5) & (ratio < 2.0)), ratio
+    assert 0.1 < post["invariant_sigma"]["mean"] / al.sigma < 10
+
+
+def test_a_degenerate_mode_is_refused(session):
+    """The guard: a mode whose noise scale fell 1000x below the least-squares one is refused, not sampled."""
+    from bayescal.joint_posterior import PairProblem
+
+    cal = fit_pair(session.accel, session.mag)
+    prob = PairProblem(cal, None, "gaussian")
+    phi = prob.start()
+    prob.check_not_degenerate(phi)  # the least-squares point itself is fine
+    phi[-1] -= np.log(1000.0)
+    with pytest.raises(NotConverged, match="degenerate .*invariant noise below 1/100"):
+        prob.check_not_degenerate(phi)
