@@ -186,9 +186,10 @@ def _run_local(files, options, args, workers: int) -> list[dict]:
             import multiprocessing
 
             # spawn, not fork: a forked JAX runtime can deadlock
-            with cf.ProcessPoolExecutor(max_workers=min(workers, len(parts)),
-                                        mp_context=multiprocessing.get_context("spawn")) as pool:
-                futures = {pool.submit(fit_batch, batch, **options): k for k, batch in enumerate(parts)}
+            n_proc = min(workers, len(parts))
+            threads = max(1, (os.cpu_count() or 1) // n_proc)  # the cores shared out: no oversubscription
+            with cf.ProcessPoolExecutor(max_workers=n_proc, mp_context=multiprocessing.get_context("spawn")) as pool:
+                futures = {pool.submit(fit_batch, batch, **options, threads=threads): k for k, batch in enumerate(parts)}
                 for fut in cf.as_completed(futures):
                     k = futures[fut]
                     try:

@@ -191,14 +191,19 @@ def table(rows) -> list[dict]:
 
 def fit_batch(paths, sensor=None, model=None, field=None, limits=None, columns=None,
               skip_bad_rows: bool = False, batch_size: int = BATCH_SIZE, cache: bool = True,
-              ids=None) -> list[dict]:
+              ids=None, threads: int | None = None) -> list[dict]:
     """:func:`fit_many` on ``paths`` returning table rows: the unit of work of a Dask worker.
 
     The worker reads the files, so ``paths`` must be visible to it (absolute paths on a
     shared folder); ``ids`` (default: the paths) name the rows. With ``cache`` JAX's
     persistent compilation cache is on (as for ``bayescal fit``), so a worker process
-    does not compile a batch shape another process compiled before.
+    does not compile a batch shape another process compiled before. ``threads``: the
+    threads this process runs batches on (:data:`THREADS`), for a worker that shares the
+    machine's cores with others.
     """
+    global THREADS
+    if threads is not None:
+        THREADS = max(1, int(threads))
     if cache:
         from .cli_fit import enable_compilation_cache
 
