@@ -67,19 +67,18 @@ MAX_DIP_SD_DEG = 2.0  # a dip with a larger sd is reported undetermined
 # -- rotations (numpy) -----------------------------------------------------------------------
 
 
-def skew(w) -> np.ndarray:
-    w = np.asarray(w, dtype=float)
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-
-
 def rotation_from_vector(w) -> np.ndarray:
-    """``exp([w]×)``: the rotation by ``|w|`` radians about ``w``."""
+    """``exp([w]×)``: the rotation by ``|w|`` radians about ``w``; ``w`` (..., 3) gives (..., 3, 3)."""
     w = np.asarray(w, dtype=float)
-    th = float(np.linalg.norm(w))
-    k = skew(w)
-    if th < 1e-8:
-        return np.eye(3) + k + 0.5 * k @ k
-    return np.eye(3) + np.sin(th) / th * k + (1 - np.cos(th)) / th**2 * k @ k
+    th2 = np.sum(w * w, axis=-1)[..., None, None]
+    k = np.zeros(w.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    k[..., 1, 0], k[..., 2, 0], k[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    small = th2 < 1e-12
+    th = np.sqrt(np.where(small, 1.0, th2))
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
+    return np.eye(3) + a * k + b * (k @ k)
 
 
 def rotation_vector(r) -> np.ndarray:
@@ -99,6 +98,17 @@ def rotation_vector(r) -> np.ndarray:
     if np.dot(v, axis) < 0:
         axis = -axis
     return axis * th
+
+
+def rotation_vectors(r) -> np.ndarray:
+    """:func:`rotation_vector` of many rotations ``r`` (..., 3, 3) at once, for angles well below 180°
+    (posterior draws about a least-squares rotation)."""
+    r = np.asarray(r, dtype=float)
+    th = np.arccos(np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
+    v = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], axis=-1) / 2.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f = np.where(th < 1e-6, 1.0, th / np.sin(th))
+    return v * f[..., None]
 
 
 def nearest_rotation(w) -> np.ndarray:

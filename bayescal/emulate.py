@@ -48,6 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .align import rotation_from_vector
+
 GRAVITY = np.array([0.0, 0.0, 1.0])  # specific force at rest points up
 DIP_DEG = 60.0
 ACCEL_UNITS_PER_SIM_COUNT = 1 / 16384  # simulate's accelerometer counts -> g
@@ -66,18 +68,6 @@ def rescale_truth(truth: dict, factor: float) -> dict:
     theta = _model.theta_from(off, mat, truth["model"])
     d = _model.derived(theta, truth["model"], np)
     return {**{k: np.asarray(v) for k, v in d.items()}, "theta": np.asarray(theta), "model": truth["model"]}
-
-
-def _skew(w):
-    return np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
-
-
-def _expm_so3(w):
-    th = np.linalg.norm(w)
-    if th < 1e-12:
-        return np.eye(3) + _skew(w)
-    k = _skew(w / th)
-    return np.eye(3) + np.sin(th) * k + (1 - np.cos(th)) * (k @ k)
 
 
 class HandMotion:
@@ -100,7 +90,7 @@ class HandMotion:
         """Advance by ``dt``; returns (R, body rate in rad/s)."""
         a = np.exp(-dt / self.tau)
         self.omega = a * self.omega + np.sqrt(1 - a * a) * self.rng.normal(0, self.sd, 3)
-        self.R = self.R @ _expm_so3(self.omega * dt)
+        self.R = self.R @ rotation_from_vector(self.omega * dt)
         self.steps += 1
         if self.steps % 1000 == 0:  # keep R a rotation
             u, _, vt = np.linalg.svd(self.R)

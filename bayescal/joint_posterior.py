@@ -94,6 +94,7 @@ from functools import partial
 import numpy as np
 
 from . import model as _model
+from .align import rotation_from_vector, rotation_vectors
 from .errors import InputError, NotConverged
 
 COLLAPSE = 100.0  # a mode noise scale this many times below the least-squares one: degenerate (check_not_degenerate)
@@ -334,8 +335,6 @@ class PairProblem:
         q, pval = ljung_box(e, LJUNG_BOX_LAGS)
         out = {"applied": False, "weight": 1.0, "ljung_box_q": q, "ljung_box_p": pval}
         if pval < ALPHA and n >= 20:
-            from .align import rotation_from_vector
-
             ca = _model.apply(a["qa"][:n], th_a[:3], _model.matrix(th_a, self.ga, np))
             cm = _model.apply(a["qm"][:n], th_m[:3], _model.matrix(th_m, self.gm, np))
             ca /= np.linalg.norm(ca, axis=1, keepdims=True)
@@ -371,7 +370,7 @@ class PairProblem:
         pa, pm = self.pa, self.pm
         phis = np.asarray(phis)
         delta = phis[..., pa + pm:pa + pm + 3]
-        rot = rotations(delta) @ np.asarray(self.al.rotation)
+        rot = rotation_from_vector(delta) @ np.asarray(self.al.rotation)
         out["rotation_perturbation_deg"] = np.degrees(delta)
         out["rotation"] = rot
         out["rotation_vector_deg"] = np.degrees(rotation_vectors(rot))
@@ -379,31 +378,6 @@ class PairProblem:
         out["mag_matrix_in_accel_frame"] = rot @ out["mag_matrix"]
         out["invariant_sigma"] = np.exp(phis[..., pa + pm + 6])
         return out
-
-
-def rotations(w) -> np.ndarray:
-    """``exp([w]×)`` for rotation vectors ``w`` (..., 3), radians (vectorised :func:`bayescal.align.rotation_from_vector`)."""
-    w = np.asarray(w, dtype=float)
-    th2 = np.sum(w * w, axis=-1)[..., None, None]
-    k = np.zeros(w.shape[:-1] + (3, 3))
-    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
-    k[..., 1, 0], k[..., 2, 0], k[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
-    small = th2 < 1e-12
-    th = np.sqrt(np.where(small, 1.0, th2))
-    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / np.where(small, 1.0, th2))
-    return np.eye(3) + a * k + b * (k @ k)
-
-
-def rotation_vectors(r) -> np.ndarray:
-    """``log R`` (..., 3) in radians for rotations well below 180° (vectorised :func:`bayescal.align.rotation_vector`)."""
-    r = np.asarray(r, dtype=float)
-    c = np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    th = np.arccos(c)
-    v = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], axis=-1) / 2.0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        f = np.where(th < 1e-6, 1.0, th / np.sin(th))
-    return v * f[..., None]
 
 
 # ---------------------------------------------------------------------------

@@ -173,3 +173,19 @@ def test_never_tilted_board_is_reported_not_invented():
     assert np.isinf(al.rotation_sd_deg[2]) and np.all(np.isfinite(al.rotation_sd_deg[:2]))
     back = Alignment.from_json(al.to_json())
     assert np.isinf(back.rotation_sd_deg[2])
+
+
+def test_batched_rotations_match_scipy():
+    """rotation_from_vector and rotation_vectors on stacks (posterior draws) against scipy's Rotation."""
+    from scipy.spatial.transform import Rotation
+
+    from bayescal.align import rotation_vectors
+
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=(20, 3)) * 0.3
+    w[0] = 0.0
+    w[1] = 1e-9  # the small-angle series
+    r = rotation_from_vector(w)
+    np.testing.assert_allclose(r, Rotation.from_rotvec(w).as_matrix(), atol=1e-14)
+    np.testing.assert_allclose(rotation_from_vector(w[5]), r[5], atol=0)
+    np.testing.assert_allclose(rotation_vectors(r), Rotation.from_matrix(r).as_rotvec(), atol=1e-10)

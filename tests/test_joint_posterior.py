@@ -18,7 +18,7 @@ from bayescal.calibration import Calibration
 from bayescal.cli import main
 from bayescal.errors import InputError, NotConverged
 from bayescal.joint import accel_of, alignment_of, fit_pair
-from bayescal.joint_posterior import pair_priors, rotation_vectors, rotations, sample_pair
+from bayescal.joint_posterior import pair_priors, sample_pair
 from bayescal.simulate_pair import simulate_pair
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "ckexplorer-accmag" / "acc_mag_log.csv"
@@ -105,18 +105,6 @@ def test_posterior_keys_values_and_sensor_summaries(session, sampled):
     assert "posterior" in data["accel"]
     back = Calibration.from_json(data)
     np.testing.assert_allclose(alignment_of(back).rotation, alignment_of(cal).rotation)
-
-
-def test_rotation_helpers_match_numpy_versions():
-    from bayescal.align import rotation_from_vector
-
-    rng = np.random.default_rng(0)
-    w = rng.normal(size=(20, 3)) * 0.3
-    w[0] = 0.0
-    r = rotations(w)
-    for k in range(len(w)):
-        np.testing.assert_allclose(r[k], rotation_from_vector(w[k]), atol=1e-12)
-        np.testing.assert_allclose(rotation_vectors(r[k]), rotation_vector(r[k]), atol=1e-10)
 
 
 def test_pair_priors_tables_and_shared_settings(tmp_path):
