@@ -51,9 +51,8 @@ def sessions(n_sensors: int, n_points: int):
 def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, batch_size: int,
           straggler_sensors: int = 192) -> dict:
     import jax
-    import jax.numpy as jnp
 
-    from bayescal import fleet, fit, model, nlls, ols
+    from bayescal import fleet, fit, nlls
     from bayescal.fitting import DEFAULT_MODEL
 
     from .speed import scipy_fit
@@ -124,7 +123,6 @@ def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, 
     xs = np.array(xs)
     out["scipy_vs_batched_maxrel"] = float(np.max(np.abs(xs - theta_batched[:scipy_sensors])
                                                   / np.maximum(np.abs(theta_batched[:scipy_sensors]), 1.0)))
-    del jnp, model, ols
     out.update(stragglers(batch_size, n_sensors=straggler_sensors, n_runoff=max(1, straggler_sensors // 24)))
     return out
 
