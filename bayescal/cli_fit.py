@@ -22,6 +22,9 @@ def register(sub) -> None:
     p.add_argument("--skip-bad-rows", action="store_true", help="skip and count rows that cannot be parsed")
     p.add_argument("--out", default=None, help="write the calibration JSON here (atomically)")
     p.add_argument("--json", action="store_true", help="print the calibration JSON to stdout instead of the table")
+    p.add_argument("--residual", default="geometric", choices=("geometric", "radial"),
+                   help="geometric (default): the posterior mode of each reading's distance to the ellipsoid, "
+                        "honest on partial coverage; radial: least squares of |A(r-b)|-F, the paper's comparison")
     p.add_argument("--plot", default=None, metavar="PNG",
                    help="also write a summary figure (clouds before/after, residual histogram) as a PNG")
     from .cli_joint import add_fit_arguments
@@ -112,8 +115,15 @@ def run_fit(args) -> int:
     from .fitting import fit
 
     same_rows = data is readings.data(sensor)  # static poses are means: their rows have no line
+    dip = extra.get("reference", {}).get("model", {}).get("inclination_deg") if sensor == "mag" else None
+    if posterior_options and args.residual == "radial":
+        from .errors import InputError
+
+        raise InputError("--samples samples the geometric likelihood; --residual radial is the point fit only",
+                         hint="drop --residual radial, or drop --samples")
     cal = fit(data, sensor=sensor, model=args.model, field=field, source=args.file,
-              lines=readings.lines if same_rows else None, rails=readings.rails(sensor), **posterior_options)
+              lines=readings.lines if same_rows else None, rails=readings.rails(sensor), residual=args.residual,
+              dip_deg=dip, **posterior_options)
     if unit:
         cal.field_unit = unit
     lines = extra.pop("_report_lines", []) + cal.extra.get("_report_lines", [])  # static poses, then the posterior
@@ -122,18 +132,19 @@ def run_fit(args) -> int:
         cal.extra["_report_lines"] = lines
     if readings.skipped:
         cal.quality["skipped_rows"] = readings.skipped
-    written = bool(args.out) and (cal.converged or "posterior" in cal.extra)  # never a calibration that ran off
+    refused = cal.quality.get("verdict") == "redo" or not cal.converged
+    written = bool(args.out) and not refused  # never a calibration that cannot be trusted
     if written:
         cal.save(args.out)
     if args.plot:
         from .plots import summary_figure
 
         summary_figure(data, cal, source=Path(args.file).name, path=args.plot)
-    if args.json:
+    if args.json and not refused:
         print(json.dumps(cal.to_json(), indent=2))
-    else:
-        print(f"{args.file}: {readings.n} readings" + (f" ({readings.skipped} bad rows skipped)" if readings.skipped else ""))
+    elif not args.json:
         print(cal.summary())
+        print(f"{args.file}: {readings.n} readings" + (f" ({readings.skipped} bad rows skipped)" if readings.skipped else ""))
         if written:
             print(f"calibration written to {args.out}")
         if args.plot:
@@ -142,16 +153,21 @@ def run_fit(args) -> int:
 
     for note in notes(cal.quality, cal.n, warnings_only=True):
         print(f"bayescal fit: warning: {args.file}: {note}", file=sys.stderr)
-    if not cal.converged:
-        print(f"bayescal fit: error: {args.file}: the fit did not converge"
-              + (f" ({', '.join(cal.undetermined)} undetermined)" if cal.undetermined else "")
-              + (f"; no calibration written to {args.out}" if args.out and not written else "")
-              + "; record more orientations", file=sys.stderr)
-        return 1
-    if cal.undetermined:
+    if refused:
         from .quality import advice
 
-        print(f"bayescal fit: warning: {args.file}: {advice(cal.undetermined)}", file=sys.stderr)
+        reasons = [r for r in cal.quality.get("reasons", []) if "prior" not in r and "coverage" not in r] or ["the fit did not converge"]
+        hint = advice(cal.undetermined, cal.quality.get("held_by_prior", []), cal.quality.get("coverage")) or \
+            "record more orientations"
+        print(f"bayescal fit: error: {args.file}: no calibration ({'; '.join(reasons)})"
+              + (f"; nothing written to {args.out}" if args.out else "") + f"; {hint}", file=sys.stderr)
+        return 1
+    if cal.undetermined or cal.quality.get("held_by_prior"):
+        from .quality import advice
+
+        print(f"bayescal fit: warning: {args.file}: "
+              f"{advice(cal.undetermined, cal.quality.get('held_by_prior', []), cal.quality.get('coverage'))}",
+              file=sys.stderr)
     return 0
 
 

@@ -28,3 +28,12 @@ class NotConverged(BayescalError):
     """The fit did not converge; the message says what was tried and what to do."""
 
     exit_code = 1
+
+
+class CannotCalibrate(InputError):
+    """The readings cannot give a calibration (a still or stuck board, too little of the sphere for the noise).
+
+    Exit code 1, like a fit that did not converge: no calibration file is written. It names the file
+    and says what to do, as an :class:`InputError` does."""
+
+    exit_code = 1

@@ -18,23 +18,36 @@ UNDETERMINED_SCALE = 0.05  # scale sd as a fraction of the scale
 UNDETERMINED_COUPLING = 0.05  # misalignment sd (dimensionless, ≈ radians)
 
 
+RESIDUALS = ("geometric", "radial")
+
+
 def fit(readings, sensor: str = "accel", model: str | None = None, field: float | None = None, *,
         source=None, raise_on_failure: bool = False, samples: int | None = None, lines=None,
-        rails=INT16_RAILS, max_rows: int | None = FIT_MAX_ROWS, **posterior_options) -> Calibration:
+        rails=INT16_RAILS, max_rows: int | None = FIT_MAX_ROWS, residual: str = "geometric", prior=None,
+        dip_deg: float | None = None, seed: int = 0, **posterior_options) -> Calibration:
     """Calibrate one sensor from raw ``readings`` (n×3).
 
     ``model`` is the gauge (``triangular`` default for an accelerometer,
     ``symmetric`` for a magnetometer, ``diagonal`` for the paper's model);
     ``field`` the magnitude the calibrated readings should have (1 g or 1
-    normalised unit by default). The solve starts from the paper's OLS, the
-    general algebraic fit (the fallback when the paper's start does not converge)
-    and a sphere fit, and keeps the converged solution of least cost: under
-    partial coverage the answer depends on the start. ``source`` names the data in error messages. With
-    ``raise_on_failure`` a fit that did not converge raises
-    :class:`~bayescal.errors.NotConverged`; otherwise ``converged`` is False.
+    normalised unit by default).
 
-    ``samples=N`` also samples the posterior (see :mod:`bayescal.posterior`);
-    further keyword arguments go to it.
+    ``residual="geometric"`` (the default) is the posterior mode of the distance of each reading
+    to the ellipsoid under the weakly informative priors (``prior``: :mod:`bayescal.priors`), with
+    a checked Laplace covariance (:mod:`bayescal.pointfit`). ``residual="radial"`` is the least
+    squares of ``|A(r − b)| − F`` that most tools use, for the paper's comparison: biased under
+    partial coverage, where it runs off. Either way the solve starts from the paper's OLS, the
+    general algebraic fit and a sphere fit.
+
+    Every calibration gets ``quality["verdict"]`` (``good``, ``limited`` or ``redo``) and
+    ``quality["reasons"]`` (:mod:`bayescal.verdict`); a magnetometer also gets
+    ``quality["heading_error_deg"]`` (the 95 % bound for a level compass at ``dip_deg``, default
+    60°). Readings that show no ellipsoid (a still or stuck board) raise
+    :class:`~bayescal.errors.CannotCalibrate`. ``source`` names the data in error messages. With
+    ``raise_on_failure`` a fit that did not converge raises :class:`~bayescal.errors.NotConverged`.
+
+    ``samples=N`` also samples the posterior (see :mod:`bayescal.posterior`); further keyword
+    arguments go to it.
 
     Before the fit, :func:`bayescal.clean.clean` drops readings at the ADC
     ``rails`` (±32767, −32768 counts by default; ``rails=None`` keeps them),
@@ -46,6 +59,8 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
 
     if sensor not in SENSORS:
         raise InputError(f"unknown sensor {sensor!r}", hint="choose --sensor accel or mag")
+    if residual not in RESIDUALS:
+        raise ValueError(f"unknown residual {residual!r}: choose one of {', '.join(RESIDUALS)}")
     gauge = _model.check_gauge(model or DEFAULT_MODEL[sensor])
     field = 1.0 if field is None else float(field)
     if not np.isfinite(field) or field <= 0:
@@ -53,27 +68,136 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
     from .clean import clean
 
     r, cleaning = clean(readings, source=source, lines=lines, rails=rails, max_rows=max_rows)
-
-    norm = nlls.Normaliser.of(r, field)
-    tried = []
-    for name, start in _starts(r, field, gauge, ols):
-        tried.append(nlls.solve(r, field, gauge, start, start=name, norm=norm))
-    best = best_solve(tried, source)
-    if not best.converged and raise_on_failure:
-        raise NotConverged(f"the fit did not converge from any start ({', '.join(s.start for s in tried)})",)
-
-    continued = None
-    if not best.converged:  # is it running off? continue once and see what moves
-        continued = nlls.solve(r, field, gauge, best.theta, start="continued", norm=norm)
-    cov, sigma = nlls.laplace(best.theta, r, field, gauge, norm=norm)
-    cal = calibration_from(r, sensor, gauge, field, tried, best, cov, sigma, continued=continued, cleaning=cleaning)
-    if samples:
+    check_structure(r, source)
+    if residual == "geometric":
+        cal = _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, source)
+        if not cal.converged and raise_on_failure:
+            raise NotConverged(f"the fit did not converge ({cal.steps} steps from the {cal.quality.get('start')} start)")
+    else:
+        norm = nlls.Normaliser.of(r, field)
+        tried = []
+        for name, start in closed_form_starts(r, field, gauge, ols):
+            tried.append(nlls.solve(r, field, gauge, start, start=name, norm=norm))
+        best = best_solve(tried, source)
+        if not best.converged and raise_on_failure:
+            raise NotConverged(f"the fit did not converge from any start ({', '.join(s.start for s in tried)})",)
+        continued = None
+        if not best.converged:  # is it running off? continue once and see what moves
+            continued = nlls.solve(r, field, gauge, best.theta, start="continued", norm=norm)
+        cov, sigma = nlls.laplace(best.theta, r, field, gauge, norm=norm)
+        cal = calibration_from(r, sensor, gauge, field, tried, best, cov, sigma, continued=continued, cleaning=cleaning)
+        cal.extra["objective"] = {"residual": "radial", "estimate": "least squares", "prior": None}
+        add_verdict(cal, r, dip_deg=dip_deg)
+    if samples and cal.quality.get("verdict") == "redo":  # nothing worth sampling: the point fit says why
+        cal.extra["_report_lines"] = cal.extra.get("_report_lines", []) + [
+            "", "  posterior: not sampled (the verdict is redo: see the reasons above)"]
+    elif samples:
         from .posterior import sample
 
-        sample(cal, r, samples=samples, **posterior_options)
+        sample(cal, r, samples=samples, prior=prior, seed=seed, **posterior_options)
+        add_verdict(cal, r, dip_deg=dip_deg)
     elif posterior_options:
         raise TypeError(f"unexpected options without samples=: {', '.join(posterior_options)}")
     return cal
+
+
+def check_structure(r, source=None) -> None:
+    """Refuse readings that show no ellipsoid: a still or stuck board (:func:`bayescal.verdict.ellipsoid_structure`)."""
+    from .errors import CannotCalibrate
+    from .verdict import STILL_MAX, ellipsoid_structure
+
+    s = ellipsoid_structure(r)
+    if not s <= STILL_MAX:
+        raise CannotCalibrate(
+            f"the readings show no ellipsoid (structure {s:.2f} > {STILL_MAX:g}): the board did not move, or moved "
+            "too little for its noise", path=source,
+            hint="turn the board through many orientations while recording; a board that cannot be turned needs "
+                 "a prior (--prior with nominal_scale) or the paper's diagonal model (--model diagonal)")
+
+
+def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, source) -> Calibration:
+    from . import quality
+    from .pointfit import fit_map
+
+    m = fit_map(r, field, gauge, sensor, prior=prior, seed=seed)
+    theta = m.theta
+    values = {k: np.asarray(v) for k, v in _model.derived(theta, gauge, np).items()}
+    if m.draws is not None:  # the Laplace approximation failed its check: sds from the short emcee run
+        from .posterior import derived_batch
+
+        dd = derived_batch(m.draws, gauge)
+        unc = {k: np.std(dd[k], axis=0) for k in ("offset", "scale", "misalignment", "matrix")}
+    else:
+        unc = derived_uncertainty(theta, m.cov, gauge)
+    undetermined = quality.undetermined(values, unc, gauge)
+    calibrated = _model.apply(r, values["offset"], values["matrix"])
+    q = quality.report(r, calibrated, field)
+    q["starts"] = m.starts
+    q["start"] = m.start
+    q.update(cleaning or {})
+    q["laplace_check"] = {"pareto_k": m.pareto_k, "threshold": 0.7, "escalated": m.escalated}
+    q["prior_share"] = m.prior_share
+    q["held_by_prior"] = m.held
+    q["likelihood"] = {"weight": float(m.checks.get("weight", 1.0)), "n_eff": float(m.checks.get("weight", 1.0) * len(r)),
+                       "discrepancy_sd": float(m.checks.get("discrepancy_sd", 0.0)),
+                       "checks": {k: v for k, v in m.checks.items() if k not in ("weight", "discrepancy_sd")}}
+    cal = Calibration(
+        sensor=sensor, model=gauge, field=field, uncertainty=unc, quality=q, converged=m.converged,
+        steps=m.steps, sigma=m.sigma, n=len(r), undetermined=undetermined, theta=theta, cov=m.cov,
+        field_unit=FIELD_UNITS.get(sensor, ""), **values,
+    )
+    cal.extra["objective"] = {"residual": "geometric", "estimate": "posterior mode (MAP)", "prior": m.prior}
+    add_verdict(cal, r, dip_deg=dip_deg, draws=m.draws)
+    return cal
+
+
+def add_verdict(cal: Calibration, r, dip_deg: float | None = None, draws=None) -> None:
+    """Fill ``quality`` with the predicted field error, the heading bound (magnetometer), MotionCal's
+    metrics, the sample-to-sample noise and the verdict with its reasons (:mod:`bayescal.verdict`)."""
+    from . import verdict as _verdict
+    from .motioncal_metrics import metrics
+
+    q = cal.quality
+    post = cal.extra.get("posterior")
+    theta = np.asarray(cal.theta, dtype=float)
+    cov = np.asarray(cal.cov, dtype=float) if cal.cov is not None else None
+    held = list(q.get("held_by_prior", []))
+    if post and "_idata" in cal.extra:  # sampled: the posterior's draws decide
+        draws = _theta_draws(cal)
+        held = sorted(set(held) | set(post.get("from_prior", [])), key=held.index if False else str)
+    if draws is not None:
+        fe = _verdict.predicted_field_error(theta, None, cal.model, cal.field, draws=draws)
+    else:
+        fe = _verdict.predicted_field_error(theta, cov, cal.model, cal.field) if cov is not None else float("inf")
+    q["field_error_percent"] = fe
+    noise, ordered = _verdict.sample_noise(r)
+    k = float(np.mean(np.abs(cal.scale)))
+    noise_fraction = noise / k / cal.field if ordered and k > 0 else None
+    q["sample_noise_percent"] = None if noise_fraction is None else 100 * noise_fraction
+    heading = None
+    if cal.sensor == "mag":
+        from .heading_bound import heading_error_deg, heading_error_from_draws
+
+        dip = 60.0 if dip_deg is None else float(dip_deg)
+        if draws is not None:
+            heading = heading_error_from_draws(draws, theta, cal.model, cal.field, dip)
+        elif cov is not None:
+            heading = heading_error_deg(theta, cov, cal.model, cal.field, dip)
+        q["heading_error_deg"] = heading
+        q["heading_dip_deg"] = dip
+    q["motioncal"] = metrics(cal.apply(r), cal.field)
+    v, reasons = _verdict.judge(converged=cal.converged, sigma_fraction=cal.sigma / cal.field,
+                                noise_fraction=noise_fraction, field_error=fe, held=held,
+                                undetermined=list(cal.undetermined), coverage=q.get("coverage"), heading_deg=heading)
+    q["verdict"], q["reasons"] = v, reasons
+
+
+def _theta_draws(cal) -> np.ndarray:
+    """θ draws (sensor units) from a sampled calibration's DataTree."""
+    post = cal.extra["_idata"]["posterior"]
+    off = np.asarray(post["offset"].values).reshape(-1, 3)
+    mat = np.asarray(post["matrix"].values).reshape(-1, 3, 3)
+    return np.stack([_model.theta_from(o, a, cal.model) for o, a in zip(off, mat)])
 
 
 def best_solve(tried: list, source=None):
@@ -181,7 +305,7 @@ def uncertainty_from_jacobian(g, cov, gauge: str) -> dict:
     return out
 
 
-def _starts(r, field, gauge, ols):
+def closed_form_starts(r, field, gauge, ols):
     """Starting points in the order tried: the paper's OLS, the algebraic fit, a sphere."""
     try:
         b, a = ols.paper_ols(r, field)

@@ -437,6 +437,13 @@ class Problem:
             out.append(self.to_phi(th, max(sigma, 1e-6 * self.field)))
         return out
 
+    def log_post_whitened(self, z, mean, chol) -> np.ndarray:
+        """The log posterior at ``phi = mean + chol z`` for each row of ``z`` (one compiled call per shape)."""
+        import jax.numpy as jnp
+
+        return np.asarray(_fn("batch")(jnp.asarray(z), jnp.asarray(mean), jnp.asarray(chol), self.args, self.gauge,
+                                       self.kind))
+
     def neg_log_post(self, phi):
         f, g, h = _fn("vgh")(phi, self.args, self.gauge, self.kind)
         return float(f), np.asarray(g), np.asarray(h)
@@ -1166,7 +1173,8 @@ def add_arguments(p) -> None:
     g.add_argument("--robust", action="store_true",
                    help="Student-t likelihood (nu 4) instead of Gaussian: for outliers such as motion")
     g.add_argument("--prior", default=None, metavar="FILE",
-                   help="TOML or JSON prior settings (nominal_scale, scale_sd, coupling_sd, offset_sd, gain_sd, nu)")
+                   help="TOML or JSON prior settings (nominal_scale, scale_sd, coupling_sd, offset_sd, gain_sd, nu); "
+                        "they shape the point fit (the posterior mode) too")
     g.add_argument("--chain", default=None, metavar="FILE", help="save the posterior draws as netCDF (ArviZ DataTree)")
     g.add_argument("--seed", type=int, default=0, help="random seed of the sampler (default 0)")
     g.add_argument("--quiet", action="store_true", help="no progress bar (none either when stdout is not a terminal)")
@@ -1176,12 +1184,13 @@ def options_from_args(args) -> dict:
     """Keyword arguments for ``bayescal.fit`` from the parsed options: ``{}`` without ``--samples``."""
     samples = getattr(args, "samples", None)
     if samples is None:
-        for flag in ("walkers", "prior", "chain"):
+        for flag in ("walkers", "chain"):
             if getattr(args, flag, None) is not None:
                 raise InputError(f"--{flag} needs --samples N", hint="add --samples 2000, for example")
         if getattr(args, "robust", False):
             raise InputError("--robust needs --samples N", hint="add --samples 2000, for example")
-        return {}
+        if getattr(args, "prior", None) is None:
+            return {}
     if args.chain:
         from .calibration import check_output
 
@@ -1198,6 +1207,8 @@ def options_from_args(args) -> dict:
             from .priors import prior_for
 
             prior_for("accel", args.prior)  # read and check the file now, before the fit
+    if samples is None:  # the priors of the point fit (the MAP estimate) only
+        return {"prior": args.prior}
     return {
         "samples": _check_int(samples, "samples", 20), "walkers": args.walkers, "robust": bool(args.robust),
         "prior": args.prior, "seed": args.seed, "chain": args.chain,

@@ -15,18 +15,18 @@ def residual_percent(calibrated, field: float) -> float:
 
 def report(raw, calibrated, field: float) -> dict:
     """``residual_percent`` after calibration, ``residual_percent_raw`` of the raw cloud about its best sphere,
-    and the fraction of the sphere of directions covered."""
+    and the fraction of the sphere of directions covered, counted on the raw cloud's own spheres
+    (:func:`bayescal.coverage.session_coverage`): it does not depend on the fit it judges, and it never
+    decreases as readings are added."""
     from .ols import sphere_residual_percent
 
     out = {
         "residual_percent": residual_percent(calibrated, field),
         "residual_percent_raw": sphere_residual_percent(raw),
     }
-    try:
-        from .coverage import coverage
-    except ImportError:  # pragma: no cover - coverage arrives with the serial work
-        return out
-    out["coverage"] = float(coverage(calibrated, center=np.zeros(3)))
+    from .coverage import session_coverage
+
+    out["coverage"] = float(session_coverage(raw))
     return out
 
 
@@ -63,11 +63,20 @@ def undetermined(values: dict, unc: dict, gauge: str, drift: dict | None = None)
     return names
 
 
-def advice(names: list[str]) -> str:
-    """What to do when parameters are undetermined, in one sentence."""
+def advice(names: list[str], held: list[str] = (), coverage: float | None = None) -> str:
+    """What to do when parameters are undetermined or held by the prior, in one sentence.
+
+    With most of the sphere covered, turn the sensor over; with little of it (a board that cannot be
+    turned over), the way out is information from elsewhere: a prior, the paper's diagonal model, or
+    the posterior."""
+    names = list(dict.fromkeys([*held, *names]))
     if not names:
         return ""
     axes = sorted({n[0] for n in names if n[1] == "-"}) or list("xyz")
     point = " and ".join(a.upper() for a in axes)
+    if coverage is not None and coverage < 0.3:
+        return (f"the data does not determine {', '.join(names)}: if the board can be turned, record more orientations; "
+                "if it cannot, give the datasheet sensitivity (--prior with nominal_scale), fit the paper's diagonal "
+                "model (--model diagonal), or run --samples N for intervals that say what the data leave open")
     return (f"the data does not determine {', '.join(names)}: record more orientations, "
             f"pointing the {point} axis both along and against the field (turn the sensor over)")

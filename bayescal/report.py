@@ -12,10 +12,24 @@ def _pm(v, sd, width=12):
     return f"{v:>{width}.6g} ± {sd_txt}"
 
 
+def verdict_lines(cal) -> list[str]:
+    """``verdict: …`` (with the heading bound of a magnetometer), then one line per reason."""
+    q = cal.quality
+    v = q.get("verdict")
+    if v is None:
+        return []
+    head = f"verdict: {v}"
+    hd = q.get("heading_error_deg")
+    if cal.sensor == "mag" and hd is not None:
+        bound = "undetermined" if not np.isfinite(hd) else f"{hd:.2f} deg"
+        head += f"  (heading error from the calibration's uncertainty: {bound} at 95 %, level, dip {q.get('heading_dip_deg', 60):g} deg)"
+    return [head] + [f"  - {reason}" for reason in q.get("reasons", [])]
+
+
 def summary(cal) -> str:
     u = cal.uncertainty
     unit = f" {cal.field_unit}" if cal.field_unit else ""
-    lines = [
+    lines = verdict_lines(cal) + [
         f"bayescal calibration: {cal.sensor}, model {cal.model}, field {cal.field:g}{unit}, n = {cal.n}",
         "  c = A (r - b),  A = M · diag(1/k)",
         "",
@@ -40,12 +54,34 @@ def summary(cal) -> str:
                  f"  ->  calibrated {q.get('residual_percent', float('nan')):.3f} %")
     if "coverage" in q:
         lines.append(f"  coverage of the sphere of directions: {100 * q['coverage']:.0f} %")
+    if "field_error_percent" in q:
+        fe = q["field_error_percent"]
+        lines.append("  field error over the whole sphere from the calibration's uncertainty (1 sd, RMS): "
+                     + ("undetermined" if not np.isfinite(fe) else f"{fe:.3g} %"))
+    if "motioncal" in q:
+        m = q["motioncal"]
+        lines.append(f"  MotionCal's figures: gaps {m['gaps']:.1f} %, variance {m['variance']:.2f} %, "
+                     f"wobble {m['wobble']:.2f} %, fit error {m['fit_error']:.2f} %")
     lines.append(f"  noise sigma: {cal.sigma:.4g}{unit}")
+    obj = cal.extra.get("objective")
+    if obj:
+        lines.append(f"  estimate: {obj['estimate']} of the {obj['residual']} residual"
+                     + (" under the weakly informative priors" if obj.get("prior") else ""))
+    lc = q.get("laplace_check")
+    if lc and np.isfinite(lc.get("pareto_k", np.nan)):
+        esc = lc.get("escalated")
+        lines.append(f"  Laplace check: Pareto k {lc['pareto_k']:.2f}"
+                     + (f" > {lc['threshold']:g}: standard errors from a short emcee run ({esc['walkers']} walkers x "
+                        f"{esc['steps']} steps); use --samples N for a full posterior" if esc else
+                        f" <= {lc['threshold']:g}: the Laplace standard errors hold"))
+    if q.get("likelihood", {}).get("weight", 1.0) < 1:
+        lk = q["likelihood"]
+        lines.append(f"  residuals correlated in time: standard errors use {lk['n_eff']:.0f} effective readings of {cal.n}")
     lines.append(f"  converged: {'yes' if cal.converged else 'NO'} ({cal.steps} steps, start: {q.get('start', '?')})")
-    if cal.undetermined:
+    if cal.undetermined or q.get("held_by_prior"):
         from .quality import advice
 
-        lines.append(f"  WARNING: {advice(cal.undetermined)}")
+        lines.append(f"  WARNING: {advice(cal.undetermined, q.get('held_by_prior', []), q.get('coverage'))}")
     from .clean import notes
 
     lines.extend(f"  note: {note}" for note in notes(q, cal.n))  # saturated rows dropped, thinning, repeats

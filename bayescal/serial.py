@@ -385,11 +385,17 @@ class Summary:
 
 
 class _CoverageTracker:
-    """Directions of each sensor seen so far, thinned to keep the live update cheap."""
+    """The live coverage of each sensor: :class:`~bayescal.coverage.SessionCoverage` of its readings so far.
 
-    LIMIT = 40000
+    That figure never decreases as rows arrive (it does not refit one centre to everything
+    seen, which made the old figure fall while the board was turned), and it is the same
+    as :func:`~bayescal.coverage.session_coverage` of the recorded rows. Each update costs
+    the new rows plus, once per block, a small sphere fit.
+    """
 
     def __init__(self, columns: list[str], sensor: str | None):
+        from .coverage import SessionCoverage
+
         want = {"accel": ["accel", "xyz"], "mag": ["mag", "xyz"], "both": ["accel", "mag"],
                 None: ["accel", "mag", "xyz"]}[sensor]
         self.index = {}
@@ -399,31 +405,30 @@ class _CoverageTracker:
                     continue
                 label = key if key != "xyz" else (sensor if sensor in ("accel", "mag") else "xyz")
                 self.index[label] = [columns.index(c) for c in TRIPLES[key]]
-        self.data = {k: [] for k in self.index}
-        self.stride = 1
-        self._seen = 0
+        self.sessions = {k: SessionCoverage() for k in self.index}
+        self._finite = {k: 0 for k in self.index}  # finite rows, and their range (a missing sensor prints zeros)
+        self._lo = {k: None for k in self.index}
+        self._hi = {k: None for k in self.index}
 
     def add(self, rows):
-        for _, f in rows:
-            self._seen += 1
-            if self._seen % self.stride:
-                continue
-            for k, idx in self.index.items():
-                self.data[k].append([float(f[i]) for i in idx])
-        if any(len(v) > self.LIMIT for v in self.data.values()):
-            self.stride *= 2
-            for k in self.data:
-                self.data[k] = self.data[k][::2]
+        if not rows:
+            return
+        for k, idx in self.index.items():
+            a = np.array([[float(f[i]) for i in idx] for _, f in rows], dtype=float).reshape(-1, 3)
+            fin = a[np.all(np.isfinite(a), axis=1)]
+            if len(fin):
+                lo, hi = fin.min(axis=0), fin.max(axis=0)
+                self._lo[k] = lo if self._lo[k] is None else np.minimum(self._lo[k], lo)
+                self._hi[k] = hi if self._hi[k] is None else np.maximum(self._hi[k], hi)
+                self._finite[k] += len(fin)
+            self.sessions[k].add(fin)
 
     def coverage(self) -> dict:
-        from .coverage import coverage
-
         out = {}
-        for k, v in self.data.items():
-            a = np.asarray(v, dtype=float).reshape(-1, 3)
-            if len(a) and np.ptp(a, axis=0).max() == 0 and len(a) > 10:
+        for k, sc in self.sessions.items():
+            if self._finite[k] > 10 and np.all(self._hi[k] == self._lo[k]):
                 continue  # a sensor that is not there prints zeros
-            out[k] = coverage(a) if len(a) else 0.0
+            out[k] = sc.coverage()
         return out
 
 

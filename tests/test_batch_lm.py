@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bayescal import batch_lm, model, nlls, simulate as sim
-from bayescal.fitting import _starts
+from bayescal.fitting import closed_form_starts as _starts
 from bayescal import ols
 
 N_PAD = 256

@@ -81,3 +81,166 @@ def test_gap_error_weights_as_motioncal():
     assert cv.gap_error(counts) == 100.0
     counts[:50], counts[50:60], counts[60:70] = 5, 1, 2
     assert cv.gap_error(counts) == pytest.approx(30 + 10 * 0.2 + 10 * 0.01)
+
+
+# -- session coverage: from the raw cloud alone, never decreasing ------------------------------------
+
+from bayescal.serial import _CoverageTracker  # noqa: E402
+from bayescal.simulate import simulate  # noqa: E402
+
+
+def _true_coverage(u):
+    return np.count_nonzero(cv.bin_counts(u, center=np.zeros(3))) / 100
+
+
+def _walk_order(u, seed, step_deg=3.0, steps=3000):
+    """An order of the directions ``u`` as a hand turning the board would give: along a random walk on the sphere."""
+    rng = np.random.default_rng(seed)
+    p = np.empty((steps, 3))
+    p[0] = u[rng.integers(len(u))]
+    a = np.deg2rad(step_deg)
+    for t in range(1, steps):
+        d = rng.normal(size=3)
+        d -= (d @ p[t - 1]) * p[t - 1]
+        q = np.cos(a) * p[t - 1] + np.sin(a) * d / np.linalg.norm(d)
+        p[t] = q / np.linalg.norm(q)
+    return np.argsort(np.argmax(u @ p.T, axis=1), kind="stable")
+
+
+def _rotated_cap(sensor, cap_deg, seed, n=2000, noise=0.01):
+    """A cap about a random axis (``simulate`` puts caps about +z, where the band edges are), raw and true."""
+    rng = np.random.default_rng(seed)
+    truth = random_truth(sensor, rng)  # mag: hard iron up to 3 fields, soft iron up to 10 %
+    u = directions(n, "cap", rng, cap_deg=cap_deg)
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    u = u @ (q * np.sign(np.diag(r))).T
+    return distort(u + rng.normal(0, noise, u.shape), truth), u
+
+
+SESSIONS = [("mag", "cap", {"cap_deg": 72.5}), ("accel", "cap", {"cap_deg": 72.5}), ("mag", "band", {}),
+            ("accel", "band", {}), ("mag", "full", {}), ("accel", "full", {})]
+
+
+@pytest.mark.parametrize("sensor, kind, opts", SESSIONS)
+@pytest.mark.parametrize("order", ["simulated", "hand-turned"])
+def test_session_coverage_never_decreases_over_prefixes(sensor, kind, opts, order):
+    for seed in (0, 1):
+        s = simulate(sensor, n=2000, coverage=kind, seed=seed, **opts)
+        r = s.readings if order == "simulated" else s.readings[_walk_order(s.directions, seed)]
+        masks = [cv.session_bins(r[:m]) for m in range(50, 2001, 50)]
+        for a, b in zip(masks, masks[1:]):
+            assert np.all(b[a]), (seed, "a region once hit was lost")  # nested, so the figure never drops
+        assert cv.session_coverage(r) == np.count_nonzero(masks[-1]) / 100
+
+
+def test_hand_turned_rotated_caps_never_decrease_either():
+    for seed in range(4):
+        r, u = _rotated_cap("mag", 61.0, seed)
+        r = r[_walk_order(u, seed)]
+        f = [cv.session_coverage(r[:m]) for m in range(17, 2001, 37)]  # steps off the block boundaries
+        assert np.all(np.diff(f) >= 0), seed
+
+
+def test_incremental_is_the_same_whatever_the_batches():
+    r = simulate("mag", n=3000, coverage="band", seed=5).readings
+    whole = cv.session_bins(r)
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        sc, i = cv.SessionCoverage(), 0
+        while i < len(r):
+            k = int(rng.integers(1, 400))
+            before = sc.hit.copy()
+            sc.add(r[i:i + k])
+            assert np.all(sc.hit[before])
+            i += k
+        assert np.array_equal(sc.hit, whole)
+    bad = r.copy()
+    bad[::7] = np.nan  # rows that are not finite are skipped, as if never sent
+    assert np.array_equal(cv.session_bins(bad), cv.session_bins(r[np.all(np.isfinite(bad), axis=1)]))
+
+
+@pytest.mark.parametrize("sensor", ["mag", "accel"])
+def test_raw_figure_matches_the_true_calibration_on_a_725_degree_cap(sensor):
+    # the true coverage: the regions hit by the true directions; the raw figure never sees the calibration
+    got = []
+    for seed in range(6):
+        s = simulate(sensor, n=2000, coverage="cap", cap_deg=72.5, seed=seed)  # about +z
+        got.append((cv.session_coverage(s.readings), _true_coverage(s.directions)))
+        r, u = _rotated_cap(sensor, 72.5, seed)  # about a random axis
+        got.append((cv.session_coverage(r), _true_coverage(u)))
+        got.append((cv.session_coverage(r[_walk_order(u, seed)]), _true_coverage(u)))
+    got = np.array(got)
+    # measured (mag): raw - true from -0.05 to +0.07 on these 18; (accel) -0.02 to +0.05
+    assert np.all(np.abs(got[:, 0] - got[:, 1]) <= 0.08), got
+    assert np.all(got[:, 1] >= 0.35)  # a 72.5° cap holds 35 % of the sphere's area
+
+
+def test_small_patches_are_not_overstated():
+    # the plain linear sphere fit on a noisy 10° patch finds a small sphere: the patch read as ~30 % of the sphere
+    for cap in (5.0, 10.0, 20.0):
+        for seed in range(4):
+            r, u = _rotated_cap("mag", cap, seed)
+            assert cv.session_coverage(r) <= _true_coverage(u) + 0.04, (cap, seed)
+
+
+def test_a_still_board_covers_nothing_and_a_full_session_everything():
+    rng = np.random.default_rng(0)
+    for seed in range(3):
+        still = (np.array([0.0, 0.0, 1.0]) + rng.uniform(-0.012, 0.012, (2000, 3))) * 16384
+        assert cv.session_coverage(still) <= 0.02
+        assert cv.coverage(still) > 0.5  # about its own rough centre, the blob reads as most of the sphere
+    for sensor in ("mag", "accel"):
+        for seed in range(3):
+            assert cv.session_coverage(simulate(sensor, n=2000, coverage="full", seed=seed).readings) >= 0.95
+    assert cv.session_coverage(np.empty((0, 3))) == 0.0
+    assert cv.session_coverage(np.tile([1.0, 2.0, 3.0], (500, 1))) == 0.0
+
+
+def test_a_fixed_centre_bins_every_row_about_it():
+    rng = np.random.default_rng(7)
+    u = directions(3000, "cap", rng, cap_deg=47.1)
+    assert cv.session_coverage(u, center=np.zeros(3)) == cv.coverage(u, center=np.zeros(3)) == 0.16
+    f = [cv.session_coverage(u[:m], center=[0, 0, 0]) for m in range(0, 3001, 100)]
+    assert np.all(np.diff(f) >= 0)
+    with pytest.raises(ValueError):
+        cv.SessionCoverage(block=8)
+
+
+def _feed(tracker, readings, rng, t0=0.0):
+    """Add ``readings`` to a tracker in random batches, as the serial loop does; the coverage after each batch."""
+    out, i = [], 0
+    while i < len(readings):
+        k = int(rng.integers(1, 120))
+        tracker.add([(t0 + j, [f"{v:.3f}" for v in readings[j]]) for j in range(i, min(i + k, len(readings)))])
+        out.append(tracker.coverage())
+        i += k
+    return out
+
+
+@pytest.mark.parametrize("kind", ["cap", "band", "full"])
+def test_the_live_coverage_never_decreases(kind):
+    rng = np.random.default_rng(3)
+    s = simulate("mag", n=2500, coverage=kind, seed=3)
+    r = s.readings[_walk_order(s.directions, 3)]
+    tracker = _CoverageTracker(["mx", "my", "mz"], None)
+    live = [c["mag"] for c in _feed(tracker, r, rng)]
+    assert np.all(np.diff(live) >= 0)
+    assert live[-1] == cv.session_coverage(np.round(r, 3))  # the same figure as the recorded file's
+    # measured 0.50 / 0.50 (cap), 0.42 / 0.30 (band), 1.00 / 1.00 (full). A band is the raw figure's worst
+    # case: its edge follows a cone that 10 % soft iron tilts and widens (about the true offset it reads
+    # 0.19 to 0.43 for true 0.28 to 0.32 over 8 seeds), and early centres fitted to an arc add a few regions.
+    assert abs(live[-1] - _true_coverage(s.directions)) <= (0.15 if kind == "band" else 0.05)
+
+
+def test_the_live_coverage_of_two_sensors_and_a_missing_one():
+    rng = np.random.default_rng(4)
+    acc = simulate("accel", n=1500, coverage="band", seed=4).readings
+    mag = simulate("mag", n=1500, coverage="cap", cap_deg=72.5, seed=4).readings
+    both = _CoverageTracker(["ax", "ay", "az", "mx", "my", "mz"], "both")
+    live = _feed(both, np.column_stack([acc, mag]), rng)
+    for k in ("accel", "mag"):
+        f = [c[k] for c in live]
+        assert np.all(np.diff(f) >= 0) and f[-1] > 0.1
+    none = _CoverageTracker(["ax", "ay", "az", "mx", "my", "mz"], None)
+    live = _feed(none, np.column_stack([acc, np.zeros_like(mag)]), rng)
+    assert "mag" not in live[-1] and live[-1]["accel"] > 0.1  # a sensor that is not there prints zeros
