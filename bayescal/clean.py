@@ -70,7 +70,9 @@ def clean(readings, source=None, lines=None, rails=INT16_RAILS, max_rows: int | 
     if distinct == 1:
         check_readings(r, source)  # "the sensor is stuck"
     if distinct < MIN_ROWS:
-        raise InputError(f"only {distinct} distinct readings among {len(r)} rows{dropped}; at least {MIN_ROWS} are needed",
+        from .errors import CannotCalibrate
+
+        raise CannotCalibrate(f"only {distinct} distinct readings among {len(r)} rows{dropped}; at least {MIN_ROWS} are needed",
                          path=source, hint="the rows repeat: record a live session while turning the sensor")
     check_readings(r, source)
     return r, info

@@ -88,9 +88,9 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
         cal = calibration_from(r, sensor, gauge, field, tried, best, cov, sigma, continued=continued, cleaning=cleaning)
         cal.extra["objective"] = {"residual": "radial", "estimate": "least squares", "prior": None}
         add_verdict(cal, r, dip_deg=dip_deg)
-    if samples and cal.quality.get("verdict") == "redo":  # nothing worth sampling: the point fit says why
+    if samples and not cal.converged:  # no mode to start from: the point fit says why
         cal.extra["_report_lines"] = cal.extra.get("_report_lines", []) + [
-            "", "  posterior: not sampled (the verdict is redo: see the reasons above)"]
+            "", "  posterior: not sampled (the point fit did not converge)"]
     elif samples:
         from .posterior import sample
 
@@ -186,7 +186,8 @@ def add_verdict(cal: Calibration, r, dip_deg: float | None = None, draws=None) -
         q["heading_error_deg"] = heading
         q["heading_dip_deg"] = dip
     q["motioncal"] = metrics(cal.apply(r), cal.field)
-    v, reasons = _verdict.judge(converged=cal.converged, sigma_fraction=cal.sigma / cal.field,
+    sigma = float(post["sigma"]["mean"]) if post else cal.sigma  # sampled (perhaps Student-t): its noise scale
+    v, reasons = _verdict.judge(converged=cal.converged, sigma_fraction=sigma / cal.field,
                                 noise_fraction=noise_fraction, field_error=fe, held=held,
                                 undetermined=list(cal.undetermined), coverage=q.get("coverage"), heading_deg=heading)
     q["verdict"], q["reasons"] = v, reasons
@@ -261,7 +262,9 @@ def check_readings(readings, source=None) -> np.ndarray:
     sv = np.linalg.svd(centred / np.sqrt(len(r)), compute_uv=False)
     span = max(np.abs(r).max(), 1e-300)
     if sv[0] <= 1e-9 * span:
-        raise InputError("all readings are identical: the sensor is stuck or not being read", path=source,
+        from .errors import CannotCalibrate
+
+        raise CannotCalibrate("all readings are identical: the sensor is stuck or not being read", path=source,
                          hint="check the wiring and that the sketch prints live values")
     if sv[1] < 0.05 * sv[0]:
         raise InputError("the readings lie on a line", path=source,

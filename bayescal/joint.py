@@ -289,9 +289,10 @@ def fit_pair(accel, mag, t=None, *, static: str = "auto", accel_model: str | Non
         pairs_a, pairs_m, a_lines = a_fit, _pose_means(mag, intervals), None
 
     # 3. each sensor alone (rails already dropped, thinning already done)
-    acc = fit(a_fit, "accel", accel_model, a_field, source=source, lines=a_lines, rails=None)
+    # each sensor alone by the radial least squares, as the pair refinement (joint.refine) fits them
+    acc = fit(a_fit, "accel", accel_model, a_field, source=source, lines=a_lines, rails=None, residual="radial")
     magc = fit(m_fit, "mag", mag_model, m_field, source=source, lines=None if lines is None else lines[every],
-               rails=None)
+               rails=None, residual="radial")
     if a_unit:
         acc.field_unit = a_unit
     if m_unit:

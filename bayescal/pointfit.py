@@ -13,8 +13,11 @@
    samples, so the two agree by construction, and under partial coverage the prior holds the
    directions the data leave weak instead of letting the fit run off.
 4. **Real-data model checks** (as for the posterior): the spherical-harmonic discrepancy term and
-   the Ljung–Box-triggered weight for time-correlated residuals; if either applies the mode is
-   found again under the checked likelihood.
+   the Ljung–Box-triggered weight for time-correlated residuals. If either applies, the covariance
+   is the Laplace approximation at the mode of the checked likelihood, while the estimate stays
+   the mode of the i.i.d. one: tempering the likelihood by the weight ``w`` (as small as 0.003 on
+   a hand-held recording) is right for the width, but moving the estimate towards the prior by it
+   cost up to 2.8× in field error on real caps (8.2 % against 2.9 % on the ckexplorer z cap).
 5. **Laplace, checked.** The covariance is the inverse Hessian at the mode. Pareto-smoothed
    importance sampling from a multivariate t (5 degrees of freedom) on it gives k̂; above
    :data:`PARETO_K_MAX` the Laplace intervals are not reported: a short emcee run
@@ -109,13 +112,13 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0,
         raise NotConverged("the posterior has no finite value at any start; check the columns and units")
     phi, _, start, steps = best
     phi = prob.find_mode([phi])
+    converged = _is_mode(prob, phi)
     checks = prob.check_dependence(phi) if dependence == "auto" else {"applied": False}
-    if checks.get("applied"):
-        phi = prob.find_mode([phi])
-    f, g, h = prob.neg_log_post(phi)
+    phi_cov = prob.find_mode([phi]) if checks.get("applied") else phi
+    f, g, h = prob.neg_log_post(phi_cov)
     h = 0.5 * (h + h.T)
     w, v = np.linalg.eigh(h)
-    converged = bool(np.isfinite(f) and np.all(np.isfinite(h)) and w.min() > 0)
+    converged = converged and bool(np.isfinite(f) and np.all(np.isfinite(h)) and w.min() > 0)
     cov_phi = (v / np.where(w > 0, w, np.nan)) @ v.T if converged else np.full_like(h, np.inf)
     if converged:
         converged = bool(float(g @ cov_phi @ g) < GRADIENT_TOL)
@@ -126,9 +129,9 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0,
     cov = cov_phi[:p, :p] * np.outer(d, d) if converged else np.full((p, p), np.inf)
     pareto_k, escalated, draws = float("nan"), None, None
     if converged:
-        pareto_k = laplace_pareto_k(prob, phi, cov_phi, seed)
+        pareto_k = laplace_pareto_k(prob, phi_cov, cov_phi, seed)
         if not pareto_k <= PARETO_K_MAX:
-            run = prob.run_emcee(phi, ESCALATE_STEPS, None, seed, False)
+            run = prob.run_emcee(phi_cov, ESCALATE_STEPS, None, seed, False)
             draws = prob.theta_of(run.phis.reshape(-1, p + 1))
             cov = np.cov(draws, rowvar=False)
             escalated = {"sampler": "emcee", "steps": run.steps, "walkers": run.walkers,
@@ -139,6 +142,18 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0,
                   checks=checks, pareto_k=pareto_k, escalated=escalated, prior=pr.to_json(),
                   prior_share={k: np.asarray(v) for k, v in share.items() if k in ("offset", "scale", "misalignment")},
                   held=held, draws=draws)
+
+
+def _is_mode(prob, phi) -> bool:
+    """A finite point with a positive definite Hessian and a vanishing gradient (``gᵀH⁻¹g`` small)."""
+    f, g, h = prob.neg_log_post(phi)
+    h = 0.5 * (h + h.T)
+    if not (np.isfinite(f) and np.all(np.isfinite(h)) and np.all(np.isfinite(g))):
+        return False
+    w, v = np.linalg.eigh(h)
+    if not w.min() > 0:
+        return False
+    return bool(float(g @ ((v / w) @ v.T) @ g) < GRADIENT_TOL)
 
 
 def laplace_pareto_k(prob, phi, cov_phi, seed: int = 0) -> float:

@@ -63,9 +63,12 @@ def test_simulate_command(tmp_path, capsys):
 def test_cap_session_does_not_converge_and_names_parameters(tmp_path, capsys):
     p = tmp_path / "cap.csv"
     simulate("mag", n=1000, coverage="cap", seed=3).to_csv(p)
-    assert main(["fit", str(p)]) == 1
+    assert main(["fit", str(p), "--residual", "radial"]) == 1  # the radial least squares runs off
     captured = capsys.readouterr()
     assert "did not converge" in captured.err and "z-offset" in captured.err
+    assert main(["fit", str(p)]) == 0  # the default holds what the cap leaves open with the prior, and says so
+    captured = capsys.readouterr()
+    assert captured.out.startswith("verdict: limited") and "coverage" in captured.out
     assert "Traceback" not in captured.err
 
 

@@ -48,7 +48,7 @@ def test_result_shapes_and_relations():
 
 def test_gauges_agree_on_the_identifiable_part():
     s = simulate("mag", n=1500, seed=4)
-    cals = {g: bayescal.fit(s.readings, sensor="mag", model=g) for g in ("triangular", "symmetric")}
+    cals = {g: bayescal.fit(s.readings, sensor="mag", model=g, residual="radial") for g in ("triangular", "symmetric")}
     ata = [c.matrix.T @ c.matrix for c in cals.values()]
     np.testing.assert_allclose(ata[0], ata[1], rtol=1e-7)
     np.testing.assert_allclose(cals["triangular"].offset, cals["symmetric"].offset, rtol=1e-8)
@@ -113,7 +113,7 @@ def test_agrees_with_scipy_least_squares():
 
     for sensor, gauge in [("accel", "triangular"), ("mag", "symmetric"), ("accel", "diagonal")]:
         s = simulate(sensor, n=1000, seed=9, model=gauge)
-        cal = bayescal.fit(s.readings, sensor=sensor, model=gauge)
+        cal = bayescal.fit(s.readings, sensor=sensor, model=gauge, residual="radial")
         start = model.theta_from(*ols.paper_ols(s.readings), gauge)
         ref = least_squares(lambda t: model.residuals(t, s.readings, 1.0, gauge), start, method="lm",
                             x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=20000)

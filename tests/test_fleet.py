@@ -150,7 +150,7 @@ def test_every_calibration_matches_fit_on_the_same_file(tray):
         if row.calibration is None:
             continue
         readings = read_readings(row.id)
-        one = fit(readings.data("accel"), sensor="accel", source=row.id, lines=readings.lines,
+        one = fit(readings.data("accel"), sensor="accel", source=row.id, residual="radial", lines=readings.lines,
                   rails=readings.rails("accel"))
         cal = row.calibration
         assert cal.converged == one.converged and cal.undetermined == one.undetermined, row.id
@@ -229,7 +229,7 @@ def test_a_straggler_does_not_change_the_others(tmp_path):
     assert not rows[0].calibration.converged and rows[0].calibration.steps == 256
     assert "did not converge" in rows[0].failures
     for row, readings in zip(rows[:4], [cap, *quick]):
-        one = fit(readings)
+        one = fit(readings, residual="radial")
         assert row.calibration.converged == one.converged and row.calibration.undetermined == one.undetermined
         for key in ("theta", "offset", "scale", "misalignment"):
             assert _close(getattr(row.calibration, key), getattr(one, key)), (row.id, key)
@@ -276,7 +276,7 @@ def test_limits_per_axis_and_without_a_nominal_scale():
     limits = Limits.from_dict({"offset": {"max": [100, 100, 1000]}, "scale": {"max_deviation": 0.01}})
     assert limits.offset_max == (100.0, 100.0, 1000.0) and limits.scale_nominal is None
     s = sim.simulate("accel", n=400, seed=2, noise=0.005)
-    cal = fit(s.readings)
+    cal = fit(s.readings, residual="radial")
     reasons = limits.check(cal)
     k = cal.scale / cal.scale.mean() - 1  # no nominal: each axis against the mean of the three
     for i, ax in enumerate("xyz"):
@@ -296,7 +296,7 @@ def test_other_gauges_match_fit(sensor, gauge):
                 for cov in ("full", "band") for s in (1, 2)}
     rows = fit_many(sessions, sensor=sensor, model=gauge)
     for row in rows:
-        one = fit(sessions[row.id], sensor=sensor, model=gauge)
+        one = fit(sessions[row.id], sensor=sensor, model=gauge, residual="radial")
         cal = row.calibration
         assert cal.converged == one.converged and cal.undetermined == one.undetermined, row.id
         for key in ("theta", "offset", "scale", "misalignment"):

@@ -159,7 +159,7 @@ def test_stuck_sensor_flickering_by_one_count(tmp_path, capsys):
     p = tmp_path / "flicker.csv"
     p.write_text("ax,ay,az\n" + "120,-40,16390\n121,-40,16390\n120,-41,16390\n" * 40)
     code, _, err = run(["fit", p], capsys)
-    assert_one_line_error(err, code, 2, "only 3 distinct readings among 120 rows", path=p)
+    assert_one_line_error(err, code, 1, "only 3 distinct readings among 120 rows", path=p)
 
 
 def test_fewer_than_10_rows(session, tmp_path, capsys):
@@ -207,7 +207,7 @@ def test_duplicate_rows_are_counted_and_warned(session, tmp_path, capsys):
     few = tmp_path / "few_distinct.csv"
     few.write_text(csv_text(np.tile(session.readings[:6], (20, 1))))
     code, _, err = run(["fit", few], capsys)
-    assert_one_line_error(err, code, 2, "only 6 distinct readings among 120 rows", path=few)
+    assert_one_line_error(err, code, 1, "only 6 distinct readings among 120 rows", path=few)
 
 
 def test_saturated_readings_are_dropped_and_counted(session, tmp_path, capsys):
@@ -225,8 +225,10 @@ def test_saturated_readings_are_dropped_and_counted(session, tmp_path, capsys):
     assert cal["quality"]["saturated_rows"] == 25 and cal["fit"]["n"] == N - 25
     clean = bayescal.fit(raw[25:], sensor="accel")  # the same as fitting without those rows
     np.testing.assert_allclose(cal["offset"], clean.offset, rtol=1e-7, atol=1e-6)
-    kept = bayescal.fit(rails, sensor="accel", rails=None)  # kept, they wreck the fit
-    assert kept.quality["residual_percent"] > 5 * cal["quality"]["residual_percent"]
+    from bayescal.errors import CannotCalibrate
+
+    with pytest.raises(CannotCalibrate, match="no ellipsoid"):  # kept, they wreck the cloud: no calibration
+        bayescal.fit(rails, sensor="accel", rails=None)
 
 
 def test_all_saturated_is_an_error(tmp_path, capsys):
@@ -519,10 +521,10 @@ def test_non_convergence_is_reported_and_writes_nothing(tmp_path, capsys):
     simulate("mag", n=N, noise=0.02, coverage="cap", seed=3).to_csv(p)
     out = tmp_path / "cal.json"
     out.write_text("previous calibration\n")
-    code, stdout, err = run(["fit", p, "--out", out], capsys)
+    code, stdout, err = run(["fit", p, "--out", out, "--residual", "radial"], capsys)  # least squares runs off
     assert code == 1
-    assert f"bayescal fit: error: {p}: the fit did not converge" in err
-    assert f"no calibration written to {out}" in err and "Traceback" not in err
+    assert f"bayescal fit: error: {p}: no calibration (fit did not converge" in err
+    assert f"nothing written to {out}" in err and "Traceback" not in err
     assert "converged: NO" in stdout and "calibration written" not in stdout
     assert out.read_text() == "previous calibration\n"
 
