@@ -13,7 +13,8 @@ from :func:`bayescal.fit` in place (``bayescal.fit(..., samples=N)`` calls it):
 - ``cal.extra["_idata"]``: the ArviZ ``xarray.DataTree`` (in memory only);
 - ``cal.extra["_report_lines"]``: the table and sentences for ``cal.summary()``.
 
-The calibration's own values stay the least-squares ones.
+The calibration's own values stay the point fit's: by default the posterior mode of the same
+density (:mod:`bayescal.pointfit`), from which the walkers start.
 
 Model
 -----

@@ -100,7 +100,7 @@ def test_short_file_plane_and_stuck(tmp_path, capsys):
     assert "rotate the sensor about a second axis" in capsys.readouterr().err
     stuck = tmp_path / "stuck.csv"
     np.savetxt(stuck, np.ones((50, 3)), delimiter=",", header="x,y,z", comments="")
-    assert main(["fit", str(stuck)]) == 2
+    assert main(["fit", str(stuck)]) == 1  # no calibration can be made: exit 1
     assert "stuck" in capsys.readouterr().err
 
 

@@ -152,7 +152,7 @@ def test_stuck_sensor(tmp_path, capsys):
     p = tmp_path / "stuck.csv"
     p.write_text("ax,ay,az\n" + "120,-40,16390\n" * 50)
     code, _, err = run(["fit", p], capsys)
-    assert_one_line_error(err, code, 2, "the sensor is stuck", "check the wiring", path=p)
+    assert_one_line_error(err, code, 1, "the sensor is stuck", "check the wiring", path=p)
 
 
 def test_stuck_sensor_flickering_by_one_count(tmp_path, capsys):
