@@ -76,7 +76,7 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
     else:
         norm = nlls.Normaliser.of(r, field)
         tried = []
-        for name, start in closed_form_starts(r, field, gauge, ols):
+        for name, start in ols.closed_form_starts(r, field, gauge):
             tried.append(nlls.solve(r, field, gauge, start, start=name, norm=norm))
         best = best_solve(tried, source)
         if not best.converged and raise_on_failure:
@@ -164,7 +164,7 @@ def add_verdict(cal: Calibration, r, dip_deg: float | None = None, draws=None) -
     held = list(q.get("held_by_prior", []))
     if post and "_idata" in cal.extra:  # sampled: the posterior's draws decide
         draws = _theta_draws(cal)
-        held = sorted(set(held) | set(post.get("from_prior", [])), key=held.index if False else str)
+        held = list(dict.fromkeys(held + list(post.get("from_prior", []))))
     if draws is not None:
         fe = _verdict.predicted_field_error(theta, None, cal.model, cal.field, draws=draws)
     else:
@@ -306,22 +306,3 @@ def uncertainty_from_jacobian(g, cov, gauge: str) -> dict:
         fixed[i, j] = False
     out["misalignment"][fixed] = 0.0  # exactly 0 where the gauge fixes the entry (not 1e-17 of rounding)
     return out
-
-
-def closed_form_starts(r, field, gauge, ols):
-    """Starting points in the order tried: the paper's OLS, the algebraic fit, a sphere."""
-    try:
-        b, a = ols.paper_ols(r, field)
-        yield "paper", _model.theta_from(b, a, gauge)
-    except (ValueError, np.linalg.LinAlgError):
-        pass
-    try:
-        b, a = ols.algebraic_fit(r, field)
-        yield "algebraic", _model.theta_from(b, a, gauge)
-    except (ValueError, np.linalg.LinAlgError):
-        pass
-    try:
-        c, radius = ols.sphere_fit(r)
-    except (ValueError, np.linalg.LinAlgError):
-        return
-    yield "sphere", _model.theta_from(c, np.eye(3) * field / max(radius, 1e-300), gauge)

@@ -13,7 +13,7 @@ How the batch runs
 ------------------
 1. Each session is read (a path) or taken as it is (an array), then cleaned and
    checked by :func:`bayescal.clean.clean`, normalised (:class:`bayescal.nlls.Normaliser`)
-   and given fit's starts (``fitting.closed_form_starts``): every (session, start) pair is one solve.
+   and given fit's starts (``ols.closed_form_starts``): every (session, start) pair is one solve.
    A session that cannot be read, cleaned or fitted becomes a row with its error.
 2. Solves are grouped by gauge and by length. Each session is padded to the next
    power of two (at least :data:`MIN_ROWS_PADDED` rows) with copies of its first
@@ -256,7 +256,6 @@ def _message(e: BaseException) -> str:
 def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_model) -> _Prepared:
     from . import nlls, ols
     from .clean import clean
-    from .fitting import closed_form_starts
     from .io import Readings, read_readings
 
     lines, rails, source = None, None, row.id
@@ -283,7 +282,7 @@ def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_mo
     padded[n:] = padded[0]  # a real reading: its residual is finite, and the mask makes it 0
     mask = np.zeros(size)
     mask[:n] = 1.0
-    starts = list(closed_form_starts(r, field, gauge, ols))
+    starts = list(ols.closed_form_starts(r, field, gauge))
     return _Prepared(row, r, sensor, gauge, field, cleaning, norm, padded, mask, starts)
 
 

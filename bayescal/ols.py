@@ -83,3 +83,25 @@ def sphere_residual_percent(readings) -> float:
     centre, radius = sphere_fit(readings)
     d = np.linalg.norm(np.asarray(readings, dtype=float) - centre, axis=1)
     return float(100.0 * np.std(d - radius) / radius) if radius > 0 else float("nan")
+
+
+def closed_form_starts(r, field, gauge):
+    """``(name, theta)`` starting points in the order tried: the paper's OLS, the algebraic fit, a sphere
+    (each in the parameters of ``gauge``); a start that cannot be computed is left out."""
+    from .model import theta_from
+
+    try:
+        b, a = paper_ols(r, field)
+        yield "paper", theta_from(b, a, gauge)
+    except (ValueError, np.linalg.LinAlgError):
+        pass
+    try:
+        b, a = algebraic_fit(r, field)
+        yield "algebraic", theta_from(b, a, gauge)
+    except (ValueError, np.linalg.LinAlgError):
+        pass
+    try:
+        c, radius = sphere_fit(r)
+    except (ValueError, np.linalg.LinAlgError):
+        return
+    yield "sphere", theta_from(c, np.eye(3) * field / max(radius, 1e-300), gauge)

@@ -3,7 +3,7 @@
 :func:`fit_map` is what :func:`bayescal.fit` runs unless ``residual="radial"``:
 
 1. **Starts.** The closed-form starts (the paper's OLS, the algebraic ellipsoid, a sphere;
-   :func:`bayescal.fitting.closed_form_starts`).
+   :func:`bayescal.ols.closed_form_starts`).
 2. **MAP by Levenberg–Marquardt.** From each start, optimistix LM on the geometric residual plus
    the prior's standardised coordinates at the noise σ of the start, then once more at the σ of
    that solution (:func:`bayescal.geometric.solve_map`). The start whose result has the highest
@@ -72,7 +72,6 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0,
     import jax.numpy as jnp
 
     from . import geometric, ols, posterior, priors as _priors
-    from .fitting import closed_form_starts
 
     pr = _priors.resolve(_priors.prior_for(sensor, prior), r, field)
     prob = posterior.Problem.build(r, field, gauge, pr, "gaussian")
@@ -80,7 +79,7 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0,
     prior_arr = geometric.prior_arrays(_priors.params(pr))
     rn, mask = a["r"], a["mask"]
     tried, best = {}, None
-    for name, theta0 in closed_form_starts(r, field, gauge, ols):
+    for name, theta0 in ols.closed_form_starts(r, field, gauge):
         th_n = jnp.asarray(norm.to_normalised(theta0, gauge))
         steps = 0
         ok = False

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bayescal import batch_lm, model, nlls, simulate as sim
-from bayescal.fitting import closed_form_starts as _starts
+from bayescal.ols import closed_form_starts
 from bayescal import ols
 
 N_PAD = 256
@@ -30,7 +30,7 @@ def _normalised(sensor, gauge, coverage, seed, n=200):
     padded[n:] = padded[0]
     mask = np.zeros(N_PAD)
     mask[:n] = 1.0
-    name, theta0 = next(iter(_starts(r, 1.0, gauge, ols)))
+    name, theta0 = next(iter(closed_form_starts(r, 1.0, gauge)))
     return norm.to_normalised(theta0, gauge), padded, mask
 
 
