@@ -156,7 +156,7 @@ def run_fit(args) -> int:
     if refused:
         from .quality import advice
 
-        reasons = [r for r in cal.quality.get("reasons", []) if "prior" not in r and "coverage" not in r] or ["the fit did not converge"]
+        reasons = cal.quality.get("reasons") or ["the fit did not converge"]
         hint = advice(cal.undetermined, cal.quality.get("held_by_prior", []), cal.quality.get("coverage")) or \
             "record more orientations"
         print(f"bayescal fit: error: {args.file}: no calibration ({'; '.join(reasons)})"

@@ -117,7 +117,7 @@ def check_structure(r, source=None) -> None:
 
 def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, source) -> Calibration:
     from . import quality
-    from .pointfit import fit_map
+    from .pointfit import PARETO_K_MAX, fit_map
 
     m = fit_map(r, field, gauge, sensor, prior=prior, seed=seed)
     theta = m.theta
@@ -135,7 +135,7 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
     q["starts"] = m.starts
     q["start"] = m.start
     q.update(cleaning or {})
-    q["laplace_check"] = {"pareto_k": m.pareto_k, "threshold": 0.7, "escalated": m.escalated}
+    q["laplace_check"] = {"pareto_k": m.pareto_k, "threshold": PARETO_K_MAX, "escalated": m.escalated}
     q["prior_share"] = m.prior_share
     q["held_by_prior"] = m.held
     q["likelihood"] = {"weight": float(m.checks.get("weight", 1.0)), "n_eff": float(m.checks.get("weight", 1.0) * len(r)),
@@ -193,12 +193,16 @@ def add_verdict(cal: Calibration, r, dip_deg: float | None = None, draws=None) -
     q["verdict"], q["reasons"] = v, reasons
 
 
+VERDICT_DRAWS = 2000  # posterior draws the verdict's field error and heading bound use (evenly spaced)
+
+
 def _theta_draws(cal) -> np.ndarray:
-    """θ draws (sensor units) from a sampled calibration's DataTree."""
+    """At most :data:`VERDICT_DRAWS` θ draws (sensor units) from a sampled calibration's DataTree."""
     post = cal.extra["_idata"]["posterior"]
     off = np.asarray(post["offset"].values).reshape(-1, 3)
     mat = np.asarray(post["matrix"].values).reshape(-1, 3, 3)
-    return np.stack([_model.theta_from(o, a, cal.model) for o, a in zip(off, mat)])
+    keep = np.unique(np.linspace(0, len(off) - 1, min(len(off), VERDICT_DRAWS)).astype(int))
+    return np.stack([_model.theta_from(o, a, cal.model) for o, a in zip(off[keep], mat[keep])])
 
 
 def best_solve(tried: list, source=None):

@@ -79,6 +79,24 @@ def matrix(theta, gauge: str, xp=None):
     raise ValueError(f"unknown model {gauge!r}: choose one of {', '.join(GAUGES)}")
 
 
+def matrix_derivative(theta, gauge: str) -> np.ndarray:
+    """``∂A/∂θ`` (3×3×p) in closed form, numpy: ``A`` is linear in θ (symmetric), or ``M · diag(1/k)``."""
+    t = np.asarray(theta, dtype=float)
+    p = n_params(gauge)
+    out = np.zeros((3, 3, p))
+    if gauge == "symmetric":
+        for col, (i, j) in enumerate(_SYM_INDEX, start=3):
+            out[i, j, col] = out[j, i, col] = 1.0
+        return out
+    a = matrix(t, gauge, np)
+    for j in range(3):  # ∂A[:, j]/∂k_j = −A[:, j] / k_j
+        out[:, j, 3 + j] = -a[:, j] / t[3 + j]
+    if gauge == "triangular":
+        for col, (i, j) in zip(range(6, 9), ((1, 0), (2, 0), (2, 1))):
+            out[i, j, col] = 1.0 / t[3 + j]
+    return out
+
+
 def residuals(theta, readings, field, gauge: str, xp=None):
     """Radial residuals ``|A (r_i - b)| - F`` for every reading."""
     xp = xp or _xp(theta)

@@ -36,14 +36,13 @@ from dataclasses import dataclass, field as dc_field
 
 import numpy as np
 
-from . import model as _model
-
 PARETO_K_MAX = 0.7  # PSIS: above this the importance weights (and the Laplace approximation) are not reliable
 PSIS_DRAWS = 1000
 PSIS_CHUNK = 250  # draws per compiled call
 PSIS_DF = 5.0
 ESCALATE_STEPS = 400
 GRADIENT_TOL = 1e-6  # gᵀ H⁻¹ g at a converged mode (half the squared Newton decrement)
+START_SLOTS = 4  # closed-form starts + the sampler's sphere start, padded to one compiled shape
 PRIOR_HELD = 0.5  # prior share of the precision above which a parameter is "held by the prior"
 
 
@@ -67,7 +66,7 @@ class MapFit:
     draws: np.ndarray | None = dc_field(default=None, repr=False)  # θ draws of the escalation run
 
 
-def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0, dependence: str = "auto") -> MapFit:
+def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0) -> MapFit:
     """The MAP point fit of cleaned readings ``r`` (see the module docstring)."""
     import jax.numpy as jnp
 
@@ -78,7 +77,7 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0,
     norm, a = prob.norm, prob.args
     prior_arr = geometric.prior_arrays(_priors.params(pr))
     rn, mask = a["r"], a["mask"]
-    tried, best = {}, None
+    tried, candidates = {}, []
     for name, theta0 in ols.closed_form_starts(r, field, gauge):
         th_n = jnp.asarray(norm.to_normalised(theta0, gauge))
         steps = 0
@@ -96,36 +95,38 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0,
             continue
         d = np.asarray(posterior.distances(jnp.asarray(th), rn, gauge, jnp) * mask)
         sigma_n = max(float(np.sqrt(np.sum(d * d) / prob.n)), 1e-12)
-        phi = np.concatenate([th, [math.log(sigma_n)]])  # (θ', log σ'): σ' in normalised reading units
-        f = prob.neg_log_post(phi)[0]
-        tried[name] = {"converged": bool(ok), "cost": float(f) if math.isfinite(f) else None, "steps": steps}
-        if math.isfinite(f) and (best is None or f < best[1]):
-            best = (phi, f, name, steps)
-    for phi0 in prob.starts(None):  # the posterior's own sphere start, as the sampler would use
-        f = prob.neg_log_post(phi0)[0]
-        if best is None and math.isfinite(f):
-            best = (phi0, f, "sphere", 0)
-    if best is None:
+        candidates.append((np.concatenate([th, [math.log(sigma_n)]]), name, steps, bool(ok)))  # (θ', log σ')
+    candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
+    if not candidates:
+        from .errors import NotConverged
+
+        raise NotConverged("no start could be computed from the readings; check the columns and units")
+    # the log posterior of every candidate in one compiled call (mean 0, identity: z is phi itself)
+    z = np.stack([c[0] for c in candidates] + [candidates[0][0]] * (START_SLOTS - len(candidates)))[:START_SLOTS]
+    lp = prob.log_post_whitened(z, np.zeros(z.shape[1]), np.eye(z.shape[1]))[:len(candidates)]
+    for (_, name, steps, ok), value in zip(candidates, lp):
+        if name not in tried:
+            tried[name] = {"converged": ok, "cost": float(-value) if math.isfinite(value) else None, "steps": steps}
+    if not np.any(np.isfinite(lp)):
         from .errors import NotConverged
 
         raise NotConverged("the posterior has no finite value at any start; check the columns and units")
-    phi, _, start, steps = best
+    phi, start, steps, _ = candidates[int(np.argmax(np.where(np.isfinite(lp), lp, -np.inf)))]
     phi = prob.find_mode([phi])
-    converged = _is_mode(prob, phi)
-    checks = prob.check_dependence(phi) if dependence == "auto" else {"applied": False}
-    phi_cov = prob.find_mode([phi]) if checks.get("applied") else phi
-    f, g, h = prob.neg_log_post(phi_cov)
-    h = 0.5 * (h + h.T)
-    w, v = np.linalg.eigh(h)
-    converged = converged and bool(np.isfinite(f) and np.all(np.isfinite(h)) and w.min() > 0)
-    cov_phi = (v / np.where(w > 0, w, np.nan)) @ v.T if converged else np.full_like(h, np.inf)
-    if converged:
-        converged = bool(float(g @ cov_phi @ g) < GRADIENT_TOL)
+    cov_phi = checked_laplace(prob, phi)  # the i.i.d. mode: the estimate
+    checks = prob.check_dependence(phi)  # (changes the likelihood when a check applies)
+    if checks.get("applied") and cov_phi is not None:
+        phi_cov = prob.find_mode([phi])  # the covariance: Laplace at the mode of the checked likelihood
+        cov_phi = checked_laplace(prob, phi_cov)
+    else:
+        phi_cov = phi
+    converged = cov_phi is not None
     p = prob.p
     d = norm.diag(gauge)
     theta = prob.theta_of(phi)
     sigma = float(prob.sigma_of(phi))
     cov = cov_phi[:p, :p] * np.outer(d, d) if converged else np.full((p, p), np.inf)
+    cov_phi = cov_phi if converged else None
     pareto_k, escalated, draws = float("nan"), None, None
     if converged:
         pareto_k = laplace_pareto_k(prob, phi_cov, cov_phi, seed)
@@ -143,16 +144,18 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0,
                   held=held, draws=draws)
 
 
-def _is_mode(prob, phi) -> bool:
-    """A finite point with a positive definite Hessian and a vanishing gradient (``gᵀH⁻¹g`` small)."""
+def checked_laplace(prob, phi):
+    """The Laplace covariance ``H⁻¹`` at ``phi`` when it is a mode (finite, ``H`` positive definite, the
+    gradient vanishing: ``gᵀH⁻¹g`` below :data:`GRADIENT_TOL`), else None."""
     f, g, h = prob.neg_log_post(phi)
     h = 0.5 * (h + h.T)
     if not (np.isfinite(f) and np.all(np.isfinite(h)) and np.all(np.isfinite(g))):
-        return False
+        return None
     w, v = np.linalg.eigh(h)
     if not w.min() > 0:
-        return False
-    return bool(float(g @ ((v / w) @ v.T) @ g) < GRADIENT_TOL)
+        return None
+    cov = (v / w) @ v.T
+    return cov if float(g @ cov @ g) < GRADIENT_TOL else None
 
 
 def laplace_pareto_k(prob, phi, cov_phi, seed: int = 0) -> float:

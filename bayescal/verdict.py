@@ -109,25 +109,12 @@ def predicted_field_error(theta, cov, gauge: str, field: float = 1.0, draws=None
     x = raw - theta[:3]
     c = x @ a.T
     u = c / np.linalg.norm(c, axis=1, keepdims=True)
-    # ∂|c|/∂b = −uᵀA, ∂|c|/∂A_jk = u_j x_k, chained through ∂A/∂θ (finite differences: A is cheap and smooth)
-    da = _matrix_derivative(theta, gauge)
+    # ∂|c|/∂b = −uᵀA, ∂|c|/∂A_jk = u_j x_k, chained through ∂A/∂θ
+    da = _model.matrix_derivative(theta, gauge)
     g = np.einsum("nj,nk,jkp->np", u, x, da)
     g[:, :3] -= u @ a
     var = np.einsum("np,pq,nq->n", g, cov, g)
     return float(100 * math.sqrt(max(float(np.mean(var)), 0.0)) / field)
-
-
-def _matrix_derivative(theta, gauge: str, step: float = 1e-6) -> np.ndarray:
-    """``∂A/∂θ`` (3×3×p) by central differences (``A`` is polynomial or rational in θ)."""
-    p = len(theta)
-    out = np.zeros((3, 3, p))
-    for j in range(3, p):
-        h = step * max(abs(theta[j]), 1e-300)
-        tp, tm = theta.copy(), theta.copy()
-        tp[j] += h
-        tm[j] -= h
-        out[:, :, j] = (_model.matrix(tp, gauge, np) - _model.matrix(tm, gauge, np)) / (2 * h)
-    return out
 
 
 def judge(*, converged: bool, sigma_fraction: float, noise_fraction: float | None, field_error: float,

@@ -56,19 +56,25 @@ def crlb_field_error(session) -> float:
     return predicted_field_error(theta, crlb.inverse(info), "triangular")
 
 
-def _cap_results(sensor, seeds):
-    errs, bounds, hits = [], [], []
+def _cap_results(sensor, seeds, radial: bool = False):
+    """RMS field error of the default fit, the Cramér–Rao-implied RMS, the 95 % interval coverage (and the RMS
+    field error of the radial least squares, with ``radial``)."""
+    errs, bounds, hits, radial_errs = [], [], [], []
     for seed in seeds:
         s = cap_session(sensor, seed)
         cal = bayescal.fit(s.readings, sensor=sensor)
         assert cal.converged, seed
+        if radial:
+            rad = bayescal.fit(s.readings, sensor=sensor, residual="radial")
+            radial_errs.append(field_error(rad.offset, rad.matrix, s.truth))
         errs.append(field_error(cal.offset, cal.matrix, s.truth))
         bounds.append(crlb_field_error(s))
         truth_theta = _model.theta_from(s.truth["offset"], s.truth["matrix"], cal.model)
         sd = np.sqrt(np.diag(cal.cov))
         hits.append(np.abs(cal.theta - truth_theta) <= 1.96 * sd)
     rms = lambda x: math.sqrt(np.mean(np.square(x)))  # noqa: E731
-    return rms(errs), rms(bounds), float(np.mean(hits))
+    out = rms(errs), rms(bounds), float(np.mean(hits))
+    return out + (rms(radial_errs),) if radial else out
 
 
 @pytest.mark.parametrize("sensor", ["mag", "accel"])
@@ -82,10 +88,13 @@ def test_cap_sessions_fast_subset(sensor):
 @pytest.mark.slow
 @pytest.mark.parametrize("sensor", ["mag", "accel"])
 def test_cap_sessions_20_seeds(sensor):
-    """20 seeds: RMS field error within 1.2× the Cramér–Rao-implied value, 95 % intervals cover ≥ 90 % pooled."""
-    err, bound, cover = _cap_results(sensor, range(20))
+    """20 seeds: RMS field error within 1.2× the Cramér–Rao-implied value, 95 % intervals cover ≥ 90 % pooled,
+    and the radial least squares on the same sessions at least 5× worse (measured, magnetometer: 0.77 % against
+    0.99 % implied, coverage 98 %, radial 11.5 %; accelerometer: 0.76 % against 0.98 %, 99 %, radial 10.9 %)."""
+    err, bound, cover, radial = _cap_results(sensor, range(20), radial=True)
     assert err <= 1.2 * bound, (err, bound)
     assert cover >= 0.90, cover
+    assert radial >= 5 * err, (radial, err)
 
 
 def test_radial_residual_is_biased_on_the_cap_and_the_default_is_not():
@@ -115,6 +124,11 @@ def test_geometric_jacobian_matches_autodiff():
         d, jac = geometric.distances_and_jacobian(th, r, gauge)
         auto = jax.jacfwd(lambda t: geometric.distances_and_jacobian(t, r, gauge)[0])(th)
         np.testing.assert_allclose(np.asarray(jac), np.asarray(auto), rtol=1e-9, atol=1e-12)
+        # and the closed-form ∂A/∂θ the verdict's field error uses, also where couplings are exactly 0
+        for t in (th, th.at[6:].set(0.0)):
+            da = jax.jacfwd(lambda u: _model.matrix(u, gauge, jnp))(t)
+            np.testing.assert_allclose(_model.matrix_derivative(np.asarray(t), gauge), np.asarray(da), rtol=1e-12,
+                                       atol=1e-14)
 
 
 # ---------------------------------------------------------------------------
@@ -186,7 +200,7 @@ def test_report_starts_with_the_verdict_and_json_has_it():
     q = cal.to_json()["quality"]
     assert q["verdict"] in ("good", "limited", "redo") and isinstance(q["reasons"], list)
     assert set(q["motioncal"]) == {"gaps", "variance", "wobble", "fit_error"}
-    assert math.isfinite(q["pareto_k"] if "pareto_k" in q else q["laplace_check"]["pareto_k"])
+    assert math.isfinite(q["laplace_check"]["pareto_k"])
 
 
 # ---------------------------------------------------------------------------
