@@ -77,6 +77,24 @@ def evaluate(est: estimators.Estimate, s, sensor: str) -> dict:
 
 def interval_z(cal, truth: dict) -> dict:
     """``(estimate − truth) / standard error`` per parameter group, in the fit's own gauge (for interval coverage)."""
+    return _group_values(cal, truth, lambda key, est, true, se: (est - true) / se)
+
+
+def prior_held(cal, truth: dict) -> dict:
+    """Per parameter group, whether the prior's share of that parameter's precision is above ½
+    (``cal.quality["prior_share"]``): such a parameter's interval is the prior's, counted apart."""
+    from bayescal.pointfit import PRIOR_HELD
+
+    share = cal.quality.get("prior_share") or {}
+
+    def held(key, est, true, se):
+        v = share.get(key)
+        return np.zeros_like(est) if v is None else (np.asarray(v, dtype=float) > PRIOR_HELD).astype(float)
+    return _group_values(cal, truth, held)
+
+
+def _group_values(cal, truth: dict, value) -> dict:
+    """``value(key, estimate, truth, se)`` per free parameter of each group, in the fit's own gauge."""
     from bayescal import model
 
     gauge = cal.model
@@ -84,12 +102,13 @@ def interval_z(cal, truth: dict) -> dict:
     out = {}
     for key in ("offset", "scale"):
         se = np.asarray(cal.uncertainty[key], dtype=float)
-        out[key] = ((np.asarray(getattr(cal, key)) - true[key]) / se).tolist()
+        out[key] = np.asarray(value(key, np.asarray(getattr(cal, key), dtype=float), np.asarray(true[key]), se)).tolist()
     entries = [(i, j) for i, j in model.FREE_MISALIGNMENT[gauge] if not (gauge == "symmetric" and i < j)]
     if entries:
         se = np.asarray(cal.uncertainty["misalignment"], dtype=float)
-        m = np.asarray(cal.misalignment)
-        out["misalignment"] = [float((m[i, j] - true["misalignment"][i, j]) / se[i, j]) for i, j in entries]
+        v = np.asarray(value("misalignment", np.asarray(cal.misalignment, dtype=float),
+                             np.asarray(true["misalignment"]), se))
+        out["misalignment"] = [float(v[i, j]) for i, j in entries]
     return out
 
 
@@ -115,7 +134,7 @@ def run(config: Config, progress=None) -> dict:
                 rec = evaluate(est, s, sensor)
                 if name == "ls" and est.ok:
                     runs.append({"cell": key, "seed": seed, "z": interval_z(est.extra["cal"], s.truth),
-                                 "flagged": est.flagged})
+                                 "held": prior_held(est.extra["cal"], s.truth), "flagged": est.flagged})
                 if name == "posterior" and est.ok:
                     rec["posterior_z"] = _posterior_z(est.extra["cal"], s.truth)
                 records[name].append(rec)
@@ -208,7 +227,8 @@ def markdown(result: dict) -> str:
         "Metrics on the gauge-invariant triangular gauge of (b, AᵀA), dimensionless φ = (b/k̄, k/k̄, m). "
         "RMSE over the runs that did not fail. *eff* = trace(CRLB)/MSE. "
         "Failure = error, non-finite, or absurd (offset > 1 F off, scale > 50 % off, coupling > 0.5 rad). "
-        "*flag* = bayescal said \"not converged\" or named undetermined parameters; *silent* = failed without a flag.",
+        "*flag* = bayescal warned (not converged, undetermined or prior-held parameters, or verdict *redo*, which the "
+        "CLI refuses to write); *silent* = failed without a flag.",
     ]
     by_dist = {}
     for key, c in result["cells"].items():
@@ -219,7 +239,7 @@ def markdown(result: dict) -> str:
         header = ["coverage", "noise %", "n", "√trace CRLB"]
         for lab in labels:
             header.append(f"{lab}: eff / fail % / off·scale·mis RMSE" + (" / heading °" if mag else ""))
-        header.append("bayescal LS flag % / silent %")
+        header.append("bayescal fit flag % / silent %")
         rows = []
         for c in cs:
             row = [c["coverage"], fmt(100 * c["noise"], 2), c["n"], fmt(np.sqrt(c["crlb_trace"]))]
@@ -245,13 +265,14 @@ def markdown(result: dict) -> str:
 
 def headline(result: dict) -> dict:
     """The numbers the README quotes: efficiency on full coverage at 1 % noise, failure rates by coverage."""
-    out = {"efficiency_full_1pct": {}, "failure_by_coverage": {}}
+    out = {"efficiency_full_1pct": {}, "efficiency_cap_1pct": {}, "failure_by_coverage": {}}
     for c in result["cells"].values():
         for name, e in c["estimators"].items():
-            if c["coverage"] == "full" and c["noise"] == 0.01:
-                out["efficiency_full_1pct"].setdefault(name, []).append(e.get("efficiency", float("nan")))
+            if c["coverage"] in ("full", "cap") and c["noise"] == 0.01:
+                out[f"efficiency_{c['coverage']}_1pct"].setdefault(name, []).append(e.get("efficiency", float("nan")))
             out["failure_by_coverage"].setdefault(name, {}).setdefault(c["coverage"], []).append(e["failure_rate"])
-    out["efficiency_full_1pct"] = {k: _spread(v) for k, v in out["efficiency_full_1pct"].items()}
+    for key in ("efficiency_full_1pct", "efficiency_cap_1pct"):
+        out[key] = {k: _spread(v) for k, v in out[key].items()}
     out["failure_by_coverage"] = {k: {cov: float(np.mean(v)) for cov, v in d.items()}
                                   for k, d in out["failure_by_coverage"].items()}
     return out

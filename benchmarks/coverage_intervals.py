@@ -4,7 +4,9 @@ From the accuracy runs (no extra fits): bayescal's Laplace intervals ``estimate 
 every run, and the posterior's own 90 % intervals on the runs where the posterior was sampled
 (when :mod:`bayescal.posterior` exists). A parameter bayescal called undetermined has an
 infinite standard error: its interval covers trivially, so those are counted apart
-(``undetermined %``) and left out of the coverage. Parameters in the fit's own gauge
+(``undetermined %``) and left out of the coverage. So are the parameters the fit reports as held
+by the prior (the prior's share of their precision above ½, ``quality["held_by_prior"]``): their
+interval is the prior's, not the data's (``prior-held %``). Parameters in the fit's own gauge
 (triangular for the accelerometer, symmetric for the magnetometer); the truth is mapped to it.
 """
 
@@ -18,15 +20,19 @@ Z90 = 1.6448536269514722
 GROUPS = ("offset", "scale", "misalignment")
 
 
-def _coverage(zs: list) -> dict:
+def _coverage(zs: list, helds: list | None = None) -> dict:
     out = {}
     for g in GROUPS:
         z = np.array([v for d in zs for v in d.get(g, [])], dtype=float)
         if not len(z):
             continue
+        held = (np.array([v for d in helds for v in d.get(g, [])], dtype=bool) if helds
+                else np.zeros(len(z), dtype=bool))
         finite = np.isfinite(z)
-        out[g] = {"coverage": float(np.mean(np.abs(z[finite]) <= Z90)) if finite.any() else float("nan"),
-                  "count": int(finite.sum()), "undetermined": float(np.mean(~finite))}
+        use = finite & ~held
+        out[g] = {"coverage": float(np.mean(np.abs(z[use]) <= Z90)) if use.any() else float("nan"),
+                  "count": int(use.sum()), "undetermined": float(np.mean(~finite)),
+                  "held": float(np.mean(finite & held))}
     return out
 
 
@@ -42,8 +48,8 @@ def _hits(hs: list) -> dict:
 def run(accuracy_result: dict) -> dict:
     by_cell = {}
     for r in accuracy_result["runs"]:
-        by_cell.setdefault(r["cell"], []).append(r["z"])
-    laplace = {cell: _coverage(zs) for cell, zs in by_cell.items()}
+        by_cell.setdefault(r["cell"], []).append(r)
+    laplace = {cell: _coverage([r["z"] for r in rs], [r.get("held", {}) for r in rs]) for cell, rs in by_cell.items()}
     posterior = {}
     for cell, c in accuracy_result["cells"].items():
         pz = c.get("posterior_z") or []
@@ -54,11 +60,11 @@ def run(accuracy_result: dict) -> dict:
     return {"laplace": laplace, "posterior": posterior, "cells": accuracy_result["cells"]}
 
 
-def _pooled(per_cell: dict, cells: dict, coverage: str) -> dict:
+def pooled_coverage(per_cell: dict, cells: dict, coverage: str) -> dict:
     """Coverage pooled over the cells of one coverage kind, weighted by counts."""
     out = {}
     for g in GROUPS:
-        num = den = und = tot = 0.0
+        num = den = und = held = tot = 0.0
         for key, d in per_cell.items():
             if cells[key]["coverage"] != coverage or g not in d:
                 continue
@@ -66,31 +72,36 @@ def _pooled(per_cell: dict, cells: dict, coverage: str) -> dict:
             if np.isfinite(c["coverage"]):
                 num += c["coverage"] * c["count"]
                 den += c["count"]
-            tot_cell = c["count"] / max(1 - c["undetermined"], 1e-12) if c["undetermined"] < 1 else 0
+            left_out = c["undetermined"] + c.get("held", 0.0)
+            tot_cell = c["count"] / max(1 - left_out, 1e-12) if left_out < 1 else 0
             und += c["undetermined"] * tot_cell
+            held += c.get("held", 0.0) * tot_cell
             tot += tot_cell
         if den or tot:
-            out[g] = (num / den if den else float("nan"), und / tot if tot else float("nan"), int(den))
+            out[g] = (num / den if den else float("nan"), und / tot if tot else float("nan"), int(den),
+                      held / tot if tot else float("nan"))
     return out
 
 
 def markdown(result: dict) -> str:
     parts = ["Nominal 90 %. Pooled over each coverage kind (all noises, n, distortions); per-cell numbers are in "
-             "`benchmarks/results.json`. *undetermined %*: parameters reported with an infinite standard error "
-             "(left out of the coverage)."]
-    for label, per_cell in (("bayescal Laplace (LS ± 1.645 se)", result["laplace"]),
+             "`benchmarks/results.json`. *undetermined %*: parameters reported with an infinite standard error; "
+             "*prior-held %*: parameters the fit reports as held by the prior (prior share of the precision "
+             "above ½). Both are left out of the coverage."]
+    for label, per_cell in (("bayescal fit (estimate ± 1.645 se)", result["laplace"]),
                             ("posterior 90 % intervals", result["posterior"])):
         if not per_cell:
             parts += ["", f"**{label}**: not run (no `bayescal.posterior` yet)." if "posterior" in label else ""]
             continue
         rows = []
         for cov in ("full", "band", "cap"):
-            pooled = _pooled(per_cell, result["cells"], cov)
+            pooled = pooled_coverage(per_cell, result["cells"], cov)
             if pooled:
                 rows.append([cov] + [f"{fmt(100 * pooled[g][0], 3)} ({pooled[g][2]}) · {fmt(100 * pooled[g][1], 2)}"
-                                     if g in pooled else "–" for g in GROUPS])
+                                     f" · {fmt(100 * pooled[g][3], 2)}" if g in pooled else "–" for g in GROUPS])
         parts += ["", f"**{label}**", "",
-                  table(["coverage", *(f"{g}: covered % (count) · undetermined %" for g in GROUPS)], rows)]
+                  table(["coverage", *(f"{g}: covered % (count) · undetermined % · prior-held %" for g in GROUPS)],
+                        rows)]
         full = [(key, d) for key, d in per_cell.items() if result["cells"][key]["coverage"] == "full"]
         if full:
             rows = []

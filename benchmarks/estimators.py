@@ -2,7 +2,8 @@
 
 - ``paper``: the paper's OLS (eqs. 2–4), :func:`bayescal.ols.paper_ols` — diagonal ``A``, mean centre;
 - ``algebraic``: the general 9-term quadric, :func:`bayescal.ols.algebraic_fit`;
-- ``ls``: bayescal's least squares, :func:`bayescal.fit` (multi-start LM, Laplace errors);
+- ``ls``: bayescal's default point fit, :func:`bayescal.fit` (the geometric-residual posterior mode,
+  PSIS-checked Laplace errors; key ``ls`` kept so older ``results.json`` files still merge);
 - ``posterior``: the posterior mean, ``bayescal.fit(..., samples=N)`` — only when
   :mod:`bayescal.posterior` exists;
 - ``mag_cal`` and ``ctef``: PyPI peers, in their own venv (:mod:`benchmarks.peers`).
@@ -18,7 +19,7 @@ import numpy as np
 
 IN_PROCESS = ("paper", "algebraic", "ls", "posterior")
 LABEL = {
-    "paper": "paper OLS", "algebraic": "algebraic", "ls": "bayescal LS", "posterior": "posterior mean",
+    "paper": "paper OLS", "algebraic": "algebraic", "ls": "bayescal fit", "posterior": "posterior mean",
     "mag_cal": "circuitpython-mag-cal", "ctef": "ctef",
 }
 
@@ -29,7 +30,7 @@ class Estimate:
     matrix: np.ndarray | None = None
     seconds: float = float("nan")
     error: str = ""
-    flagged: bool = False  # the tool itself said "not converged" or named undetermined parameters
+    flagged: bool = False  # the tool itself warned: not converged, undetermined, held by the prior, or verdict redo
     extra: dict = dc_field(default_factory=dict)
 
     @property
@@ -81,8 +82,14 @@ def _ls(r, sensor, field, samples):
     import bayescal
 
     cal = bayescal.fit(r, sensor=sensor, field=field)
-    return Estimate(np.asarray(cal.offset), np.asarray(cal.matrix), flagged=bool(not cal.converged or cal.undetermined),
-                    extra={"cal": cal})
+    return Estimate(np.asarray(cal.offset), np.asarray(cal.matrix), flagged=warned(cal), extra={"cal": cal})
+
+
+def warned(cal) -> bool:
+    """bayescal itself warned about this calibration: not converged, undetermined or prior-held
+    parameters, or the verdict ``redo`` (the CLI would have refused to write it)."""
+    q = cal.quality
+    return bool(not cal.converged or cal.undetermined or q.get("held_by_prior") or q.get("verdict") == "redo")
 
 
 def _posterior(r, sensor, field, samples):

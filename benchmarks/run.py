@@ -252,9 +252,25 @@ def headlines(results: dict) -> list[str]:
         eff = "; ".join(f"{LABEL[k]} {fmt(v[1], 2)} (range {fmt(v[0], 2)}–{fmt(v[2], 2)})"
                         for k, v in h["efficiency_full_1pct"].items())
         out.append(f"- **Efficiency** trace(CRLB)/MSE on full coverage at 1 % noise (median over n and distortion): {eff}.")
+        eff = "; ".join(f"{LABEL[k]} {fmt(v[1], 2)} (range {fmt(v[0], 2)}–{fmt(v[2], 2)})"
+                        for k, v in h["efficiency_cap_1pct"].items())
+        out.append(f"- **Efficiency on cap** (72° cap), same measure, runs that did not fail: {eff}.")
         fails = "; ".join(f"{LABEL[k]} " + " / ".join(f"{cov} {fmt(100 * v, 2)} %" for cov, v in d.items())
                           for k, d in h["failure_by_coverage"].items())
         out.append(f"- **Failure rate** by coverage: {fails}.")
+    if "coverage" in results:
+        from .coverage_intervals import GROUPS, pooled_coverage
+
+        cov = results["coverage"]
+        parts = []
+        for kind in ("full", "band", "cap"):
+            p = pooled_coverage(cov["laplace"], cov["cells"], kind)
+            if p:
+                parts.append(f"{kind} " + " / ".join(f"{fmt(100 * p[g][0], 3)}" for g in GROUPS if g in p)
+                             + f" % (prior-held {fmt(100 * max(p[g][3] for g in GROUPS if g in p), 2)} %)")
+        if parts:
+            out.append("- **Interval coverage**, nominal 90 %, bayescal fit, offset / scale / misalignment: "
+                       + "; ".join(parts) + ".")
     if "crlb" in results:
         c = results["crlb"]["check"]
         out.append(f"- **CRLB check**: least squares over {c['seeds']} noise draws (n = {c['n']}, full, 1 %): "
