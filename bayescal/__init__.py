@@ -1,39 +1,38 @@
 """bayescal: calibrate 3-axis MEMS accelerometers and magnetometers from a cloud of raw readings.
 
 ``bayescal.fit(readings, sensor=..., model=..., field=...)`` returns a
-:class:`~bayescal.calibration.Calibration`. Heavy modules load on first use.
+:class:`~bayescal.calibration.Calibration`; ``bayescal.fit_pair(accel, mag, ...)`` a
+:class:`~bayescal.calibration.PairCalibration`. The layers are in ``docs/architecture.md``.
+Everything loads on first use, so ``import bayescal`` stays fast.
 """
 
 from __future__ import annotations
 
+import importlib
+
 __version__ = "0.1.0"
 
-__all__ = ["fit", "fit_many", "Calibration", "simulate", "read_readings", "BayescalError", "InputError", "NotConverged"]
+# public name -> (module, attribute); attribute None: the module itself
+_PUBLIC = {
+    "fit": ("bayescal.fitting.sensor", "fit"),
+    "fit_pair": ("bayescal.pair.joint", "fit_pair"),
+    "fit_many": ("bayescal.fleet.tray", "fit_many"),
+    "Calibration": ("bayescal.calibration", "Calibration"),
+    "PairCalibration": ("bayescal.calibration", "PairCalibration"),
+    "load": ("bayescal.calibration", "load"),
+    "read_readings": ("bayescal.readings.formats", "read_readings"),
+    "BayescalError": ("bayescal.errors", "BayescalError"),
+    "InputError": ("bayescal.errors", "InputError"),
+    "NotConverged": ("bayescal.errors", "NotConverged"),
+    "simulate": ("bayescal.sim.sensor", None),
+}
+__all__ = list(_PUBLIC)
 
 
-def __getattr__(name):  # lazy: `import bayescal` stays fast
-    if name == "fit":
-        from .fitting import fit
-
-        return fit
-    if name == "fit_many":
-        from .fleet import fit_many
-
-        return fit_many
-    if name == "Calibration":
-        from .calibration import Calibration
-
-        return Calibration
-    if name == "read_readings":
-        from .io import read_readings
-
-        return read_readings
-    if name in ("BayescalError", "InputError", "NotConverged"):
-        from . import errors
-
-        return getattr(errors, name)
-    if name == "simulate":
-        import importlib
-
-        return importlib.import_module(".simulate", __name__)
-    raise AttributeError(f"module 'bayescal' has no attribute {name!r}")
+def __getattr__(name):
+    try:
+        module, attr = _PUBLIC[name]
+    except KeyError:
+        raise AttributeError(f"module 'bayescal' has no attribute {name!r}") from None
+    mod = importlib.import_module(module)
+    return mod if attr is None else getattr(mod, attr)

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import model as _model
-from .errors import InputError
+from bayescal import model as _model
+from bayescal.errors import InputError
 
 FORMAT = "bayescal.calibration"
 VERSION = 1
@@ -62,16 +62,16 @@ class Calibration:
 
     def heading(self, accel, mag, declination_deg: float | None = None) -> np.ndarray:
         """Tilt-compensated heading (degrees, [0, 360)) of raw paired readings, for a calibration from
-        ``fit --sensor both`` (:func:`bayescal.joint.fit_pair`): true north when a declination is known
-        (given, or from the fit's location), magnetic otherwise. See :mod:`bayescal.joint`."""
-        from .joint import heading_of_calibration
+        ``fit --sensor both`` (:func:`bayescal.pair.joint.fit_pair`): true north when a declination is known
+        (given, or from the fit's location), magnetic otherwise. See :mod:`bayescal.pair.joint`."""
+        from bayescal.pair.joint import heading_of_calibration
 
         return heading_of_calibration(self, accel, mag, declination_deg)
 
     # -- file ----------------------------------------------------------------
     def to_json(self) -> dict:
         """The calibration file's content as a dict (plain lists and floats)."""
-        from . import __version__
+        from bayescal import __version__
 
         out = {
             "format": FORMAT,
@@ -196,7 +196,7 @@ class Calibration:
     # -- report --------------------------------------------------------------
     def summary(self) -> str:
         """A plain-text report: every parameter with its standard error, residuals, verdict."""
-        from .report import summary
+        from bayescal.report import summary
 
         return summary(self)
 

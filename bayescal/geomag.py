@@ -28,7 +28,7 @@ import datetime as _dt
 import math
 import numbers
 
-from .errors import InputError
+from bayescal.errors import InputError
 
 # (pygeomag coefficients file, epoch); searched newest first.
 EDITIONS = (

@@ -25,7 +25,7 @@ import sys
 
 import numpy as np
 
-from . import model as _model
+from bayescal import model as _model
 
 RAW_COLOUR = "tab:red"
 CAL_COLOUR = "tab:blue"
@@ -52,7 +52,7 @@ def pyplot():
 
 def save(fig, path, dpi: int = DEFAULT_DPI):
     """Write ``fig`` as a PNG of ``figsize × dpi`` pixels; returns the path."""
-    from .errors import InputError
+    from bayescal.errors import InputError
 
     folder = os.path.dirname(os.fspath(path)) or "."
     if not os.path.isdir(folder):
@@ -125,7 +125,7 @@ def _ellipse_outline(centre, lin, plane, n=200):
 def best_sphere_normalised(raw, field):
     """The raw cloud about its best sphere, scaled so that sphere has radius ``field``: the "before" cloud
     in the calibrated units (what an offset-only correction would give)."""
-    from .ols import sphere_fit
+    from bayescal.fitting.ols import sphere_fit
 
     centre, radius = sphere_fit(raw)
     return (np.asarray(raw, dtype=float) - centre) * (field / radius)
@@ -319,7 +319,7 @@ def _nan_none(v):
 def intervals(cal, *, truth=None, raw_unit=None, prob=None, title=None, path=None, figsize=None, dpi=DEFAULT_DPI):
     """One small panel per free parameter: the least-squares interval (estimate ± z·se, Laplace) and,
     when the posterior was sampled, its HDI at the same probability; ``truth`` (a dict with offset,
-    scale, misalignment, as from :func:`bayescal.simulate.simulate`) marks the true value.
+    scale, misalignment, as from :func:`bayescal.sim.sensor.simulate`) marks the true value.
 
     An undetermined parameter (infinite standard error) is drawn as an arrow across the panel.
     Misalignment terms are shown in degrees (``M_ij`` ≈ the angle in radians for small terms).
@@ -400,7 +400,7 @@ def corner(cal, *, var_names=None, coords=None, reference=None, title=None, path
     their dimensions (``{"axis": ["x", "y"]}``). ``reference`` maps a variable name to values with the
     variable's shape (for instance the true offset) and draws them as lines.
     """
-    from .errors import InputError
+    from bayescal.errors import InputError
 
     idata = cal.extra.get("_idata") if cal.extra else None
     if idata is None:
@@ -515,10 +515,10 @@ def summary_figure(raw, cal, *, raw_unit=None, source=None, title=None, path=Non
 
 def pair_summary_figure(accel, mag, cal, *, accel_unit=None, mag_unit=None, source=None, title=None, path=None,
                         figsize=(15, 9.5), dpi=DEFAULT_DPI):
-    """One page for a pair calibration (``bayescal fit FILE --sensor both``, :func:`bayescal.joint.fit_pair`):
+    """One page for a pair calibration (``bayescal fit FILE --sensor both``, :func:`bayescal.pair.joint.fit_pair`):
     a row per sensor with its raw cloud on the fitted ellipsoid, the calibrated cloud on the reference sphere
     and the residual histogram; the title gives the alignment (rotation, dip)."""
-    from .joint import accel_of, alignment_of
+    from bayescal.pair.joint import accel_of, alignment_of
 
     plt = pyplot()
     acc, al = accel_of(cal), alignment_of(cal)

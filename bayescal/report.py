@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import model as _model
+from bayescal import model as _model
 
 
 def _pm(v, sd, width=12):
@@ -79,10 +79,10 @@ def summary(cal) -> str:
         lines.append(f"  residuals correlated in time: standard errors use {lk['n_eff']:.0f} effective readings of {cal.n}")
     lines.append(f"  converged: {'yes' if cal.converged else 'NO'} ({cal.steps} steps, start: {q.get('start', '?')})")
     if cal.undetermined or q.get("held_by_prior"):
-        from .quality import advice
+        from bayescal.fitting.quality import advice
 
         lines.append(f"  WARNING: {advice(cal.undetermined, q.get('held_by_prior', []), q.get('coverage'))}")
-    from .clean import notes
+    from bayescal.readings.clean import notes
 
     lines.extend(f"  note: {note}" for note in notes(q, cal.n))  # saturated rows dropped, thinning, repeats
     for extra in cal.extra.get("_report_lines", []):

@@ -32,7 +32,7 @@ ABSURD = {"offset": 1.0, "scale": 0.5, "misalignment": 0.5}
 
 def heading_rms_deg(offset, a, truth: dict, field: float = 1.0) -> float:
     """RMS heading error (degrees) of a level compass calibrated with ``(offset, A)``, over 36 headings."""
-    from bayescal import simulate
+    from bayescal.sim import sensor as simulate
 
     dip = np.deg2rad(DIP_DEG)
     psi = HEADINGS
@@ -54,7 +54,8 @@ def symmetric_part(a) -> np.ndarray:
 
 def evaluate(est: estimators.Estimate, s, sensor: str) -> dict:
     """The metrics of one estimate on one session."""
-    from bayescal import model, quality
+    from bayescal import model
+    from bayescal.fitting import quality
 
     rec = {"seconds": est.seconds, "flagged": est.flagged, "error": est.error}
     if not est.ok:
@@ -83,7 +84,7 @@ def interval_z(cal, truth: dict) -> dict:
 def prior_held(cal, truth: dict) -> dict:
     """Per parameter group, whether the prior's share of that parameter's precision is above ½
     (``cal.quality["prior_share"]``): such a parameter's interval is the prior's, counted apart."""
-    from bayescal.pointfit import PRIOR_HELD
+    from bayescal.fitting.pointfit import PRIOR_HELD
 
     share = cal.quality.get("prior_share") or {}
 

@@ -8,10 +8,10 @@ Every figure is measured after a warm-up run of the same shapes (compilation exc
 once, in this process; CPU seconds are given beside wall seconds because the machine
 may be shared. The rows:
 
-- ``fit_many`` — :func:`bayescal.fleet.fit_many`: the whole of ``bayescal.fit`` for every
+- ``fit_many`` — :func:`bayescal.fleet.tray.fit_many`: the whole of ``bayescal.fit`` for every
   sensor (cleaning, three starts, batched LM, Laplace, quality, Calibration objects);
 - its parts: the per-sensor preparation (cleaning, normalising, the three closed-form
-  starts), the batched multi-start LM (:mod:`bayescal.batch_lm`, re-batched after
+  starts), the batched multi-start LM (:mod:`bayescal.fleet.batch_lm`, re-batched after
   ``fleet.ROUNDS`` steps, stragglers by optimistix), and the rest (Laplace, delta method, quality);
 - ``batched LM, one start`` — the same least squares from the paper's start only, polished:
   the figure comparable to a scipy loop;
@@ -43,7 +43,7 @@ def _clock(fn):
 
 
 def sessions(n_sensors: int, n_points: int):
-    from bayescal import simulate
+    from bayescal.sim import sensor as simulate
 
     return [simulate.simulate("accel", n=n_points, noise=0.01, seed=i).readings for i in range(n_sensors)]
 
@@ -52,8 +52,10 @@ def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, 
           straggler_sensors: int = 192) -> dict:
     import jax
 
-    from bayescal import fleet, fit, nlls
-    from bayescal.fitting import DEFAULT_MODEL
+    from bayescal.fleet import tray as fleet
+    from bayescal import fit
+    from bayescal.fitting import nlls
+    from bayescal.fitting.sensor import DEFAULT_MODEL
 
     from .speed import scipy_fit
 
@@ -131,8 +133,9 @@ def stragglers(batch_size: int, n_sensors: int = 192, n_runoff: int = 8, n_point
     """The multi-start LM on a tray where a few sessions cover only a cap (they run off: 256 steps),
     with the running solves re-batched after ``fleet.ROUNDS`` steps and without (each batch runs as
     long as its slowest solve, up to the budget)."""
-    from bayescal import fleet, simulate
-    from bayescal.fitting import DEFAULT_MODEL
+    from bayescal.fleet import tray as fleet
+    from bayescal.sim import sensor as simulate
+    from bayescal.fitting.sensor import DEFAULT_MODEL
 
     data = [simulate.simulate("accel", n=n_points, noise=0.01, seed=10_000 + i,
                               coverage="cap" if i % (n_sensors // n_runoff) == 0 else "full").readings
@@ -225,7 +228,7 @@ def main(argv=None) -> int:
     p.add_argument("--batch-size", type=int, default=None, help="solves per vmapped call (default fleet.BATCH_SIZE)")
     p.add_argument("--write", action="store_true", help="write the table into benchmarks/RESULTS.md (if it exists)")
     args = p.parse_args(argv)
-    from bayescal import fleet
+    from bayescal.fleet import tray as fleet
 
     res = bench(args.sensors, args.points, min(args.loop_sensors, args.sensors),
                 min(args.scipy_sensors, args.sensors), args.batch_size or fleet.BATCH_SIZE, args.straggler_sensors)

@@ -37,7 +37,7 @@ def sds(post) -> np.ndarray:
 
 def emcee_run(prob, phi, steps, moves, seed=0):
     """Time ``run_emcee`` alone and summarise with ArviZ; returns (seconds, min ess, post, tau)."""
-    from bayescal import posterior as P
+    from bayescal.posterior import core as P
 
     saved = P.MOVES
     P.MOVES = moves
@@ -54,7 +54,7 @@ def emcee_run(prob, phi, steps, moves, seed=0):
 
 def laplace_run(prob, cal, draws=20000, seed=0):
     """Mode + Laplace covariance + independent draws: seconds and the draws' sd per parameter."""
-    from bayescal import posterior as P
+    from bayescal.posterior import core as P
 
     t = time.perf_counter()
     phi = prob.find_mode(prob.starts(cal.theta))
@@ -68,12 +68,12 @@ def laplace_run(prob, cal, draws=20000, seed=0):
 
 
 def cli_wall(n, samples) -> float:
-    from bayescal.simulate import simulate
+    from bayescal.sim.sensor import simulate
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "accel.csv"
         simulate("accel", n=n, noise=0.01, seed=7).to_csv(path)
-        cmd = [sys.executable, "-m", "bayescal.cli", "fit", str(path), "--samples", str(samples), "--quiet"]
+        cmd = [sys.executable, "-m", "bayescal.cli.main", "fit", str(path), "--samples", str(samples), "--quiet"]
         subprocess.run(cmd, check=True, capture_output=True)  # fills the compilation cache
         t = time.perf_counter()
         subprocess.run(cmd, check=True, capture_output=True)
@@ -82,8 +82,8 @@ def cli_wall(n, samples) -> float:
 
 def run(n=2000, steps=3000, cli_samples=5000, cli=True) -> dict:
     import bayescal
-    from bayescal import posterior as P, priors
-    from bayescal.simulate import simulate
+    from bayescal.posterior import core as P, priors
+    from bayescal.sim.sensor import simulate
 
     s = simulate("accel", n=n, noise=0.01, seed=0)
     cal = bayescal.fit(s.readings, sensor="accel")
@@ -160,7 +160,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-cli", action="store_true", help="skip timing the command line")
     p.add_argument("--write", action="store_true", help="write the table into benchmarks/RESULTS.md (if it exists)")
     args = p.parse_args(argv)
-    from bayescal.cli_fit import enable_compilation_cache
+    from bayescal.cli.fit import enable_compilation_cache
 
     enable_compilation_cache()
     res = run(args.n, args.steps, args.cli_samples, not args.no_cli)

@@ -110,7 +110,8 @@ class Config:
 
 def make_truth(distortion: str, rng) -> dict:
     """The true distortion of one session: see :data:`DISTORTION_TEXT`."""
-    from bayescal import model, simulate
+    from bayescal import model
+    from bayescal.sim import sensor as simulate
 
     if distortion == "aligned":
         return simulate.random_truth("accel", rng, model="diagonal")
@@ -131,7 +132,7 @@ def session(distortion: str, coverage: str, noise: float, n: int, seed: int):
 
     The truth depends on ``seed`` only (common random numbers: the same sensors in every cell).
     """
-    from bayescal import simulate
+    from bayescal.sim import sensor as simulate
 
     truth = make_truth(distortion, np.random.default_rng([seed, 7919]))
     return simulate.simulate(DISTORTIONS[distortion], n=n, noise=noise, coverage=coverage, seed=seed,

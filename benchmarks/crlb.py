@@ -55,7 +55,7 @@ def _jitted_information():
     import jax
     import jax.numpy as jnp
 
-    from bayescal import nlls  # noqa: F401  (float64 on)
+    from bayescal.fitting import nlls  # noqa: F401  (float64 on)
 
     @partial(jax.jit, static_argnames=())
     def info(theta, u, e1, e2, field):
@@ -159,11 +159,13 @@ def dense_information_fd(theta, directions, field: float, sigma: float, step: fl
 def empirical_check(config: Config, distortion: str = "misaligned", noise: float = 0.01, seed: int = 3) -> dict:
     """Least squares on ``config.crlb_seeds`` noise draws of ONE session (fixed truth and directions,
     full coverage): the empirical covariance of φ̂ beside the CRLB. Batched: ``vmap`` of
-    :func:`bayescal.nlls.solve_normalised` from the truth (the LS minimum does not depend on the start)."""
+    :func:`bayescal.fitting.nlls.solve_normalised` from the truth (the LS minimum does not depend on the start)."""
     import jax
     import jax.numpy as jnp
 
-    from bayescal import model, nlls, simulate
+    from bayescal import model
+    from bayescal.fitting import nlls
+    from bayescal.sim import sensor as simulate
 
     n, seeds, field = config.crlb_n, config.crlb_seeds, 1.0
     base = session(distortion, "full", noise, n, seed)

@@ -1,11 +1,11 @@
 """The estimators compared, each ``readings, sensor, field -> Estimate``, plus the peers run out of process.
 
-- ``paper``: the paper's OLS (eqs. 2–4), :func:`bayescal.ols.paper_ols` — diagonal ``A``, mean centre;
-- ``algebraic``: the general 9-term quadric, :func:`bayescal.ols.algebraic_fit`;
+- ``paper``: the paper's OLS (eqs. 2–4), :func:`bayescal.fitting.ols.paper_ols` — diagonal ``A``, mean centre;
+- ``algebraic``: the general 9-term quadric, :func:`bayescal.fitting.ols.algebraic_fit`;
 - ``ls``: bayescal's default point fit, :func:`bayescal.fit` (the geometric-residual posterior mode,
   PSIS-checked Laplace errors; key ``ls`` kept so older ``results.json`` files still merge);
 - ``posterior``: the posterior mean, ``bayescal.fit(..., samples=N)`` — only when
-  :mod:`bayescal.posterior` exists;
+  :mod:`bayescal.posterior.core` exists;
 - ``mag_cal`` and ``ctef``: PyPI peers, in their own venv (:mod:`benchmarks.peers`).
 """
 
@@ -40,7 +40,7 @@ class Estimate:
 
 
 def posterior_available() -> bool:
-    return importlib.util.find_spec("bayescal.posterior") is not None
+    return importlib.util.find_spec("bayescal.posterior.core") is not None
 
 
 def names(peers: bool = True) -> list[str]:
@@ -65,14 +65,14 @@ def run(name: str, readings, sensor: str, field: float = 1.0, samples: int = 500
 
 
 def _paper(r, sensor, field, samples):
-    from bayescal import ols
+    from bayescal.fitting import ols
 
     b, a = ols.paper_ols(r, field)
     return Estimate(b, a)
 
 
 def _algebraic(r, sensor, field, samples):
-    from bayescal import ols
+    from bayescal.fitting import ols
 
     b, a = ols.algebraic_fit(r, field)
     return Estimate(b, a)
@@ -112,7 +112,7 @@ def fit_posterior(bayescal, r, sensor, field, samples):
 
 def posterior_mean(cal) -> tuple[np.ndarray, np.ndarray]:
     """``(offset, matrix)`` of the posterior mean, ``cal.extra["posterior"][key]["mean"]``
-    (:mod:`bayescal.posterior`; the calibration's own values stay the least-squares ones)."""
+    (:mod:`bayescal.posterior.core`; the calibration's own values stay the least-squares ones)."""
     post = cal.extra["posterior"]
     return np.asarray(post["offset"]["mean"], dtype=float), np.asarray(post["matrix"]["mean"], dtype=float)
 

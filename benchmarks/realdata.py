@@ -30,7 +30,7 @@ NOTES = {
 
 def recordings(folder: Path = REALDATA) -> list[tuple[Path, str]]:
     """``(path, sensor)`` for every recording (a file holding both sensors appears twice)."""
-    from bayescal.io import read_readings
+    from bayescal.readings.formats import read_readings
 
     out = []
     if not folder.is_dir():
@@ -60,8 +60,9 @@ def reference(path: Path):
 
 
 def run(config: Config, progress=None) -> dict:
-    from bayescal import model, ols, quality
-    from bayescal.io import read_readings
+    from bayescal import model
+    from bayescal.fitting import ols, quality
+    from bayescal.readings.formats import read_readings
 
     recs = recordings()
     if not recs:

@@ -2,7 +2,7 @@
 
 1. **Point fits** at n = 10³ … 10⁶ (accelerometer, full coverage, 1 % noise, triangular gauge,
    from the paper's OLS start, in bayescal's normalised coordinates): bayescal's jitted
-   optimistix Levenberg–Marquardt (:func:`bayescal.nlls.solve_normalised`: closed-form
+   optimistix Levenberg–Marquardt (:func:`bayescal.fitting.nlls.solve_normalised`: closed-form
    Jacobian, damped normal equations by Cholesky) against ``scipy.optimize.least_squares``
    with an analytic Jacobian (``trf`` and ``lm``, tolerances 1e-10 to match bayescal's), and
    optimistix's defaults (QR, autodiff Jacobian; n ≤ 10⁵) for the record. Best of
@@ -12,7 +12,7 @@
 3. **End to end**: ``bayescal fit FILE`` on a 10 000-row file, second and later runs (JAX's
    persistent compilation cache warm), against ``python -c "import jax, optimistix"``.
 4. **Import and first call** (trace + compile) costs, in fresh processes.
-5. **Sampler** effective samples per second, when :mod:`bayescal.posterior` exists.
+5. **Sampler** effective samples per second, when :mod:`bayescal.posterior.core` exists.
 """
 
 from __future__ import annotations
@@ -38,7 +38,9 @@ SCIPY_TOL = 1e-10
 
 def problem(n: int, seed: int = 1):
     """Normalised readings, the paper's start, and the normaliser, for one accelerometer session."""
-    from bayescal import model, nlls, ols, simulate
+    from bayescal import model
+    from bayescal.fitting import nlls, ols
+    from bayescal.sim import sensor as simulate
 
     s = simulate.simulate("accel", n=n, noise=0.01, seed=seed, noise_in="raw")
     norm = nlls.Normaliser.of(s.readings, 1.0)
@@ -87,7 +89,8 @@ def _optimistix_defaults():
     import jax
     import optimistix as optx
 
-    from bayescal import model, nlls
+    from bayescal import model
+    from bayescal.fitting import nlls
 
     def fn(theta, args):
         r, mask = args
@@ -106,7 +109,7 @@ def point_fits(config: Config) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
-    from bayescal import nlls
+    from bayescal.fitting import nlls
 
     old = _optimistix_defaults()
     jax.clear_caches()  # so that "first call" is a compile even where another section used the same shape
@@ -168,7 +171,7 @@ def batch(config: Config) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from bayescal import nlls
+    from bayescal.fitting import nlls
 
     sensors, m = config.batch
     probs = [problem(m, seed=100 + i) for i in range(sensors)]
@@ -203,7 +206,7 @@ def _cli() -> list[str]:
     exe = Path(sys.executable).parent / "bayescal"
     if exe.exists():
         return [str(exe)]
-    return [sys.executable, "-c", "import sys; from bayescal.cli import main; sys.exit(main())"]
+    return [sys.executable, "-c", "import sys; from bayescal.cli.main import main; sys.exit(main())"]
 
 
 def _time_cmd(cmd, env=None, repeats=3) -> tuple[float, list[float], int]:
@@ -217,7 +220,7 @@ def _time_cmd(cmd, env=None, repeats=3) -> tuple[float, list[float], int]:
 
 
 def end_to_end(config: Config) -> dict:
-    from bayescal import simulate
+    from bayescal.sim import sensor as simulate
 
     with tempfile.TemporaryDirectory(prefix="bayescal-bench-") as tmp:
         tmp = Path(tmp)
@@ -254,7 +257,7 @@ def startup(config: Config) -> dict:
     for label, cmd in (("python -c pass", [sys.executable, "-c", "pass"]),
                        ("import bayescal", [sys.executable, "-c", "import bayescal"]),
                        ("import jax, optimistix", [sys.executable, "-c", "import jax, optimistix"]),
-                       ("import bayescal.nlls (jax, optimistix, lineax)", [sys.executable, "-c", "import bayescal.nlls"]),
+                       ("import bayescal.fitting.nlls (jax, optimistix, lineax)", [sys.executable, "-c", "import bayescal.fitting.nlls"]),
                        ("bayescal --help", _cli() + ["--help"])):
         out[label] = _time_cmd(cmd, env, reps)[0]
     n = 10_000 if max(config.speed_ns) >= 10_000 else max(config.speed_ns)
@@ -287,7 +290,7 @@ def sampler(config: Config) -> dict | None:
     if not estimators.posterior_available():
         return None
     import bayescal
-    from bayescal import simulate
+    from bayescal.sim import sensor as simulate
 
     s = simulate.simulate("accel", n=2000, noise=0.01, seed=9)
     try:
@@ -382,7 +385,7 @@ def markdown(result: dict) -> str:
         parts += ["", f"**Sampler**: {sp['samples']} samples in {sp['seconds']:.2f} s; min ESS "
                       f"{fmt(sp['min_ess'])}, **{fmt(sp['ess_per_s'])} effective samples / s**."]
     else:
-        parts += ["", "**Sampler**: not measured (no `bayescal.posterior` yet)."]
+        parts += ["", "**Sampler**: not measured (no `bayescal.posterior.core` yet)."]
     return "\n".join(parts)
 
 

@@ -4,16 +4,9 @@ import numpy as np
 import pytest
 
 from bayescal import model
-from bayescal.align import (
-    Alignment,
-    align,
-    heading,
-    heading_error,
-    rotation_from_vector,
-    rotation_vector,
-)
+from bayescal.pair.align import Alignment, align, heading, heading_error, rotation_from_vector, rotation_vector
 from bayescal.errors import InputError
-from bayescal.simulate_pair import heading_of, random_rotations, simulate_pair
+from bayescal.sim.pair import heading_of, random_rotations, simulate_pair
 
 
 def _calibrated_with_truth(s):
@@ -179,7 +172,7 @@ def test_batched_rotations_match_scipy():
     """rotation_from_vector and rotation_vectors on stacks (posterior draws) against scipy's Rotation."""
     from scipy.spatial.transform import Rotation
 
-    from bayescal.align import rotation_vectors
+    from bayescal.pair.align import rotation_vectors
 
     rng = np.random.default_rng(0)
     w = rng.normal(size=(20, 3)) * 0.3

@@ -1,4 +1,4 @@
-"""The batched Levenberg–Marquardt of the fleet fit (bayescal.batch_lm) against optimistix's (bayescal.nlls).
+"""The batched Levenberg–Marquardt of the fleet fit (bayescal.fleet.batch_lm) against optimistix's (bayescal.fitting.nlls).
 
 Sessions of every gauge and coverage, one batch each, padded to one length: the
 closed-form Jacobian equals nlls's; where optimistix converges batch_lm converges
@@ -12,9 +12,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bayescal import batch_lm, model, nlls, simulate as sim
-from bayescal.ols import closed_form_starts
-from bayescal import ols
+from bayescal.fleet import batch_lm
+from bayescal import model
+from bayescal.fitting import nlls
+from bayescal.sim import sensor as sim
+from bayescal.fitting.ols import closed_form_starts
+from bayescal.fitting import ols
 
 N_PAD = 256
 CASES = [(sensor, gauge, coverage, seed)

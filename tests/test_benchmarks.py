@@ -15,7 +15,9 @@ if str(ROOT) not in sys.path:
 
 from benchmarks import accuracy, crlb, peers, run, speed  # noqa: E402
 from benchmarks.common import Config, kbar_of, phi, session  # noqa: E402
-from bayescal import model, nlls, ols, simulate  # noqa: E402
+from bayescal import model  # noqa: E402
+from bayescal.fitting import nlls, ols
+from bayescal.sim import sensor as simulate
 
 
 def test_tiny_grid_runs_every_section_and_writes_the_report(tmp_path):

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from bayescal.cli import main
-from bayescal.simulate import simulate
+from bayescal.cli.main import main
+from bayescal.sim.sensor import simulate
 
 
 @pytest.fixture(scope="module")

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 import bayescal
-from bayescal import model, ols
-from bayescal.simulate import simulate
+from bayescal import model
+from bayescal.fitting import ols
+from bayescal.sim.sensor import simulate
 
 
 def _z(cal, truth, key):
@@ -66,7 +67,7 @@ def test_theta_from_round_trip():
 
 def test_paper_ols_matches_truth_on_axis_aligned_full_cloud():
     """Exact (to the noise) when the cloud is balanced; within the sampling error of the mean otherwise."""
-    from bayescal.simulate import directions, distort, random_truth
+    from bayescal.sim.sensor import directions, distort, random_truth
 
     rng = np.random.default_rng(5)
     truth = random_truth("accel", rng, model="diagonal")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bayescal import coverage as cv
-from bayescal.simulate import directions, distort, random_truth
+from bayescal.readings import sphere_coverage as cv
+from bayescal.sim.sensor import directions, distort, random_truth
 
 
 def test_the_hundred_regions_have_equal_area():
@@ -85,8 +85,8 @@ def test_gap_error_weights_as_motioncal():
 
 # -- session coverage: from the raw cloud alone, never decreasing ------------------------------------
 
-from bayescal.serial import _CoverageTracker  # noqa: E402
-from bayescal.simulate import simulate  # noqa: E402
+from bayescal.device.capture import _CoverageTracker  # noqa: E402
+from bayescal.sim.sensor import simulate  # noqa: E402
 
 
 def _true_coverage(u):

@@ -16,12 +16,13 @@ import re
 import numpy as np
 import pytest
 
-from bayescal import fit, model, simulate as sim
-from bayescal.cli import main
+from bayescal import fit, model
+from bayescal.sim import sensor as sim
+from bayescal.cli.main import main
 from bayescal.errors import InputError
-from bayescal.fleet import COLUMNS, fit_many, table
-from bayescal.io import read_readings
-from bayescal.limits import Limits
+from bayescal.fleet.tray import COLUMNS, fit_many, table
+from bayescal.readings.formats import read_readings
+from bayescal.fleet.limits import Limits
 
 LSB = sim.ACCEL_LSB_PER_G
 LENGTHS = (160, 250, 330, 410, 500)
@@ -208,7 +209,7 @@ def test_the_same_run_through_a_local_dask_cluster(tray, tmp_path, capsys):
 
 def test_parquet_holds_the_same_rows(tray, tmp_path):
     pq = pytest.importorskip("pyarrow.parquet")
-    from bayescal.fleet import write_table
+    from bayescal.fleet.tray import write_table
 
     folder, expected, limits, rows = tray
     want = table(rows)

@@ -19,10 +19,10 @@ import pytest
 
 import bayescal
 from bayescal.calibration import Calibration
-from bayescal.cli import main
+from bayescal.cli.main import main
 from bayescal.errors import InputError
-from bayescal.io import iter_readings, read_readings
-from bayescal.simulate import simulate
+from bayescal.readings.formats import iter_readings, read_readings
+from bayescal.sim.sensor import simulate
 
 N = 300  # one size for every session fitted here, so the jitted solve compiles once
 
@@ -314,7 +314,7 @@ def million(tmp_path_factory):
 
 def _peak_rss_mb(code: str) -> float:
     """Peak resident memory of a fresh interpreter running ``code``, in MB, over its start-up."""
-    prog = ("import resource, numpy, bayescal.io, bayescal.cli\n"
+    prog = ("import resource, numpy, bayescal.readings.formats, bayescal.cli.main\n"
             "base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
             f"{code}\n"
             "print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base) / 1024)")
@@ -326,13 +326,13 @@ def _peak_rss_mb(code: str) -> float:
 def test_reader_memory_is_the_readings_not_the_text(million):
     """1 M rows: the arrays take 40 MB (3 + 1 columns and a line number, 8 bytes each); reading the text whole
     (the reader before issue 8) took 4-5 times the file's 38 MB on top."""
-    grown = _peak_rss_mb(f"r = bayescal.io.read_readings({str(million)!r}); assert r.n == 1_000_000")
+    grown = _peak_rss_mb(f"r = bayescal.readings.formats.read_readings({str(million)!r}); assert r.n == 1_000_000")
     assert grown < 70, f"reading 1 M rows grew the process by {grown:.0f} MB"
 
 
 def test_apply_streams_in_bounded_memory(million, good_cal, tmp_path):
     out = tmp_path / "calibrated.csv"
-    grown = _peak_rss_mb(f"assert bayescal.cli.main(['apply', {str(good_cal)!r}, {str(million)!r}, "
+    grown = _peak_rss_mb(f"assert bayescal.cli.main.main(['apply', {str(good_cal)!r}, {str(million)!r}, "
                          f"'--out', {str(out)!r}]) == 0")
     assert grown < 40, f"apply on 1 M rows grew the process by {grown:.0f} MB"
     with open(out) as f:
@@ -566,12 +566,12 @@ def test_debug_shows_the_traceback_before_or_after_the_command(tmp_path):
 
 def test_a_bug_is_still_one_line(good, capsys, monkeypatch):
     """A programming error (simulated: nothing in the code raises one on purpose) is one line, and --debug shows it."""
-    import bayescal.cli_fit
+    import bayescal.cli.fit
 
     def broken(*a, **k):
         raise ZeroDivisionError("division by zero")
 
-    monkeypatch.setattr(bayescal.cli_fit, "enable_compilation_cache", broken)
+    monkeypatch.setattr(bayescal.cli.fit, "enable_compilation_cache", broken)
     code, _, err = run(["fit", good], capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert "internal error: ZeroDivisionError: division by zero; rerun with --debug" in err
@@ -607,7 +607,7 @@ def test_killed_during_apply_out_leaves_the_old_file_intact(million, good_cal, t
     """SIGKILL while ``apply --out`` is writing: the old file is intact, never half-written."""
     out = tmp_path / "calibrated.csv"
     out.write_text("the previous, complete output\n")
-    proc = subprocess.Popen([sys.executable, "-m", "bayescal.cli", "apply", str(good_cal), str(million), "--out", str(out)],
+    proc = subprocess.Popen([sys.executable, "-m", "bayescal.cli.main", "apply", str(good_cal), str(million), "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 60
     written = 0
@@ -639,7 +639,7 @@ def test_a_write_that_fails_midway_leaves_the_old_file_and_no_temporary(million,
     prog = ("import resource, signal, sys\n"
             "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
             "resource.setrlimit(resource.RLIMIT_FSIZE, (1 << 20, 1 << 20))\n"
-            "from bayescal.cli import main\n"
+            "from bayescal.cli.main import main\n"
             f"sys.exit(main(['apply', {str(good_cal)!r}, {str(million)!r}, '--out', {str(out)!r}]))\n")
     res = subprocess.run([sys.executable, "-c", prog], capture_output=True, text=True, timeout=120)
     assert_one_line_error(res.stderr, res.returncode, 2, "could not write the file (File too large)",
@@ -649,7 +649,7 @@ def test_a_write_that_fails_midway_leaves_the_old_file_and_no_temporary(million,
 
 
 def test_distinct_rows_counts_as_numpy_unique_does():
-    from bayescal.clean import distinct_rows
+    from bayescal.readings.clean import distinct_rows
 
     rng = np.random.default_rng(7)
     for trial in range(200):

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 import bayescal
-from bayescal.heading_bound import heading_error_deg, heading_error_from_draws, heading_errors_of_draws
-from bayescal.simulate import random_truth, simulate
+from bayescal.fitting.heading_bound import heading_error_deg, heading_error_from_draws, heading_errors_of_draws
+from bayescal.sim.sensor import random_truth, simulate
 
 DIP = 60.0
 PSI = 2 * np.pi * np.arange(72) / 72
@@ -96,8 +96,8 @@ def test_from_draws_agrees_with_delta_method_for_gaussian_draws(one_fit):
 
 def test_convention_matches_the_package_heading(truth):
     # the fitted calibration taken as the truth reproduces ψ exactly, and the field h(ψ) used here has the
-    # heading ψ under bayescal.align.heading for a level board (specific force up = −z in x-fwd/y-right/z-down)
-    from bayescal.align import heading
+    # heading ψ under bayescal.pair.align.heading for a level board (specific force up = −z in x-fwd/y-right/z-down)
+    from bayescal.pair.align import heading
 
     psi_deg, err = heading_errors_of_draws(truth["theta"][None, :], truth["theta"], "symmetric")
     np.testing.assert_allclose(psi_deg, np.rad2deg(PSI))
@@ -132,7 +132,7 @@ def test_bad_inputs(one_fit):
 
 
 def test_compiles_once_per_gauge_and_shape(one_fit):
-    from bayescal.heading_bound import _kernels
+    from bayescal.fitting.heading_bound import _kernels
 
     jac = _kernels()["jacobian"]
     if not hasattr(jac, "_cache_size"):

@@ -14,8 +14,8 @@ import pytest
 
 import bayescal
 from bayescal import model as _model
-from bayescal.cli import main
-from bayescal.simulate import MAG_LSB_PER_FIELD, random_truth, simulate
+from bayescal.cli.main import main
+from bayescal.sim.sensor import MAG_LSB_PER_FIELD, random_truth, simulate
 
 CAP_DEG = math.degrees(math.acos(0.3))  # directions with z > 0.3: the issue's 72.5° cap
 
@@ -47,7 +47,7 @@ def field_error(offset, a, truth, m: int = 4000) -> float:
 def crlb_field_error(session) -> float:
     """The RMS field error over the sphere that the Cramér–Rao bound of this session's geometry implies."""
     from benchmarks import crlb
-    from bayescal.verdict import predicted_field_error
+    from bayescal.fitting.verdict import predicted_field_error
 
     t = session.truth
     theta = _model.theta_from(t["offset"], t["matrix"], "triangular")
@@ -113,7 +113,7 @@ def test_geometric_jacobian_matches_autodiff():
     import jax
     import jax.numpy as jnp
 
-    from bayescal import geometric
+    from bayescal.fitting import geometric
 
     rng = np.random.default_rng(0)
     r = jnp.asarray(rng.normal(size=(50, 3)))
@@ -174,7 +174,7 @@ def test_verdict_good_on_full_redo_when_shaken_not_good_on_band():
 
 
 def test_verdict_rules_each():
-    from bayescal.verdict import judge
+    from bayescal.fitting.verdict import judge
 
     ok = dict(converged=True, sigma_fraction=0.01, noise_fraction=None, field_error=0.1, held=[], undetermined=[],
               coverage=0.95, heading_deg=0.3)

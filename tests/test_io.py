@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from bayescal.errors import InputError
-from bayescal.io import read_readings
+from bayescal.readings.formats import read_readings
 
 
 def _write(tmp_path, text, name="s.csv"):

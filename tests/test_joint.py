@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 
 from bayescal import model
-from bayescal.align import MAX_DIP_SD_DEG, MAX_SD_DEG, heading, heading_error, rotation_vector
+from bayescal.pair.align import MAX_DIP_SD_DEG, MAX_SD_DEG, heading, heading_error, rotation_vector
 from bayescal.calibration import Calibration
-from bayescal.cli import main
+from bayescal.cli.main import main
 from bayescal.errors import InputError
-from bayescal.joint import accel_of, alignment_of, fit_pair, is_pair, select_static
-from bayescal.ols import paper_ols
-from bayescal.simulate_pair import simulate_pair
+from bayescal.pair.joint import accel_of, alignment_of, fit_pair, is_pair, select_static
+from bayescal.fitting.ols import paper_ols
+from bayescal.sim.pair import simulate_pair
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "ckexplorer-accmag" / "acc_mag_log.csv"
 N = 1500
@@ -271,7 +271,7 @@ def test_level_board_alignment_is_flagged_not_invented(level_board):
     back = alignment_of(Calibration.from_json(json.loads(json.dumps(data))))
     assert back.undetermined_components == al.undetermined_components and np.isinf(back.dip_sd_deg)
     # the report
-    from bayescal.cli_joint import report_pair
+    from bayescal.cli.pair import report_pair
 
     text = report_pair(cal).split("alignment (paper §4)")[1]
     assert "(NOT DETERMINED)" in text and "sd unknown unknown unknown" in text and "±" not in text
@@ -353,7 +353,7 @@ def test_static_selection_is_bounded_on_long_sessions():
     """1M rows with a time column and no pause: a clear error, with temporaries well below the input's size."""
     import tracemalloc
 
-    from bayescal.static import sliding_variance
+    from bayescal.readings.static import sliding_variance
 
     n = 1_000_000
     rng = np.random.default_rng(0)

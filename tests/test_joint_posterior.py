@@ -13,13 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bayescal.align import rotation_vector
+from bayescal.pair.align import rotation_vector
 from bayescal.calibration import Calibration
-from bayescal.cli import main
+from bayescal.cli.main import main
 from bayescal.errors import InputError, NotConverged
-from bayescal.joint import accel_of, alignment_of, fit_pair
-from bayescal.joint_posterior import pair_priors, sample_pair
-from bayescal.simulate_pair import simulate_pair
+from bayescal.pair.joint import accel_of, alignment_of, fit_pair
+from bayescal.pair.posterior import pair_priors, sample_pair
+from bayescal.sim.pair import simulate_pair
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "ckexplorer-accmag" / "acc_mag_log.csv"
 STATS = ("mean", "sd", "hdi_low", "hdi_high", "ess_bulk", "r_hat")
@@ -210,7 +210,7 @@ def test_robust_on_static_poses_is_not_degenerate():
 
 def test_a_degenerate_mode_is_refused(session):
     """The guard: a mode whose noise scale fell 1000x below the least-squares one is refused, not sampled."""
-    from bayescal.joint_posterior import PairProblem
+    from bayescal.pair.posterior import PairProblem
 
     cal = fit_pair(session.accel, session.mag)
     prob = PairProblem(cal, None, "gaussian")

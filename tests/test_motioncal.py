@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bayescal import motioncal as mc
-from bayescal.cli import main
-from bayescal.simulate import directions, distort, random_truth
+from bayescal.device import motioncal_packet as mc
+from bayescal.cli.main import main
+from bayescal.sim.sensor import directions, distort, random_truth
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -168,14 +168,14 @@ def test_send_writes_the_packet_file_and_checks_inputs(tmp_path, capsys):
 
 def test_the_emulated_sketch_stores_and_echoes_what_send_writes(tmp_path, capsys):
     mag = _cal(tmp_path, "mag.json", "mag", [10.0, -5.0, 2.0], np.array([[1.1, 0.02, 0], [0.02, 0.9, 0], [0, 0, 1.0]]) / 50)
-    emu = subprocess.Popen([sys.executable, "-m", "bayescal.cli", "emulate", "--rate", "200", "--duration", "30"],
+    emu = subprocess.Popen([sys.executable, "-m", "bayescal.cli.main", "emulate", "--rate", "200", "--duration", "30"],
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         port = emu.stdout.readline().strip()
         assert main(["send", str(mag), "--port", port, "--field-ut", "50"]) == 0
         assert "the sketch confirmed the new calibration" in capsys.readouterr().out
         # the sketch's Cal1:/Cal2: echo of the stored values matches what was sent
-        from bayescal.serial import open_port
+        from bayescal.device.capture import open_port
 
         v = mc.packet_values(mc.load_calibrations([mag])[0], field_ut=50.0)
         ser = open_port(port)

@@ -1,4 +1,4 @@
-"""MotionCal's four quality figures (bayescal.motioncal_metrics), checked against a line-by-line port of quality.c."""
+"""MotionCal's four quality figures (bayescal.readings.motioncal_metrics), checked against a line-by-line port of quality.c."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from bayescal import motioncal_metrics as mm
+from bayescal.readings import motioncal_metrics as mm
 
 
 def unit_sphere(n, seed):

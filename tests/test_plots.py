@@ -9,9 +9,9 @@ import pytest
 
 import bayescal
 from bayescal import plots
-from bayescal.cli import main
+from bayescal.cli.main import main
 from bayescal.errors import InputError
-from bayescal.simulate import simulate
+from bayescal.sim.sensor import simulate
 
 
 def png_size(path) -> tuple[int, int]:
@@ -65,7 +65,7 @@ def test_ellipse_outline_touches_the_cloud(accel):
 
 def test_residual_histogram(accel, tmp_path):
     s, cal = accel
-    from bayescal.ols import paper_ols
+    from bayescal.fitting.ols import paper_ols
     from bayescal import model
 
     b, a = paper_ols(s.readings)
@@ -153,8 +153,8 @@ def test_fit_plot_cli_bad_folder(tmp_path, capsys):
 
 
 def test_pair_summary_figure(tmp_path):
-    joint = pytest.importorskip("bayescal.joint")
-    from bayescal.simulate_pair import simulate_pair
+    joint = pytest.importorskip("bayescal.pair.joint")
+    from bayescal.sim.pair import simulate_pair
 
     s = simulate_pair(n=300, seed=1)
     cal = joint.fit_pair(s.accel, s.mag)

@@ -14,11 +14,11 @@ import pytest
 
 import bayescal
 from bayescal import model as _model
-from bayescal import posterior, priors
-from bayescal.cli import main
+from bayescal.posterior import core as posterior, priors
+from bayescal.cli.main import main
 from bayescal.errors import InputError
-from bayescal.io import read_readings
-from bayescal.simulate import directions, distort, simulate
+from bayescal.readings.formats import read_readings
+from bayescal.sim.sensor import directions, distort, simulate
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 KEYS = ("offset", "scale", "misalignment", "matrix")
@@ -296,7 +296,7 @@ def test_band_session_stays_finite_and_names_what_the_prior_decides():
 def test_cap_session_posterior_no_worse_than_least_squares_from_the_truth():
     """The issue's check: magnetometer-like cap session with 8 % soft iron (a prior that conflicts with the data
     would move the estimate far along the direction the cap does not determine)."""
-    from bayescal import nlls
+    from bayescal.fitting import nlls
 
     for seed in (0, 1):
         s = simulate("mag", n=1000, noise=0.01, coverage="cap", soft_iron=0.08, seed=seed)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import bayescal
-from bayescal.io import read_readings
+from bayescal.readings.formats import read_readings
 
 REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
 RECORDINGS = [
@@ -83,7 +83,7 @@ def _scipy_geometric(r):
     from scipy.optimize import least_squares
 
     from bayescal import model as _model
-    from bayescal.ols import sphere_fit
+    from bayescal.fitting.ols import sphere_fit
 
     c, radius = sphere_fit(r)
     mu, s = r.mean(axis=0), np.sqrt(np.mean(np.sum((r - r.mean(axis=0)) ** 2, axis=1)))

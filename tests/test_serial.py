@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bayescal import serial as bs
-from bayescal.cli import main
+from bayescal.device import capture as bs
+from bayescal.cli.main import main
 from bayescal.errors import InputError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -179,7 +179,7 @@ def test_ten_thousand_raw_lines_all_captured_in_physical_units(pty, tmp_path):
     assert header == ["t_host", "ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz"]
     got = np.array([[float(x) for x in r[1:]] for r in rows])
     per_unit = np.array([8192] * 3 + [16] * 3 + [10] * 3)
-    assert np.array_equal(got, ints / per_unit)  # bit for bit what bayescal.io makes of the Raw: log
+    assert np.array_equal(got, ints / per_unit)  # bit for bit what bayescal.readings.formats makes of the Raw: log
     assert np.array_equal(np.rint(got * per_unit).astype(int), ints)
 
 
@@ -253,7 +253,7 @@ def _start_writer_and_recorder(tmp_path, n):
     writer = spawn(["-c", WRITER, str(n)])
     port = readline(writer.stdout).strip()
     out = tmp_path / "k.csv"
-    rec = spawn(["-m", "bayescal.cli", "record", "--port", port, "--out", str(out)])
+    rec = spawn(["-m", "bayescal.cli.main", "record", "--port", port, "--out", str(out)])
     assert "recording from" in readline(rec.stderr)
     time.sleep(0.4)
     writer.stdin.write("go\n")
@@ -456,10 +456,10 @@ def test_ports_lists_ports_or_says_there_are_none(capsys):
 # -- emulate -> record -> fit ---------------------------------------------------------
 
 def test_emulate_record_fit_recovers_the_truth(tmp_path):
-    from bayescal.io import read_readings
+    from bayescal.readings.formats import read_readings
 
     truth_path = tmp_path / "truth.json"
-    emu = spawn(["-m", "bayescal.cli", "emulate", "--rate", "1000", "--turn-rate", "720", "--seed", "3",
+    emu = spawn(["-m", "bayescal.cli.main", "emulate", "--rate", "1000", "--turn-rate", "720", "--seed", "3",
                  "--truth", str(truth_path), "--duration", "60"])
     try:
         port = readline(emu.stdout).strip()
@@ -492,7 +492,7 @@ def test_emulate_record_fit_recovers_the_truth(tmp_path):
 ])
 def test_the_emulator_streams_what_its_truth_says(tmp_path, fmt, sensor, header):
     truth_path = tmp_path / "truth.json"
-    emu = spawn(["-m", "bayescal.cli", "emulate", "--format", fmt, "--sensor", sensor, "--rate", "400",
+    emu = spawn(["-m", "bayescal.cli.main", "emulate", "--format", fmt, "--sensor", sensor, "--rate", "400",
                  "--seed", "9", "--truth", str(truth_path), "--duration", "30"])
     try:
         port = readline(emu.stdout).strip()

@@ -1,0 +1,231 @@
+"""``bayescal fit``, ``bayescal apply`` and ``bayescal simulate``."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("fit", help="calibrate a sensor from a file of raw readings",
+                       description="Fit offset, scale and misalignment (c = A (r - b)) to a file of raw readings.")
+    p.add_argument("file", help="CSV with a header, headerless numeric columns, or MotionCal Raw: lines")
+    p.add_argument("--sensor", default=None,
+                   help="accel, mag, or both (paired ax..az,mx..mz: the two calibrations and their alignment); "
+                        "default: from the column names, else accel")
+    p.add_argument("--model", default=None,
+                   help="gauge: triangular (accel default), symmetric (mag default) or diagonal (the paper's model)")
+    p.add_argument("--field", type=float, default=None, help="magnitude of the reference field (default 1: g or normalised)")
+    p.add_argument("--columns", default=None, help="three columns to use: indices from 0 (0,1,2) or names (mx,my,mz)")
+    p.add_argument("--skip-bad-rows", action="store_true", help="skip and count rows that cannot be parsed")
+    p.add_argument("--out", default=None, help="write the calibration JSON here (atomically)")
+    p.add_argument("--json", action="store_true", help="print the calibration JSON to stdout instead of the table")
+    p.add_argument("--residual", default="geometric", choices=("geometric", "radial"),
+                   help="geometric (default): the posterior mode of each reading's distance to the ellipsoid, "
+                        "honest on partial coverage; radial: least squares of |A(r-b)|-F, the paper's comparison")
+    p.add_argument("--plot", default=None, metavar="PNG",
+                   help="also write a summary figure (clouds before/after, residual histogram) as a PNG")
+    from bayescal.cli.pair import add_fit_arguments
+
+    add_fit_arguments(p)  # --lat/--lon/--alt/--date, --static, --accel-model/--mag-model (issue 5)
+    from bayescal.posterior.core import add_arguments as add_posterior_arguments
+
+    add_posterior_arguments(p)  # --samples, --walkers, --robust, --prior, --chain, --seed, --quiet (issue 3)
+    p.set_defaults(func=run_fit)
+
+    a = sub.add_parser("apply", help="write calibrated readings as CSV",
+                       description="Apply a calibration file to raw readings; writes CSV (stdout or --out).")
+    a.add_argument("calibration", help="calibration JSON from 'bayescal fit --out'")
+    a.add_argument("file", help="raw readings, in any format 'fit' reads")
+    a.add_argument("--columns", default=None, help="three columns to use (as for fit)")
+    a.add_argument("--skip-bad-rows", action="store_true")
+    a.add_argument("--out", default=None, help="output CSV (default: stdout)")
+    a.set_defaults(func=run_apply)
+
+    s = sub.add_parser("simulate", help="write a simulated session with known truth",
+                       description="Simulate a session; the truth goes beside it as NAME.truth.json.")
+    s.add_argument("--sensor", default="accel",
+                   help="accel, mag, or both (a board's paired ax..az,mx..mz; the magnetometer 3° off the accelerometer, dip 60°)")
+    s.add_argument("--pauses", type=int, default=None,
+                   help="with --sensor both: a timed session (t column) of this many static pauses with motion between")
+    s.add_argument("--n", type=int, default=2000, help="number of readings")
+    s.add_argument("--noise", type=float, default=0.01, help="noise sd as a fraction of the field")
+    s.add_argument("--coverage", default="full", help="full, band or cap")
+    s.add_argument("--model", default=None, help="gauge of the simulated distortion")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", required=True, help="output CSV")
+    s.set_defaults(func=run_simulate)
+
+
+def enable_compilation_cache() -> None:
+    """JAX's persistent compilation cache, so a second ``bayescal fit`` skips compiling."""
+    import jax
+
+    folder = os.environ.get("BAYESCAL_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "bayescal", "jax")
+    try:
+        os.makedirs(folder, exist_ok=True)
+    except OSError:
+        return  # no cache: slower, not wrong
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def _check_choice(value, choices, flag):
+    from bayescal.errors import InputError
+
+    if value is not None and value not in choices:
+        raise InputError(f"unknown {flag} {value!r}", hint=f"choose one of {', '.join(choices)}")
+
+
+def load_session(args, sensor=None):
+    """Read ``args.file`` and return ``(readings, array, sensor)``."""
+    from bayescal.readings.formats import read_readings
+
+    readings = read_readings(args.file, columns=args.columns, skip_bad_rows=args.skip_bad_rows)
+    sensor = sensor or readings.guess_sensor() or "accel"
+    return readings, readings.data(sensor), sensor
+
+
+def run_fit(args) -> int:
+    from bayescal import model as _model
+    from bayescal.calibration import check_output
+    from bayescal.fitting.sensor import SENSORS
+
+    for out in (args.out, getattr(args, "plot", None)):  # fail before the fit, not after it
+        if out:
+            check_output(out, inputs=[args.file])
+    from bayescal.posterior.core import options_from_args
+
+    posterior_options = options_from_args(args)  # checks --prior and --chain before the fit
+    if args.sensor == "both":
+        from bayescal.cli.pair import run_fit_both
+
+        return run_fit_both(args, posterior_options)
+    _check_choice(args.sensor, SENSORS + ("both",), "--sensor")
+    _check_choice(args.model, _model.GAUGES, "--model")
+    readings, data, sensor = load_session(args, args.sensor)
+    from bayescal.cli.pair import prepare_single
+
+    data, field, unit, extra = prepare_single(args, readings, data, sensor)  # location, static poses
+    enable_compilation_cache()
+    from bayescal.fitting.sensor import fit
+
+    same_rows = data is readings.data(sensor)  # static poses are means: their rows have no line
+    dip = extra.get("reference", {}).get("model", {}).get("inclination_deg") if sensor == "mag" else None
+    if posterior_options and args.residual == "radial":
+        from bayescal.errors import InputError
+
+        raise InputError("--samples samples the geometric likelihood; --residual radial is the point fit only",
+                         hint="drop --residual radial, or drop --samples")
+    cal = fit(data, sensor=sensor, model=args.model, field=field, source=args.file,
+              lines=readings.lines if same_rows else None, rails=readings.rails(sensor), residual=args.residual,
+              dip_deg=dip, **posterior_options)
+    if unit:
+        cal.field_unit = unit
+    lines = extra.pop("_report_lines", []) + cal.extra.get("_report_lines", [])  # static poses, then the posterior
+    cal.extra.update(extra)
+    if lines:
+        cal.extra["_report_lines"] = lines
+    if readings.skipped:
+        cal.quality["skipped_rows"] = readings.skipped
+    refused = cal.quality.get("verdict") == "redo" or not cal.converged
+    written = bool(args.out) and not refused  # never a calibration that cannot be trusted
+    if written:
+        cal.save(args.out)
+    if args.plot:
+        from bayescal.plots import summary_figure
+
+        summary_figure(data, cal, source=Path(args.file).name, path=args.plot)
+    if args.json and not refused:
+        print(json.dumps(cal.to_json(), indent=2))
+    elif not args.json:
+        print(cal.summary())
+        print(f"{args.file}: {readings.n} readings" + (f" ({readings.skipped} bad rows skipped)" if readings.skipped else ""))
+        if written:
+            print(f"calibration written to {args.out}")
+        if args.plot:
+            print(f"figure written to {args.plot}")
+    from bayescal.readings.clean import notes
+
+    for note in notes(cal.quality, cal.n, warnings_only=True):
+        print(f"bayescal fit: warning: {args.file}: {note}", file=sys.stderr)
+    if refused:
+        from bayescal.fitting.quality import advice
+
+        reasons = cal.quality.get("reasons") or ["the fit did not converge"]
+        hint = advice(cal.undetermined, cal.quality.get("held_by_prior", []), cal.quality.get("coverage")) or \
+            "record more orientations"
+        print(f"bayescal fit: error: {args.file}: no calibration ({'; '.join(reasons)})"
+              + (f"; nothing written to {args.out}" if args.out else "") + f"; {hint}", file=sys.stderr)
+        return 1
+    if cal.undetermined or cal.quality.get("held_by_prior"):
+        from bayescal.fitting.quality import advice
+
+        print(f"bayescal fit: warning: {args.file}: "
+              f"{advice(cal.undetermined, cal.quality.get('held_by_prior', []), cal.quality.get('coverage'))}",
+              file=sys.stderr)
+    return 0
+
+
+def run_apply(args) -> int:
+    from bayescal.calibration import Calibration, check_output, write_output
+
+    if args.out:
+        check_output(args.out, inputs=[args.file, args.calibration])
+    cal = Calibration.load(args.calibration)
+    from bayescal.pair.joint import is_pair
+
+    if is_pair(cal):  # accelerometer + magnetometer: both, in the accelerometer frame
+        from bayescal.cli.pair import run_apply_both
+
+        return run_apply_both(args, cal)
+    p = "a" if cal.sensor == "accel" else "m" if cal.sensor == "mag" else ""
+    header = ",".join(p + ax for ax in "xyz")
+
+    def chunks():  # block by block: memory stays bounded whatever the length of the file
+        from bayescal.readings.formats import iter_readings
+
+        yield header + "\n"
+        for part in iter_readings(args.file, columns=args.columns, skip_bad_rows=args.skip_bad_rows):
+            out = cal.apply(part.data(cal.sensor or part.guess_sensor() or "accel"))
+            yield "".join(["%.9g,%.9g,%.9g\n" % row for row in map(tuple, out.tolist())])
+
+    write_output(args.out, chunks())  # to --out: a temporary file, renamed when complete
+    return 0
+
+
+def run_simulate(args) -> int:
+    from bayescal import model as _model
+    from bayescal.calibration import check_output
+    from bayescal.errors import InputError
+    from bayescal.readings.formats import MAX_ROWS
+    from bayescal.sim.sensor import COVERAGES, SENSORS, simulate
+
+    _check_choice(args.sensor, SENSORS + ("both",), "--sensor")
+    _check_choice(args.coverage, COVERAGES, "--coverage")
+    _check_choice(args.model, _model.GAUGES, "--model")
+    if args.pauses is not None and (args.sensor != "both" or args.pauses < 9):
+        raise InputError("--pauses needs --sensor both and at least 9 pauses", hint="e.g. --sensor both --pauses 24")
+    if not 1 <= args.n <= MAX_ROWS:
+        raise InputError(f"--n must be at least 1 and at most {MAX_ROWS:,}, not {args.n}", hint="e.g. --n 2000")
+    if not (args.noise >= 0 and args.noise < 1):  # also refuses nan
+        raise InputError(f"--noise is a fraction of the field, from 0 to below 1, not {args.noise}", hint="e.g. --noise 0.01")
+    if args.seed < 0:
+        raise InputError(f"--seed must be 0 or more, not {args.seed}", hint="e.g. --seed 1")
+    check_output(args.out)
+    if args.sensor == "both":
+        from bayescal.sim.pair import simulate_pair
+
+        session = simulate_pair(n=args.n, seed=args.seed, pauses=args.pauses)
+    else:
+        session = simulate(args.sensor, n=args.n, noise=args.noise, coverage=args.coverage, model=args.model, seed=args.seed)
+    if not Path(args.out).parent.is_dir():
+        raise InputError("the output folder does not exist", path=args.out)
+    session.to_csv(args.out)
+    print(f"wrote {len(session.table() if args.sensor == 'both' else session.readings)} {args.sensor} readings to "
+          f"{args.out} (truth in {Path(args.out).with_suffix('.truth.json')})")
+    return 0

@@ -1,0 +1,241 @@
+"""``bayescal fit-many``: one table row per session file, fitted in vmapped batches, here or on Dask.
+
+Exit codes: **0** when the run completed and the table was written, whatever the
+verdicts: a failed board and an unreadable file are rows of the table (``pass``
+false, with the ``reasons`` or the ``error``), because a tray with bad boards is
+the normal outcome of a production run, not a failure of the tool; the summary on
+stderr counts them. **2** when the run could not start: a bad option or limits
+file, no session files found, an output that cannot be written, a Dask scheduler
+that cannot be reached. **130** on Ctrl-C (nothing is written).
+
+Without ``--scheduler`` the files are fitted on this machine: in this process
+with ``--workers 1``, else in ``--workers`` local processes (default: this
+process below :data:`LOCAL_PROCESSES_FROM` files, the CPU count from there; the
+measurements behind this are beside it); with ``--scheduler tcp://HOST:PORT`` on
+the workers of that Dask cluster.
+Either way the files are cut into batches (``--batch-files``), each batch is one
+:func:`bayescal.fleet.tray.fit_batch` call (vmapped), and the rows come back in the
+order of the files.
+"""
+
+from __future__ import annotations
+
+import glob
+import math
+import os
+import sys
+from pathlib import Path
+
+SESSION_SUFFIXES = (".csv", ".txt", ".tsv", ".dat", ".log")
+# Without --workers, local processes are used from this many files on. Measured on the 2-core
+# machine with 500-row accelerometer files (`bayescal fit-many DIR --workers N`, wall s, two runs
+# each): 250 files 2.6/2.7 (one process) against 3.0/3.0 (two); 500 files 3.2/3.5 against
+# 3.0/3.0; 1000 files 4.7/5.0 against 3.5/3.6, the tables byte-identical. A worker process
+# costs about 2 s to start (importing JAX, loading the compiled batch shapes), about as much
+# as fitting 700 files. A process pool (spawn) is used rather than a LocalCluster: same work,
+# less overhead (earlier, 200 files: a 2-process LocalCluster took 6.9-8.3 s).
+LOCAL_PROCESSES_FROM = 500
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "fit-many", help="calibrate a tray of boards: one table row per session file",
+        description="Fit every session file (paths, folders or globs) in vmapped batches and write one row per "
+                    "file: id, converged, residual %, offset, scale, misalignment, their sd, coverage, and pass/fail "
+                    "with the reason for each failed limit. A file that cannot be read or fitted is a row with its "
+                    "error. Exit 0 when the run completed, whatever the verdicts; 2 when it could not start.")
+    p.add_argument("paths", nargs="+", metavar="PATH",
+                   help="session files, folders (their *.csv/.txt/.tsv/.dat/.log files) or quoted globs ('tray/**/*.csv')")
+    p.add_argument("--sensor", choices=("accel", "mag"), default=None,
+                   help="accel or mag (default: from each file's column names, else accel)")
+    p.add_argument("--model", choices=("triangular", "symmetric", "diagonal"), default=None,
+                   help="gauge (default triangular for accel, symmetric for mag)")
+    p.add_argument("--field", type=float, default=None, help="magnitude of the reference field (default 1)")
+    p.add_argument("--columns", default=None, help="three columns to use in every file (as for fit)")
+    p.add_argument("--skip-bad-rows", action="store_true", help="skip and count rows that cannot be parsed")
+    p.add_argument("--limits", default=None, metavar="TOML", help="pass/fail limits (see bayescal.fleet.limits)")
+    p.add_argument("--out", default=None, metavar="FILE",
+                   help="results table, .csv or .parquet (default: CSV on stdout)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="fit on a Dask cluster, e.g. tcp://10.0.0.5:8786 (start it with 'dask scheduler' and "
+                        "'dask worker ADDRESS')")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="local worker processes without --scheduler (1 = this process; default: 1 below "
+                        f"{LOCAL_PROCESSES_FROM} files, else the CPU count)")
+    p.add_argument("--batch-files", type=int, default=None, metavar="N",
+                   help="files per batch (default: the files spread over 4 batches per worker, 16 to 256 each)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run_fit_many)
+
+
+def run_fit_many(args) -> int:
+    from bayescal.errors import InputError
+
+    limits = None
+    if args.limits:
+        from bayescal.fleet.limits import Limits
+
+        limits = Limits.load(args.limits)  # a bad limits file stops the run before any fitting
+    if args.field is not None and not (math.isfinite(args.field) and args.field > 0):
+        raise InputError(f"--field must be a positive number, not {args.field!r}")
+    if args.out:
+        from bayescal.calibration import check_output
+
+        if Path(args.out).suffix.lower() not in (".csv", ".parquet", ".pq"):
+            raise InputError("unknown table format", path=args.out, hint="name the output .csv or .parquet")
+        if Path(args.out).suffix.lower() != ".csv":
+            try:
+                import pyarrow  # noqa: F401
+            except ImportError:
+                raise InputError("writing Parquet needs pyarrow", path=args.out,
+                                 hint="pip install 'bayescal[fleet]', or name the output .csv") from None
+        check_output(args.out)
+    files = expand_paths(args.paths)
+    if args.workers is not None:
+        workers = args.workers
+    else:
+        workers = (os.cpu_count() or 1) if len(files) >= LOCAL_PROCESSES_FROM else 1
+    if workers < 1:
+        raise InputError(f"--workers must be at least 1, not {workers}")
+    if args.batch_files is not None and args.batch_files < 1:
+        raise InputError(f"--batch-files must be at least 1, not {args.batch_files}")
+    options = {"sensor": args.sensor, "model": args.model, "field": args.field, "limits": limits,
+               "columns": args.columns, "skip_bad_rows": args.skip_bad_rows}
+
+    if args.scheduler:
+        records = _run_dask(files, options, args)
+    else:
+        records = _run_local(files, options, args, workers)
+
+    from bayescal.fleet.tray import csv_text, write_table
+
+    if args.out:
+        write_table(records, args.out)
+    else:
+        sys.stdout.write(csv_text(records))
+    passed = sum(1 for r in records if r["pass"])
+    errors = sum(1 for r in records if r["error"])
+    print(f"bayescal fit-many: {len(records)} files: {passed} passed, {len(records) - passed - errors} failed the "
+          f"limits, {errors} could not be fitted" + (f"; table written to {args.out}" if args.out else ""),
+          file=sys.stderr)
+    return 0
+
+
+def expand_paths(paths) -> list[str]:
+    """Files in the order given: a folder gives its session files (sorted, not recursive), a glob its
+    matches (sorted; ``**`` recurses), anything else is taken as a file (a missing one becomes an error
+    row). Duplicates are dropped. No file at all is an :class:`InputError`."""
+    from bayescal.errors import InputError
+
+    out, seen, empty = [], set(), []
+    for p in paths:
+        p = str(p)
+        if any(ch in p for ch in "*?["):
+            found = sorted(m for m in glob.glob(p, recursive=True) if os.path.isfile(m))
+        elif os.path.isdir(p):
+            found = sorted(str(f) for f in Path(p).iterdir() if f.is_file() and f.suffix.lower() in SESSION_SUFFIXES)
+        else:
+            found = [p]
+        if not found:
+            empty.append(p)
+        for f in found:
+            if f not in seen:
+                seen.add(f)
+                out.append(f)
+    if not out:
+        raise InputError(f"no session files in {', '.join(paths)}",
+                         hint=f"give files, folders holding {'/'.join(SESSION_SUFFIXES)} files, or a glob")
+    for p in empty:
+        print(f"bayescal fit-many: warning: {p}: no session files", file=sys.stderr)
+    return out
+
+
+def batches(files: list, workers: int, batch_files: int | None) -> list[list]:
+    size = batch_files or min(256, max(16, math.ceil(len(files) / (4 * max(workers, 1)))))
+    return [files[i:i + size] for i in range(0, len(files), size)]
+
+
+def _error_rows(batch, e) -> list[dict]:
+    from bayescal.fleet.tray import FleetRow
+
+    text = " ".join(f"{type(e).__name__}: {e}".split())
+    return [FleetRow(str(f), error=f"the worker failed: {text}").record() for f in batch]
+
+
+def _progress(total: int, args):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="file", desc="fit-many", file=sys.stderr, disable=True if args.no_progress else None)
+
+
+def _run_local(files, options, args, workers: int) -> list[dict]:
+    from bayescal.fleet.tray import fit_batch
+
+    parts = batches(files, workers, args.batch_files)
+    results = [None] * len(parts)
+    with _progress(len(files), args) as bar:
+        if workers == 1 or len(parts) == 1:
+            from bayescal.cli.fit import enable_compilation_cache
+
+            enable_compilation_cache()
+            for k, batch in enumerate(parts):
+                results[k] = fit_batch(batch, **options, cache=False)
+                bar.update(len(batch))
+        else:
+            import concurrent.futures as cf
+            import multiprocessing
+
+            # spawn, not fork: a forked JAX runtime can deadlock
+            n_proc = min(workers, len(parts))
+            threads = max(1, (os.cpu_count() or 1) // n_proc)  # the cores shared out: no oversubscription
+            with cf.ProcessPoolExecutor(max_workers=n_proc, mp_context=multiprocessing.get_context("spawn")) as pool:
+                futures = {pool.submit(fit_batch, batch, **options, threads=threads): k for k, batch in enumerate(parts)}
+                for fut in cf.as_completed(futures):
+                    k = futures[fut]
+                    try:
+                        results[k] = fut.result()
+                    except Exception as e:  # noqa: BLE001 - a lost worker is rows with its error
+                        results[k] = _error_rows(parts[k], e)
+                    bar.update(len(parts[k]))
+    return [row for part in results for row in part]
+
+
+def _run_dask(files, options, args) -> list[dict]:
+    from bayescal.errors import InputError
+    from bayescal.fleet.tray import fit_batch
+
+    try:
+        from distributed import Client, as_completed
+    except ImportError:
+        raise InputError("--scheduler needs dask.distributed", hint="pip install 'bayescal[fleet]'") from None
+    try:
+        client = Client(args.scheduler, timeout=_timeout())
+    except (OSError, TimeoutError, ValueError) as e:
+        raise InputError(f"cannot reach the Dask scheduler at {args.scheduler} ({' '.join(str(e).split())})",
+                         hint="start one with 'dask scheduler' and workers with 'dask worker ADDRESS'") from None
+    try:
+        n_workers = max(1, len(client.nthreads()))
+        parts = batches(files, n_workers, args.batch_files)
+        results = [None] * len(parts)
+        # the workers read the files: absolute paths, so a worker in another folder finds them
+        futures = [client.submit(fit_batch, [os.path.abspath(f) for f in batch], **options, ids=batch, pure=False)
+                   for batch in parts]
+        index = {f.key: k for k, f in enumerate(futures)}
+        with _progress(len(files), args) as bar:
+            for fut in as_completed(futures):
+                k = index[fut.key]
+                try:
+                    results[k] = fut.result()
+                except Exception as e:  # noqa: BLE001 - a lost worker is rows with its error
+                    results[k] = _error_rows(parts[k], e)
+                bar.update(len(parts[k]))
+    finally:
+        client.close()
+    return [row for part in results for row in part]
+
+
+def _timeout() -> float:
+    try:
+        return float(os.environ.get("BAYESCAL_DASK_TIMEOUT", "10"))
+    except ValueError:
+        return 10.0

@@ -1,0 +1,92 @@
+"""The ``bayescal`` command line: ``main(argv)`` is what the console script and the tests call.
+
+Each group of subcommands lives in its own module with a ``register(subparsers)``
+function; the modules import nothing heavy at top level, so ``--help`` is fast.
+Exit codes: 0 success, 1 a fit that did not converge, 2 bad input or usage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+COMMAND_MODULES = [
+    "bayescal.cli.fit",
+    "bayescal.cli.device",
+    "bayescal.cli.pair",
+    "bayescal.cli.fleet",
+]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # usage errors: one line, exit 2
+        self.exit(2, f"{self.prog}: error: {message}; see '{self.prog} --help'\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from bayescal import __version__
+
+    parser = _Parser(prog="bayescal", description="Calibrate 3-axis accelerometers and magnetometers from raw readings.")
+    parser.add_argument("--version", action="version", version=f"bayescal {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show a traceback on errors")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    for command in sub.choices.values():  # `bayescal fit --debug ...` works as well as `bayescal --debug fit ...`
+        try:
+            command.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                                 help="show a traceback on errors")
+        except argparse.ArgumentError:
+            pass
+    return parser
+
+
+def main(argv=None) -> int:
+    from bayescal.errors import BayescalError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        code = args.func(args)
+    except BayescalError as e:
+        if args.debug:
+            raise
+        print(f"bayescal {args.command}: error: {_one_line(e)}", file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:
+        print(f"bayescal {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # `bayescal apply ... | head`: the reader went away
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        except (OSError, ValueError):
+            pass
+        print(f"bayescal {args.command}: error: the output was closed early (broken pipe)", file=sys.stderr)
+        return 2
+    except OSError as e:
+        if args.debug:
+            raise
+        where = f"{e.filename}: " if getattr(e, "filename", None) else ""
+        print(f"bayescal {args.command}: error: {where}{_one_line(e.strerror or e)}; check the path, its permissions "
+              "and the free space", file=sys.stderr)
+        return 2
+    except Exception as e:  # a bug: still one line, never a traceback unless asked for
+        if args.debug:
+            raise
+        print(f"bayescal {args.command}: internal error: {type(e).__name__}: {_one_line(e)}; "
+              "rerun with --debug for the traceback and report it", file=sys.stderr)
+        return 2
+    return int(code or 0)
+
+
+def _one_line(e) -> str:
+    return " ".join(str(e).split("\n"))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

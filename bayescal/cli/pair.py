@@ -1,0 +1,315 @@
+"""``bayescal fit --sensor both``, field references (``--lat/--lon/--alt/--date``), ``--static``, ``bayescal heading``.
+
+The ``fit`` parser itself lives in :mod:`bayescal.cli.fit`; it calls
+:func:`add_fit_arguments` for the options here and hands ``--sensor both`` to
+:func:`run_fit_both`. Nothing heavy is imported at module level.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+STATIC_CHOICES = ("auto", "all", "rows", "time")
+
+
+def add_fit_arguments(p) -> None:
+    """The joint-fit, reference and static options of ``bayescal fit``."""
+    g = p.add_argument_group(
+        "location (World Magnetic Model field and WGS-84 gravity)",
+        "With --lat and --lon the magnetometer is calibrated in µT to the model's field strength and the "
+        "accelerometer in m/s² to normal gravity; the model's inclination is compared with the estimated dip "
+        "and its declination turns headings to true north.",
+    )
+    g.add_argument("--lat", type=float, default=None, metavar="DEG", help="geodetic latitude, degrees north")
+    g.add_argument("--lon", type=float, default=None, metavar="DEG", help="longitude, degrees east")
+    g.add_argument("--alt", type=float, default=0.0, metavar="METRES",
+                   help="height above the WGS-84 ellipsoid (or sea level) in METRES, not km (default 0)")
+    g.add_argument("--date", default=None, metavar="YYYY-MM-DD",
+                   help="date of the recording, picks the model edition (default today)")
+    j = p.add_argument_group("static poses (accelerometer) and --sensor both")
+    j.add_argument("--static", default="auto", metavar="MODE",
+                   help="which accelerometer rows are static poses: auto (time if the file has a time column, "
+                        "else all), all (every row is a pose), rows (detect pauses by row index), "
+                        "time (detect pauses with the time column)")
+    j.add_argument("--accel-model", default=None, help="gauge for the accelerometer with --sensor both (default triangular)")
+    j.add_argument("--mag-model", default=None, help="gauge for the magnetometer with --sensor both (default symmetric)")
+
+
+def location_of(args) -> dict | None:
+    from bayescal.errors import InputError
+
+    lat, lon = getattr(args, "lat", None), getattr(args, "lon", None)
+    if lat is None and lon is None:
+        if getattr(args, "date", None) is not None:
+            raise InputError("--date needs a location", hint="pass --lat and --lon too")
+        return None
+    if lat is None or lon is None:
+        raise InputError("a location needs both --lat and --lon")
+    return {"lat": lat, "lon": lon, "alt_m": getattr(args, "alt", 0.0) or 0.0, "date": getattr(args, "date", None)}
+
+
+def _check_static(args):
+    from bayescal.errors import InputError
+
+    mode = getattr(args, "static", "auto") or "auto"
+    if mode not in STATIC_CHOICES:
+        raise InputError(f"unknown --static {mode!r}", hint=f"choose one of {', '.join(STATIC_CHOICES)}")
+    return mode
+
+
+def prepare_single(args, readings, data, sensor):
+    """For a one-sensor fit: ``(rows to fit, field, unit, extra)`` from the location and ``--static``.
+
+    An accelerometer with a time column (or ``--static rows/time``) is reduced
+    to one pose per static interval; a location sets the field (normal gravity
+    in m/s² or the model's µT) unless ``--field`` is given.
+    """
+    from bayescal.pair.joint import drop_saturated, original_intervals, references, select_static, _pose_means
+
+    extra = {}
+    field, unit = args.field, None
+    ref = references(location_of(args))
+    if ref is not None:
+        extra["reference"] = ref
+        if field is None:
+            field, unit = (ref["gravity_m_s2"], "m/s^2") if sensor == "accel" else (ref["model"]["total_uT"], "uT")
+    mode = _check_static(args)
+    if sensor == "accel" and not (mode == "auto" and readings.time is None):
+        # readings at the ADC rails go before the poses are averaged (the fit only sees the means)
+        arrays, t, _, sat, rows = drop_saturated({"accel": data}, {"accel": readings.rails(sensor)}, readings.time,
+                                           readings.lines)
+        kept = arrays["accel"]
+        mode, intervals = select_static(kept, t, mode, source=args.file)
+        if intervals is not None:
+            extra["static"] = {"mode": mode, "poses": len(intervals),
+                               "intervals": [list(iv) for iv in original_intervals(intervals, rows)]}
+            extra["_report_lines"] = [f"  static poses: {len(intervals)} detected ({mode})"]
+            if sat:
+                k = sat["accel"]["saturated_rows"]
+                extra["static"]["saturated_rows_dropped"] = k
+                extra["_report_lines"].append(f"  {k} readings at the ADC rails dropped before averaging the poses")
+            data = _pose_means(kept, intervals)
+    return data, field, unit, extra
+
+
+def run_fit_both(args, posterior_options=None) -> int:
+    """``bayescal fit FILE --sensor both`` (with ``--samples N``: the joint posterior, :mod:`bayescal.pair.posterior`).
+
+    When a sensor's fit ran off, the alignment is undetermined and no posterior is sampled: the
+    least-squares report is printed, then one error line, exit code 1 (as without ``--samples``).
+    """
+    from bayescal.cli.fit import enable_compilation_cache
+    from bayescal.errors import InputError
+    from bayescal.readings.formats import read_readings
+
+    if args.columns is not None:
+        raise InputError("--columns picks one sensor's three columns; --sensor both reads ax..az and mx..mz",
+                         hint="name the columns ax,ay,az,mx,my,mz in the header")
+    if args.model is not None:
+        raise InputError("--model sets one sensor's gauge", hint="with --sensor both use --accel-model and --mag-model")
+    if args.field is not None:
+        raise InputError("--field sets one sensor's field", hint="with --sensor both give a location (--lat/--lon) instead")
+    mode = _check_static(args)
+    readings = read_readings(args.file, skip_bad_rows=args.skip_bad_rows)
+    if not {"accel", "mag"} <= set(readings.arrays):
+        raise InputError(f"--sensor both needs accelerometer and magnetometer columns (found {', '.join(readings.columns)})",
+                         path=args.file, hint="a CSV header ax,ay,az,mx,my,mz (optionally t), or MotionCal Raw: lines")
+    enable_compilation_cache()
+    from bayescal.pair.joint import fit_pair
+
+    cal = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, static=mode,
+                   accel_model=args.accel_model, mag_model=args.mag_model, location=location_of(args),
+                   source=args.file, rails={k: readings.rails(k) for k in ("accel", "mag")}, lines=readings.lines)
+    from bayescal.readings.clean import notes
+    from bayescal.pair.joint import accel_of
+
+    acc = accel_of(cal)
+    converged = cal.converged and acc.converged
+    if posterior_options and converged:
+        from bayescal.errors import NotConverged
+        from bayescal.pair.posterior import sample_pair
+
+        try:
+            sample_pair(cal, **posterior_options)
+        except NotConverged as e:  # a degenerate posterior (joint_posterior.check_not_degenerate): name the file
+            raise NotConverged(f"{args.file}: {e}; no calibration written") from None
+    if readings.skipped:
+        cal.quality["skipped_rows"] = readings.skipped
+    written = bool(args.out) and converged  # never a calibration that ran off
+    if written:
+        cal.save(args.out)
+    if args.plot:
+        from bayescal.plots import pair_summary_figure
+
+        rows = cal.extra.get("_fit_rows", {})  # the rows each sensor was fitted to (static poses, no rails)
+        pair_summary_figure(rows.get("accel", readings.arrays["accel"]), rows.get("mag", readings.arrays["mag"]), cal,
+                            source=Path(args.file).name, path=args.plot, title=_undetermined_title(cal, args.file))
+    if args.json:
+        print(json.dumps(cal.to_json(), indent=2))
+    else:
+        print(f"{args.file}: {readings.n} paired readings" + (f" ({readings.skipped} bad rows skipped)" if readings.skipped else ""))
+        print(report_pair(cal))
+        if written:
+            print(f"calibration written to {args.out}")
+        if args.plot:
+            print(f"figure written to {args.plot}")
+    al = cal.extra["_alignment"]
+    warnings = [*(f"accelerometer: {n}" for n in notes(acc.quality, acc.n, warnings_only=True)),
+                *(f"magnetometer: {n}" for n in notes(cal.quality, cal.n, warnings_only=True)),
+                *([f"accelerometer: {', '.join(acc.undetermined)} undetermined"] if acc.undetermined else []),
+                *([f"magnetometer: {', '.join(cal.undetermined)} undetermined"] if cal.undetermined else []),
+                *(f"alignment: {u}" for u in al.undetermined),
+                *(f"alignment (posterior): {u}" for u in cal.extra.get("posterior", {}).get("undetermined", []))]
+    for w in warnings:  # also when a fit did not converge: say what is not determined
+        print(f"bayescal fit: warning: {args.file}: {w}", file=sys.stderr)
+    if not converged:
+        failed = [n for n, c in (("accelerometer", acc.converged), ("magnetometer", cal.converged)) if not c]
+        print(f"bayescal fit: error: {args.file}: the {' and '.join(failed)} fit{'s' if len(failed) > 1 else ''} "
+              "did not converge, so neither the rotation nor the "
+              "dip is determined" + (f"; no calibration written to {args.out}" if args.out else "")
+              + ("; no posterior sampled (--samples)" if posterior_options else "")
+              + "; record more orientations", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _undetermined_title(cal, file):
+    """A one-line figure title naming what is undetermined (None: the figure's own title, when all is determined)."""
+    from bayescal.pair.joint import accel_of
+
+    acc, al = accel_of(cal), cal.extra["_alignment"]
+    if not (al.undetermined or acc.undetermined or cal.undetermined):
+        return None
+    comps = al.undetermined_components
+    rot = [c.replace("rotation about ", "") for c in comps if c.startswith("rotation")]
+    named = ([f"rotation about {', '.join(rot)}"] if rot else []) + [c for c in comps if not c.startswith("rotation")]
+    parts = [f"alignment NOT DETERMINED ({'; '.join(named)})"] if named else []
+    for name, c in (("accel", acc), ("mag", cal)):
+        if c.undetermined:
+            parts.append(f"{name}: {len(c.undetermined)} parameters undetermined" + ("" if c.converged else " (ran off)"))
+    return f"bayescal fit {Path(file).name}: " + "; ".join(parts)
+
+
+def _sd(v, fmt=".3f") -> str:
+    """An sd for the report: ``unknown`` when infinite (in memory) or null (from a file)."""
+    return "unknown" if v is None or not math.isfinite(v) else format(v, fmt)
+
+
+def report_pair(cal) -> str:
+    """The plain-text report of a pair calibration."""
+    from bayescal.pair.joint import accel_of, alignment_of
+
+    acc, al = accel_of(cal), alignment_of(cal)
+    st = cal.extra.get("static", {})
+    lines = ["accelerometer", "-------------", acc.summary()]
+    if st.get("mode") in ("rows", "time"):
+        lines.append(f"  static poses: {st.get('poses')} detected ({st.get('mode')}), {st.get('distinct')} distinct")
+    else:
+        lines.append(f"  static poses: every row ({st.get('poses')})")
+    lines += ["", "magnetometer (own frame, symmetric gauge)", "-----------------------------------------", cal.summary(), ""]
+    lines += ["alignment (paper §4)", "--------------------", al.summary()]
+    rm = cal.extra["alignment"].get("mag_matrix_in_accel_frame")
+    rm_sd = cal.extra["alignment"].get("mag_matrix_in_accel_frame_sd")
+    if rm_sd and all(v is None or not math.isfinite(v) for row in rm_sd for v in row):
+        rm_sd = None  # nothing known: say so once
+        lines.append("magnetometer matrix in the accelerometer frame, R·A_m (sd unknown: the alignment is not determined):")
+    else:
+        lines.append("magnetometer matrix in the accelerometer frame, R·A_m" + (" (± sd)" if rm_sd else "") + ":")
+    for i, row in enumerate(rm):
+        cells = [f"{v:>13.6g}" + (f" ± {_sd(rm_sd[i][j], '.2g')}" if rm_sd else "") for j, v in enumerate(row)]
+        lines.append("  [" + "  ".join(cells) + "]")
+    lines += cal.extra.get("_pair_posterior_lines", [])
+    ref = cal.extra.get("reference")
+    if isinstance(ref, dict):
+        mdl, loc = ref["model"], ref["location"]
+        sd_note = ""
+        if ref.get("dip_minus_model_sd_source") == "posterior":
+            sd_note = f" (posterior sd; Laplace {_sd(ref.get('dip_minus_model_laplace_sd_deg'))})"
+        lines += ["", f"reference at {loc['lat']:.5f}, {loc['lon']:.5f}, {loc['alt_m']:.0f} m ({mdl['edition']}, {mdl['decimal_year']:.2f}):",
+                  f"  field {mdl['total_uT']:.3f} µT, inclination {mdl['inclination_deg']:.3f} ± {mdl.get('inclination_sd_deg') or 0:.2f} deg, "
+                  f"declination {mdl['declination_deg']:.3f} deg; gravity {ref['gravity_m_s2']:.6f} m/s²",
+                  f"  estimated dip - model inclination: {ref['dip_minus_model_deg']:+.3f} ± {_sd(ref['dip_minus_model_sd_deg'])} deg"
+                  + sd_note + ("" if al.dip_determined else " (the dip is not determined: no comparison)")]
+        if mdl.get("warning"):
+            lines.append(f"  WARNING: {mdl['warning']}")
+        if ref["dip_minus_model_deg"] * mdl["inclination_deg"] < 0 and abs(al.dip_deg + mdl["inclination_deg"]) < abs(ref["dip_minus_model_deg"]):
+            lines.append("  the estimated dip has the wrong sign: does the accelerometer report gravity (down) instead of "
+                         "specific force (up at rest)? Negate its axes and refit.")
+    return "\n".join(lines)
+
+
+# -- bayescal heading ---------------------------------------------------------------------------
+
+
+def register(sub) -> None:
+    h = sub.add_parser(
+        "heading", help="tilt-compensated heading for paired readings",
+        description="Write the tilt-compensated heading (degrees clockwise from north, [0, 360)) of the "
+                    "accelerometer x axis for each paired row, using a calibration from "
+                    "'bayescal fit --sensor both'. True north when the calibration has a location (or with "
+                    "--declination), magnetic north otherwise.")
+    h.add_argument("calibration", help="calibration JSON from 'bayescal fit FILE --sensor both --out cal.json'")
+    h.add_argument("file", help="paired readings (ax..az, mx..mz, optional t), or MotionCal Raw: lines")
+    h.add_argument("--declination", type=float, default=None, metavar="DEG",
+                   help="magnetic declination, degrees east (default: the calibration's location, else 0)")
+    h.add_argument("--magnetic", action="store_true", help="magnetic heading even when a declination is known")
+    h.add_argument("--skip-bad-rows", action="store_true", help="skip and count rows that cannot be parsed")
+    h.add_argument("--out", default=None, help="output CSV (default: stdout)")
+    h.set_defaults(func=run_heading)
+
+
+def _paired(path, skip_bad_rows):
+    from bayescal.errors import InputError
+    from bayescal.readings.formats import read_readings
+
+    readings = read_readings(path, skip_bad_rows=skip_bad_rows)
+    if not {"accel", "mag"} <= set(readings.arrays):
+        raise InputError(f"paired accelerometer and magnetometer columns are needed (found {', '.join(readings.columns)})",
+                         path=path, hint="a CSV header ax,ay,az,mx,my,mz (optionally t), or MotionCal Raw: lines")
+    return readings
+
+
+def run_heading(args) -> int:
+    from bayescal.calibration import Calibration, write_output
+    from bayescal.pair.joint import alignment_of, declination_of, heading_of_calibration, is_pair
+
+    cal = Calibration.load(args.calibration)
+    if is_pair(cal) and alignment_of(cal).undetermined:
+        for u in alignment_of(cal).undetermined:
+            print(f"bayescal heading: warning: {args.calibration}: alignment: {u}; headings may be off by it",
+                  file=sys.stderr)
+    readings = _paired(args.file, args.skip_bad_rows)
+    if args.magnetic:
+        dec, north = 0.0, "magnetic"
+    elif args.declination is not None:
+        dec, north = args.declination, "true"
+    else:
+        dec = declination_of(cal)
+        north = "magnetic" if dec is None else "true"
+    h = heading_of_calibration(cal, readings.arrays["accel"], readings.arrays["mag"], dec)
+    cols = (["t"] if readings.time is not None else []) + [f"heading_{north}_deg"]
+    lines = [",".join(cols)]
+    for i, v in enumerate(h):
+        cell = "nan" if v != v else f"{v:.4f}"
+        lines.append((f"{readings.time[i]:.9g}," if readings.time is not None else "") + cell)
+    write_output(args.out, "\n".join(lines) + "\n")
+    return 0
+
+
+def run_apply_both(args, cal) -> int:
+    """``bayescal apply`` with a pair calibration: both sensors, the magnetometer turned into the accelerometer frame."""
+    from bayescal.calibration import write_output
+    from bayescal.pair.joint import apply_pair
+
+    readings = _paired(args.file, args.skip_bad_rows)
+    a, m = apply_pair(cal, readings.arrays["accel"], readings.arrays["mag"])
+    cols = (["t"] if readings.time is not None else []) + ["ax", "ay", "az", "mx", "my", "mz"]
+    lines = [",".join(cols)]
+    for i in range(len(a)):
+        vals = ([readings.time[i]] if readings.time is not None else []) + list(a[i]) + list(m[i])
+        lines.append(",".join(f"{v:.9g}" for v in vals))
+    write_output(args.out, "\n".join(lines) + "\n")
+    return 0

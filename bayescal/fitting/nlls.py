@@ -1,0 +1,250 @@
+"""Nonlinear least squares for the radial residual, with optimistix, and its Laplace covariance.
+
+The solve runs in normalised coordinates: readings centred by ``mu`` and divided
+by their spread ``s``, the field scaled to 1. Offsets in counts and coupling
+terms in radians differ by 10⁶ in size; after normalising every parameter is of
+order one, so one tolerance serves them all. :func:`to_normalised` and
+:func:`from_normalised` map parameter vectors between the two coordinates (an
+affine map, diagonal in each entry), so covariances transform as ``D Σ' D``.
+
+Importing this module imports jax (with float64 on); import it lazily.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from bayescal import model
+
+jax.config.update("jax_enable_x64", True)
+
+RTOL = 1e-10
+# LM stops when |Δθ'_j| < ATOL + RTOL·|θ'_j| (and likewise for each residual). Normalised offsets and
+# couplings sit near 0, so ATOL is their tolerance: 1e-12 asked for more than rounding gives and cost
+# 5–10 rejected steps after convergence; 1e-10 matches scipy's xtol. The answers agree with 1e-12 to
+# 1e-8 relative, converged flags identical, on 642 fits of every coverage and gauge (benchmarks/speed.py).
+ATOL = 1e-10
+MAX_STEPS = 256
+POLISH_STEPS = 3  # Gauss–Newton steps after a converged LM solve (see _polish)
+POLISH_MAX_STEP = 1e-6
+
+
+@dataclass(frozen=True)
+class Normaliser:
+    """``r' = (r − mu) / s`` and ``F' = 1``."""
+
+    mu: np.ndarray
+    s: float
+    field: float
+
+    @classmethod
+    def of(cls, readings, field: float) -> "Normaliser":
+        r = np.asarray(readings, dtype=float)
+        mu = r.mean(axis=0)
+        s = float(np.sqrt(np.mean(np.sum((r - mu) ** 2, axis=1))))
+        return cls(mu, s if s > 0 else 1.0, float(field))
+
+    def readings(self, readings) -> np.ndarray:
+        return (np.asarray(readings, dtype=float) - self.mu) / self.s
+
+    def diag(self, gauge: str) -> np.ndarray:
+        """``D`` with ``theta = shift + D · theta'``."""
+        d = np.ones(model.n_params(gauge))
+        d[:3] = self.s
+        if gauge == "symmetric":
+            d[3:] = self.field / self.s
+        else:
+            d[3:6] = self.s / self.field
+        return d
+
+    def shift(self, gauge: str) -> np.ndarray:
+        out = np.zeros(model.n_params(gauge))
+        out[:3] = self.mu
+        return out
+
+    def to_normalised(self, theta, gauge: str) -> np.ndarray:
+        return (np.asarray(theta, dtype=float) - self.shift(gauge)) / self.diag(gauge)
+
+    def from_normalised(self, theta_n, gauge: str) -> np.ndarray:
+        return self.shift(gauge) + self.diag(gauge) * np.asarray(theta_n, dtype=float)
+
+
+def _residual_fn(gauge: str):
+    def fn(theta, args):
+        r, mask = args
+        return masked_residuals(gauge, theta, r, mask)
+
+    return fn
+
+
+def residuals_and_jacobian(theta, readings, gauge: str):
+    """``(e, ∂e/∂theta, ∂e/∂r)`` of ``e = |A(r − b)| − 1`` in closed form.
+
+    With ``c = A (r − b)`` and ``u = c/|c|``: ``∂e/∂b = −uᵀA``, ``∂e/∂A_jk = u_j (r − b)_k``
+    (chained through the 3×3×p derivative of ``A(theta)``, which does not depend on n),
+    ``∂e/∂r = uᵀA``. One pass over the readings instead of p forward-mode passes.
+    """
+    a = model.matrix(theta, gauge, jnp)
+    da = jax.jacfwd(lambda t: model.matrix(t, gauge, jnp))(theta)  # (3, 3, p)
+    d = readings - theta[None, :3]
+    c = d @ a.T
+    rho = jnp.sqrt(jnp.sum(c * c, axis=-1))
+    u = c / jnp.where(rho > 0, rho, 1.0)[:, None]
+    ua = u @ a
+    outer = (u[:, :, None] * d[:, None, :]).reshape(-1, 9)
+    jac = (outer @ da.reshape(9, -1)).at[:, :3].add(-ua)
+    return rho - 1.0, jac, ua
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0,))
+def masked_residuals(gauge: str, theta, readings, mask):
+    """``mask · (|A(r − b)| − 1)`` with a closed-form derivative (see :func:`residuals_and_jacobian`).
+
+    The analytic rule makes each Levenberg–Marquardt step one pass over the readings:
+    about 25× cheaper than forward-mode autodiff through ``A(theta)`` at n = 10⁵.
+    """
+    return model.residuals(theta, readings, 1.0, gauge) * mask
+
+
+def _masked_residuals_jvp(gauge, primals, tangents):
+    from jax.custom_derivatives import SymbolicZero
+
+    theta, readings, mask = primals
+    t_theta, t_r, t_mask = tangents
+    e, jac, ua = residuals_and_jacobian(theta, readings, gauge)
+    out = e * mask
+    # the mask goes into the (primal) Jacobian once, so that the linear part that
+    # optimistix applies to each of the p basis vectors is one matrix product
+    dout = jnp.zeros_like(out)
+    if type(t_theta) is not SymbolicZero:
+        dout = (jac * mask[:, None]) @ t_theta
+    if type(t_r) is not SymbolicZero:
+        dout = dout + jnp.sum((ua * mask[:, None]) * t_r, axis=-1)
+    if type(t_mask) is not SymbolicZero:
+        dout = dout + e * t_mask
+    return out, dout
+
+
+masked_residuals.defjvp(_masked_residuals_jvp, symbolic_zeros=True)
+
+
+@partial(jax.jit, static_argnames=("gauge", "max_steps"))
+def solve_normalised(theta0, readings, mask, gauge: str, max_steps: int = MAX_STEPS):
+    """Levenberg–Marquardt from ``theta0`` on normalised ``readings`` (rows with ``mask`` 0 ignored).
+
+    Returns ``(theta, converged, steps, cost)`` with ``cost = Σ mask·e²``; never
+    the optimistix ``Solution`` itself (it cannot leave ``jit``/``vmap``).
+    Works under ``jax.vmap`` over sensors (``throw=False``).
+    """
+    fn = _residual_fn(gauge)
+    # Damped normal equations (JᵀJ + λI) δ = Jᵀe by Cholesky: p = 9 columns, so forming
+    # JᵀJ is one pass over n rows, far cheaper than a QR of the (n+p)×p damped system;
+    # results agree with QR to 1e-8 relative (benchmarks/speed.py, tests/test_benchmarks.py).
+    solver = optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL, linear_solver=lx.Normal(lx.Cholesky()))
+    sol = optx.least_squares(fn, solver, theta0, args=(readings, mask), max_steps=max_steps, throw=False)
+    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
+    theta = _polish(fn, sol.value, (readings, mask), ok)
+    e = fn(theta, (readings, mask))
+    return theta, ok, sol.stats["num_steps"], jnp.sum(e * e)
+
+
+def _polish(fn, theta, args, converged):
+    """:data:`POLISH_STEPS` Gauss–Newton steps from a converged Levenberg–Marquardt point.
+
+    LM accepts or rejects its last steps on the difference of two nearly equal
+    costs, which is rounding noise: where it stops inside its tolerance (about
+    1e-9 relative) depends on the order of summation, so a batched solve, another
+    BLAS or another start stop at different points. A Gauss–Newton step solves
+    for the minimum directly, with no cost comparison, so after a few of them
+    every such run agrees to about 1e-13 (the fleet fit relies on this to match
+    :func:`bayescal.fit`). A step larger than :data:`POLISH_MAX_STEP` (relative)
+    is not polishing and is not taken; nor is anything from an unconverged point.
+    """
+
+    def step(t, _):
+        e = fn(t, args)
+        jac = jax.jacfwd(lambda u: fn(u, args))(t)
+        return t - jnp.linalg.solve(jac.T @ jac, jac.T @ e), None
+
+    polished = jax.lax.scan(step, theta, None, length=POLISH_STEPS)[0]
+    small = jnp.max(jnp.abs(polished - theta)) <= POLISH_MAX_STEP * (1.0 + jnp.max(jnp.abs(theta)))
+    return jnp.where(converged & small & jnp.all(jnp.isfinite(polished)), polished, theta)
+
+
+@partial(jax.jit, static_argnames=("gauge",))
+def jacobian_normalised(theta, readings, mask, gauge: str):
+    """``J = ∂e/∂theta'`` (n×p) at ``theta`` in normalised coordinates."""
+    fn = _residual_fn(gauge)
+    return jax.jacfwd(lambda t: fn(t, (readings, mask)))(theta)
+
+
+@dataclass
+class Solve:
+    """One nonlinear fit: ``theta`` in sensor units and what came with it."""
+
+    theta: np.ndarray
+    converged: bool
+    steps: int
+    cost: float  # Σ e² in normalised units (field = 1)
+    start: str
+
+
+def solve(readings, field: float, gauge: str, theta0, start: str = "", norm: Normaliser | None = None) -> Solve:
+    """Fit ``theta`` (sensor units) from ``theta0`` (sensor units)."""
+    norm = norm or Normaliser.of(readings, field)
+    r = jnp.asarray(norm.readings(readings))
+    th0 = jnp.asarray(norm.to_normalised(theta0, gauge))
+    th, ok, steps, cost = solve_normalised(th0, r, jnp.ones(len(r)), gauge)
+    return Solve(norm.from_normalised(np.asarray(th), gauge), bool(ok), int(steps), float(cost), start)
+
+
+def laplace(theta, readings, field: float, gauge: str, norm: Normaliser | None = None):
+    """``(cov, sigma)``: ``σ̂² (JᵀJ)⁻¹`` in sensor units and σ̂ in field units.
+
+    σ̂² = Σe² / (n − p). An undetermined direction gives a huge or infinite
+    variance rather than an error; the caller reads it as "undetermined".
+    """
+    norm = norm or Normaliser.of(readings, field)
+    r = jnp.asarray(norm.readings(readings))
+    th_n = norm.to_normalised(theta, gauge)
+    mask = jnp.ones(len(r))
+    jac = np.asarray(jacobian_normalised(jnp.asarray(th_n), r, mask, gauge))
+    e = np.asarray(model.residuals(th_n, np.asarray(r), 1.0, gauge))
+    return covariance_from(jac.T @ jac, float(e @ e), len(e), field, gauge, norm)
+
+
+def covariance_from(jtj, sum_e2: float, n: int, field: float, gauge: str, norm: Normaliser):
+    """``(cov, sigma)`` of :func:`laplace` from ``JᵀJ`` and ``Σe²`` in normalised coordinates over ``n`` readings.
+
+    Shared by :func:`laplace` and the batched fleet fit (:mod:`bayescal.fleet.tray`), which computes
+    the Jacobians of many sensors at once.
+    """
+    p = model.n_params(gauge)
+    sigma2 = float(sum_e2) / max(n - p, 1)
+    cov_n = sigma2 * _inverse_psd(np.asarray(jtj))
+    d = norm.diag(gauge)
+    return cov_n * np.outer(d, d), float(np.sqrt(sigma2)) * field
+
+
+def _inverse_psd(h: np.ndarray) -> np.ndarray:
+    """Inverse of a symmetric PSD matrix; directions with no information get infinite variance."""
+    w, v = np.linalg.eigh(0.5 * (h + h.T))
+    tiny = w.max() * 1e-14 if w.max() > 0 else 1.0
+    inv_w = np.where(w > tiny, 1.0 / np.where(w > tiny, w, 1.0), np.inf)
+    with np.errstate(invalid="ignore"):
+        out = (v * inv_w) @ v.T
+    # a direction with infinite variance makes every parameter it touches infinite
+    bad = ~np.isfinite(inv_w)
+    if bad.any():
+        touched = np.any(np.abs(v[:, bad]) > 1e-8, axis=1)
+        out[touched, :] = np.inf
+        out[:, touched] = np.inf
+        out[np.ix_(touched, touched)] = np.inf
+    return out

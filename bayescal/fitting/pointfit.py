@@ -1,0 +1,183 @@
+"""The default point fit: the posterior mode (MAP) of the geometric residual, and an uncertainty that holds.
+
+:func:`fit_map` is what :func:`bayescal.fit` runs unless ``residual="radial"``:
+
+1. **Starts.** The closed-form starts (the paper's OLS, the algebraic ellipsoid, a sphere;
+   :func:`bayescal.fitting.ols.closed_form_starts`).
+2. **MAP by Levenberg–Marquardt.** From each start, optimistix LM on the geometric residual plus
+   the prior's standardised coordinates at the noise σ of the start, then once more at the σ of
+   that solution (:func:`bayescal.fitting.geometric.solve_map`). The start whose result has the highest
+   posterior density is kept.
+3. **The exact mode.** Damped Newton steps on the log posterior of :mod:`bayescal.posterior.core` (σ
+   free, the prior's log-Jacobian included) from there: the same density ``fit --samples``
+   samples, so the two agree by construction, and under partial coverage the prior holds the
+   directions the data leave weak instead of letting the fit run off.
+4. **Real-data model checks** (as for the posterior): the spherical-harmonic discrepancy term and
+   the Ljung–Box-triggered weight for time-correlated residuals. If either applies, the covariance
+   is the Laplace approximation at the mode of the checked likelihood, while the estimate stays
+   the mode of the i.i.d. one: tempering the likelihood by the weight ``w`` (as small as 0.003 on
+   a hand-held recording) is right for the width, but moving the estimate towards the prior by it
+   cost up to 2.8× in field error on real caps (8.2 % against 2.9 % on the ckexplorer z cap).
+5. **Laplace, checked.** The covariance is the inverse Hessian at the mode. Pareto-smoothed
+   importance sampling from a multivariate t (5 degrees of freedom) on it gives k̂; above
+   :data:`PARETO_K_MAX` the Laplace intervals are not reported: a short emcee run
+   (:data:`ESCALATE_STEPS` steps) replaces them.
+6. **Prior share.** Each parameter's share of the posterior precision that comes from the prior;
+   above one half the parameter is *held by the prior*, and is named.
+
+``converged`` means the Newton steps reached a point where the gradient vanishes (in the
+metric of the Hessian) and the Hessian is positive definite.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field as dc_field
+
+import numpy as np
+
+PARETO_K_MAX = 0.7  # PSIS: above this the importance weights (and the Laplace approximation) are not reliable
+PSIS_DRAWS = 1000
+PSIS_CHUNK = 250  # draws per compiled call
+PSIS_DF = 5.0
+ESCALATE_STEPS = 400
+GRADIENT_TOL = 1e-6  # gᵀ H⁻¹ g at a converged mode (half the squared Newton decrement)
+START_SLOTS = 4  # closed-form starts + the sampler's sphere start, padded to one compiled shape
+PRIOR_HELD = 0.5  # prior share of the precision above which a parameter is "held by the prior"
+
+
+@dataclass
+class MapFit:
+    """What :func:`fit_map` found, in sensor units."""
+
+    theta: np.ndarray
+    cov: np.ndarray  # p×p, θ in sensor units (Laplace, or from the escalation draws)
+    sigma: float  # field units
+    converged: bool
+    steps: int
+    start: str
+    starts: dict
+    checks: dict
+    pareto_k: float
+    escalated: dict | None
+    prior: dict
+    prior_share: dict
+    held: list
+    draws: np.ndarray | None = dc_field(default=None, repr=False)  # θ draws of the escalation run
+
+
+def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0) -> MapFit:
+    """The MAP point fit of cleaned readings ``r`` (see the module docstring)."""
+    import jax.numpy as jnp
+
+    from bayescal.fitting import geometric, ols
+    from bayescal.posterior import core as posterior, priors as _priors
+
+    pr = _priors.resolve(_priors.prior_for(sensor, prior), r, field)
+    prob = posterior.Problem.build(r, field, gauge, pr, "gaussian")
+    norm, a = prob.norm, prob.args
+    prior_arr = geometric.prior_arrays(_priors.params(pr))
+    rn, mask = a["r"], a["mask"]
+    tried, candidates = {}, []
+    for name, theta0 in ols.closed_form_starts(r, field, gauge):
+        th_n = jnp.asarray(norm.to_normalised(theta0, gauge))
+        steps = 0
+        ok = False
+        for _ in range(2):  # σ of the start, then σ of the solution
+            d = np.asarray(posterior.distances(th_n, rn, gauge, jnp) * mask)
+            sigma = float(np.sqrt(np.sum(d * d) / max(prob.n, 1)))
+            if not math.isfinite(sigma) or sigma <= 0:
+                break
+            th_n, ok, k, _ = geometric.solve_map(th_n, rn, mask, a["shift"], a["diag"], prior_arr, sigma, gauge)
+            steps += int(k)
+        th = np.asarray(th_n)
+        if not np.all(np.isfinite(th)):
+            tried[name] = {"converged": False, "cost": None, "steps": steps}
+            continue
+        d = np.asarray(posterior.distances(jnp.asarray(th), rn, gauge, jnp) * mask)
+        sigma_n = max(float(np.sqrt(np.sum(d * d) / prob.n)), 1e-12)
+        candidates.append((np.concatenate([th, [math.log(sigma_n)]]), name, steps, bool(ok)))  # (θ', log σ')
+    candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
+    if not candidates:
+        from bayescal.errors import NotConverged
+
+        raise NotConverged("no start could be computed from the readings; check the columns and units")
+    # the log posterior of every candidate in one compiled call (mean 0, identity: z is phi itself)
+    z = np.stack([c[0] for c in candidates] + [candidates[0][0]] * (START_SLOTS - len(candidates)))[:START_SLOTS]
+    lp = prob.log_post_whitened(z, np.zeros(z.shape[1]), np.eye(z.shape[1]))[:len(candidates)]
+    for (_, name, steps, ok), value in zip(candidates, lp):
+        if name not in tried:
+            tried[name] = {"converged": ok, "cost": float(-value) if math.isfinite(value) else None, "steps": steps}
+    if not np.any(np.isfinite(lp)):
+        from bayescal.errors import NotConverged
+
+        raise NotConverged("the posterior has no finite value at any start; check the columns and units")
+    phi, start, steps, _ = candidates[int(np.argmax(np.where(np.isfinite(lp), lp, -np.inf)))]
+    phi = prob.find_mode([phi])
+    cov_phi = checked_laplace(prob, phi)  # the i.i.d. mode: the estimate
+    checks = prob.check_dependence(phi)  # (changes the likelihood when a check applies)
+    if checks.get("applied") and cov_phi is not None:
+        phi_cov = prob.find_mode([phi])  # the covariance: Laplace at the mode of the checked likelihood
+        cov_phi = checked_laplace(prob, phi_cov)
+    else:
+        phi_cov = phi
+    converged = cov_phi is not None
+    p = prob.p
+    d = norm.diag(gauge)
+    theta = prob.theta_of(phi)
+    sigma = float(prob.sigma_of(phi))
+    cov = cov_phi[:p, :p] * np.outer(d, d) if converged else np.full((p, p), np.inf)
+    cov_phi = cov_phi if converged else None
+    pareto_k, escalated, draws = float("nan"), None, None
+    if converged:
+        pareto_k = laplace_pareto_k(prob, phi_cov, cov_phi, seed)
+        if not pareto_k <= PARETO_K_MAX:
+            run = prob.run_emcee(phi_cov, ESCALATE_STEPS, None, seed, False)
+            draws = prob.theta_of(run.phis.reshape(-1, p + 1))
+            cov = np.cov(draws, rowvar=False)
+            escalated = {"sampler": "emcee", "steps": run.steps, "walkers": run.walkers,
+                         "draws": int(len(draws)), "autocorr_time": float(np.max(run.tau))}
+    share = posterior.prior_share(prob, phi) if converged else {}
+    held = [label for key, idx, label in posterior.parameter_names(gauge) if share and share[key][idx] > PRIOR_HELD]
+    return MapFit(theta=theta, cov=cov, sigma=sigma, converged=converged, steps=steps, start=start, starts=tried,
+                  checks=checks, pareto_k=pareto_k, escalated=escalated, prior=pr.to_json(),
+                  prior_share={k: np.asarray(v) for k, v in share.items() if k in ("offset", "scale", "misalignment")},
+                  held=held, draws=draws)
+
+
+def checked_laplace(prob, phi):
+    """The Laplace covariance ``H⁻¹`` at ``phi`` when it is a mode (finite, ``H`` positive definite, the
+    gradient vanishing: ``gᵀH⁻¹g`` below :data:`GRADIENT_TOL`), else None."""
+    f, g, h = prob.neg_log_post(phi)
+    h = 0.5 * (h + h.T)
+    if not (np.isfinite(f) and np.all(np.isfinite(h)) and np.all(np.isfinite(g))):
+        return None
+    w, v = np.linalg.eigh(h)
+    if not w.min() > 0:
+        return None
+    cov = (v / w) @ v.T
+    return cov if float(g @ cov @ g) < GRADIENT_TOL else None
+
+
+def laplace_pareto_k(prob, phi, cov_phi, seed: int = 0) -> float:
+    """k̂ of Pareto-smoothed importance sampling from a multivariate t on the Laplace approximation.
+
+    Below about 0.7 the Laplace Gaussian is close enough to the posterior for its intervals (and
+    importance sampling from it) to be trusted; above, it is not (Vehtari et al., "Pareto smoothed
+    importance sampling", 2024).
+    """
+    from arviz_stats.base import array_stats
+
+    ndim = len(phi)
+    rng = np.random.default_rng(seed + 7)
+    chol = np.linalg.cholesky(0.5 * (cov_phi + cov_phi.T))
+    z = rng.normal(size=(PSIS_DRAWS, ndim)) / np.sqrt(rng.chisquare(PSIS_DF, size=(PSIS_DRAWS, 1)) / PSIS_DF)
+    log_q = -0.5 * (PSIS_DF + ndim) * np.log1p(np.sum(z * z, axis=1) / PSIS_DF)
+    lp = np.concatenate([prob.log_post_whitened(z[i:i + PSIS_CHUNK], phi, chol) for i in range(0, PSIS_DRAWS, PSIS_CHUNK)])
+    log_ratio = lp - log_q
+    finite = np.isfinite(log_ratio)
+    if not finite.any():
+        return float("inf")
+    log_ratio = np.where(finite, log_ratio, np.min(log_ratio[finite]) - 700.0) - np.max(log_ratio[finite])
+    _, k = array_stats.psislw(-log_ratio)  # arviz-stats takes the negated log ratios (LOO's log-likelihood)
+    return float(k)

@@ -1,0 +1,312 @@
+"""``bayescal.fit``: clean → closed-form starts → nonlinear least squares → Laplace → Calibration."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bayescal import model as _model
+from bayescal.calibration import Calibration, FIELD_UNITS
+from bayescal.readings.clean import FIT_MAX_ROWS, INT16_RAILS
+from bayescal.errors import InputError, NotConverged
+
+DEFAULT_MODEL = {"accel": "triangular", "mag": "symmetric"}
+SENSORS = ("accel", "mag")
+MIN_ROWS = 10
+# Relative standard errors above these mean "the data does not determine it".
+UNDETERMINED_OFFSET = 0.05  # offset sd as a fraction of the field
+UNDETERMINED_SCALE = 0.05  # scale sd as a fraction of the scale
+UNDETERMINED_COUPLING = 0.05  # misalignment sd (dimensionless, ≈ radians)
+
+
+RESIDUALS = ("geometric", "radial")
+
+
+def fit(readings, sensor: str = "accel", model: str | None = None, field: float | None = None, *,
+        source=None, raise_on_failure: bool = False, samples: int | None = None, lines=None,
+        rails=INT16_RAILS, max_rows: int | None = FIT_MAX_ROWS, residual: str = "geometric", prior=None,
+        dip_deg: float | None = None, seed: int = 0, **posterior_options) -> Calibration:
+    """Calibrate one sensor from raw ``readings`` (n×3).
+
+    ``model`` is the gauge (``triangular`` default for an accelerometer,
+    ``symmetric`` for a magnetometer, ``diagonal`` for the paper's model);
+    ``field`` the magnitude the calibrated readings should have (1 g or 1
+    normalised unit by default).
+
+    ``residual="geometric"`` (the default) is the posterior mode of the distance of each reading
+    to the ellipsoid under the weakly informative priors (``prior``: :mod:`bayescal.posterior.priors`), with
+    a checked Laplace covariance (:mod:`bayescal.fitting.pointfit`). ``residual="radial"`` is the least
+    squares of ``|A(r − b)| − F`` that most tools use, for the paper's comparison: biased under
+    partial coverage, where it runs off. Either way the solve starts from the paper's OLS, the
+    general algebraic fit and a sphere fit.
+
+    Every calibration gets ``quality["verdict"]`` (``good``, ``limited`` or ``redo``) and
+    ``quality["reasons"]`` (:mod:`bayescal.fitting.verdict`); a magnetometer also gets
+    ``quality["heading_error_deg"]`` (the 95 % bound for a level compass at ``dip_deg``, default
+    60°). Readings that show no ellipsoid (a still or stuck board) raise
+    :class:`~bayescal.errors.CannotCalibrate`. ``source`` names the data in error messages. With
+    ``raise_on_failure`` a fit that did not converge raises :class:`~bayescal.errors.NotConverged`.
+
+    ``samples=N`` also samples the posterior (see :mod:`bayescal.posterior.core`); further keyword
+    arguments go to it.
+
+    Before the fit, :func:`bayescal.readings.clean.clean` drops readings at the ADC
+    ``rails`` (±32767, −32768 counts by default; ``rails=None`` keeps them),
+    thins more than ``max_rows`` readings to every k-th, and counts repeated
+    rows; the counts go to ``quality``. ``lines`` (each row's line in the file)
+    makes errors name the line.
+    """
+    from bayescal.fitting import nlls, ols
+
+    if sensor not in SENSORS:
+        raise InputError(f"unknown sensor {sensor!r}", hint="choose --sensor accel or mag")
+    if residual not in RESIDUALS:
+        raise ValueError(f"unknown residual {residual!r}: choose one of {', '.join(RESIDUALS)}")
+    gauge = _model.check_gauge(model or DEFAULT_MODEL[sensor])
+    field = 1.0 if field is None else float(field)
+    if not np.isfinite(field) or field <= 0:
+        raise InputError(f"field must be a positive number, not {field!r}", hint="pass --field F with F > 0")
+    from bayescal.readings.clean import clean
+
+    r, cleaning = clean(readings, source=source, lines=lines, rails=rails, max_rows=max_rows)
+    check_structure(r, source)
+    if residual == "geometric":
+        cal = _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, source)
+        if not cal.converged and raise_on_failure:
+            raise NotConverged(f"the fit did not converge ({cal.steps} steps from the {cal.quality.get('start')} start)")
+    else:
+        norm = nlls.Normaliser.of(r, field)
+        tried = []
+        for name, start in ols.closed_form_starts(r, field, gauge):
+            tried.append(nlls.solve(r, field, gauge, start, start=name, norm=norm))
+        best = best_solve(tried, source)
+        if not best.converged and raise_on_failure:
+            raise NotConverged(f"the fit did not converge from any start ({', '.join(s.start for s in tried)})",)
+        continued = None
+        if not best.converged:  # is it running off? continue once and see what moves
+            continued = nlls.solve(r, field, gauge, best.theta, start="continued", norm=norm)
+        cov, sigma = nlls.laplace(best.theta, r, field, gauge, norm=norm)
+        cal = calibration_from(r, sensor, gauge, field, tried, best, cov, sigma, continued=continued, cleaning=cleaning)
+        cal.extra["objective"] = {"residual": "radial", "estimate": "least squares", "prior": None}
+        add_verdict(cal, r, dip_deg=dip_deg)
+    if samples and not cal.converged:  # no mode to start from: the point fit says why
+        cal.extra["_report_lines"] = cal.extra.get("_report_lines", []) + [
+            "", "  posterior: not sampled (the point fit did not converge)"]
+    elif samples:
+        from bayescal.posterior.core import sample
+
+        sample(cal, r, samples=samples, prior=prior, seed=seed, **posterior_options)
+        add_verdict(cal, r, dip_deg=dip_deg)
+    elif posterior_options:
+        raise TypeError(f"unexpected options without samples=: {', '.join(posterior_options)}")
+    return cal
+
+
+def check_structure(r, source=None) -> None:
+    """Refuse readings that show no ellipsoid: a still or stuck board (:func:`bayescal.fitting.verdict.ellipsoid_structure`)."""
+    from bayescal.errors import CannotCalibrate
+    from bayescal.fitting.verdict import STILL_MAX, ellipsoid_structure
+
+    s = ellipsoid_structure(r)
+    if not s <= STILL_MAX:
+        raise CannotCalibrate(
+            f"the readings show no ellipsoid (structure {s:.2f} > {STILL_MAX:g}): the board did not move, or moved "
+            "too little for its noise", path=source,
+            hint="turn the board through many orientations while recording; a board that cannot be turned needs "
+                 "a prior (--prior with nominal_scale) or the paper's diagonal model (--model diagonal)")
+
+
+def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, source) -> Calibration:
+    from bayescal.fitting import quality
+    from bayescal.fitting.pointfit import PARETO_K_MAX, fit_map
+
+    m = fit_map(r, field, gauge, sensor, prior=prior, seed=seed)
+    theta = m.theta
+    values = {k: np.asarray(v) for k, v in _model.derived(theta, gauge, np).items()}
+    if m.draws is not None:  # the Laplace approximation failed its check: sds from the short emcee run
+        from bayescal.posterior.core import derived_batch
+
+        dd = derived_batch(m.draws, gauge)
+        unc = {k: np.std(dd[k], axis=0) for k in ("offset", "scale", "misalignment", "matrix")}
+    else:
+        unc = derived_uncertainty(theta, m.cov, gauge)
+    undetermined = quality.undetermined(values, unc, gauge)
+    calibrated = _model.apply(r, values["offset"], values["matrix"])
+    q = quality.report(r, calibrated, field)
+    q["starts"] = m.starts
+    q["start"] = m.start
+    q.update(cleaning or {})
+    q["laplace_check"] = {"pareto_k": m.pareto_k, "threshold": PARETO_K_MAX, "escalated": m.escalated}
+    q["prior_share"] = m.prior_share
+    q["held_by_prior"] = m.held
+    q["likelihood"] = {"weight": float(m.checks.get("weight", 1.0)), "n_eff": float(m.checks.get("weight", 1.0) * len(r)),
+                       "discrepancy_sd": float(m.checks.get("discrepancy_sd", 0.0)),
+                       "checks": {k: v for k, v in m.checks.items() if k not in ("weight", "discrepancy_sd")}}
+    cal = Calibration(
+        sensor=sensor, model=gauge, field=field, uncertainty=unc, quality=q, converged=m.converged,
+        steps=m.steps, sigma=m.sigma, n=len(r), undetermined=undetermined, theta=theta, cov=m.cov,
+        field_unit=FIELD_UNITS.get(sensor, ""), **values,
+    )
+    cal.extra["objective"] = {"residual": "geometric", "estimate": "posterior mode (MAP)", "prior": m.prior}
+    add_verdict(cal, r, dip_deg=dip_deg, draws=m.draws)
+    return cal
+
+
+def add_verdict(cal: Calibration, r, dip_deg: float | None = None, draws=None) -> None:
+    """Fill ``quality`` with the predicted field error, the heading bound (magnetometer), MotionCal's
+    metrics, the sample-to-sample noise and the verdict with its reasons (:mod:`bayescal.fitting.verdict`)."""
+    from bayescal.fitting import verdict as _verdict
+    from bayescal.readings.motioncal_metrics import metrics
+
+    q = cal.quality
+    post = cal.extra.get("posterior")
+    theta = np.asarray(cal.theta, dtype=float)
+    cov = np.asarray(cal.cov, dtype=float) if cal.cov is not None else None
+    held = list(q.get("held_by_prior", []))
+    if post and "_idata" in cal.extra:  # sampled: the posterior's draws decide
+        draws = _theta_draws(cal)
+        held = list(dict.fromkeys(held + list(post.get("from_prior", []))))
+    if draws is not None:
+        fe = _verdict.predicted_field_error(theta, None, cal.model, cal.field, draws=draws)
+    else:
+        fe = _verdict.predicted_field_error(theta, cov, cal.model, cal.field) if cov is not None else float("inf")
+    q["field_error_percent"] = fe
+    noise, ordered = _verdict.sample_noise(r)
+    k = float(np.mean(np.abs(cal.scale)))
+    noise_fraction = noise / k / cal.field if ordered and k > 0 else None
+    q["sample_noise_percent"] = None if noise_fraction is None else 100 * noise_fraction
+    heading = None
+    if cal.sensor == "mag":
+        from bayescal.fitting.heading_bound import heading_error_deg, heading_error_from_draws
+
+        dip = 60.0 if dip_deg is None else float(dip_deg)
+        if draws is not None:
+            heading = heading_error_from_draws(draws, theta, cal.model, cal.field, dip)
+        elif cov is not None:
+            heading = heading_error_deg(theta, cov, cal.model, cal.field, dip)
+        q["heading_error_deg"] = heading
+        q["heading_dip_deg"] = dip
+    q["motioncal"] = metrics(cal.apply(r), cal.field)
+    sigma = float(post["sigma"]["mean"]) if post else cal.sigma  # sampled (perhaps Student-t): its noise scale
+    v, reasons = _verdict.judge(converged=cal.converged, sigma_fraction=sigma / cal.field,
+                                noise_fraction=noise_fraction, field_error=fe, held=held,
+                                undetermined=list(cal.undetermined), coverage=q.get("coverage"), heading_deg=heading)
+    q["verdict"], q["reasons"] = v, reasons
+
+
+VERDICT_DRAWS = 2000  # posterior draws the verdict's field error and heading bound use (evenly spaced)
+
+
+def _theta_draws(cal) -> np.ndarray:
+    """At most :data:`VERDICT_DRAWS` θ draws (sensor units) from a sampled calibration's DataTree."""
+    post = cal.extra["_idata"]["posterior"]
+    off = np.asarray(post["offset"].values).reshape(-1, 3)
+    mat = np.asarray(post["matrix"].values).reshape(-1, 3, 3)
+    keep = np.unique(np.linspace(0, len(off) - 1, min(len(off), VERDICT_DRAWS)).astype(int))
+    return np.stack([_model.theta_from(o, a, cal.model) for o, a in zip(off[keep], mat[keep])])
+
+
+def best_solve(tried: list, source=None):
+    """The multi-start policy: the converged solve of least cost, else the finite one of least cost.
+
+    Raises :class:`~bayescal.errors.NotConverged` when no start gave a finite answer. Shared by
+    :func:`fit` and the batched :func:`bayescal.fleet.tray.fit_many`.
+    """
+    converged = [s for s in tried if s.converged and np.all(np.isfinite(s.theta))]
+    if not any(np.all(np.isfinite(s.theta)) for s in tried):  # nothing finite to report: say so, never NaN
+        where = f"{source}: " if source is not None else ""
+        raise NotConverged(f"{where}the fit failed numerically from every start "
+                           f"({', '.join(s.start for s in tried) or 'none could be computed'}); "
+                           "check the columns and units, and record more orientations")
+    return min(converged or [s for s in tried if np.all(np.isfinite(s.theta))] or tried, key=lambda s: s.cost)
+
+
+def calibration_from(r, sensor: str, gauge: str, field: float, tried: list, best, cov, sigma: float, *,
+                     continued=None, cleaning: dict | None = None, unc: dict | None = None) -> Calibration:
+    """The :class:`Calibration` of a solved fit: ``best`` (one of the solves ``tried`` on the cleaned
+    readings ``r``) with its Laplace ``cov`` and ``sigma``.
+
+    ``continued`` is the solve continued from a ``best`` that did not converge (what moves is
+    running off, so it is undetermined); ``unc`` the standard errors when already computed (the
+    fleet fit computes them batched), else :func:`derived_uncertainty` computes them here.
+    """
+    from bayescal.fitting import quality
+
+    theta = best.theta
+    values = {k: np.asarray(v) for k, v in _model.derived(theta, gauge, np).items()}
+    unc = derived_uncertainty(theta, cov, gauge) if unc is None else unc
+    drift = None
+    if continued is not None:
+        moved = _model.derived(continued.theta, gauge, np)
+        drift = {k: np.abs(np.asarray(moved[k]) - values[k]) for k in values}
+    undetermined = quality.undetermined(values, unc, gauge, drift)
+    calibrated = _model.apply(r, values["offset"], values["matrix"])
+    q = quality.report(r, calibrated, field)
+    q["starts"] = {s.start: {"converged": s.converged, "cost": s.cost, "steps": s.steps} for s in tried}
+    q["start"] = best.start
+    q.update(cleaning or {})
+    return Calibration(
+        sensor=sensor, model=gauge, field=field, uncertainty=unc, quality=q, converged=best.converged,
+        steps=best.steps, sigma=sigma, n=len(r), undetermined=undetermined, theta=theta, cov=cov,
+        field_unit=FIELD_UNITS.get(sensor, ""), **values,
+    )
+
+
+def check_readings(readings, source=None) -> np.ndarray:
+    """An (n, 3) float array of usable readings, or an :class:`InputError` saying what is wrong."""
+    r = np.asarray(readings, dtype=float)
+    if r.ndim != 2 or r.shape[1] != 3:
+        raise InputError(f"expected readings of shape (n, 3), got {r.shape}", path=source)
+    if not np.all(np.isfinite(r)):
+        bad = int(np.argmax(~np.all(np.isfinite(r), axis=1)))
+        raise InputError(f"reading {bad} is NaN or infinite", path=source, hint="drop non-finite rows first")
+    if len(r) < MIN_ROWS:
+        raise InputError(f"only {len(r)} usable readings; at least {MIN_ROWS} are needed", path=source,
+                         hint="record more samples while turning the sensor")
+    centred = r - r.mean(axis=0)
+    sv = np.linalg.svd(centred / np.sqrt(len(r)), compute_uv=False)
+    span = max(np.abs(r).max(), 1e-300)
+    if sv[0] <= 1e-9 * span:
+        from bayescal.errors import CannotCalibrate
+
+        raise CannotCalibrate("all readings are identical: the sensor is stuck or not being read", path=source,
+                         hint="check the wiring and that the sketch prints live values")
+    if sv[1] < 0.05 * sv[0]:
+        raise InputError("the readings lie on a line", path=source,
+                         hint="turn the sensor through many orientations, not along one axis")
+    if sv[2] < 0.05 * sv[0]:
+        raise InputError("the readings lie on a plane: rotate the sensor about a second axis", path=source,
+                         hint="a rotation about one axis only cannot calibrate three axes")
+    return r
+
+
+def derived_uncertainty(theta, cov, gauge: str) -> dict:
+    """Standard errors of offset, scale, misalignment and matrix by the delta method.
+
+    Entries fixed by the gauge get 0; entries that depend on a parameter with
+    infinite variance get inf.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from bayescal.fitting import nlls  # noqa: F401  (float64 on)
+
+    g = np.asarray(jax.jacfwd(lambda t: _model.derived_flat(t, gauge, jnp))(jnp.asarray(theta)))
+    return uncertainty_from_jacobian(g, cov, gauge)
+
+
+def uncertainty_from_jacobian(g, cov, gauge: str) -> dict:
+    """:func:`derived_uncertainty` given ``g = ∂ derived_flat / ∂ theta`` (24 × p); the fleet fit
+    computes ``g`` for many sensors at once."""
+    g = np.asarray(g, dtype=float)
+    cov = np.asarray(cov, dtype=float)
+    inf_param = ~np.isfinite(np.diag(cov))
+    finite_cov = np.where(np.isfinite(cov), cov, 0.0)
+    var = np.einsum("ja,ab,jb->j", g, finite_cov, g)
+    touches_inf = np.any((np.abs(g) > 0) & inf_param[None, :], axis=1)
+    sd = np.where(touches_inf, np.inf, np.sqrt(np.clip(var, 0, None)))
+    out = _model.unflatten_derived(sd)
+    fixed = np.ones((3, 3), bool)
+    for i, j in _model.FREE_MISALIGNMENT[gauge]:
+        fixed[i, j] = False
+    out["misalignment"][fixed] = 0.0  # exactly 0 where the gauge fixes the entry (not 1e-17 of rounding)
+    return out

@@ -1,0 +1,610 @@
+"""Fleet calibration: one session per board, many boards at once, one row per board.
+
+:func:`fit_many` gives every session the calibration :func:`bayescal.fit` gives it
+(the same cleaning, starts, choice of start, Laplace errors and verdicts; tested
+to 1e-8 relative), with the numerical work batched over sensors by ``jax.vmap``::
+
+    >>> from bayescal.fleet.tray import fit_many, table
+    >>> rows = fit_many(["tray/b001.csv", "tray/b002.csv"], sensor="accel", limits="limits.toml")
+    >>> rows[0].passed, rows[0].failures, rows[0].calibration.offset
+    >>> table(rows)                                  # one flat dict per board (see COLUMNS)
+
+How the batch runs
+------------------
+1. Each session is read (a path) or taken as it is (an array), then cleaned and
+   checked by :func:`bayescal.readings.clean.clean`, normalised (:class:`bayescal.fitting.nlls.Normaliser`)
+   and given fit's starts (``ols.closed_form_starts``): every (session, start) pair is one solve.
+   A session that cannot be read, cleaned or fitted becomes a row with its error.
+2. Solves are grouped by gauge and by length. Each session is padded to the next
+   power of two (at least :data:`MIN_ROWS_PADDED` rows) with copies of its first
+   row whose mask is 0 (a masked residual is exactly 0, so padding changes the
+   array shape and nothing else), and each batch to a power of four, or to
+   ``batch_size`` (copies of its first solve, discarded): every shape compiles
+   once, and JAX keeps the compiled code for the next batch of the same shape.
+3. The least squares: :mod:`bayescal.fleet.batch_lm`, optimistix's Levenberg–Marquardt
+   written out for one sensor and ``jax.vmap``'ed over the batch (under ``vmap``
+   optimistix's own damped solve costs 60–80 µs per sensor and step; written out,
+   15–20 µs), the batches on :data:`THREADS` threads. A slow sensor must not hold the batch: a
+   batch runs while any of its sensors is running, so after :data:`ROUNDS` steps
+   the solves still running are gathered into new, smaller batches (a converged
+   sensor is never computed again), up to a budget of :data:`FIRST_PASS_STEPS`
+   steps. A session that runs off under partial coverage takes all
+   ``nlls.MAX_STEPS`` = 256 steps, where a well-covered one converges in 5–30, and
+   where it ends after 256 steps depends on every rounding on the way; so a solve
+   that used up the budget is solved again, from the same start, by optimistix
+   itself (vmapped, ``throw=False``) exactly as ``fit`` computes it. A solve that
+   converged in batch_lm stops inside the same tolerance as optimistix's (same
+   iteration; rounding moves its last accepted steps), and the Gauss–Newton polish
+   that ends every converged solve (``nlls._polish``, batched in
+   ``batch_lm.polish``) takes both to the same point, to about 1e-12 relative.
+   Only the solve that step 4 keeps is polished: a polish moves a converged solve
+   by less than 1e-9 relative, far less than separates two minima, so the choice
+   of start is the same (the other starts' costs in ``quality["starts"]`` are
+   LM's, unpolished).
+4. ``fitting.best_solve`` picks the start as ``fit`` does; a best solve that did
+   not converge is continued once (batched, as in 3) to see what runs off.
+5. The Laplace covariance: the masked Jacobian at every best solve is computed
+   batched (``vmap`` of ``nlls.jacobian_normalised``), the padded rows are cut off
+   and ``nlls.covariance_from`` finishes each sensor as ``nlls.laplace`` does; the
+   delta-method Jacobian of the derived quantities is batched as well, and
+   ``fitting.calibration_from`` builds each :class:`~bayescal.calibration.Calibration`.
+6. :mod:`bayescal.fleet.limits` turns each calibration into pass or fail with reasons.
+
+:func:`fit_batch` is the same for a list of paths, returning plain dicts: it is
+what ``bayescal fit-many`` runs on each Dask worker.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field as dc_field
+from functools import lru_cache, partial
+from pathlib import Path
+
+import numpy as np
+
+from bayescal.errors import BayescalError
+
+FIRST_PASS_STEPS = 32  # LM steps every solve gets before the stragglers are split off (see step 3)
+ROUNDS = (8, 16)  # after these many steps the solves still running are re-batched (see step 3)
+BATCH_SIZE = 64  # solves per batched call (measured in benchmarks/bench_fleet.py)
+MIN_ROWS_PADDED = 16
+THREADS = max(1, min(4, os.cpu_count() or 1))  # threads running batches (see _in_batches)
+CHUNK_SESSIONS = 1024  # sessions prepared and fitted together (memory: their padded readings and Jacobians)
+
+AXES = ("x", "y", "z")
+OFF_DIAGONAL = [(i, j) for i in range(3) for j in range(3) if i != j]
+COLUMNS = (
+    ["id", "sensor", "model", "n", "converged", "residual_percent", "coverage"]
+    + [f"offset_{a}" for a in AXES] + [f"scale_{a}" for a in AXES]
+    + [f"misalignment_{AXES[i]}{AXES[j]}" for i, j in OFF_DIAGONAL]
+    + [f"sd_offset_{a}" for a in AXES] + [f"sd_scale_{a}" for a in AXES]
+    + [f"sd_misalignment_{AXES[i]}{AXES[j]}" for i, j in OFF_DIAGONAL]
+    + ["undetermined", "pass", "reasons", "error"]
+)
+
+
+@dataclass
+class FleetRow:
+    """One session's outcome: its calibration, or the error that stopped it; and the verdict."""
+
+    id: str
+    calibration: object | None = None  # a Calibration
+    error: str | None = None
+    failures: list = dc_field(default_factory=list)  # reasons, from bayescal.fleet.limits
+
+    @property
+    def passed(self) -> bool:
+        return self.error is None and not self.failures
+
+    def record(self) -> dict:
+        """The table row: plain str / int / float / bool / None (see :data:`COLUMNS`).
+
+        The LM step count is left out on purpose: where LM stops inside its tolerance depends on
+        rounding (hence on how the sensors were batched), so it would make equal tables differ;
+        it is in ``calibration.steps``.
+        """
+        out = dict.fromkeys(COLUMNS)
+        out.update({"id": self.id, "pass": self.passed, "reasons": "; ".join(self.failures), "error": self.error})
+        cal = self.calibration
+        if cal is None:
+            return out
+        unc = cal.uncertainty
+        out.update({"sensor": cal.sensor, "model": cal.model, "n": int(cal.n), "converged": bool(cal.converged),
+                    "residual_percent": _f(cal.quality.get("residual_percent")),
+                    "coverage": _f(cal.quality.get("coverage")), "undetermined": "; ".join(cal.undetermined)})
+        for k, a in enumerate(AXES):
+            out[f"offset_{a}"] = _f(cal.offset[k])
+            out[f"scale_{a}"] = _f(cal.scale[k])
+            out[f"sd_offset_{a}"] = _f(unc["offset"][k])
+            out[f"sd_scale_{a}"] = _f(unc["scale"][k])
+        for i, j in OFF_DIAGONAL:
+            name = f"{AXES[i]}{AXES[j]}"
+            out[f"misalignment_{name}"] = _f(cal.misalignment[i, j])
+            out[f"sd_misalignment_{name}"] = _f(unc["misalignment"][i, j])
+        return out
+
+
+def _f(x):
+    return None if x is None else float(x)
+
+
+# -- the Python entry point ----------------------------------------------------------------------
+
+def fit_many(sessions, sensor: str | None = None, model: str | None = None, field: float | None = None,
+             limits=None, *, columns=None, skip_bad_rows: bool = False,
+             batch_size: int = BATCH_SIZE) -> list[FleetRow]:
+    """Calibrate many sessions at once; one :class:`FleetRow` per session, in order.
+
+    ``sessions``: a sequence of paths (read with :func:`bayescal.readings.formats.read_readings`;
+    ``columns`` and ``skip_bad_rows`` as there), of (n, 3) arrays, of
+    :class:`~bayescal.readings.formats.Readings`, or a mapping ``id -> one of these``. ``sensor``
+    (``accel`` or ``mag``): from each file's column names when None, else ``accel``;
+    ``model`` and ``field`` as for :func:`bayescal.fit`. ``limits``: a
+    :class:`bayescal.fleet.limits.Limits`, a path to a limits TOML file, a dict of its
+    tables, or None (then a board passes when its fit converged and determined
+    every parameter). A session that cannot be read or fitted is a row with
+    ``error`` set; nothing here raises for one bad session.
+    """
+    from bayescal.fitting.sensor import DEFAULT_MODEL, SENSORS
+    from bayescal import model as _model
+    from bayescal.errors import InputError
+    from bayescal.fleet.limits import as_limits
+
+    if sensor is not None and sensor not in SENSORS:
+        raise InputError(f"unknown sensor {sensor!r}", hint="choose accel or mag")
+    if model is not None and model not in _model.GAUGES:
+        raise InputError(f"unknown model {model!r}", hint=f"choose one of {', '.join(_model.GAUGES)}")
+    field = 1.0 if field is None else float(field)
+    if not np.isfinite(field) or field <= 0:
+        raise InputError(f"field must be a positive number, not {field!r}", hint="pass --field F with F > 0")
+    if int(batch_size) < 1:
+        raise ValueError("batch_size must be at least 1")
+    limits = as_limits(limits)
+
+    items = list(sessions.items()) if isinstance(sessions, Mapping) else [(None, s) for s in sessions]
+    rows = []
+    for lo in range(0, len(items), CHUNK_SESSIONS):  # bounded memory: a chunk of sessions at a time
+        prepared = []
+        for k, (key, item) in enumerate(items[lo:lo + CHUNK_SESSIONS], lo):
+            row = FleetRow(str(key) if key is not None else _default_id(item, k))
+            rows.append(row)
+            try:
+                prepared.append(_prepare(row, item, sensor, model, field, columns, skip_bad_rows, DEFAULT_MODEL))
+            except Exception as e:  # noqa: BLE001 - one bad session is a row, never the end of the run
+                row.error = _message(e)
+        _fit_prepared(prepared, int(batch_size))
+        for p in prepared:
+            if p.row.error is None and p.row.calibration is not None:
+                try:
+                    p.row.failures = limits.check(p.row.calibration)
+                except Exception as e:  # noqa: BLE001
+                    p.row.error = _message(e)
+    return rows
+
+
+def table(rows) -> list[dict]:
+    """The rows as flat dicts (:data:`COLUMNS`), ready for CSV, Parquet or ``pandas.DataFrame``."""
+    return [r.record() if isinstance(r, FleetRow) else dict(r) for r in rows]
+
+
+def fit_batch(paths, sensor=None, model=None, field=None, limits=None, columns=None,
+              skip_bad_rows: bool = False, batch_size: int = BATCH_SIZE, cache: bool = True,
+              ids=None, threads: int | None = None) -> list[dict]:
+    """:func:`fit_many` on ``paths`` returning table rows: the unit of work of a Dask worker.
+
+    The worker reads the files, so ``paths`` must be visible to it (absolute paths on a
+    shared folder); ``ids`` (default: the paths) name the rows. With ``cache`` JAX's
+    persistent compilation cache is on (as for ``bayescal fit``), so a worker process
+    does not compile a batch shape another process compiled before. ``threads``: the
+    threads this process runs batches on (:data:`THREADS`), for a worker that shares the
+    machine's cores with others.
+    """
+    global THREADS
+    if threads is not None:
+        THREADS = max(1, int(threads))
+    if cache:
+        from bayescal.cli.fit import enable_compilation_cache
+
+        enable_compilation_cache()
+    paths = [str(p) for p in paths]
+    sessions = dict(zip([str(i) for i in ids], paths)) if ids is not None else paths
+    rows = fit_many(sessions, sensor=sensor, model=model, field=field, limits=limits,
+                    columns=columns, skip_bad_rows=skip_bad_rows, batch_size=batch_size)
+    return table(rows)
+
+
+# -- preparing one session ------------------------------------------------------------------------
+
+@dataclass
+class _Prepared:
+    row: FleetRow
+    r: np.ndarray  # cleaned readings, as fit sees them
+    sensor: str
+    gauge: str
+    field: float
+    cleaning: dict
+    norm: object  # nlls.Normaliser
+    padded: np.ndarray  # normalised readings padded to a power of two
+    mask: np.ndarray
+    starts: list  # [(name, theta0 in sensor units)]
+    tried: list = dc_field(default_factory=list)
+    unpolished: list = dc_field(default_factory=list)  # converged solves in tried not yet polished
+    best: object = None
+    continued: object = None
+    cov: np.ndarray | None = None
+    sigma: float = float("nan")
+
+    @property
+    def key(self):
+        return self.gauge, len(self.mask)
+
+
+def _default_id(item, k: int) -> str:
+    if isinstance(item, (str, os.PathLike)):
+        return str(item)
+    path = getattr(item, "path", None)
+    return str(path) if path else str(k)
+
+
+def _message(e: BaseException) -> str:
+    text = str(e) if isinstance(e, (BayescalError, OSError)) else f"{type(e).__name__}: {e}"
+    return " ".join(text.split())
+
+
+def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_model) -> _Prepared:
+    from bayescal.fitting import nlls, ols
+    from bayescal.readings.clean import clean
+    from bayescal.readings.formats import Readings, read_readings
+
+    lines, rails, source = None, None, row.id
+    if isinstance(item, (str, os.PathLike)):
+        item = read_readings(item, columns=columns, skip_bad_rows=skip_bad_rows)
+    if isinstance(item, Readings):
+        sensor = sensor or item.guess_sensor() or "accel"
+        data = item.data(sensor)
+        lines, rails, source = item.lines, item.rails(sensor), item.path
+        skipped = item.skipped
+    else:
+        sensor = sensor or "accel"
+        data, skipped = item, 0
+    gauge = model or default_model[sensor]
+    kwargs = {} if rails is None else {"rails": rails}
+    r, cleaning = clean(data, source=source, lines=lines, **kwargs)
+    if skipped:
+        cleaning = {**cleaning, "skipped_rows": int(skipped)}
+    norm = nlls.Normaliser.of(r, field)
+    n = len(r)
+    size = max(MIN_ROWS_PADDED, 1 << (n - 1).bit_length())
+    padded = np.empty((size, 3))
+    padded[:n] = norm.readings(r)
+    padded[n:] = padded[0]  # a real reading: its residual is finite, and the mask makes it 0
+    mask = np.zeros(size)
+    mask[:n] = 1.0
+    starts = list(ols.closed_form_starts(r, field, gauge))
+    return _Prepared(row, r, sensor, gauge, field, cleaning, norm, padded, mask, starts)
+
+
+# -- the batched numerical work -------------------------------------------------------------------
+
+def _fit_prepared(prepared: list, batch_size: int) -> None:
+    _solve_starts(prepared, batch_size)
+    _finish(prepared, batch_size)
+
+
+def _solve_starts(prepared: list, batch_size: int) -> None:
+    """The multi-start least squares: every start of every session, batched; fills ``tried``."""
+    jobs = [(p, name, p.norm.to_normalised(theta0, p.gauge)) for p in prepared for name, theta0 in p.starts]
+    for (p, name, _), res in zip(jobs, _solve(jobs, batch_size, polish=False)):
+        p.tried.append(_as_solve(p, name, res))
+        if res[1] and not res[4]:
+            p.unpolished.append(p.tried[-1])
+
+
+def _finish(prepared: list, batch_size: int) -> None:
+    """Choose the start, continue what did not converge, Laplace, delta method, Calibration (fit's steps)."""
+    from bayescal.fitting import nlls
+    from bayescal.fitting.sensor import best_solve, calibration_from, uncertainty_from_jacobian
+
+    live = []
+    for p in prepared:
+        try:
+            p.best = best_solve(p.tried, p.row.id)
+            live.append(p)
+        except Exception as e:  # noqa: BLE001
+            p.row.error = _message(e)
+    # the chosen solve is polished as fit polishes every converged one (the others keep LM's point:
+    # a polish moves a converged solve by < 1e-9 relative, far less than separates two minima)
+    _polish([(p, p.best) for p in live if any(s is p.best for s in p.unpolished)], batch_size)
+    # a best that did not converge is continued once, as fit does
+    stuck = [p for p in live if not p.best.converged]
+    jobs = [(p, "continued", p.norm.to_normalised(p.best.theta, p.gauge)) for p in stuck]
+    for (p, name, _), res in zip(jobs, _solve(jobs, batch_size)):
+        p.continued = _as_solve(p, name, res)
+    # Laplace covariance: batched masked Jacobians, finished per sensor as nlls.laplace does
+    thetas_n = [p.norm.to_normalised(p.best.theta, p.gauge) for p in live]
+    jacs = _batched(live, [(t,) for t in thetas_n], lambda g, n: _jacobian_fn(g), batch_size, with_readings=True)
+    for p, th_n, (jac,) in zip(live, thetas_n, jacs):
+        n = len(p.r)
+        jac = jac[:n]
+        e = np.asarray(_residuals(th_n, p.padded[:n], p.gauge))
+        p.cov, p.sigma = nlls.covariance_from(jac.T @ jac, float(e @ e), n, p.field, p.gauge, p.norm)
+    # delta-method Jacobians of the derived quantities, batched; then each Calibration
+    grads = _batched(live, [(p.best.theta,) for p in live], lambda g, n: _derived_jacobian_fn(g), batch_size)
+    for p, (g,) in zip(live, grads):
+        try:
+            unc = uncertainty_from_jacobian(g, p.cov, p.gauge)
+            p.row.calibration = calibration_from(p.r, p.sensor, p.gauge, p.field, p.tried, p.best, p.cov,
+                                                 p.sigma, continued=p.continued, cleaning=p.cleaning, unc=unc)
+        except Exception as e:  # noqa: BLE001
+            p.row.error = _message(e)
+
+
+def _residuals(theta_n, readings_n, gauge):
+    from bayescal import model as _model
+
+    return _model.residuals(np.asarray(theta_n), np.asarray(readings_n), 1.0, gauge)
+
+
+def _as_solve(p, name, res):
+    from bayescal.fitting.nlls import Solve
+
+    theta_n, ok, steps, cost, _ = res
+    return Solve(p.norm.from_normalised(theta_n, p.gauge), bool(ok), int(steps), float(cost), name)
+
+
+def _solve(jobs, batch_size: int, polish: bool = True) -> list:
+    """LM for every ``(prepared, start name, theta0 normalised)``: ``(theta_n, ok, steps, cost, polished)`` each.
+
+    First :mod:`bayescal.fleet.batch_lm` with a budget of FIRST_PASS_STEPS steps, the sensors still running
+    re-batched after each of :data:`ROUNDS` (so a batch is not held by its slowest member); then the
+    solves that used the budget up without converging, from the same start, with optimistix and the
+    full MAX_STEPS, exactly as :func:`bayescal.fit` solves them. ``polish``: polish what batch_lm
+    converged here; without it the caller polishes (:func:`_polish`) the solves it keeps.
+    """
+    from bayescal.fitting import nlls
+
+    if not jobs:
+        return []
+    budget = min(FIRST_PASS_STEPS, nlls.MAX_STEPS)
+    out = _solve_batch_lm(jobs, budget, batch_size, polish)
+    again = [i for i, res in enumerate(out) if not res[1]]
+    if again:
+        for i, res in zip(again, _solve_pass([jobs[i] for i in again], nlls.MAX_STEPS, batch_size)):
+            out[i] = res
+    return out
+
+
+def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
+    """:mod:`bayescal.fleet.batch_lm` on every job, in rounds (see :func:`_solve`); unconverged ones come back
+    with ``ok`` False, to be solved again."""
+    import jax.numpy as jnp
+
+    from bayescal.fleet import batch_lm
+
+    out = [None] * len(jobs)
+    groups: dict = {}
+    for k, (p, _, _) in enumerate(jobs):
+        groups.setdefault(p.key, []).append(k)
+    for (gauge, n), idx in groups.items():
+        state = batch_lm.init(jnp.asarray(np.stack([jobs[k][2] for k in idx])), n)
+        state = batch_lm.State(*(np.array(x) for x in state))
+        readings = np.stack([jobs[k][0].padded for k in idx])
+        masks = np.stack([jobs[k][0].mask for k in idx])
+        for until in sorted({min(r, budget) for r in ROUNDS} | {budget}):
+            live = np.flatnonzero(~state.done & (state.steps < until))
+            for chunk, res in _in_batches(live, batch_size, lambda take: batch_lm.run(
+                    batch_lm.State(*(jnp.asarray(x[take]) for x in state)), batch_lm.soa(readings[take]),
+                    jnp.asarray(masks[take]), gauge, until)):
+                for field_, value in zip(state, res):
+                    field_[chunk] = np.asarray(value)[:len(chunk)]
+        done = np.flatnonzero(state.done)
+        theta = state.y.copy()
+        cost = np.sum(state.e * state.e, axis=1)
+        if polish and len(done):
+            theta[done], cost[done] = _polish_arrays(gauge, theta[done], readings[done], masks[done], batch_size)
+        for pos, k in enumerate(idx):
+            out[k] = (theta[pos], bool(state.done[pos]), int(state.steps[pos]), float(cost[pos]),
+                      polish and bool(state.done[pos]))
+    return out
+
+
+def _in_batches(items, batch_size: int, fn) -> list:
+    """``fn(take)`` on ``items`` cut into batches of at most ``batch_size``, each padded to
+    :func:`_padded_batch` with copies of its first item (discarded): ``[(chunk, result)]``.
+
+    The batches run on :data:`THREADS` threads: XLA runs a call on the thread that makes it,
+    so two threads keep two cores busy (1.8× on the 2-core machine; one thread dispatching
+    asynchronously gained nothing). The first batch runs alone, so a new shape compiles once.
+    """
+    import jax
+
+    work = []
+    for lo in range(0, len(items), batch_size):
+        chunk = np.asarray(items[lo:lo + batch_size])
+        size = min(_padded_batch(len(chunk)), max(batch_size, len(chunk)))
+        work.append((chunk, np.concatenate([chunk, np.repeat(chunk[:1], size - len(chunk))])))
+    if not work:
+        return []
+
+    def call(take):
+        return jax.block_until_ready(fn(take))
+
+    first = call(work[0][1])
+    if len(work) == 1 or THREADS < 2:
+        results = [first] + [call(take) for _, take in work[1:]]
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(THREADS) as ex:
+            results = [first] + list(ex.map(call, [take for _, take in work[1:]]))
+    return [(chunk, res) for (chunk, _), res in zip(work, results)]
+
+
+def _polish_arrays(gauge, theta_n, readings, masks, batch_size):
+    """``(theta_n, cost)`` after :func:`bayescal.fleet.batch_lm.polish`, in batches."""
+    import jax.numpy as jnp
+
+    from bayescal.fleet import batch_lm
+
+    theta, cost = theta_n.copy(), np.empty(len(theta_n))
+    for chunk, res in _in_batches(np.arange(len(theta_n)), batch_size, lambda take: batch_lm.polish(
+            jnp.asarray(theta_n[take]), batch_lm.soa(readings[take]), jnp.asarray(masks[take]), gauge)):
+        theta[chunk] = np.asarray(res[0])[:len(chunk)]
+        cost[chunk] = np.asarray(res[1])[:len(chunk)]
+    return theta, cost
+
+
+def _polish(solves: list, batch_size: int) -> None:
+    """Polish, in place, the ``(prepared, Solve)`` pairs whose solve converged in batch_lm unpolished."""
+    from bayescal.fitting.nlls import Solve
+
+    groups: dict = {}
+    for p, s in solves:
+        groups.setdefault(p.key, []).append((p, s))
+    for (gauge, _), items in groups.items():
+        th = np.stack([p.norm.to_normalised(s.theta, gauge) for p, s in items])
+        theta, cost = _polish_arrays(gauge, th, np.stack([p.padded for p, _ in items]),
+                                     np.stack([p.mask for p, _ in items]), batch_size)
+        for (p, s), t, c in zip(items, theta, cost):
+            polished = Solve(p.norm.from_normalised(t, gauge), s.converged, s.steps, float(c), s.start)
+            p.tried = [polished if t is s else t for t in p.tried]
+            if p.best is s:
+                p.best = polished
+
+
+def _solve_pass(jobs, max_steps: int, batch_size: int) -> list:
+    prepared = [p for p, _, _ in jobs]
+    results = _batched(prepared, [(th0,) for _, _, th0 in jobs], lambda g, n: _solver_fn(g, max_steps),
+                       batch_size, with_readings=True)
+    return [(th, bool(ok), int(steps), float(cost), True) for th, ok, steps, cost in results]
+
+
+def _batched(prepared: list, args: list, make_fn, batch_size: int, with_readings: bool = False) -> list:
+    """Call a vmapped, jitted function on item ``k``'s ``args[k]`` (and, ``with_readings``, its padded
+    readings and mask), grouped by (gauge, padded length) and cut into batches.
+    Returns one tuple of numpy arrays per item, in order."""
+    out = [None] * len(prepared)
+    groups: dict = {}
+    for k, p in enumerate(prepared):
+        groups.setdefault(p.key if with_readings else (p.gauge, 0), []).append(k)
+    for (gauge, n), idx in groups.items():
+        fn, idx = make_fn(gauge, n), np.asarray(idx)
+
+        def call(take, fn=fn, idx=idx):
+            ks = idx[take]
+            arrays = [np.stack([args[k][a] for k in ks]) for a in range(len(args[ks[0]]))]
+            if with_readings:
+                arrays += [np.stack([prepared[k].padded for k in ks]), np.stack([prepared[k].mask for k in ks])]
+            return fn(*arrays)
+
+        for chunk, result in _in_batches(np.arange(len(idx)), batch_size, call):
+            result = [np.asarray(x) for x in (result if isinstance(result, tuple) else (result,))]
+            for pos, j in enumerate(chunk):
+                out[idx[j]] = tuple(x[pos] for x in result)
+    return out
+
+
+def _padded_batch(n: int) -> int:
+    """Batches are padded to a power of 4 (1, 4, 16, 64, ...): few shapes to compile, at most 4× the work
+    for a small remainder, where the per-call overhead dominates anyway."""
+    size = 1
+    while size < n:
+        size *= 4
+    return size
+
+
+@lru_cache(maxsize=None)
+def _solver_fn(gauge: str, max_steps: int):
+    import jax
+
+    from bayescal.fitting import nlls
+
+    return jax.jit(jax.vmap(partial(nlls.solve_normalised, gauge=gauge, max_steps=max_steps)))
+
+
+@lru_cache(maxsize=None)
+def _jacobian_fn(gauge: str):
+    import jax
+
+    from bayescal.fitting import nlls
+
+    return jax.jit(jax.vmap(partial(nlls.jacobian_normalised, gauge=gauge)))
+
+
+@lru_cache(maxsize=None)
+def _derived_jacobian_fn(gauge: str):
+    import jax
+    import jax.numpy as jnp
+
+    from bayescal import model as _model
+    from bayescal.fitting import nlls  # noqa: F401  (float64 on)
+
+    return jax.jit(jax.vmap(jax.jacfwd(lambda t: _model.derived_flat(t, gauge, jnp))))
+
+
+# -- tables -----------------------------------------------------------------------------------------
+
+def write_table(records: list[dict], path) -> Path:
+    """Write table rows to ``path``: ``.csv`` (text, numbers as Python writes them: 17 significant
+    digits, ``inf`` for an undetermined sd, empty for none) or ``.parquet`` (pyarrow), atomically."""
+    from bayescal.errors import InputError
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".csv":
+        return _write_csv(records, path)
+    if suffix in (".parquet", ".pq"):
+        return _write_parquet(records, path)
+    raise InputError(f"unknown table format {path.suffix or '(no suffix)'!r}", path=path,
+                     hint="name the output .csv or .parquet")
+
+
+def csv_text(records: list[dict]) -> str:
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=COLUMNS, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for rec in records:
+        w.writerow({k: ("" if v is None else repr(v) if isinstance(v, float) else v) for k, v in rec.items()})
+    return buf.getvalue()
+
+
+def _write_csv(records, path: Path) -> Path:
+    from bayescal.calibration import write_atomic
+
+    return write_atomic(path, csv_text(records))
+
+
+def _write_parquet(records, path: Path) -> Path:
+    import tempfile
+
+    from bayescal.errors import InputError
+
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        raise InputError("writing Parquet needs pyarrow", path=path,
+                         hint="pip install 'bayescal[fleet]', or name the output .csv") from None
+    types = {"id": pa.string(), "sensor": pa.string(), "model": pa.string(), "n": pa.int64(),
+             "converged": pa.bool_(), "undetermined": pa.string(), "pass": pa.bool_(),
+             "reasons": pa.string(), "error": pa.string()}
+    schema = pa.schema([(c, types.get(c, pa.float64())) for c in COLUMNS])
+    tbl = pa.Table.from_pylist([{c: rec.get(c) for c in COLUMNS} for rec in records], schema=schema)
+    folder = path.parent if str(path.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    os.close(fd)
+    try:
+        pq.write_table(tbl, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return path

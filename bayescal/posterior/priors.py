@@ -1,0 +1,270 @@
+"""Weakly informative priors for the posterior (:mod:`bayescal.posterior.core`).
+
+The prior is written on "prior coordinates" of ``theta`` that mean the same
+thing in every gauge, each independent and normal:
+
+==================  ==============================================================  ==============  ==============
+coordinate          meaning                                                         accelerometer   magnetometer
+==================  ==============================================================  ==============  ==============
+``b_i / g``         offset in units of the field (``g`` = geometric mean scale)     N(0, 1)         N(0, 5)
+``log k_i``         log scale (raw units per unit of field)                         sd 0.05         sd 0.25
+``log g``           overall gain, only when no ``nominal_scale`` is given           sd 1.0          sd 1.0
+coupling            triangular: ``m_yx, m_zx, m_zy``; symmetric:                   N(0, 0.05)      N(0, 0.15)
+                    ``A_ij / sqrt(A_ii A_jj)``
+``sigma``           noise sd                                                        ∝ 1/σ           ∝ 1/σ
+==================  ==============================================================  ==============  ==============
+
+- **Scales.** With ``nominal_scale`` (the datasheet sensitivity, in raw units
+  per unit of the field: 16384 for an MPU-6050 at ±2 g with ``field`` 1 g)
+  ``log k_i ~ N(log nominal_i, scale_sd)``: a few percent for an accelerometer,
+  25 % for a magnetometer, whose soft iron reaches 10–20 %. Without it the
+  sensitivity of a sensor read in counts is not known, so the *ratios* of the
+  three scales keep ``scale_sd`` and the overall gain gets a wide log-normal
+  (``gain_sd`` = 1, a factor e) centred on ``median |r| / F``: the gain at which
+  the readings would have the field's magnitude if the offset were zero, which
+  is the offset prior's own centre. It is not a fit: it never uses the data
+  mean or the paper's OLS start, which partial coverage biases.
+- **Offsets** are centred on zero and broad relative to the field (hard iron
+  can be several times the Earth's field).
+- **Couplings** (axis misalignment, soft-iron cross terms) are centred on zero.
+  The magnetometer's default is wider than the 0.05 of an accelerometer's
+  misalignment: soft-iron cross terms of 0.05–0.1 are common, and a prior that
+  conflicts with the data moves the estimate a long way along the direction a
+  partial-coverage session does not determine.
+- **Noise**: a scale-free prior on ``sigma`` (flat in ``log sigma``). The
+  Student-t likelihood (``robust=True``) has ``nu`` = 4 degrees of freedom.
+
+Everything is overridable: ``prior={"scale_sd": 0.1}`` from Python, or a small
+TOML/JSON file with the same keys (``bayescal fit --prior FILE``). Priors stay
+out of the way when the data determine a parameter; under partial coverage
+they keep the posterior finite, and the report names the parameters whose
+posterior sd is close to their prior sd (see ``prior_sd``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from bayescal.errors import InputError
+
+DEFAULTS = {
+    "accel": {"scale_sd": 0.05, "coupling_sd": 0.05, "offset_sd": 1.0, "gain_sd": 1.0, "nu": 4.0},
+    "mag": {"scale_sd": 0.25, "coupling_sd": 0.15, "offset_sd": 5.0, "gain_sd": 1.0, "nu": 4.0},
+}
+KEYS = ("nominal_scale", "scale_sd", "coupling_sd", "offset_sd", "gain_sd", "nu")
+
+
+@dataclass(frozen=True)
+class Prior:
+    """Prior settings (see the module docstring); ``log_k_mean`` and ``log_k_cov`` are resolved for one session."""
+
+    scale_sd: float
+    coupling_sd: float
+    offset_sd: float
+    gain_sd: float
+    nu: float
+    nominal_scale: tuple | None = None
+    log_k_mean: tuple | None = None  # (3,), filled by resolve()
+    gain_source: str = ""
+
+    def log_k_cov(self) -> np.ndarray:
+        cov = self.scale_sd ** 2 * np.eye(3)
+        if self.nominal_scale is None:
+            cov = cov + self.gain_sd ** 2 * np.ones((3, 3))
+        return cov
+
+    def to_json(self) -> dict:
+        d = {k: v for k, v in asdict(self).items() if k not in ("log_k_mean",)}
+        d["nominal_scale"] = None if self.nominal_scale is None else list(self.nominal_scale)
+        d["scale_centre"] = None if self.log_k_mean is None else [float(np.exp(v)) for v in self.log_k_mean]
+        return d
+
+
+def prior_for(sensor: str, prior=None) -> Prior:
+    """The default prior for ``sensor``, updated by ``prior`` (None, a dict, a :class:`Prior`, or a file path)."""
+    if isinstance(prior, Prior):
+        return prior
+    base = dict(DEFAULTS["mag" if sensor == "mag" else "accel"])
+    where = None
+    if isinstance(prior, (str, Path)):
+        where = prior
+        prior = load_prior_file(prior)
+    if prior:
+        if not isinstance(prior, dict):
+            raise InputError(f"a prior must be a dict of settings, not {type(prior).__name__}", path=where)
+        unknown = sorted(set(prior) - set(KEYS))
+        if unknown:
+            raise InputError(f"unknown prior setting {', '.join(map(repr, unknown))}", path=where,
+                             hint=f"the settings are {', '.join(KEYS)}")
+        for key, value in prior.items():
+            base[key] = _check_value(key, value, where)
+    nominal = base.pop("nominal_scale", None)
+    return Prior(nominal_scale=nominal, **base)
+
+
+def resolve(prior: Prior, readings, field: float) -> Prior:
+    """Fix the centre of the log-scale prior for this session (see the module docstring)."""
+    if prior.nominal_scale is not None:
+        k = np.broadcast_to(np.asarray(prior.nominal_scale, dtype=float), (3,))
+        return replace(prior, log_k_mean=tuple(np.log(k)), gain_source="nominal_scale")
+    norms = np.linalg.norm(np.asarray(readings, dtype=float), axis=1)
+    gain = float(np.median(norms)) / float(field)
+    if not gain > 0:
+        gain = 1.0
+    return replace(prior, log_k_mean=(math.log(gain),) * 3, gain_source="median |r| / F")
+
+
+def load_prior_file(path) -> dict:
+    """Read a prior file: TOML (``scale_sd = 0.1``) or JSON (``{"scale_sd": 0.1}``); a ``[prior]`` table is accepted."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError("no such prior file", path=path) from None
+    except UnicodeDecodeError:
+        raise InputError("the prior file is not UTF-8 text", path=path) from None
+    if path.suffix.lower() == ".json" or text.lstrip().startswith("{"):
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise InputError(f"not valid JSON ({e.msg})", path=path, line=e.lineno) from None
+    else:
+        import tomllib
+
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as e:
+            raise InputError(f"not valid TOML ({e})", path=path,
+                             hint="write lines like 'scale_sd = 0.1', or use JSON") from None
+    if isinstance(data, dict) and set(data) == {"prior"} and isinstance(data["prior"], dict):
+        data = data["prior"]
+    if not isinstance(data, dict):
+        raise InputError("a prior file holds settings such as scale_sd = 0.1", path=path)
+    return data
+
+
+def _check_value(key, value, where):
+    if key == "nominal_scale":
+        if value is None:
+            return None
+        arr = np.atleast_1d(np.asarray(value, dtype=float)) if _numeric(value) else None
+        if arr is None or arr.shape not in ((1,), (3,)) or not np.all(np.isfinite(arr)) or np.any(arr <= 0):
+            raise InputError(f"nominal_scale must be a positive number or three of them, not {value!r}", path=where)
+        return tuple(float(v) for v in np.broadcast_to(arr, (3,)))
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
+        raise InputError(f"prior setting {key} must be a positive number, not {value!r}", path=where)
+    return float(value)
+
+
+def _numeric(value) -> bool:
+    try:
+        np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+# -- densities (jax) -----------------------------------------------------------
+
+def coordinates(theta, gauge: str):
+    """Prior coordinates ``(offset / g, log k, coupling)`` of ``theta`` (sensor units), with jax.numpy."""
+    import jax.numpy as jnp
+
+    b = theta[:3]
+    if gauge == "symmetric":
+        a = theta[3:9]
+        d = jnp.stack([a[0], a[3], a[5]])
+        log_k = -jnp.log(d)
+        coupling = jnp.stack([a[1] / jnp.sqrt(a[0] * a[3]), a[2] / jnp.sqrt(a[0] * a[5]), a[4] / jnp.sqrt(a[3] * a[5])])
+    else:
+        log_k = jnp.log(theta[3:6])
+        coupling = theta[6:9] if gauge == "triangular" else jnp.zeros(0)
+    offset = b * jnp.exp(-jnp.mean(log_k))
+    return jnp.concatenate([offset, log_k, coupling])
+
+
+def valid(theta, gauge: str):
+    """Whether ``theta`` is inside the gauge's domain (positive scales; A positive definite)."""
+    import jax.numpy as jnp
+
+    if gauge == "symmetric":
+        a = theta[3:9]
+        m2 = a[0] * a[3] - a[1] ** 2
+        det = a[0] * (a[3] * a[5] - a[4] ** 2) - a[1] * (a[1] * a[5] - a[4] * a[2]) + a[2] * (a[1] * a[4] - a[3] * a[2])
+        return (a[0] > 0) & (m2 > 0) & (det > 0)
+    return jnp.all(theta[3:6] > 0)
+
+
+def params(prior: Prior) -> dict:
+    """The prior as arrays, for :func:`log_density` (passed into jitted code as an argument)."""
+    return {
+        "log_k_mean": np.asarray(prior.log_k_mean, dtype=float),
+        "log_k_prec": np.linalg.inv(prior.log_k_cov()),
+        "offset_sd": np.asarray(prior.offset_sd, dtype=float),
+        "coupling_sd": np.asarray(prior.coupling_sd, dtype=float),
+    }
+
+
+def log_density(theta, gauge: str, p: dict):
+    """``log p(theta)`` (sensor units, up to a constant) with jax.numpy; ``-inf`` outside the domain.
+
+    The density of the prior coordinates times the Jacobian ``|det ∂u/∂theta|``.
+    """
+    import jax.numpy as jnp
+
+    n_coupling = {"triangular": 3, "symmetric": 3, "diagonal": 0}[gauge]
+    ok = valid(theta, gauge)
+    safe = jnp.where(ok, theta, _safe_point(gauge, theta))
+    u = coordinates(safe, gauge)
+    o, lk, c = u[:3], u[3:6], u[6:6 + n_coupling]
+    dk = lk - p["log_k_mean"]
+    lp = -0.5 * jnp.sum((o / p["offset_sd"]) ** 2) - 0.5 * dk @ p["log_k_prec"] @ dk
+    if n_coupling:
+        lp = lp - 0.5 * jnp.sum((c / p["coupling_sd"]) ** 2)
+    lp = lp + log_jacobian(safe, gauge)
+    return jnp.where(ok & jnp.isfinite(lp), lp, -jnp.inf)
+
+
+def log_jacobian(theta, gauge: str):
+    """``log |det ∂u/∂theta|`` of :func:`coordinates`, in closed form (the map is block-triangular).
+
+    triangular, diagonal: ``−2 Σ log k_i``; symmetric: ``−Σ log A_ii``. The tests check it against
+    ``slogdet(jacfwd(coordinates))``.
+    """
+    import jax.numpy as jnp
+
+    if gauge == "symmetric":
+        return -(jnp.log(theta[3]) + jnp.log(theta[6]) + jnp.log(theta[8]))
+    return -2.0 * jnp.sum(jnp.log(theta[3:6]))
+
+
+def _safe_point(gauge, theta):
+    import jax.numpy as jnp
+
+    safe = jnp.zeros_like(theta)
+    if gauge == "symmetric":
+        return safe.at[3].set(1.0).at[6].set(1.0).at[8].set(1.0)
+    return safe.at[3:6].set(1.0)
+
+
+def sample_prior(prior: Prior, gauge: str, size: int = 4000, seed: int = 0) -> np.ndarray:
+    """Draws of ``theta`` (sensor units) from the prior, to compare prior and posterior sd."""
+    rng = np.random.default_rng(seed)
+    log_k = rng.multivariate_normal(np.asarray(prior.log_k_mean), prior.log_k_cov(), size)
+    k = np.exp(log_k)
+    g = np.exp(log_k.mean(axis=1))
+    b = rng.normal(0.0, prior.offset_sd, (size, 3)) * g[:, None]
+    if gauge == "diagonal":
+        return np.column_stack([b, k])
+    c = rng.normal(0.0, prior.coupling_sd, (size, 3))
+    if gauge == "triangular":
+        return np.column_stack([b, k, c])
+    d = 1.0 / k
+    a = np.column_stack([d[:, 0], c[:, 0] * np.sqrt(d[:, 0] * d[:, 1]), c[:, 1] * np.sqrt(d[:, 0] * d[:, 2]),
+                         d[:, 1], c[:, 2] * np.sqrt(d[:, 1] * d[:, 2]), d[:, 2]])
+    return np.column_stack([b, a])

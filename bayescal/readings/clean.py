@@ -1,0 +1,132 @@
+"""Cleaning before the fit: the rows a calibration must not see, dropped and counted.
+
+:func:`clean` is the first step of :func:`bayescal.fit` (DESIGN §2, step 1):
+
+- a NaN, infinite or absurdly large value (beyond ±1e12) is an error naming the row;
+- a reading with a component at a 16-bit ADC rail (+32767, −32767 or −32768
+  counts: :data:`INT16_RAILS`) is saturated: the true value lies beyond the
+  range, so the row is dropped and counted (``quality["saturated_rows"]``);
+- more than ``max_rows`` rows (:data:`FIT_MAX_ROWS`) are thinned evenly to every
+  k-th row (``quality["thinned"]``): the fit's cost grows with the rows and its
+  accuracy stops improving long before;
+- rows that repeat an earlier row exactly are counted
+  (``quality["duplicate_rows"]``), and fewer than 10 distinct rows is an error.
+
+Saturation is checked here rather than in the reader because ``apply`` must still
+transform every row, and because ``bayescal.fit(array)`` deserves the same
+protection as the command line. The reader says what the rails are in its units
+(:meth:`bayescal.readings.formats.Readings.rails`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from bayescal.errors import InputError
+from bayescal.readings.formats import MAX_ABS  # one limit for the reader and the fit
+
+INT16_RAILS = (-32768.0, -32767.0, 32767.0)
+FIT_MAX_ROWS = 200_000
+DUPLICATE_WARN = 0.10  # warn when more than this share of the rows repeat an earlier row
+
+
+def clean(readings, source=None, lines=None, rails=INT16_RAILS, max_rows: int | None = FIT_MAX_ROWS):
+    """``(rows to fit, info)``: see the module docstring. ``lines`` (the file line of each row) makes
+    errors name the line; ``rails=None`` or ``()`` keeps rows at the rails; ``max_rows=None`` never thins."""
+    from bayescal.fitting.sensor import MIN_ROWS, check_readings
+
+    r = np.asarray(readings, dtype=float)
+    if r.ndim != 2 or r.shape[1] != 3:
+        raise InputError(f"expected readings of shape (n, 3), got {r.shape}", path=source,
+                         hint="pass one sensor's x, y, z readings, one row each")
+    lines = None if lines is None or len(lines) != len(r) else np.asarray(lines)
+    n_read = len(r)
+    _check_values(r, source, lines)
+    info: dict = {}
+    if rails and n_read:
+        at_rail = saturated(r, rails)
+        count = int(at_rail.sum())
+        if count:
+            info["saturated_rows"] = count
+            if lines is not None:
+                info["saturated_first_line"] = int(lines[np.argmax(at_rail)])
+            r = r[~at_rail]
+            lines = None if lines is None else lines[~at_rail]
+    if max_rows and len(r) > max_rows:
+        every = math.ceil(len(r) / max_rows)
+        info["thinned"] = {"rows": int(len(r)), "every": int(every)}
+        r = r[::every]
+        lines = None if lines is None else lines[::every]
+    r = np.ascontiguousarray(r)
+    dropped = f" ({info['saturated_rows']} at the ADC rails were dropped)" if "saturated_rows" in info else ""
+    if len(r) < MIN_ROWS:
+        raise InputError(f"only {len(r)} usable readings{dropped}; at least {MIN_ROWS} are needed", path=source,
+                         hint="record more samples while turning the sensor"
+                              + (", within the sensor's range" if dropped else ""))
+    distinct = distinct_rows(r)
+    info["duplicate_rows"] = int(len(r) - distinct)
+    if distinct == 1:
+        check_readings(r, source)  # "the sensor is stuck"
+    if distinct < MIN_ROWS:
+        from bayescal.errors import CannotCalibrate
+
+        raise CannotCalibrate(f"only {distinct} distinct readings among {len(r)} rows{dropped}; at least {MIN_ROWS} are needed",
+                         path=source, hint="the rows repeat: record a live session while turning the sensor")
+    check_readings(r, source)
+    return r, info
+
+
+def distinct_rows(r: np.ndarray) -> int:
+    """How many different rows ``r`` (n, 3 finite floats) holds, as ``len(np.unique(r, axis=0))``
+    counts them (−0.0 equals 0.0), by a lexicographic sort of the rows' bit patterns: 10× faster."""
+    if len(r) == 0:
+        return 0
+    bits = np.ascontiguousarray(r + 0.0).view(np.int64)  # + 0.0 turns −0.0 into 0.0
+    order = np.lexsort(bits.T[::-1])
+    s = bits[order]
+    return 1 + int(np.count_nonzero(np.any(s[1:] != s[:-1], axis=1)))
+
+
+def saturated(readings, rails=INT16_RAILS) -> np.ndarray:
+    """A bool mask of the rows with a component at one of the ADC ``rails`` (none when ``rails`` is empty):
+    the rows :func:`clean` drops. For callers that must drop the same rows from paired data first
+    (:func:`bayescal.pair.joint.fit_pair` averages static poses before the fit sees them)."""
+    r = np.asarray(readings, dtype=float)
+    at_rail = np.zeros(len(r), dtype=bool)
+    for v in rails or ():
+        at_rail |= np.any(r == v, axis=1)
+    return at_rail
+
+
+def _check_values(r: np.ndarray, source, lines) -> None:
+    finite = np.isfinite(r).all(axis=1)
+    if not finite.all():
+        i = int(np.argmin(finite))
+        raise InputError(f"reading {i} is NaN or infinite", path=source, line=None if lines is None else int(lines[i]),
+                         hint="drop non-finite rows first")
+    if len(r) and max(float(r.max()), -float(r.min())) > MAX_ABS:
+        i = int(np.argmax(np.abs(r).max(axis=1) > MAX_ABS))
+        raise InputError(f"reading {i} holds {r[i][np.argmax(np.abs(r[i]))]:.3g}, beyond any sensor's range "
+                         f"(|value| > {MAX_ABS:.0e})", path=source, line=None if lines is None else int(lines[i]),
+                         hint="check the columns and the units")
+
+
+def notes(quality: dict, n: int | None = None, warnings_only: bool = False) -> list[str]:
+    """One sentence per cleaning step that changed the data, for the report; ``warnings_only`` leaves out
+    the thinning (information, not a problem) for the CLI's warnings."""
+    out = []
+    if quality.get("saturated_rows"):
+        first = quality.get("saturated_first_line")
+        out.append(f"{quality['saturated_rows']} readings at the ADC rails (+32767/-32768) dropped"
+                   + (f", the first at line {first}" if first else "")
+                   + ": keep the sensor within its range (choose a wider range or move more gently)")
+    if quality.get("thinned") and not warnings_only:
+        t = quality["thinned"]
+        out.append(f"{t['rows']:,} readings thinned to every {t['every']}th for the fit")
+    dup = quality.get("duplicate_rows", 0)
+    if dup and n and dup > DUPLICATE_WARN * n:
+        out.append(f"{dup} of {n} readings repeat an earlier reading exactly: if the logger wrote samples twice, "
+                   "drop the repeats (the standard errors assume independent readings)")
+    return out

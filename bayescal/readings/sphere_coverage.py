@@ -1,0 +1,342 @@
+"""How much of the sphere of directions a session covers (MotionCal's "gaps" figure).
+
+The sphere is cut into :data:`N_BINS` = 100 regions of equal area, laid out as
+in PJRC MotionCal's ``quality.c``: a polar cap of 1 region at each pole, a
+temperate band of 15 regions and a tropical band of 34 regions in each
+hemisphere (1 + 15 + 34 + 34 + 15 + 1). The band edges sit at the latitudes
+where the caps hold exactly 1/100, 16/100 and 50/100 of the area, so every
+region has area 4π/100.
+
+``coverage(x)`` is the fraction of regions hit by at least one reading::
+
+    >>> from bayescal.readings.sphere_coverage import coverage
+    >>> coverage(readings)                    # raw readings: directions about a fitted centre
+    >>> coverage(calibrated, center=[0, 0, 0])
+
+Raw readings are turned into directions about a rough centre: a linear
+least-squares sphere fit (``|r|² = 2 r·c + k``), or the mid-range of each axis
+when there are too few points for a fit (:func:`rough_center`). Unit vectors
+(every norm 1 to 1e-6) are used as they are. Pass ``center=`` to choose the
+centre yourself, e.g. zeros for calibrated readings.
+
+:func:`bin_counts` says how many readings fell in each region (so a display
+can show which are empty), :func:`bin_index` gives the region of each
+direction, and :func:`gap_error` is MotionCal's weighted "gaps" percentage
+(an empty region counts 1, a region with one reading 0.2, with two 0.01;
+MotionCal asks for less than 15 %).
+
+Coverage of a session, independent of any calibration
+------------------------------------------------------
+
+:func:`coverage` takes directions about one centre, so its figure is only as
+good as that centre: through a fit that has run off (or about a rough centre
+refitted to all the readings so far) it can read 3 % for a cap that covers a
+third of the sphere, and it can go *down* as readings are added.
+:func:`session_coverage` (and the hit regions, :func:`session_bins`) is the
+figure to report for a raw session. It uses nothing but the raw cloud and
+
+* never decreases as readings are appended, exactly, whatever the batches;
+* does not claim a still board or a small patch (no trusted centre, nothing hit).
+
+Definition. Let ``x_1 .. x_n`` be the finite rows in order. At each boundary
+``m`` in 16, 32, 64, 128 (those below ``block``) and ``block``, 2·``block``, ...
+a sphere is fitted to the first ``m`` rows only (``y = x - x_1``: shifted by the
+first row, so nothing depends on later ones), from running sums of the moments
+of ``[|y|², y, 1]``. The fit is Pratt's algebraic one, whose residual is the
+distance to the sphere: the plain linear fit ``|y|² = 2 y·c + k`` weighs each
+residual by the radius, so on a small noisy patch it finds a sphere far too
+small and a 10° patch reads as a 60° cap. The centre of prefix ``m`` is
+*trusted* when the sphere is real, its residual is small against its radius
+``R`` (``sd <= 0.15 R``: a still board is a blob, not a shell), the centre is
+determined (its linearised standard error ``<= 0.05 R``: a patch too small or
+too flat for its curvature to show above the noise gives none) and the prefix
+is not a tiny patch (``sqrt(trace(cov)) >= 0.1 R``). Each reading is then binned with
+:func:`bin_index` about two centres: the last trusted one fitted before it
+arrived and the first trusted one fitted after it (once there is one). A
+region is hit when some (reading, centre) pair lands in it. Everything about a
+pair depends only on the rows up to the later of the two, so appending rows
+only adds pairs: the hit set only grows. :class:`SessionCoverage` keeps the same
+state incrementally (running sums, the hit mask, the rows since the last trusted
+centre) for a live display; :func:`session_bins` is that class fed all at once.
+(Rows that wait for a trusted centre beyond :data:`PENDING_LIMIT` are thinned, at
+boundaries, to every other one: that too depends only on the prefix.)
+
+Pass ``center=`` (zeros for calibrated readings or unit vectors) to bin every
+row about a fixed centre instead; that is monotone too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+N_BINS = 100
+
+# Regions per band, north (+z) to south. A cap holding k of the 100 regions has
+# area fraction k/100 = (1 - sin(lat)) / 2, so the band edges are at these sines.
+_BANDS = np.array([1, 15, 34, 34, 15, 1])
+_EDGES = (0.98, 0.68, 0.0, -0.68, -0.98)
+_FIRST = np.concatenate([[0], np.cumsum(_BANDS)[:-1]])  # index of each band's first region
+
+__all__ = ["N_BINS", "coverage", "bin_counts", "bin_index", "directions", "rough_center", "gap_error",
+           "session_coverage", "session_bins", "SessionCoverage"]
+
+
+def coverage(readings_or_directions, center=None) -> float:
+    """Fraction (0 to 1) of the 100 equal-area regions of the sphere hit by at least one direction.
+
+    ``readings_or_directions`` is an (n, 3) array: raw readings (directions are
+    taken about ``center``, by default a rough centre fitted to the points; see
+    :func:`rough_center`) or unit vectors. Rows that are not finite, or that sit
+    on the centre, are ignored. An empty array covers 0.
+    """
+    return float(np.count_nonzero(bin_counts(readings_or_directions, center)) / N_BINS)
+
+
+def bin_counts(readings_or_directions, center=None) -> np.ndarray:
+    """How many directions fall in each of the :data:`N_BINS` regions (an int array of length 100).
+
+    Region 0 is the cap around +z, 99 the cap around -z (MotionCal numbers them
+    from the -z end); within a band, regions run east from longitude -180°.
+    """
+    d = directions(readings_or_directions, center)
+    return np.bincount(bin_index(d), minlength=N_BINS)
+
+
+def bin_index(directions_) -> np.ndarray:
+    """The region (0 to 99) of each direction in an (n, 3) array (need not be unit length)."""
+    d = np.asarray(directions_, dtype=float).reshape(-1, 3)
+    norm = np.linalg.norm(d, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.clip(d[:, 2] / norm, -1.0, 1.0)  # sin(latitude)
+    lon = np.arctan2(d[:, 1], d[:, 0]) + np.pi  # 0 .. 2π
+    band = np.zeros(len(d), dtype=int)
+    for edge in _EDGES:
+        band += s < edge  # the equator itself belongs to the north, as in MotionCal
+    counts = _BANDS[band]
+    k = np.clip(np.floor(lon * counts / (2 * np.pi)).astype(int), 0, counts - 1)
+    return _FIRST[band] + k
+
+
+def directions(readings_or_directions, center=None) -> np.ndarray:
+    """Unit directions of the finite rows of an (n, 3) array about ``center`` (see :func:`coverage`)."""
+    x = np.asarray(readings_or_directions, dtype=float)
+    if x.size == 0:
+        return np.empty((0, 3))
+    x = x.reshape(-1, 3)
+    x = x[np.all(np.isfinite(x), axis=1)]
+    if center is None:
+        norm = np.linalg.norm(x, axis=1)
+        center = np.zeros(3) if np.all(np.abs(norm - 1.0) < 1e-6) else rough_center(x)
+    v = x - np.asarray(center, dtype=float).reshape(3)
+    norm = np.linalg.norm(v, axis=1)
+    keep = norm > 0
+    return v[keep] / norm[keep, None]
+
+
+def rough_center(readings) -> np.ndarray:
+    """A quick centre of a cloud of readings: a linear sphere fit, or the per-axis mid-range.
+
+    The sphere fit solves ``|r|² = 2 r·c + k`` by least squares. It needs at least
+    10 finite points spread over more than a plane; otherwise (or when the fit
+    gives no real sphere) the mid-range ``(max + min) / 2`` of each axis is used.
+    A cloud on a small cap still gives a centre on the right side of the cap, which
+    the mid-range does not (it puts the centre on the cap itself and overstates
+    coverage).
+    """
+    x = np.asarray(readings, dtype=float).reshape(-1, 3)
+    x = x[np.all(np.isfinite(x), axis=1)]
+    if len(x) == 0:
+        return np.zeros(3)
+    mid = 0.5 * (x.max(axis=0) + x.min(axis=0))
+    if len(x) < 10:
+        return mid
+    # centre first (conditioning), then fit |y|² = 2 y·c + k
+    y = x - mid
+    design = np.column_stack([2 * y, np.ones(len(y))])
+    sol, _, rank, sv = np.linalg.lstsq(design, np.einsum("ij,ij->i", y, y), rcond=None)
+    if rank < 4 or not np.all(np.isfinite(sol)) or sv[-1] < 1e-9 * sv[0]:
+        return mid
+    c, k = sol[:3], sol[3]
+    if k + c @ c <= 0:  # radius² = k + |c|²
+        return mid
+    return mid + c
+
+
+def gap_error(counts) -> float:
+    """MotionCal's surface-gap error in percent from :func:`bin_counts` (empty 1, one reading 0.2, two 0.01)."""
+    n = np.asarray(counts)
+    return float(np.sum(n == 0) * 1.0 + np.sum(n == 1) * 0.2 + np.sum(n == 2) * 0.01) * 100.0 / N_BINS
+
+
+# -- coverage of a session, independent of the calibration --------------------------------------------
+
+#: Trust tests for the centre fitted to a prefix (see the module docstring).
+SE_MAX = 0.05       # standard error of the centre / radius
+RESIDUAL_MAX = 0.15  # sd of the geometric residual / radius
+SPREAD_MIN = 0.1    # sqrt(trace(cov(prefix))) / radius
+#: Rows kept waiting for the next trusted centre; beyond this they are thinned (every other one kept).
+PENDING_LIMIT = 1 << 16
+_FIRST_BOUNDARIES = (16, 32, 64, 128)
+
+
+def session_coverage(readings, block: int = 256, center=None) -> float:
+    """Fraction (0 to 1) of the 100 regions a session of raw readings covers, without any calibration.
+
+    The regions hit by :func:`session_bins`; it never decreases as rows are appended to
+    ``readings`` (see the module docstring for the definition).
+    """
+    return float(np.count_nonzero(session_bins(readings, block, center)) / N_BINS)
+
+
+def session_bins(readings, block: int = 256, center=None) -> np.ndarray:
+    """Which of the 100 regions a session hits (a bool array), about the raw cloud's own trusted centres.
+
+    ``readings`` is an (n, 3) array in time order (rows that are not finite are
+    skipped). ``block`` is the spacing of the prefixes whose sphere fit gives a
+    centre; ``center`` bins every row about that fixed point instead.
+    """
+    return SessionCoverage(block, center).add(readings).hit.copy()
+
+
+class SessionCoverage:
+    """:func:`session_bins` kept up to date as readings arrive: ``add(rows)``, then ``hit`` or ``coverage()``.
+
+    The result after adding the rows in any batches is the same as
+    ``session_bins`` of all of them; it never decreases. Memory is the rows since
+    the last trusted centre (thinned beyond :data:`PENDING_LIMIT`) and those of
+    the current block.
+    """
+
+    def __init__(self, block: int = 256, center=None):
+        block = int(block)
+        if block < 16:
+            raise ValueError(f"block must be at least 16 (got {block})")
+        self.block = block
+        self.center = None if center is None else np.asarray(center, dtype=float).reshape(3)
+        self.n = 0  # finite rows seen
+        self.hit = np.zeros(N_BINS, dtype=bool)
+        self.centres = []  # (boundary, centre) of each trusted prefix, in raw units
+        self._origin = None
+        self._sums = np.zeros((5, 5))  # Σ w wᵀ, w = [|y|², y, 1], over the closed segments
+        self._segment = []  # rows (y) since the last boundary
+        self._pending = []  # rows (y) since the last trusted boundary
+        self._pending_n = 0
+        self._centre = None  # last trusted centre, in y
+
+    def coverage(self) -> float:
+        return float(np.count_nonzero(self.hit) / N_BINS)
+
+    def add(self, readings):
+        x = np.asarray(readings, dtype=float)
+        if x.size == 0:
+            return self
+        x = x.reshape(-1, 3)
+        x = x[np.all(np.isfinite(x), axis=1)]
+        if not len(x):
+            return self
+        if self.center is not None:
+            self._mark(x - self.center)
+            self.n += len(x)
+            return self
+        if self._origin is None:
+            self._origin = x[0].copy()
+        y = x - self._origin
+        start = 0
+        while start < len(y):
+            nb = self._next_boundary()
+            seg = y[start:start + nb - self.n]
+            start += len(seg)
+            if self._centre is not None:
+                self._mark(seg - self._centre)
+            self._segment.append(seg)
+            self._pending.append(seg)
+            self._pending_n += len(seg)
+            self.n += len(seg)
+            if self.n == nb:
+                self._close_segment()
+        return self
+
+    def _next_boundary(self) -> int:
+        for b in _FIRST_BOUNDARIES:
+            if self.n < b < self.block:
+                return b
+        return (self.n // self.block + 1) * self.block
+
+    def _mark(self, v):
+        norm = np.linalg.norm(v, axis=1)
+        v = v[norm > 0]
+        if len(v):
+            self.hit[bin_index(v)] = True
+
+    def _close_segment(self):
+        seg = np.concatenate(self._segment)  # the same array however the rows arrived
+        self._segment = []
+        w = np.column_stack([np.einsum("ij,ij->i", seg, seg), seg, np.ones(len(seg))])
+        self._sums = self._sums + w.T @ w
+        c = _trusted_centre(self._sums, self.n)
+        if c is not None:
+            self._centre = c
+            self.centres.append((self.n, c + self._origin))
+            self._mark(np.concatenate(self._pending) - c)
+            self._pending, self._pending_n = [], 0
+        elif self._pending_n > PENDING_LIMIT:
+            p = np.concatenate(self._pending)[::2]
+            self._pending, self._pending_n = [p], len(p)
+
+
+def _trusted_centre(sums, m):
+    """The centre (in the shifted frame) of the sphere fitted to ``m`` rows with moments ``sums``, or None.
+
+    ``sums`` is ``Σ w wᵀ`` with ``w = [|y|², y, 1]``. The fit is Pratt's: the algebraic sphere
+    ``a |y|² + b·y + d = 0`` minimising ``Σ (a |y|² + b·y + d)²`` subject to ``|b|² - 4ad = 1``,
+    whose residual is the geometric distance to first order. (The plain linear fit
+    ``|y|² = 2 y·c + k`` weighs each residual by the radius, so on a small noisy patch
+    it picks a sphere far too small and the patch would look like a large cap.)
+    """
+    if m < 10 or not np.all(np.isfinite(sums)):
+        return None
+    s0 = np.sqrt(sums[0, 4] / m)  # rms |y|: a scale from the prefix itself
+    if not s0 > 0:
+        return None
+    scale = np.array([s0 ** -2, 1 / s0, 1 / s0, 1 / s0, 1.0])
+    mom = sums * np.outer(scale, scale)  # the moments of y / s0
+    ninv = np.zeros((5, 5))  # the inverse of Pratt's constraint matrix
+    ninv[1:4, 1:4] = np.eye(3)
+    ninv[0, 4] = ninv[4, 0] = -0.5
+    ev, vec = np.linalg.eig(ninv @ mom)
+    if not np.all(np.isfinite(ev)):
+        return None
+    vec = np.real(vec)
+    norm = np.sum(vec[1:4] ** 2, axis=0) - 4 * vec[0] * vec[4]  # vᵀ N v: Pratt's constraint
+    ok = norm > 0
+    if not np.any(ok):
+        return None
+    cost = np.full(5, np.inf)  # vᵀ M v / vᵀ N v: the sum of squared (geometric) residuals
+    cost[ok] = np.einsum("ij,ik,kj->j", vec[:, ok], mom, vec[:, ok]) / norm[ok]
+    j = int(np.argmin(cost))
+    a, b = vec[0, j] / np.sqrt(norm[j]), vec[1:4, j] / np.sqrt(norm[j])
+    if abs(a) < 1e-9:  # a plane, or a sphere a billion times the cloud
+        return None
+    c = -b / (2 * a)
+    rho = 1 / (2 * abs(a))  # ρ² = (|b|² - 4ad) / 4a² = 1 / 4a²
+    sigma2 = max(cost[j], 0.0) / (m - 4)  # geometric residual variance (units of s0)
+    if np.sqrt(sigma2) > RESIDUAL_MAX * rho:
+        return None
+    # the centre's covariance, linearised: the residual |y - c| - ρ has gradient ≈ -[(y - c)/ρ, 1]
+    sy, syy = mom[1:4, 4], mom[1:4, 1:4]
+    h = np.empty((4, 4))
+    h[:3, :3] = (syy - np.outer(c, sy) - np.outer(sy, c) + m * np.outer(c, c)) / rho ** 2
+    h[:3, 3] = h[3, :3] = (sy - m * c) / rho
+    h[3, 3] = m
+    try:
+        cov = sigma2 * np.linalg.inv(h)
+    except np.linalg.LinAlgError:
+        return None
+    se = np.sqrt(max(np.trace(cov[:3, :3]), 0.0))
+    if not np.isfinite(se) or se > SE_MAX * rho:
+        return None
+    mean = sy / m
+    spread = np.trace(syy) / m - mean @ mean
+    if spread < (SPREAD_MIN * rho) ** 2:
+        return None
+    return c * s0
