@@ -37,3 +37,13 @@ class CannotCalibrate(InputError):
     and says what to do, as an :class:`InputError` does."""
 
     exit_code = 1
+
+
+class DeviceError(BayescalError):
+    """The device went away or did not do what was asked; the message says what was kept."""
+
+    exit_code = 3
+
+    def __init__(self, what: str, hint: str | None = None, summary=None):
+        self.hint, self.summary = hint, summary
+        super().__init__(what + (f"; {hint}" if hint else ""))

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from bayescal.vocabulary import AXES
+
 GAUGES = ("triangular", "symmetric", "diagonal")
 
 PARAM_NAMES = {
@@ -29,7 +31,6 @@ PARAM_NAMES = {
     "diagonal": ["b_x", "b_y", "b_z", "k_x", "k_y", "k_z"],
 }
 
-AXES = ("x", "y", "z")
 
 # Entries of M that are free (not fixed to 0 or 1 by the gauge), as (row, col).
 FREE_MISALIGNMENT = {

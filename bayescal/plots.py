@@ -26,6 +26,9 @@ import sys
 import numpy as np
 
 from bayescal import model as _model
+from bayescal.errors import InputError
+from bayescal.fitting.ols import sphere_fit
+from bayescal.pair.joint import accel_of, alignment_of
 
 RAW_COLOUR = "tab:red"
 CAL_COLOUR = "tab:blue"
@@ -52,7 +55,6 @@ def pyplot():
 
 def save(fig, path, dpi: int = DEFAULT_DPI):
     """Write ``fig`` as a PNG of ``figsize × dpi`` pixels; returns the path."""
-    from bayescal.errors import InputError
 
     folder = os.path.dirname(os.fspath(path)) or "."
     if not os.path.isdir(folder):
@@ -125,7 +127,6 @@ def _ellipse_outline(centre, lin, plane, n=200):
 def best_sphere_normalised(raw, field):
     """The raw cloud about its best sphere, scaled so that sphere has radius ``field``: the "before" cloud
     in the calibrated units (what an offset-only correction would give)."""
-    from bayescal.fitting.ols import sphere_fit
 
     centre, radius = sphere_fit(raw)
     return (np.asarray(raw, dtype=float) - centre) * (field / radius)
@@ -400,7 +401,6 @@ def corner(cal, *, var_names=None, coords=None, reference=None, title=None, path
     their dimensions (``{"axis": ["x", "y"]}``). ``reference`` maps a variable name to values with the
     variable's shape (for instance the true offset) and draws them as lines.
     """
-    from bayescal.errors import InputError
 
     idata = cal.extra.get("_idata") if cal.extra else None
     if idata is None:
@@ -518,7 +518,6 @@ def pair_summary_figure(accel, mag, cal, *, accel_unit=None, mag_unit=None, sour
     """One page for a pair calibration (``bayescal fit FILE --sensor both``, :func:`bayescal.pair.joint.fit_pair`):
     a row per sensor with its raw cloud on the fitted ellipsoid, the calibrated cloud on the reference sphere
     and the residual histogram; the title gives the alignment (rotation, dip)."""
-    from bayescal.pair.joint import accel_of, alignment_of
 
     plt = pyplot()
     acc, al = accel_of(cal), alignment_of(cal)

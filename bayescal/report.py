@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from bayescal import model as _model
+from bayescal.readings.clean import notes
 
 
 def _pm(v, sd, width=12):
@@ -79,12 +80,27 @@ def summary(cal) -> str:
         lines.append(f"  residuals correlated in time: standard errors use {lk['n_eff']:.0f} effective readings of {cal.n}")
     lines.append(f"  converged: {'yes' if cal.converged else 'NO'} ({cal.steps} steps, start: {q.get('start', '?')})")
     if cal.undetermined or q.get("held_by_prior"):
-        from bayescal.fitting.quality import advice
-
         lines.append(f"  WARNING: {advice(cal.undetermined, q.get('held_by_prior', []), q.get('coverage'))}")
-    from bayescal.readings.clean import notes
-
     lines.extend(f"  note: {note}" for note in notes(q, cal.n))  # saturated rows dropped, thinning, repeats
     for extra in cal.extra.get("_report_lines", []):
         lines.append(extra)
     return "\n".join(lines)
+
+
+def advice(names: list[str], held: list[str] = (), coverage: float | None = None) -> str:
+    """What to do when parameters are undetermined or held by the prior, in one sentence.
+
+    With most of the sphere covered, turn the sensor over; with little of it (a board that cannot be
+    turned over), the way out is information from elsewhere: a prior, the paper's diagonal model, or
+    the posterior."""
+    names = list(dict.fromkeys([*held, *names]))
+    if not names:
+        return ""
+    axes = sorted({n[0] for n in names if n[1] == "-"}) or list("xyz")
+    point = " and ".join(a.upper() for a in axes)
+    if coverage is not None and coverage < 0.3:
+        return (f"the data does not determine {', '.join(names)}: if the board can be turned, record more orientations; "
+                "if it cannot, give the datasheet sensitivity (--prior with nominal_scale), fit the paper's diagonal "
+                "model (--model diagonal), or run --samples N for intervals that say what the data leave open")
+    return (f"the data does not determine {', '.join(names)}: record more orientations, "
+            f"pointing the {point} axis both along and against the field (turn the sensor over)")

@@ -55,7 +55,7 @@ def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, 
     from bayescal.fleet import tray as fleet
     from bayescal import fit
     from bayescal.fitting import nlls
-    from bayescal.fitting.sensor import DEFAULT_MODEL
+    from bayescal.vocabulary import DEFAULT_MODEL
 
     from .speed import scipy_fit
 
@@ -135,7 +135,7 @@ def stragglers(batch_size: int, n_sensors: int = 192, n_runoff: int = 8, n_point
     long as its slowest solve, up to the budget)."""
     from bayescal.fleet import tray as fleet
     from bayescal.sim import sensor as simulate
-    from bayescal.fitting.sensor import DEFAULT_MODEL
+    from bayescal.vocabulary import DEFAULT_MODEL
 
     data = [simulate.simulate("accel", n=n_points, noise=0.01, seed=10_000 + i,
                               coverage="cap" if i % (n_sensors // n_runoff) == 0 else "full").readings

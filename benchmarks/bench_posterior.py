@@ -160,7 +160,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-cli", action="store_true", help="skip timing the command line")
     p.add_argument("--write", action="store_true", help="write the table into benchmarks/RESULTS.md (if it exists)")
     args = p.parse_args(argv)
-    from bayescal.cli.fit import enable_compilation_cache
+    from bayescal.runtime import enable_compilation_cache
 
     enable_compilation_cache()
     res = run(args.n, args.steps, args.cli_samples, not args.no_cli)

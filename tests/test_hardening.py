@@ -566,12 +566,12 @@ def test_debug_shows_the_traceback_before_or_after_the_command(tmp_path):
 
 def test_a_bug_is_still_one_line(good, capsys, monkeypatch):
     """A programming error (simulated: nothing in the code raises one on purpose) is one line, and --debug shows it."""
-    import bayescal.cli.fit
+    import bayescal.runtime
 
     def broken(*a, **k):
         raise ZeroDivisionError("division by zero")
 
-    monkeypatch.setattr(bayescal.cli.fit, "enable_compilation_cache", broken)
+    monkeypatch.setattr(bayescal.runtime, "enable_compilation_cache", broken)
     code, _, err = run(["fit", good], capsys)
     assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert "internal error: ZeroDivisionError: division by zero; rerun with --debug" in err

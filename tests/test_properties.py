@@ -23,7 +23,8 @@ from hypothesis import HealthCheck, assume, given, settings, strategies as st
 import bayescal
 from bayescal.calibration import Calibration
 from bayescal.errors import InputError
-from bayescal.readings.formats import MAX_ABS, iter_readings, read_readings
+from bayescal.readings.formats import iter_readings, read_readings
+from bayescal.vocabulary import MAX_ABS
 from bayescal.sim.sensor import random_truth, simulate
 
 READER = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])

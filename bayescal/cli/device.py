@@ -109,7 +109,8 @@ class _Live:
 
 
 def run_record(args) -> int:
-    from bayescal.device.capture import DeviceError, record
+    from bayescal.device.capture import record
+    from bayescal.errors import DeviceError
 
     columns = [c.strip() for c in args.columns.split(",") if c.strip()] if args.columns else None
     live = _Live(sys.stderr) if (not args.quiet and sys.stderr.isatty()) else None
@@ -174,7 +175,7 @@ def run_send(args) -> int:
           + "; ".join(", ".join(f"{v:.4f}" for v in row) for row in w)
           + ("; accel offsets (m/s^2): " + ", ".join(f"{v:.4f}" for v in values["accel_offset"]) if accel else ""))
     if args.packet_out:
-        from bayescal.calibration import write_atomic
+        from bayescal.files import write_atomic
 
         write_atomic(args.packet_out, packet)  # a calibration too: never half-written
     if not args.port:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -59,21 +58,6 @@ def register(sub) -> None:
     s.set_defaults(func=run_simulate)
 
 
-def enable_compilation_cache() -> None:
-    """JAX's persistent compilation cache, so a second ``bayescal fit`` skips compiling."""
-    import jax
-
-    folder = os.environ.get("BAYESCAL_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "bayescal", "jax")
-    try:
-        os.makedirs(folder, exist_ok=True)
-    except OSError:
-        return  # no cache: slower, not wrong
-    jax.config.update("jax_compilation_cache_dir", folder)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-
-
 def _check_choice(value, choices, flag):
     from bayescal.errors import InputError
 
@@ -92,8 +76,8 @@ def load_session(args, sensor=None):
 
 def run_fit(args) -> int:
     from bayescal import model as _model
-    from bayescal.calibration import check_output
-    from bayescal.fitting.sensor import SENSORS
+    from bayescal.files import check_output
+    from bayescal.vocabulary import SENSORS
 
     for out in (args.out, getattr(args, "plot", None)):  # fail before the fit, not after it
         if out:
@@ -111,7 +95,9 @@ def run_fit(args) -> int:
     from bayescal.cli.pair import prepare_single
 
     data, field, unit, extra = prepare_single(args, readings, data, sensor)  # location, static poses
-    enable_compilation_cache()
+    from bayescal import runtime
+
+    runtime.enable_compilation_cache()
     from bayescal.fitting.sensor import fit
 
     same_rows = data is readings.data(sensor)  # static poses are means: their rows have no line
@@ -154,7 +140,7 @@ def run_fit(args) -> int:
     for note in notes(cal.quality, cal.n, warnings_only=True):
         print(f"bayescal fit: warning: {args.file}: {note}", file=sys.stderr)
     if refused:
-        from bayescal.fitting.quality import advice
+        from bayescal.report import advice
 
         reasons = cal.quality.get("reasons") or ["the fit did not converge"]
         hint = advice(cal.undetermined, cal.quality.get("held_by_prior", []), cal.quality.get("coverage")) or \
@@ -163,7 +149,7 @@ def run_fit(args) -> int:
               + (f"; nothing written to {args.out}" if args.out else "") + f"; {hint}", file=sys.stderr)
         return 1
     if cal.undetermined or cal.quality.get("held_by_prior"):
-        from bayescal.fitting.quality import advice
+        from bayescal.report import advice
 
         print(f"bayescal fit: warning: {args.file}: "
               f"{advice(cal.undetermined, cal.quality.get('held_by_prior', []), cal.quality.get('coverage'))}",
@@ -172,7 +158,8 @@ def run_fit(args) -> int:
 
 
 def run_apply(args) -> int:
-    from bayescal.calibration import Calibration, check_output, write_output
+    from bayescal.calibration import Calibration
+    from bayescal.files import check_output, write_output
 
     if args.out:
         check_output(args.out, inputs=[args.file, args.calibration])
@@ -200,7 +187,7 @@ def run_apply(args) -> int:
 
 def run_simulate(args) -> int:
     from bayescal import model as _model
-    from bayescal.calibration import check_output
+    from bayescal.files import check_output
     from bayescal.errors import InputError
     from bayescal.readings.formats import MAX_ROWS
     from bayescal.sim.sensor import COVERAGES, SENSORS, simulate

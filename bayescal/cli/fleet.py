@@ -79,7 +79,7 @@ def run_fit_many(args) -> int:
     if args.field is not None and not (math.isfinite(args.field) and args.field > 0):
         raise InputError(f"--field must be a positive number, not {args.field!r}")
     if args.out:
-        from bayescal.calibration import check_output
+        from bayescal.files import check_output
 
         if Path(args.out).suffix.lower() not in (".csv", ".parquet", ".pq"):
             raise InputError("unknown table format", path=args.out, hint="name the output .csv or .parquet")
@@ -175,7 +175,7 @@ def _run_local(files, options, args, workers: int) -> list[dict]:
     results = [None] * len(parts)
     with _progress(len(files), args) as bar:
         if workers == 1 or len(parts) == 1:
-            from bayescal.cli.fit import enable_compilation_cache
+            from bayescal.runtime import enable_compilation_cache
 
             enable_compilation_cache()
             for k, batch in enumerate(parts):

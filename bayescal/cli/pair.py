@@ -12,7 +12,6 @@ import math
 import sys
 from pathlib import Path
 
-STATIC_CHOICES = ("auto", "all", "rows", "time")
 
 
 def add_fit_arguments(p) -> None:
@@ -55,8 +54,8 @@ def _check_static(args):
     from bayescal.errors import InputError
 
     mode = getattr(args, "static", "auto") or "auto"
-    if mode not in STATIC_CHOICES:
-        raise InputError(f"unknown --static {mode!r}", hint=f"choose one of {', '.join(STATIC_CHOICES)}")
+    if mode not in STATIC_MODES:
+        raise InputError(f"unknown --static {mode!r}", hint=f"choose one of {', '.join(STATIC_MODES)}")
     return mode
 
 
@@ -67,7 +66,7 @@ def prepare_single(args, readings, data, sensor):
     to one pose per static interval; a location sets the field (normal gravity
     in m/s² or the model's µT) unless ``--field`` is given.
     """
-    from bayescal.pair.joint import drop_saturated, original_intervals, references, select_static, _pose_means
+    from bayescal.pair.joint import drop_saturated, original_intervals, references, select_static, pose_means
 
     extra = {}
     field, unit = args.field, None
@@ -91,7 +90,7 @@ def prepare_single(args, readings, data, sensor):
                 k = sat["accel"]["saturated_rows"]
                 extra["static"]["saturated_rows_dropped"] = k
                 extra["_report_lines"].append(f"  {k} readings at the ADC rails dropped before averaging the poses")
-            data = _pose_means(kept, intervals)
+            data = pose_means(kept, intervals)
     return data, field, unit, extra
 
 
@@ -101,7 +100,7 @@ def run_fit_both(args, posterior_options=None) -> int:
     When a sensor's fit ran off, the alignment is undetermined and no posterior is sampled: the
     least-squares report is printed, then one error line, exit code 1 (as without ``--samples``).
     """
-    from bayescal.cli.fit import enable_compilation_cache
+    from bayescal.runtime import enable_compilation_cache
     from bayescal.errors import InputError
     from bayescal.readings.formats import read_readings
 
@@ -273,7 +272,8 @@ def _paired(path, skip_bad_rows):
 
 
 def run_heading(args) -> int:
-    from bayescal.calibration import Calibration, write_output
+    from bayescal.calibration import Calibration
+    from bayescal.files import write_output
     from bayescal.pair.joint import alignment_of, declination_of, heading_of_calibration, is_pair
 
     cal = Calibration.load(args.calibration)
@@ -301,7 +301,7 @@ def run_heading(args) -> int:
 
 def run_apply_both(args, cal) -> int:
     """``bayescal apply`` with a pair calibration: both sensors, the magnetometer turned into the accelerometer frame."""
-    from bayescal.calibration import write_output
+    from bayescal.files import write_output
     from bayescal.pair.joint import apply_pair
 
     readings = _paired(args.file, args.skip_bad_rows)

@@ -48,14 +48,13 @@ from pathlib import Path
 
 import numpy as np
 
-from bayescal.errors import BayescalError, InputError
+from bayescal.errors import DeviceError, InputError
+from bayescal.readings.columns import AXIS_NAMES, KNOWN, TRIPLES, canonical_name
+from bayescal.vocabulary import RAW_COLUMNS, RAW_COUNTS_PER_UNIT, RAW_PREFIX, STREAM_SENSORS
+from bayescal.readings.sphere_coverage import SessionCoverage
 
-RAW_PREFIX = "Raw:"
-RAW_COLUMNS = ("ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz")
-RAW_COUNTS_PER_UNIT = (8192,) * 3 + (16,) * 3 + (10,) * 3  # 1/8192 g, 1/16 deg/s, 0.1 uT
-TRIPLES = {"accel": ("ax", "ay", "az"), "mag": ("mx", "my", "mz"), "xyz": ("x", "y", "z")}
 FORMATS = ("auto", "raw", "csv")
-SENSORS = ("accel", "mag", "both")
+SENSORS = STREAM_SENSORS
 DEFAULT_BAUD = 115200
 DEFAULT_WAIT = 5.0
 READ_TIMEOUT = 0.1  # s; a read that times out before the first byte shows the first line was not cut
@@ -67,24 +66,7 @@ _NUM = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_ .()\[\]/%^-]*$")
 _TAGGED = re.compile(r"^[A-Za-z][A-Za-z0-9]{0,11}:")  # Uni:, Cal1:, Ori: ... lines of the sketches
 _PROSE = re.compile(r"^[A-Za-z*][^,;\t]*[A-Za-z]{3,}[^,;\t]* [^,;\t]*$")  # "Wrote calibration", "Failed to find sensors"
-_ALIASES = {}
-for _p, _words in (("a", ("acc", "accel", "a")), ("g", ("gyr", "gyro", "g")), ("m", ("mag", "m"))):
-    for _w in _words:
-        for _ax in "xyz":
-            for _sep in ("", "_", "."):
-                _ALIASES[f"{_w}{_sep}{_ax}"] = _p + _ax
-_AXES = set(RAW_COLUMNS) | {"x", "y", "z"}
-_KNOWN = _AXES | {"t", "time", "t_s", "timestamp", "time_s", "ms", "millis", "us"}
-
-
-class DeviceError(BayescalError):
-    """The device went away or did not do what was asked; the message says what was kept."""
-
-    exit_code = 3
-
-    def __init__(self, what: str, hint: str | None = None, summary=None):
-        self.hint, self.summary = hint, summary
-        super().__init__(what + (f"; {hint}" if hint else ""))
+_AXES = AXIS_NAMES
 
 
 # -- lines -> rows ---------------------------------------------------------------
@@ -99,19 +81,8 @@ def _fields(line: str) -> list[str]:
 def _normalise(name: str) -> str:
     """Axis names made canonical (``"Acc_X"``, ``"ax [g]"``, ``"mag_x_uT"`` -> ``"ax"``, ``"ax"``, ``"mx"``);
     other names (``time_ms``) only lower-cased."""
-    n = _canonical(name)
+    n = canonical_name(name)
     return n if n in _AXES else name.strip().lower()
-
-
-def _canonical(name: str) -> str:
-    n = re.sub(r"[\[(].*?[\])]", "", name).strip().lower()
-    parts = re.split(r"[_ ]+", n)
-    for k in range(len(parts), 0, -1):  # drop trailing unit words: mag_x_ut -> mag_x -> mx
-        cand = "_".join(parts[:k])
-        cand = _ALIASES.get(cand, cand)
-        if cand in _KNOWN:
-            return cand
-    return _ALIASES.get(n, n)
 
 
 def default_columns(count: int, sensor: str | None) -> list[str] | None:
@@ -208,7 +179,7 @@ class LineParser:
         """A non-numeric line: a header, a repeated header, a message, or junk."""
         names = [_normalise(f) for f in fields]
         looks_header = (len(names) >= 2 and all(_NAME.match(f) for f in fields) and len(set(names)) == len(names)
-                        and sum(_canonical(f) in _KNOWN for f in fields) >= 2)
+                        and sum(canonical_name(f) in KNOWN for f in fields) >= 2)
         if looks_header and self.kind is None and self.names is None:
             if "t_host" in names:
                 raise InputError("the device's header has a t_host column", hint="rename it in the sketch")
@@ -394,8 +365,6 @@ class _CoverageTracker:
     """
 
     def __init__(self, columns: list[str], sensor: str | None):
-        from bayescal.readings.sphere_coverage import SessionCoverage
-
         want = {"accel": ["accel", "xyz"], "mag": ["mag", "xyz"], "both": ["accel", "mag"],
                 None: ["accel", "mag", "xyz"]}[sensor]
         self.index = {}

@@ -49,6 +49,11 @@ from pathlib import Path
 import numpy as np
 
 from bayescal.pair.align import rotation_from_vector
+from bayescal import model as _model
+from bayescal.device.motioncal_packet import PacketReceiver
+from bayescal.files import write_atomic
+from bayescal.sim.sensor import distort, random_truth
+from bayescal.vocabulary import RAW_COUNTS
 
 GRAVITY = np.array([0.0, 0.0, 1.0])  # specific force at rest points up
 DIP_DEG = 60.0
@@ -61,7 +66,6 @@ MAX_BACKLOG = 4096  # bytes kept waiting while the terminal is full
 
 def rescale_truth(truth: dict, factor: float) -> dict:
     """The same distortion for readings multiplied by ``factor`` (``r' = factor · r``)."""
-    from bayescal import model as _model
 
     off = np.asarray(truth["offset"]) * factor
     mat = np.asarray(truth["matrix"]) / factor
@@ -103,8 +107,6 @@ class Emulator:
 
     def __init__(self, sensor: str = "both", rate: float = 100.0, fmt: str = "raw", seed: int = 0,
                  noise: float = 0.01, turn_rate: float = 90.0):
-        from bayescal.sim.sensor import random_truth
-
         if sensor not in ("accel", "mag", "both"):
             raise ValueError("sensor must be accel, mag or both")
         if fmt not in ("raw", "csv"):
@@ -132,7 +134,6 @@ class Emulator:
 
     def samples(self, n: int) -> dict:
         """``n`` consecutive readings: dict of (n, 3) arrays accel (g), mag (uT), gyro (deg/s)."""
-        from bayescal.sim.sensor import distort
 
         dt = 1.0 / self.rate
         world = np.empty((n, 3, 3))
@@ -150,7 +151,7 @@ class Emulator:
     def format_lines(self, n: int) -> str:
         d = self.samples(n)
         if self.fmt == "raw":
-            a = np.rint(d["accel"] * 8192).astype(np.int64) if "accel" in self.sensors else np.zeros((n, 3), np.int64)
+            a = np.rint(d["accel"] * RAW_COUNTS["accel"]).astype(np.int64) if "accel" in self.sensors else np.zeros((n, 3), np.int64)
             g = np.rint(d["gyro"] * 16).astype(np.int64)
             m = np.rint(d["mag"] * 10).astype(np.int64) if "mag" in self.sensors else np.zeros((n, 3), np.int64)
             rows = np.hstack([a, g, m])
@@ -199,7 +200,6 @@ def run(emu: Emulator, truth_path=None, duration: float | None = None, announce=
     written); ``log(message)`` reports received calibration packets. SIGTERM
     stops it like Ctrl-C.
     """
-    from bayescal.device.motioncal_packet import PacketReceiver
 
     restore = _stop_on_sigterm()
     master, slave, path = open_pty()
@@ -284,8 +284,4 @@ def _stop_on_sigterm():
 
 def write_truth(emu: Emulator, path) -> Path:
     """The truth JSON, written atomically (a reader never sees half of it)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(emu.truth_json(), indent=2) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_atomic(path, json.dumps(emu.truth_json(), indent=2) + "\n")

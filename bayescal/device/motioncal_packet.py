@@ -54,7 +54,8 @@ from pathlib import Path
 import numpy as np
 
 from bayescal.errors import InputError
-from bayescal.device.capture import DeviceError
+from bayescal.errors import DeviceError
+from bayescal.device.capture import open_port
 
 SIGNATURE = bytes([117, 84])
 PACKET_SIZE = 68
@@ -263,7 +264,6 @@ def send(port: str, packet: bytes, values: dict, baud: int = 115200, wait: float
     """
     import serial as pyserial
 
-    from bayescal.device.capture import open_port
 
     ser = open_port(port, baud)
     try:

@@ -39,6 +39,7 @@ from __future__ import annotations
 import numpy as np
 
 from bayescal import model as _model
+from bayescal.fitting import nlls
 
 _KERNELS: dict = {}
 
@@ -47,7 +48,6 @@ def _kernels():
     """The jitted kernels, built on first use (imports jax with float64 on)."""
     if _KERNELS:
         return _KERNELS
-    from bayescal.fitting import nlls  # noqa: F401  (float64 on)
 
     import jax
     import jax.numpy as jnp

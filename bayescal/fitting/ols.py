@@ -7,6 +7,7 @@ starting points for the nonlinear fit in :mod:`bayescal.fitting.nlls`.
 from __future__ import annotations
 
 import numpy as np
+from bayescal.model import theta_from
 
 
 def paper_ols(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -88,7 +89,6 @@ def sphere_residual_percent(readings) -> float:
 def closed_form_starts(r, field, gauge):
     """``(name, theta)`` starting points in the order tried: the paper's OLS, the algebraic fit, a sphere
     (each in the parameters of ``gauge``); a start that cannot be computed is left out."""
-    from bayescal.model import theta_from
 
     try:
         b, a = paper_ols(r, field)

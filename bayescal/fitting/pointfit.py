@@ -35,6 +35,8 @@ import math
 from dataclasses import dataclass, field as dc_field
 
 import numpy as np
+from bayescal.errors import NotConverged
+from bayescal.fitting import geometric, ols
 
 PARETO_K_MAX = 0.7  # PSIS: above this the importance weights (and the Laplace approximation) are not reliable
 PSIS_DRAWS = 1000
@@ -70,7 +72,6 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
     """The MAP point fit of cleaned readings ``r`` (see the module docstring)."""
     import jax.numpy as jnp
 
-    from bayescal.fitting import geometric, ols
     from bayescal.posterior import core as posterior, priors as _priors
 
     pr = _priors.resolve(_priors.prior_for(sensor, prior), r, field)
@@ -99,8 +100,6 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
         candidates.append((np.concatenate([th, [math.log(sigma_n)]]), name, steps, bool(ok)))  # (θ', log σ')
     candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
     if not candidates:
-        from bayescal.errors import NotConverged
-
         raise NotConverged("no start could be computed from the readings; check the columns and units")
     # the log posterior of every candidate in one compiled call (mean 0, identity: z is phi itself)
     z = np.stack([c[0] for c in candidates] + [candidates[0][0]] * (START_SLOTS - len(candidates)))[:START_SLOTS]
@@ -109,8 +108,6 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
         if name not in tried:
             tried[name] = {"converged": ok, "cost": float(-value) if math.isfinite(value) else None, "steps": steps}
     if not np.any(np.isfinite(lp)):
-        from bayescal.errors import NotConverged
-
         raise NotConverged("the posterior has no finite value at any start; check the columns and units")
     phi, start, steps, _ = candidates[int(np.argmax(np.where(np.isfinite(lp), lp, -np.inf)))]
     phi = prob.find_mode([phi])

@@ -5,18 +5,15 @@ from __future__ import annotations
 import numpy as np
 
 from bayescal import model as _model
-from bayescal.calibration import Calibration, FIELD_UNITS
-from bayescal.readings.clean import FIT_MAX_ROWS, INT16_RAILS
-from bayescal.errors import InputError, NotConverged
-
-DEFAULT_MODEL = {"accel": "triangular", "mag": "symmetric"}
-SENSORS = ("accel", "mag")
-MIN_ROWS = 10
-# Relative standard errors above these mean "the data does not determine it".
-UNDETERMINED_OFFSET = 0.05  # offset sd as a fraction of the field
-UNDETERMINED_SCALE = 0.05  # scale sd as a fraction of the scale
-UNDETERMINED_COUPLING = 0.05  # misalignment sd (dimensionless, ≈ radians)
-
+from bayescal.calibration import Calibration
+from bayescal.errors import CannotCalibrate, InputError, NotConverged
+from bayescal.readings.clean import check_readings, clean, FIT_MAX_ROWS
+from bayescal.vocabulary import DEFAULT_MODEL, FIELD_UNITS, INT16_RAILS, SENSORS
+from bayescal.fitting import nlls, ols, quality, verdict as _verdict
+from bayescal.fitting.heading_bound import heading_error_deg, heading_error_from_draws
+from bayescal.fitting.pointfit import fit_map, PARETO_K_MAX
+from bayescal.fitting.verdict import ellipsoid_structure, STILL_MAX
+from bayescal.readings.motioncal_metrics import metrics
 
 RESIDUALS = ("geometric", "radial")
 
@@ -55,7 +52,6 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
     rows; the counts go to ``quality``. ``lines`` (each row's line in the file)
     makes errors name the line.
     """
-    from bayescal.fitting import nlls, ols
 
     if sensor not in SENSORS:
         raise InputError(f"unknown sensor {sensor!r}", hint="choose --sensor accel or mag")
@@ -65,7 +61,6 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
     field = 1.0 if field is None else float(field)
     if not np.isfinite(field) or field <= 0:
         raise InputError(f"field must be a positive number, not {field!r}", hint="pass --field F with F > 0")
-    from bayescal.readings.clean import clean
 
     r, cleaning = clean(readings, source=source, lines=lines, rails=rails, max_rows=max_rows)
     check_structure(r, source)
@@ -103,8 +98,6 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
 
 def check_structure(r, source=None) -> None:
     """Refuse readings that show no ellipsoid: a still or stuck board (:func:`bayescal.fitting.verdict.ellipsoid_structure`)."""
-    from bayescal.errors import CannotCalibrate
-    from bayescal.fitting.verdict import STILL_MAX, ellipsoid_structure
 
     s = ellipsoid_structure(r)
     if not s <= STILL_MAX:
@@ -116,9 +109,6 @@ def check_structure(r, source=None) -> None:
 
 
 def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, source) -> Calibration:
-    from bayescal.fitting import quality
-    from bayescal.fitting.pointfit import PARETO_K_MAX, fit_map
-
     m = fit_map(r, field, gauge, sensor, prior=prior, seed=seed)
     theta = m.theta
     values = {k: np.asarray(v) for k, v in _model.derived(theta, gauge, np).items()}
@@ -154,8 +144,6 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
 def add_verdict(cal: Calibration, r, dip_deg: float | None = None, draws=None) -> None:
     """Fill ``quality`` with the predicted field error, the heading bound (magnetometer), MotionCal's
     metrics, the sample-to-sample noise and the verdict with its reasons (:mod:`bayescal.fitting.verdict`)."""
-    from bayescal.fitting import verdict as _verdict
-    from bayescal.readings.motioncal_metrics import metrics
 
     q = cal.quality
     post = cal.extra.get("posterior")
@@ -176,8 +164,6 @@ def add_verdict(cal: Calibration, r, dip_deg: float | None = None, draws=None) -
     q["sample_noise_percent"] = None if noise_fraction is None else 100 * noise_fraction
     heading = None
     if cal.sensor == "mag":
-        from bayescal.fitting.heading_bound import heading_error_deg, heading_error_from_draws
-
         dip = 60.0 if dip_deg is None else float(dip_deg)
         if draws is not None:
             heading = heading_error_from_draws(draws, theta, cal.model, cal.field, dip)
@@ -229,7 +215,6 @@ def calibration_from(r, sensor: str, gauge: str, field: float, tried: list, best
     running off, so it is undetermined); ``unc`` the standard errors when already computed (the
     fleet fit computes them batched), else :func:`derived_uncertainty` computes them here.
     """
-    from bayescal.fitting import quality
 
     theta = best.theta
     values = {k: np.asarray(v) for k, v in _model.derived(theta, gauge, np).items()}
@@ -251,34 +236,6 @@ def calibration_from(r, sensor: str, gauge: str, field: float, tried: list, best
     )
 
 
-def check_readings(readings, source=None) -> np.ndarray:
-    """An (n, 3) float array of usable readings, or an :class:`InputError` saying what is wrong."""
-    r = np.asarray(readings, dtype=float)
-    if r.ndim != 2 or r.shape[1] != 3:
-        raise InputError(f"expected readings of shape (n, 3), got {r.shape}", path=source)
-    if not np.all(np.isfinite(r)):
-        bad = int(np.argmax(~np.all(np.isfinite(r), axis=1)))
-        raise InputError(f"reading {bad} is NaN or infinite", path=source, hint="drop non-finite rows first")
-    if len(r) < MIN_ROWS:
-        raise InputError(f"only {len(r)} usable readings; at least {MIN_ROWS} are needed", path=source,
-                         hint="record more samples while turning the sensor")
-    centred = r - r.mean(axis=0)
-    sv = np.linalg.svd(centred / np.sqrt(len(r)), compute_uv=False)
-    span = max(np.abs(r).max(), 1e-300)
-    if sv[0] <= 1e-9 * span:
-        from bayescal.errors import CannotCalibrate
-
-        raise CannotCalibrate("all readings are identical: the sensor is stuck or not being read", path=source,
-                         hint="check the wiring and that the sketch prints live values")
-    if sv[1] < 0.05 * sv[0]:
-        raise InputError("the readings lie on a line", path=source,
-                         hint="turn the sensor through many orientations, not along one axis")
-    if sv[2] < 0.05 * sv[0]:
-        raise InputError("the readings lie on a plane: rotate the sensor about a second axis", path=source,
-                         hint="a rotation about one axis only cannot calibrate three axes")
-    return r
-
-
 def derived_uncertainty(theta, cov, gauge: str) -> dict:
     """Standard errors of offset, scale, misalignment and matrix by the delta method.
 
@@ -288,7 +245,6 @@ def derived_uncertainty(theta, cov, gauge: str) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from bayescal.fitting import nlls  # noqa: F401  (float64 on)
 
     g = np.asarray(jax.jacfwd(lambda t: _model.derived_flat(t, gauge, jnp))(jnp.asarray(theta)))
     return uncertainty_from_jacobian(g, cov, gauge)

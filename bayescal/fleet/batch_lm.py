@@ -49,6 +49,7 @@ import jax.numpy as jnp
 
 from bayescal.fitting import nlls  # noqa: F401  (float64 on)
 from bayescal.fitting.nlls import ATOL, POLISH_MAX_STEP, POLISH_STEPS, RTOL
+from bayescal import model
 
 HIGH_CUTOFF, LOW_CUTOFF = 0.99, 0.01  # ClassicalTrustRegion's defaults
 HIGH_CONSTANT, LOW_CONSTANT = 3.5, 0.25
@@ -86,7 +87,6 @@ def columns(theta, xyz, gauge: str):
     ``∂e/∂b = −g`` and ``∂e/∂A_jk = u_j d_k``, chained through ``A(θ)`` of each gauge
     (:mod:`bayescal.model`).
     """
-    from bayescal import model
 
     a = model.matrix(theta, gauge, jnp)
     d = [xyz[k] - theta[k] for k in range(3)]

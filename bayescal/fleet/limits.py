@@ -45,9 +45,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bayescal.errors import InputError
+from bayescal.vocabulary import AXES
 
-AXES = ("x", "y", "z")
+from bayescal.errors import InputError
+from bayescal import model as _model
+
 # table -> key -> kind ("number", "number3": a number or [x, y, z], "bool")
 SCHEMA = {
     "fit": {"require_converged": "bool", "require_determined": "bool"},
@@ -207,7 +209,6 @@ def as_limits(limits) -> Limits:
 def _free_offdiagonal(gauge: str) -> list:
     """Entries of M the gauge leaves free; the symmetric gauge's couplings are reported by their lower entry,
     as :func:`bayescal.fitting.quality.undetermined` names them."""
-    from bayescal import model as _model
 
     free = _model.FREE_MISALIGNMENT.get(gauge, [])
     return [(i, j) for i, j in free if not (gauge == "symmetric" and i < j)]

@@ -64,7 +64,19 @@ from pathlib import Path
 
 import numpy as np
 
-from bayescal.errors import BayescalError
+from bayescal.vocabulary import AXES, DEFAULT_MODEL, SENSORS
+
+from bayescal.errors import BayescalError, InputError
+from bayescal import model as _model
+from bayescal.files import write_atomic, write_atomic_with
+from bayescal.fitting import nlls, ols
+from bayescal.fitting.nlls import Solve
+from bayescal.fitting.sensor import best_solve, calibration_from, uncertainty_from_jacobian
+from bayescal.fleet import batch_lm
+from bayescal.fleet.limits import as_limits
+from bayescal.readings.clean import clean
+from bayescal.readings.formats import read_readings, Readings
+from bayescal.runtime import enable_compilation_cache
 
 FIRST_PASS_STEPS = 32  # LM steps every solve gets before the stragglers are split off (see step 3)
 ROUNDS = (8, 16)  # after these many steps the solves still running are re-batched (see step 3)
@@ -73,7 +85,6 @@ MIN_ROWS_PADDED = 16
 THREADS = max(1, min(4, os.cpu_count() or 1))  # threads running batches (see _in_batches)
 CHUNK_SESSIONS = 1024  # sessions prepared and fitted together (memory: their padded readings and Jacobians)
 
-AXES = ("x", "y", "z")
 OFF_DIAGONAL = [(i, j) for i in range(3) for j in range(3) if i != j]
 COLUMNS = (
     ["id", "sensor", "model", "n", "converged", "residual_percent", "coverage"]
@@ -147,10 +158,6 @@ def fit_many(sessions, sensor: str | None = None, model: str | None = None, fiel
     every parameter). A session that cannot be read or fitted is a row with
     ``error`` set; nothing here raises for one bad session.
     """
-    from bayescal.fitting.sensor import DEFAULT_MODEL, SENSORS
-    from bayescal import model as _model
-    from bayescal.errors import InputError
-    from bayescal.fleet.limits import as_limits
 
     if sensor is not None and sensor not in SENSORS:
         raise InputError(f"unknown sensor {sensor!r}", hint="choose accel or mag")
@@ -205,8 +212,6 @@ def fit_batch(paths, sensor=None, model=None, field=None, limits=None, columns=N
     if threads is not None:
         THREADS = max(1, int(threads))
     if cache:
-        from bayescal.cli.fit import enable_compilation_cache
-
         enable_compilation_cache()
     paths = [str(p) for p in paths]
     sessions = dict(zip([str(i) for i in ids], paths)) if ids is not None else paths
@@ -254,10 +259,6 @@ def _message(e: BaseException) -> str:
 
 
 def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_model) -> _Prepared:
-    from bayescal.fitting import nlls, ols
-    from bayescal.readings.clean import clean
-    from bayescal.readings.formats import Readings, read_readings
-
     lines, rails, source = None, None, row.id
     if isinstance(item, (str, os.PathLike)):
         item = read_readings(item, columns=columns, skip_bad_rows=skip_bad_rows)
@@ -304,8 +305,6 @@ def _solve_starts(prepared: list, batch_size: int) -> None:
 
 def _finish(prepared: list, batch_size: int) -> None:
     """Choose the start, continue what did not converge, Laplace, delta method, Calibration (fit's steps)."""
-    from bayescal.fitting import nlls
-    from bayescal.fitting.sensor import best_solve, calibration_from, uncertainty_from_jacobian
 
     live = []
     for p in prepared:
@@ -342,14 +341,10 @@ def _finish(prepared: list, batch_size: int) -> None:
 
 
 def _residuals(theta_n, readings_n, gauge):
-    from bayescal import model as _model
-
     return _model.residuals(np.asarray(theta_n), np.asarray(readings_n), 1.0, gauge)
 
 
 def _as_solve(p, name, res):
-    from bayescal.fitting.nlls import Solve
-
     theta_n, ok, steps, cost, _ = res
     return Solve(p.norm.from_normalised(theta_n, p.gauge), bool(ok), int(steps), float(cost), name)
 
@@ -363,7 +358,6 @@ def _solve(jobs, batch_size: int, polish: bool = True) -> list:
     full MAX_STEPS, exactly as :func:`bayescal.fit` solves them. ``polish``: polish what batch_lm
     converged here; without it the caller polishes (:func:`_polish`) the solves it keeps.
     """
-    from bayescal.fitting import nlls
 
     if not jobs:
         return []
@@ -381,7 +375,6 @@ def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
     with ``ok`` False, to be solved again."""
     import jax.numpy as jnp
 
-    from bayescal.fleet import batch_lm
 
     out = [None] * len(jobs)
     groups: dict = {}
@@ -446,7 +439,6 @@ def _polish_arrays(gauge, theta_n, readings, masks, batch_size):
     """``(theta_n, cost)`` after :func:`bayescal.fleet.batch_lm.polish`, in batches."""
     import jax.numpy as jnp
 
-    from bayescal.fleet import batch_lm
 
     theta, cost = theta_n.copy(), np.empty(len(theta_n))
     for chunk, res in _in_batches(np.arange(len(theta_n)), batch_size, lambda take: batch_lm.polish(
@@ -458,7 +450,6 @@ def _polish_arrays(gauge, theta_n, readings, masks, batch_size):
 
 def _polish(solves: list, batch_size: int) -> None:
     """Polish, in place, the ``(prepared, Solve)`` pairs whose solve converged in batch_lm unpolished."""
-    from bayescal.fitting.nlls import Solve
 
     groups: dict = {}
     for p, s in solves:
@@ -519,7 +510,6 @@ def _padded_batch(n: int) -> int:
 def _solver_fn(gauge: str, max_steps: int):
     import jax
 
-    from bayescal.fitting import nlls
 
     return jax.jit(jax.vmap(partial(nlls.solve_normalised, gauge=gauge, max_steps=max_steps)))
 
@@ -528,7 +518,6 @@ def _solver_fn(gauge: str, max_steps: int):
 def _jacobian_fn(gauge: str):
     import jax
 
-    from bayescal.fitting import nlls
 
     return jax.jit(jax.vmap(partial(nlls.jacobian_normalised, gauge=gauge)))
 
@@ -538,8 +527,6 @@ def _derived_jacobian_fn(gauge: str):
     import jax
     import jax.numpy as jnp
 
-    from bayescal import model as _model
-    from bayescal.fitting import nlls  # noqa: F401  (float64 on)
 
     return jax.jit(jax.vmap(jax.jacfwd(lambda t: _model.derived_flat(t, gauge, jnp))))
 
@@ -549,7 +536,6 @@ def _derived_jacobian_fn(gauge: str):
 def write_table(records: list[dict], path) -> Path:
     """Write table rows to ``path``: ``.csv`` (text, numbers as Python writes them: 17 significant
     digits, ``inf`` for an undetermined sd, empty for none) or ``.parquet`` (pyarrow), atomically."""
-    from bayescal.errors import InputError
 
     path = Path(path)
     suffix = path.suffix.lower()
@@ -574,15 +560,12 @@ def csv_text(records: list[dict]) -> str:
 
 
 def _write_csv(records, path: Path) -> Path:
-    from bayescal.calibration import write_atomic
-
     return write_atomic(path, csv_text(records))
 
 
 def _write_parquet(records, path: Path) -> Path:
     import tempfile
 
-    from bayescal.errors import InputError
 
     try:
         import pyarrow as pa
@@ -595,16 +578,4 @@ def _write_parquet(records, path: Path) -> Path:
              "reasons": pa.string(), "error": pa.string()}
     schema = pa.schema([(c, types.get(c, pa.float64())) for c in COLUMNS])
     tbl = pa.Table.from_pylist([{c: rec.get(c) for c in COLUMNS} for rec in records], schema=schema)
-    folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-    os.close(fd)
-    try:
-        pq.write_table(tbl, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
-    return path
+    return write_atomic_with(path, lambda tmp: pq.write_table(tbl, tmp))

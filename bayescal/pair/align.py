@@ -56,9 +56,10 @@ from dataclasses import dataclass, field as dc_field
 
 import numpy as np
 
-from bayescal.errors import InputError
+from bayescal.vocabulary import AXES
 
-AXES = ("x", "y", "z")
+from bayescal.errors import InputError, NotConverged
+
 _COMPONENT = re.compile(r"^(rotation about the accelerometer (?:[xyz] axis|direction \([^)]*\))|dip)")
 MAX_SD_DEG = 2.0  # a rotation direction with a larger sd is reported undetermined
 MAX_DIP_SD_DEG = 2.0  # a dip with a larger sd is reported undetermined
@@ -434,8 +435,6 @@ def align(a, m, max_sd_deg: float = MAX_SD_DEG, rotation0=None) -> Alignment:
         if best is None or cost < best[3] - 1e-15:
             best = (rotation_from_vector(y[:3]) @ r0, y[3], conv, cost, steps)
     if best is None:
-        from bayescal.errors import NotConverged
-
         raise NotConverged("the alignment fit failed from every start; check that the rows pair up")
     rot, dip, conv, cost, steps = best
     dip = float(np.arctan2(np.sin(dip), abs(np.cos(dip))))  # keep I in [-90°, 90°]

@@ -60,8 +60,30 @@ import math
 import numpy as np
 
 from bayescal.errors import InputError
+from bayescal import model as _model
+from bayescal.calibration import Calibration
+from bayescal.fitting import nlls, quality
+from bayescal.fitting.sensor import derived_uncertainty, fit
+from bayescal.geomag import magnetic_field, normal_gravity
+from bayescal.pair.align import (
+    align,
+    Alignment,
+    alignment_undetermined,
+    heading,
+    not_determined,
+    rotation_from_vector,
+    rotation_from_vector_jax as expm,
+)
+from bayescal.readings.clean import FIT_MAX_ROWS, saturated
+from bayescal.readings.static import (
+    detect_static,
+    detect_static_rows,
+    distinct_poses,
+    poses_from_intervals,
+    require_poses,
+)
+from bayescal.vocabulary import INT16_RAILS, STATIC_MODES
 
-STATIC_MODES = ("auto", "all", "rows", "time")
 PAIR_MARK = "both"
 
 
@@ -85,7 +107,6 @@ def accel_of(cal):
     _require_pair(cal)
     if "_accel" in cal.extra:
         return cal.extra["_accel"]
-    from bayescal.calibration import Calibration
 
     return Calibration.from_json(cal.extra["accel"], path="<calibration accel>")
 
@@ -95,7 +116,6 @@ def alignment_of(cal):
     _require_pair(cal)
     if "_alignment" in cal.extra:
         return cal.extra["_alignment"]
-    from bayescal.pair.align import Alignment
 
     return Alignment.from_json(cal.extra["alignment"])
 
@@ -120,7 +140,6 @@ def heading_of_calibration(cal, accel, mag, declination_deg=None) -> np.ndarray:
     True north when a declination is known (``declination_deg``, or the one the
     calibration's location gave), magnetic north otherwise.
     """
-    from bayescal.pair.align import heading
 
     a, m = apply_pair(cal, np.asarray(accel, dtype=float), np.asarray(mag, dtype=float))
     dec = declination_of(cal) if declination_deg is None else declination_deg
@@ -134,7 +153,6 @@ def references(location: dict | None) -> dict | None:
     """``{"location", "model", "gravity_m_s2"}`` for ``location = {lat, lon, alt_m, date}``, or None."""
     if not location:
         return None
-    from bayescal.geomag import magnetic_field, normal_gravity
 
     missing = [k for k in ("lat", "lon") if location.get(k) is None]
     if missing:
@@ -156,7 +174,6 @@ def select_static(accel, t, static: str = "auto", minimum: int = 9, source=None,
     must not be averaged into a pose. Memory and time stay proportional to the
     rows with small constants (:mod:`bayescal.readings.static` works block by block).
     """
-    from bayescal.readings.static import detect_static, detect_static_rows, poses_from_intervals, require_poses
 
     if static not in STATIC_MODES:
         raise InputError(f"unknown --static {static!r}", hint=f"choose one of {', '.join(STATIC_MODES)}")
@@ -177,7 +194,8 @@ def select_static(accel, t, static: str = "auto", minimum: int = 9, source=None,
     return mode, intervals
 
 
-def _pose_means(x, intervals):
+def pose_means(x, intervals):
+    """The mean reading of each static pose ``intervals = [(start, stop), ...]``, as an (poses, 3) array."""
     return np.array([x[a:b].mean(axis=0) for a, b in intervals]).reshape(-1, 3)
 
 
@@ -193,7 +211,6 @@ def drop_saturated(arrays: dict, rails: dict, t=None, lines=None):
     that had any, in the form of ``Calibration.quality``, and ``rows`` the
     original index of each kept row (None when none was dropped).
     """
-    from bayescal.readings.clean import saturated
 
     n = len(next(iter(arrays.values())))
     lines = None if lines is None or len(lines) != n else np.asarray(lines)
@@ -222,7 +239,6 @@ def original_intervals(intervals, rows):
 
 def _thin(n: int) -> slice:
     """Every k-th row so that at most ``bayescal.readings.clean.FIT_MAX_ROWS`` remain (the fit's own thinning)."""
-    from bayescal.readings.clean import FIT_MAX_ROWS
 
     return slice(None, None, max(1, math.ceil(n / FIT_MAX_ROWS)))
 
@@ -249,9 +265,6 @@ def fit_pair(accel, mag, t=None, *, static: str = "auto", accel_model: str | Non
     :class:`~bayescal.errors.NotConverged` when a sensor's fit ran off (the alignment is then
     undetermined, and no posterior is sampled).
     """
-    from bayescal.pair.align import align, not_determined
-    from bayescal.readings.clean import INT16_RAILS
-    from bayescal.fitting.sensor import fit
 
     accel = np.asarray(accel, dtype=float)
     mag = np.asarray(mag, dtype=float)
@@ -285,8 +298,8 @@ def fit_pair(accel, mag, t=None, *, static: str = "auto", accel_model: str | Non
         a_fit, pairs_a, pairs_m = accel[every], accel[every], m_fit
         a_lines = None if lines is None else lines[every]
     else:
-        a_fit = _pose_means(accel, intervals)
-        pairs_a, pairs_m, a_lines = a_fit, _pose_means(mag, intervals), None
+        a_fit = pose_means(accel, intervals)
+        pairs_a, pairs_m, a_lines = a_fit, pose_means(mag, intervals), None
 
     # 3. each sensor alone (rails already dropped, thinning already done)
     # each sensor alone by the radial least squares, as the pair refinement (joint.refine) fits them
@@ -349,8 +362,6 @@ def _attach(magc, acc, al, sequential, method, ref, mode, intervals, accel, a_fi
     if saturation:
         static_json["saturated_rows_dropped"] = {k: v["saturated_rows"] for k, v in saturation.items()}
     if intervals is not None:
-        from bayescal.readings.static import distinct_poses, poses_from_intervals
-
         sp = poses_from_intervals(accel, intervals)
         static_json.update({"distinct": distinct_poses(sp.poses),  # intervals: rows of the input, saturated ones skipped
                             "intervals": [list(iv) for iv in original_intervals(intervals, kept_rows)],
@@ -378,10 +389,6 @@ def _joint(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m, solve: bool = True):
     import jax
     import jax.numpy as jnp
 
-    from bayescal import model as _model
-    from bayescal.fitting import nlls, quality
-    from bayescal.pair.align import Alignment, alignment_undetermined, rotation_from_vector
-    from bayescal.fitting.sensor import derived_uncertainty
 
     ga, gm = acc.model, magc.model
     pa, pm = _model.n_params(ga), _model.n_params(gm)
@@ -477,12 +484,9 @@ def _joint_functions(ga: str, gm: str):
     import jax.numpy as jnp
     import optimistix as optx
 
-    from bayescal import model as _model
-    from bayescal.fitting import nlls  # noqa: F401  (float64 on)
 
     pa, pm = _model.n_params(ga), _model.n_params(gm)
 
-    from bayescal.pair.align import rotation_from_vector_jax as expm
 
     def unit(x):
         return x / jnp.sqrt(jnp.sum(x * x, axis=1, keepdims=True))

@@ -24,10 +24,9 @@ import math
 
 import numpy as np
 
-from bayescal.errors import InputError
-from bayescal.readings.formats import MAX_ABS  # one limit for the reader and the fit
+from bayescal.errors import CannotCalibrate, InputError
+from bayescal.vocabulary import INT16_RAILS, MAX_ABS, MIN_ROWS
 
-INT16_RAILS = (-32768.0, -32767.0, 32767.0)
 FIT_MAX_ROWS = 200_000
 DUPLICATE_WARN = 0.10  # warn when more than this share of the rows repeat an earlier row
 
@@ -35,7 +34,6 @@ DUPLICATE_WARN = 0.10  # warn when more than this share of the rows repeat an ea
 def clean(readings, source=None, lines=None, rails=INT16_RAILS, max_rows: int | None = FIT_MAX_ROWS):
     """``(rows to fit, info)``: see the module docstring. ``lines`` (the file line of each row) makes
     errors name the line; ``rails=None`` or ``()`` keeps rows at the rails; ``max_rows=None`` never thins."""
-    from bayescal.fitting.sensor import MIN_ROWS, check_readings
 
     r = np.asarray(readings, dtype=float)
     if r.ndim != 2 or r.shape[1] != 3:
@@ -70,8 +68,6 @@ def clean(readings, source=None, lines=None, rails=INT16_RAILS, max_rows: int | 
     if distinct == 1:
         check_readings(r, source)  # "the sensor is stuck"
     if distinct < MIN_ROWS:
-        from bayescal.errors import CannotCalibrate
-
         raise CannotCalibrate(f"only {distinct} distinct readings among {len(r)} rows{dropped}; at least {MIN_ROWS} are needed",
                          path=source, hint="the rows repeat: record a live session while turning the sensor")
     check_readings(r, source)
@@ -130,3 +126,29 @@ def notes(quality: dict, n: int | None = None, warnings_only: bool = False) -> l
         out.append(f"{dup} of {n} readings repeat an earlier reading exactly: if the logger wrote samples twice, "
                    "drop the repeats (the standard errors assume independent readings)")
     return out
+
+
+def check_readings(readings, source=None) -> np.ndarray:
+    """An (n, 3) float array of usable readings, or an :class:`InputError` saying what is wrong."""
+    r = np.asarray(readings, dtype=float)
+    if r.ndim != 2 or r.shape[1] != 3:
+        raise InputError(f"expected readings of shape (n, 3), got {r.shape}", path=source)
+    if not np.all(np.isfinite(r)):
+        bad = int(np.argmax(~np.all(np.isfinite(r), axis=1)))
+        raise InputError(f"reading {bad} is NaN or infinite", path=source, hint="drop non-finite rows first")
+    if len(r) < MIN_ROWS:
+        raise InputError(f"only {len(r)} usable readings; at least {MIN_ROWS} are needed", path=source,
+                         hint="record more samples while turning the sensor")
+    centred = r - r.mean(axis=0)
+    sv = np.linalg.svd(centred / np.sqrt(len(r)), compute_uv=False)
+    span = max(np.abs(r).max(), 1e-300)
+    if sv[0] <= 1e-9 * span:
+        raise CannotCalibrate("all readings are identical: the sensor is stuck or not being read", path=source,
+                         hint="check the wiring and that the sketch prints live values")
+    if sv[1] < 0.05 * sv[0]:
+        raise InputError("the readings lie on a line", path=source,
+                         hint="turn the sensor through many orientations, not along one axis")
+    if sv[2] < 0.05 * sv[0]:
+        raise InputError("the readings lie on a plane: rotate the sensor about a second axis", path=source,
+                         hint="a rotation about one axis only cannot calibrate three axes")
+    return r

@@ -28,15 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from bayescal.errors import InputError
+from bayescal.readings.columns import TIME_NAMES, TRIPLES, canonical_name
+from bayescal.vocabulary import INT16_RAILS, MAX_ABS, RAW_PREFIX, RAW_SCALE
 
-TIME_NAMES = ("t", "time", "t_s", "t_host", "timestamp", "time_s")
-TRIPLES = {"accel": ("ax", "ay", "az"), "mag": ("mx", "my", "mz"), "gyro": ("gx", "gy", "gz"), "xyz": ("x", "y", "z")}
-RAW_PREFIX = "Raw:"
-# MotionCal Raw: lines: accel 1/8192 g, gyro 1/16 deg/s, mag 0.1 uT
-RAW_SCALE = {"accel": 1 / 8192, "gyro": 1 / 16, "mag": 0.1}
 _NUM = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^[+-]?(nan|inf|infinity)$", re.IGNORECASE)
 MAX_ROWS = 20_000_000  # read_readings refuses more (about 40 bytes a row in memory); BAYESCAL_MAX_ROWS changes it
-MAX_ABS = 1e12  # no sensor reads more: a larger value is a wrong column or a corrupt row
 BLOCK_BYTES = 1 << 22  # text is read and parsed this many bytes at a time
 SNIFF_BYTES = 1 << 16  # the start of a file checked for binary data
 
@@ -85,7 +81,6 @@ class Readings:
     def rails(self, sensor: str | None = None) -> tuple:
         """The values that mean a saturated 16-bit ADC (±32767, −32768 counts) in this file's units
         (Raw: lines are scaled to g and µT; other files are taken as they are)."""
-        from bayescal.readings.clean import INT16_RAILS
 
         scale = self.unit_scale.get(sensor if sensor in self.arrays else "xyz")
         return INT16_RAILS if scale is None else tuple(float(np.float64(v) * scale) for v in INT16_RAILS)
@@ -379,18 +374,6 @@ def _delimiter(line: str) -> str | None:
     if ";" in line:
         return ";"
     return None
-
-
-_KNOWN = {n for t in TRIPLES.values() for n in t} | set(TIME_NAMES)
-
-
-def canonical_name(name: str) -> str:
-    """``"X_gauss"``, ``"ax [g]"``, ``"mx(uT)"`` -> ``"x"``, ``"ax"``, ``"mx"``: units in a name are ignored."""
-    n = re.sub(r"[\[(].*?[\])]", "", name).strip().lower()
-    if n in _KNOWN:
-        return n
-    head = re.split(r"[_ ]", n, maxsplit=1)[0]
-    return head if head in _KNOWN else n
 
 
 def _is_numeric_line(fields) -> bool:

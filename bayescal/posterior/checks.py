@@ -1,0 +1,133 @@
+"""The model checks that keep the posterior honest on real data: degree-3 harmonics, the discrepancy's
+marginal likelihood, the Ljung–Box test and the batch-means variance ratio.
+
+:meth:`bayescal.posterior.problem.Problem.check_dependence` applies them to one sensor (and
+:mod:`bayescal.pair.posterior` to the invariant of a pair); the functions here are plain numpy.
+
+Honest on real data (correlated residuals)
+------------------------------------------
+An i.i.d. likelihood over thousands of rows of a real recording gives
+intervals far too narrow: residuals are correlated in time (slow hand motion,
+vibration) and part of them is model error, a smooth function of direction
+that biases the parameters differently for different coverage. Measured on the
+recordings in ``shared/realdata``, the offsets of the first and second half of
+one recording differ by up to 47 of their i.i.d. standard deviations. Two
+model checks, each applied only when the data fail it (``dependence="auto"``;
+``"iid"`` turns both off):
+
+1. **Model discrepancy on the sphere.** The residual gets a Gaussian term
+   ``δ(u) = Σ c_j Y_3j(u)`` in the seven degree-3 spherical harmonics of the
+   calibrated direction ``u`` (degrees 0–2 are the ellipsoid itself), with
+   ``c_j ~ N(0, s²)``, marginalised exactly (Woodbury), so the likelihood is
+   ``N(0, σ² I + s² Φ Φᵀ)``. ``s`` is fixed at its maximum marginal
+   likelihood at the i.i.d. mode and kept only if the likelihood-ratio test
+   against ``s = 0`` rejects at 1 %. Under full coverage the term is
+   orthogonal to the parameters; under partial coverage it widens exactly
+   the parameters that the uncovered directions would need.
+2. **Correlation in time.** If the Ljung–Box test (10 lags) on the remaining
+   residuals in row order rejects at 1 %, the variance of the score is
+   estimated by batch means over 10 contiguous blocks, and the likelihood is
+   raised to the power ``w = 1 / max_j r_j``, where ``r_j`` is the ratio of
+   the batch-means (sandwich) variance of parameter ``j`` to the model-based
+   one. ``w·n`` is the effective number of independent readings; it is
+   reported.
+
+Simulated sessions (i.i.d. rows) pass both checks almost always, and their
+intervals are the plain Bayesian ones (see the coverage test). On the real
+recordings (9, 27 offsets) the split-halves z-scores fall from RMS 15.0
+(max 46.8) with the i.i.d. likelihood to RMS 1.25 (max 3.5), while the offset
+sd of the whole full-coverage recordings stays below 0.5 % of the field.
+(Block methods alone, the residual autocorrelation time or batch means, left
+values of 5 to 7 on the sunsided set-1 magnetometer, whose first half lacks
+the ±x directions: the discrepancy term is what widens that half's x offset.)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+BLOCKS = 10  # batch means
+LJUNG_BOX_LAGS = 10
+ALPHA = 0.01  # level of both model checks
+LR_CRIT = 6.635  # χ²₁ 99 %
+
+
+def harmonics3(u) -> np.ndarray:
+    """The seven real degree-3 spherical harmonics at unit vectors ``u`` (n×3), with mean square 1 over the sphere."""
+    x, y, z = np.asarray(u, dtype=float).T
+    k = math.sqrt(4 * math.pi)
+    return k * np.column_stack([
+        0.25 * math.sqrt(35 / (2 * math.pi)) * y * (3 * x * x - y * y),
+        0.5 * math.sqrt(105 / math.pi) * x * y * z,
+        0.25 * math.sqrt(21 / (2 * math.pi)) * y * (5 * z * z - 1),
+        0.25 * math.sqrt(7 / math.pi) * z * (5 * z * z - 3),
+        0.25 * math.sqrt(21 / (2 * math.pi)) * x * (5 * z * z - 1),
+        0.25 * math.sqrt(105 / math.pi) * z * (x * x - y * y),
+        0.25 * math.sqrt(35 / (2 * math.pi)) * x * (x * x - 3 * y * y),
+    ])
+
+
+def discrepancy_ml(e, basis) -> tuple[float, float]:
+    """``(s², LR)``: maximum marginal likelihood of ``e ~ N(0, σ² I + s² ΦΦᵀ)`` over ``s`` (σ profiled out),
+    and the likelihood-ratio statistic against ``s = 0``."""
+    e = np.asarray(e, dtype=float)
+    n = len(e)
+    g, v = np.linalg.eigh(basis.T @ basis)
+    g = np.clip(g, 0, None)
+    bt = v.T @ (basis.T @ e)
+    ee = float(e @ e)
+
+    def profile(s2d):
+        sig2 = ee / n
+        for _ in range(50):
+            sig2_new = (ee - np.sum(bt ** 2 * s2d / (sig2 + s2d * g))) / n
+            if abs(sig2_new - sig2) < 1e-13 * sig2:
+                sig2 = sig2_new
+                break
+            sig2 = max(sig2_new, 1e-300)
+        quad = (ee - np.sum(bt ** 2 * s2d / (sig2 + s2d * g))) / sig2
+        return -0.5 * (n * math.log(sig2) + np.sum(np.log1p(s2d * g / sig2)) + quad)
+
+    ll0 = profile(0.0)
+    scale = ee / n
+    grid = scale * np.exp(np.linspace(math.log(1e-8), math.log(10.0), 121))
+    lls = np.array([profile(s) for s in grid])
+    i = int(np.argmax(lls))
+    return float(grid[i]), float(max(0.0, 2 * (lls[i] - ll0)))
+
+
+def ljung_box(e, lags: int) -> tuple[float, float]:
+    """Ljung–Box statistic of ``e`` (in row order) over ``lags`` lags and its p-value."""
+    from scipy.special import chdtrc  # χ² survival function, without importing scipy.stats
+
+    e = np.asarray(e, dtype=float) - np.mean(e)
+    n = len(e)
+    lags = max(1, min(lags, n // 4))
+    denom = float(e @ e)
+    if denom <= 0:
+        return 0.0, 1.0
+    rho = np.array([float(e[:-k] @ e[k:]) / denom for k in range(1, lags + 1)])
+    q = float(n * (n + 2) * np.sum(rho ** 2 / (n - np.arange(1, lags + 1))))
+    return q, float(chdtrc(lags, q))
+
+
+def batch_means_ratio(scores, h_lik, h_prior, blocks: int) -> np.ndarray:
+    """Per parameter, the batch-means (sandwich) variance over the model-based one.
+
+    ``scores`` (n×p) are per-reading score vectors; the variance of their sum is
+    estimated from ``blocks`` contiguous block sums. Both variances are taken
+    through the posterior precision ``h_lik + h_prior``, so parameters the prior
+    holds are compared on what the data contribute.
+    """
+    n, p = scores.shape
+    blocks = max(2, min(blocks, n // 2))
+    sums = np.array([scores[idx].sum(axis=0) for idx in np.array_split(np.arange(n), blocks)])
+    sums = sums - sums.mean(axis=0)
+    v = blocks / (blocks - 1) * sums.T @ sums
+    hp = np.linalg.inv(0.5 * (h_lik + h_prior + (h_lik + h_prior).T))
+    sandwich = np.diag(hp @ v @ hp)
+    modelled = np.diag(hp @ h_lik @ hp)
+    return np.where(modelled > 0, sandwich / np.where(modelled > 0, modelled, 1.0), 1.0)
+

@@ -1,0 +1,209 @@
+"""One sensor's posterior problem: :class:`Problem` holds the readings, gauge, prior and likelihood settings
+in normalised coordinates, and finds the mode, its Laplace approximation, the model checks and the chain.
+
+The density is that of :mod:`bayescal.posterior.likelihood`; the sampler :mod:`bayescal.posterior.sampler`;
+the checks :mod:`bayescal.posterior.checks`. :func:`bayescal.posterior.sample.sample` runs the whole
+posterior; :mod:`bayescal.fitting.pointfit` uses the same problem for the point fit (the mode).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field as dc_field
+
+import numpy as np
+
+from bayescal import model as _model
+from bayescal.errors import InputError
+from bayescal.fitting import nlls, ols
+from bayescal.posterior import priors as _priors
+from bayescal.posterior.checks import (ALPHA, BLOCKS, LJUNG_BOX_LAGS, LR_CRIT, batch_means_ratio, discrepancy_ml,
+                                       harmonics3, ljung_box)
+from bayescal.posterior.likelihood import compiled, distances
+from bayescal.posterior.sampler import Run, laplace_covariance, newton, padded_size, run_ensemble
+from bayescal.runtime import jnp
+
+
+@dataclass
+class Problem:
+    """Data, gauge, prior and likelihood settings of one posterior, in normalised coordinates."""
+
+    r: np.ndarray
+    field: float
+    gauge: str
+    prior: object
+    kind: str
+    norm: object
+    args: dict
+    n: int
+    p: int
+    checks: dict = dc_field(default_factory=dict)
+
+    @classmethod
+    def build(cls, readings, field, gauge, prior, kind, w=1.0, basis=None, s2d=0.0):
+        """The problem of ``readings`` (sensor units) under ``prior`` (resolved) with likelihood ``kind``;
+        ``w`` the likelihood weight, ``basis`` and ``s2d`` the discrepancy term (none by default)."""
+        norm = nlls.Normaliser.of(readings, field)
+        rn = norm.readings(readings)
+        n = len(rn)
+        p = _model.n_params(gauge)
+        size = padded_size(n)
+        a = {
+            "r": jnp.asarray(np.concatenate([rn, np.repeat(rn[:1], size - n, axis=0)])),
+            "mask": jnp.asarray(np.concatenate([np.ones(n), np.zeros(size - n)])),
+            "n": jnp.asarray(float(n)),
+            "shift": jnp.asarray(norm.shift(gauge)),
+            "diag": jnp.asarray(norm.diag(gauge)),
+            "prior": {k: jnp.asarray(v) for k, v in _priors.params(prior).items()},
+            "w": jnp.asarray(float(w)),
+            "nu": jnp.asarray(float(prior.nu)),
+        }
+        prob = cls(np.asarray(readings, dtype=float), float(field), gauge, prior, kind, norm, a, n, p)
+        prob.set_discrepancy(basis, s2d)
+        return prob
+
+    def set_discrepancy(self, basis, s2d):
+        """The discrepancy term ``s² Φ Φᵀ`` of the likelihood (``basis`` Φ, n × k; none when ``s2d`` is 0)."""
+        if basis is None or s2d <= 0:
+            basis, s2d = np.zeros((self.n, 1)), 0.0
+        g, v = np.linalg.eigh(basis.T @ basis)
+        size = int(self.args["mask"].shape[0])
+        self.args["phi_v"] = jnp.asarray(np.concatenate([basis @ v, np.zeros((size - self.n, basis.shape[1]))]))  # Φ V: columns orthogonal, squared norms g
+        self.args["g_eig"] = jnp.asarray(np.clip(g, 0, None))
+        self.args["s2d"] = jnp.asarray(float(s2d))
+
+    # -- coordinates ---------------------------------------------------------
+    def to_phi(self, theta, sigma):
+        """``(θ', log σ')``: σ' is the noise in normalised reading units, σ (field units) divided by the gain."""
+        th_n = self.norm.to_normalised(theta, self.gauge)
+        return np.concatenate([th_n, [math.log(max(sigma, 1e-300) / self.field) - np.log(self._gain(th_n))]])
+
+    def _gain(self, th_n):
+        """``|det A'|^{1/3}``: calibrated units per normalised reading unit, on average over directions."""
+        t = np.asarray(th_n, dtype=float)
+        if self.gauge == "symmetric":
+            a0, a1, a2, a3, a4, a5 = (t[..., 3 + i] for i in range(6))
+            det = a0 * (a3 * a5 - a4 * a4) - a1 * (a1 * a5 - a4 * a2) + a2 * (a1 * a4 - a3 * a2)
+        else:
+            det = 1.0 / np.prod(t[..., 3:6], axis=-1)
+        return np.cbrt(np.abs(det))
+
+    def theta_of(self, phis):
+        phis = np.asarray(phis)
+        return np.asarray(self.norm.shift(self.gauge)) + np.asarray(self.norm.diag(self.gauge)) * phis[..., :self.p]
+
+    def sigma_of(self, phis):
+        """σ in field units: the noise per reading in calibrated units."""
+        phis = np.asarray(phis)
+        return self.field * np.exp(phis[..., self.p]) * self._gain(phis[..., :self.p])
+
+    # -- mode and Laplace ----------------------------------------------------
+    def starts(self, theta_ls):
+        """Starting points for the mode: the least-squares optimum, and a sphere fit (in case that one ran off)."""
+        out = []
+        thetas = []
+        if theta_ls is not None and np.all(np.isfinite(theta_ls)):
+            thetas.append(np.asarray(theta_ls, dtype=float))
+        try:
+            c, radius = ols.sphere_fit(self.r)
+            thetas.append(_model.theta_from(c, np.eye(3) * self.field / max(radius, 1e-300), self.gauge))
+        except (ValueError, np.linalg.LinAlgError):
+            pass
+        for th in thetas:
+            e = _model.residuals(th, self.r, self.field, self.gauge, np)
+            sigma = float(np.sqrt(np.mean(e * e))) if np.all(np.isfinite(e)) else self.field
+            out.append(self.to_phi(th, max(sigma, 1e-6 * self.field)))
+        return out
+
+    def log_post_whitened(self, z, mean, chol) -> np.ndarray:
+        """The log posterior at ``phi = mean + chol z`` for each row of ``z`` (one compiled call per shape)."""
+        return np.asarray(compiled("batch")(jnp.asarray(z), jnp.asarray(mean), jnp.asarray(chol), self.args,
+                                            (self.gauge, self.kind)))
+
+    def neg_log_post(self, phi):
+        """``(−log p, gradient, Hessian)`` at ``phi``."""
+        f, g, h = compiled("vgh")(phi, self.args, (self.gauge, self.kind))
+        return float(f), np.asarray(g), np.asarray(h)
+
+    def find_mode(self, starts, max_iter: int = 200):
+        """Damped Newton on the log posterior from each start; the best mode."""
+        best = None
+        for phi0 in starts:
+            phi, f = newton(self.neg_log_post, np.asarray(phi0, dtype=float), max_iter)
+            if np.isfinite(f) and (best is None or f < best[1]):
+                best = (phi, f)
+        if best is None:
+            raise InputError("the posterior has no finite mode from any start",
+                             hint="check the readings, or widen the prior (--prior)")
+        return best[0]
+
+    def laplace(self, phi):
+        """The Laplace covariance at the mode ``phi`` (:func:`~bayescal.posterior.sampler.laplace_covariance`)."""
+        return laplace_covariance(self.neg_log_post(phi)[2])
+
+    # -- model checks (bayescal.posterior.checks, "Honest on real data") -----
+    def check_dependence(self, phi):
+        """Discrepancy and time-correlation checks at the i.i.d. mode; updates the likelihood settings."""
+        th_n, log_s = phi[:self.p], phi[self.p]
+        theta = self.theta_of(phi)
+        e = np.asarray(distances(th_n, self.norm.readings(self.r), self.gauge, np))
+        out = {"applied": False, "discrepancy_sd": 0.0, "weight": 1.0}
+        basis, s2d = None, 0.0
+        if self.kind == "gaussian":
+            c = _model.apply(self.r, theta[:3], _model.matrix(theta, self.gauge, np))
+            u = c / np.linalg.norm(c, axis=1, keepdims=True)
+            basis = harmonics3(u)
+            s2d, lr = discrepancy_ml(e, basis)
+            out["discrepancy_lr"] = lr
+            if lr > LR_CRIT:
+                out["discrepancy_sd"] = math.sqrt(s2d)
+                out["applied"] = True
+                self.set_discrepancy(basis, s2d)
+            else:
+                s2d = 0.0
+        # residuals with the discrepancy's conditional mean removed
+        if s2d > 0:
+            s2 = math.exp(2 * log_s)
+            coef = np.linalg.solve(s2 / s2d * np.eye(basis.shape[1]) + basis.T @ basis, basis.T @ e)
+            e_rest = e - basis @ coef
+        else:
+            e_rest = e
+        q, pval = ljung_box(e_rest, LJUNG_BOX_LAGS)
+        out["ljung_box_q"], out["ljung_box_p"] = q, pval
+        if pval < ALPHA:
+            g = np.asarray(compiled("scores")(jnp.asarray(th_n), jnp.asarray(log_s), self.args, self.gauge, self.kind))
+            a = self.args
+            h_pri = np.asarray(compiled("prior_hess")(jnp.asarray(th_n), a["shift"], a["diag"], a["prior"], self.gauge))
+            h_lik = self.neg_log_post(phi)[2][:self.p, :self.p] - h_pri  # the weight is still 1 here
+            ratio = batch_means_ratio(g[:self.n], h_lik, h_pri, BLOCKS)
+            out["variance_ratio"] = ratio.tolist()
+            r_max = float(np.max(ratio))
+            if r_max > 1:
+                out["weight"] = 1.0 / r_max
+                out["applied"] = True
+                self.args["w"] = jnp.asarray(out["weight"])
+        out["n_eff"] = out["weight"] * self.n
+        self.checks = out
+        return out
+
+    # -- sampling ------------------------------------------------------------
+    def run_emcee(self, phi, steps, walkers, seed, progress) -> Run:
+        """emcee from the Laplace approximation at the mode ``phi`` (:func:`run_ensemble`)."""
+        batch = compiled("batch")
+        args, settings = self.args, (self.gauge, self.kind)
+
+        def log_prob_half(z, mean_j, chol_j):
+            return batch(z, mean_j, chol_j, args, settings)
+
+        return run_ensemble(log_prob_half, phi, self.laplace(phi), steps, walkers, seed, progress)
+
+    def pointwise(self, phis, chunk: int = 64):
+        """Per-reading log-likelihood for draws ``phis`` (k, p + 1) -> (k, n), in chunks of one compiled size."""
+        phis = np.asarray(phis)
+        out = []
+        for start in range(0, len(phis), chunk):
+            part = phis[start:start + chunk]
+            padded = np.concatenate([part, np.repeat(part[:1], chunk - len(part), axis=0)])
+            ll = np.asarray(compiled("pointwise")(jnp.asarray(padded), self.args, self.gauge, self.kind))
+            out.append(ll[:len(part), :self.n])
+        return np.concatenate(out)

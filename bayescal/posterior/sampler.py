@@ -1,0 +1,258 @@
+"""The sampler: emcee from a Laplace approximation, its moves, and the damped Newton steps to the mode.
+
+Shared by the single-sensor posterior (:class:`bayescal.posterior.problem.Problem`) and the joint
+accelerometer + magnetometer one (:mod:`bayescal.pair.posterior`): :func:`run_ensemble` takes any
+jitted log density of half the ensemble, :func:`newton` any function returning value, gradient and
+Hessian, :func:`laplace_covariance` the Hessian at the mode. Also the checks of the sampler's
+arguments (:func:`sampling_options`, :func:`check_int`) and the sizes readings are padded to
+(:func:`padded_size`).
+
+Sampling
+--------
+Everything runs in the normalised coordinates of :mod:`bayescal.fitting.nlls` (every
+parameter of order one) with ``log σ`` as the last coordinate. The walkers
+start from the least-squares optimum, moved to the posterior mode by damped
+Newton steps (the two coincide when the data determine every parameter; under
+partial coverage least squares runs off, so a sphere fit is tried as a second
+start and the prior holds the mode), and the sampler works in coordinates
+whitened by the Laplace covariance there (the inverse Hessian of the log
+posterior, finite even where least squares is not). The first fifth of the
+steps adapts: the coordinates are whitened again by the covariance of that
+pilot, which matters where the posterior is curved. In whitened coordinates
+the posterior is close to a standard normal, so the moves are not emcee's
+affine-invariant stretch but an independence proposal from a multivariate t
+(5 degrees of freedom) on the whitened Laplace approximation, mixed 0.7 / 0.3
+with differential-evolution moves that follow the ensemble where the
+approximation is poor (autocorrelation time about 3 steps on well-determined
+data, against about 90 for the stretch move; ``benchmarks/bench_posterior.py``).
+The log-probability is jitted and vmapped over walkers (``vectorize=True``:
+emcee passes half the ensemble at a time; the independence move is split into
+halves too, so one compiled shape serves both), evaluated in float64, and the
+readings are padded (masked) to a few sizes so one compilation serves many
+sessions. Burn-in is two autocorrelation times after the adaptation and the
+thinning half of one; a chain shorter than 50 autocorrelation times (emcee's
+rule) is reported with the number of steps that would suffice.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from bayescal.errors import InputError
+from bayescal.runtime import jnp
+
+TAU_FACTOR = 50  # emcee: trust the autocorrelation time only for chains longer than 50 τ
+
+
+@dataclass
+class Run:
+    """What one emcee run produced: draws in sensor units, and the sampler's diagnostics."""
+
+    phis: np.ndarray  # (walkers, draws, p + 1), normalised coordinates
+    lp: np.ndarray  # (walkers, draws)
+    tau: np.ndarray  # per whitened coordinate, steps
+    walkers: int
+    steps: int
+    burn: int
+    thin: int
+    acceptance: float
+    moves: str
+    mode: np.ndarray | None = None  # the posterior mode the walkers started from
+    kept_steps: int = 0  # steps after adaptation: the chain whose autocorrelation time is measured
+
+
+def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress) -> Run:
+    """emcee from the Laplace approximation ``N(phi, cov)`` at the mode ``phi``, in two stages.
+
+    ``log_prob_half(z, mean, chol)`` is the (jitted, vmapped) log posterior of half the ensemble at
+    whitened positions ``z`` (``phi = mean + chol z``). The first fifth of the steps (at least 50) is
+    adaptation: it starts in coordinates whitened by ``cov``, then the coordinates are whitened again
+    by the covariance of its second half (a curved posterior, as under partial coverage, is wider
+    than its Laplace approximation). The rest is the chain that is kept, less a burn-in of two
+    autocorrelation times, thinned by half the shortest one. Shared by
+    :class:`~bayescal.posterior.problem.Problem` and the joint
+    accelerometer + magnetometer posterior (:mod:`bayescal.pair.posterior`).
+    """
+    import emcee  # heavy: imported when a chain is run
+
+    ndim = len(phi)
+    walkers = _walkers(walkers, ndim)
+    half = walkers // 2
+    rng = np.random.default_rng(seed)
+    state = np.random.RandomState(seed).get_state()
+    adapt = min(max(50, steps // 5), steps // 2)
+    main = steps - adapt
+
+    mean, chol = np.asarray(phi, dtype=float), np.linalg.cholesky(0.5 * (cov + cov.T))
+    positions = mean + rng.normal(size=(walkers, ndim)) @ chol.T
+    accepted = 0.0
+    for stage, length in (("adapt", adapt), ("main", main)):
+        mean_j, chol_j = jnp.asarray(mean), jnp.asarray(chol)
+
+        def log_prob(z, mean_j=mean_j, chol_j=chol_j):
+            # always half the ensemble per call (what emcee's red-blue moves pass): one compiled shape
+            out = [np.asarray(log_prob_half(jnp.asarray(z[i:i + half]), mean_j, chol_j))
+                   for i in range(0, len(z), half)]
+            return np.concatenate(out)
+
+        sampler = emcee.EnsembleSampler(walkers, ndim, log_prob, vectorize=True, moves=make_moves(emcee, MOVES))
+        sampler.random_state = state
+        z0 = np.linalg.solve(chol, (positions - mean).T).T
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # -inf proposals outside the prior's domain
+            sampler.run_mcmc(z0, length, progress=bool(progress))
+        state = sampler.random_state
+        chain = mean + sampler.get_chain() @ chol.T  # (steps, walkers, ndim)
+        positions = chain[-1]
+        accepted += float(np.sum(sampler.acceptance_fraction)) * length
+        if stage == "adapt":
+            tail = chain[length // 2:].reshape(-1, ndim)
+            sample_cov = np.cov(tail, rowvar=False)
+            mix = 0.9 * sample_cov + 0.1 * cov  # keep the Laplace shape where the pilot saw little
+            try:
+                chol = np.linalg.cholesky(0.5 * (mix + mix.T))
+                mean = tail.mean(axis=0)
+            except np.linalg.LinAlgError:
+                pass
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a constant coordinate: 0/0, taken as "main" below
+        tau = np.asarray(sampler.get_autocorr_time(tol=0, quiet=True), dtype=float)
+    tau = np.where(np.isfinite(tau), tau, main)
+    burn = min(int(math.ceil(2 * tau.max())), main // 2)
+    thin = max(1, int(0.5 * tau.min()))
+    z = sampler.get_chain(discard=burn, thin=thin)  # (draws, walkers, ndim)
+    lp = sampler.get_log_prob(discard=burn, thin=thin)
+    phis = mean + z @ chol.T
+    return Run(np.swapaxes(phis, 0, 1), np.swapaxes(lp, 0, 1), tau, walkers, steps, adapt + burn, thin,
+               accepted / (walkers * steps), describe_moves(MOVES), np.asarray(phi), main)
+
+
+# Moves, in whitened coordinates where the posterior is close to N(0, I): an independence proposal from a
+# Student-t centred on the Laplace approximation (near-independent draws when the approximation is good),
+# mixed with differential-evolution moves, which follow the ensemble when it is not (partial coverage).
+MOVES = (("independence", 0.7), ("de", 0.3))
+INDEPENDENCE_DF = 5.0
+
+
+def make_moves(emcee, spec):
+    """emcee moves with weights from ``spec`` (pairs like :data:`MOVES`: ``independence``, ``de``, ``de-snooker``,
+    ``stretch``)."""
+    out = []
+    for name, weight in spec:
+        if name == "independence":
+            out.append((emcee.moves.MHMove(_t_independence_proposal), weight))
+        elif name == "de":
+            out.append((emcee.moves.DEMove(), weight))
+        elif name == "de-snooker":
+            out.append((emcee.moves.DESnookerMove(), weight))
+        elif name == "stretch":
+            out.append((emcee.moves.StretchMove(), weight))
+        else:
+            raise ValueError(f"unknown move {name!r}")
+    return out
+
+
+def describe_moves(spec) -> str:
+    """``spec`` in words, for ``posterior["moves"]``."""
+    return " + ".join(f"{name} {weight:g}" for name, weight in spec) + " (whitened coordinates)"
+
+
+def _t_independence_proposal(coords, random):
+    """Independent multivariate-t draws (``INDEPENDENCE_DF``) and the MH log proposal ratio ``ln q(x) − ln q(x')``."""
+    k, d = coords.shape
+    nu = INDEPENDENCE_DF
+    z = random.randn(k, d) / np.sqrt(random.chisquare(nu, size=(k, 1)) / nu)
+
+    def logq(x):
+        return -0.5 * (nu + d) * np.log1p(np.sum(x * x, axis=1) / nu)
+
+    return z, logq(coords) - logq(z)
+
+
+def newton(fun, phi, max_iter):
+    """Damped Newton (Levenberg-style, on the diagonal of the Hessian) minimising ``fun`` from ``phi``.
+
+    ``fun(phi)`` returns ``(value, gradient, Hessian)``; returns ``(phi, value)`` at the end, value
+    ``inf`` when ``fun`` is not finite at the start.
+    """
+    f, g, h = fun(phi)
+    if not np.isfinite(f):
+        return phi, np.inf
+    lam = 1e-3
+    for _ in range(max_iter):
+        d = np.abs(np.diag(h)) + 1e-12
+        try:
+            step = -np.linalg.solve(h + lam * np.diag(d), g)
+        except np.linalg.LinAlgError:
+            lam *= 10
+            continue
+        f_new, g_new, h_new = fun(phi + step)
+        if np.isfinite(f_new) and f_new <= f:
+            small = abs(f - f_new) < 1e-12 * (1 + abs(f)) and np.max(np.abs(step)) < 1e-9
+            phi, f, g, h = phi + step, f_new, g_new, h_new
+            lam = max(lam / 3, 1e-12)
+            if small or np.max(np.abs(step)) < 1e-12:
+                break
+        else:
+            lam *= 4
+            if lam > 1e12:
+                break
+    return phi, f
+
+
+def padded_size(n: int) -> int:
+    """``n`` rounded up to 2^k or 1.5·2^k (at least 64): one compiled program serves many session sizes."""
+    size = 64
+    while size < n:
+        size = size * 3 // 2 if (size & (size - 1)) == 0 else size * 4 // 3
+    return size
+
+
+def laplace_covariance(h) -> np.ndarray:
+    """The inverse of the Hessian ``h`` of the negative log posterior at the mode (symmetrised), its eigenvalues
+    floored at 1e-12 of the largest (or of 1): finite even where the data leave directions undetermined."""
+    h = 0.5 * (h + h.T)
+    w, v = np.linalg.eigh(h)
+    floor = max(w.max(), 1.0) * 1e-12
+    w = np.where(w > floor, w, floor)
+    return (v / w) @ v.T
+
+
+def steps_needed(run) -> int:
+    """``--samples`` for a kept chain of 50 autocorrelation times (emcee's rule), adaptation included."""
+    kept = TAU_FACTOR * float(np.max(run.tau))
+    return int(math.ceil(max(kept + 50, 1.25 * kept)))
+
+
+def _walkers(walkers, ndim):
+    """The walker count: default ``max(16, 2 ndim + 4)``, at least ``2 ndim + 2``, rounded up to even."""
+    if walkers is None:
+        walkers = max(16, 2 * ndim + 4)
+    walkers = check_int(walkers, "walkers", 2 * ndim + 2)
+    return walkers + (walkers % 2)
+
+
+def check_int(value, name, minimum):
+    """``value`` as an int, or :class:`~bayescal.errors.InputError` naming the option ``--name``: a whole number
+    (not a bool) of at least ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise InputError(f"--{name} must be a whole number, not {value!r}")
+    if value < minimum:
+        raise InputError(f"--{name} must be at least {minimum}, not {value}")
+    return int(value)
+
+
+def sampling_options(samples, dependence, progress):
+    """``(samples, progress)`` checked: ``samples`` a whole number of at least 20 steps, ``dependence``
+    ``"auto"`` or ``"iid"``; ``progress`` None becomes whether stdout is a terminal."""
+    samples = check_int(samples, "samples", 20)
+    if dependence not in ("auto", "iid"):
+        raise ValueError(f"dependence must be 'auto' or 'iid', not {dependence!r}")
+    if progress is None:
+        progress = bool(getattr(sys.stdout, "isatty", lambda: False)())
+    return samples, progress
