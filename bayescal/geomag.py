@@ -184,3 +184,20 @@ def normal_gravity(lat_deg: float, h_m: float = 0.0) -> float:
     g0 = WGS84_GE * (1.0 + WGS84_K * s2) / math.sqrt(1.0 - WGS84_E2 * s2)
     a = WGS84_A
     return g0 * (1.0 - 2.0 / a * (1.0 + WGS84_F + WGS84_M - 2.0 * WGS84_F * s2) * h_m + 3.0 / a**2 * h_m**2)
+
+
+def references(location: dict | None) -> dict | None:
+    """``{"location", "model", "gravity_m_s2"}`` for ``location = {lat, lon, alt_m, date}``, or None."""
+    if not location:
+        return None
+    missing = [k for k in ("lat", "lon") if location.get(k) is None]
+    if missing:
+        raise InputError(f"a location needs --lat and --lon (missing {' and '.join('--' + k for k in missing)})")
+    alt = float(location.get("alt_m") or 0.0)
+    wmm = magnetic_field(location["lat"], location["lon"], alt, location.get("date"))
+    return {
+        "location": {"lat": float(location["lat"]), "lon": float(location["lon"]), "alt_m": alt,
+                     "date": None if location.get("date") is None else str(location.get("date"))},
+        "model": wmm,
+        "gravity_m_s2": normal_gravity(float(location["lat"]), alt),
+    }

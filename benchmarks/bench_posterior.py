@@ -37,30 +37,30 @@ def sds(post) -> np.ndarray:
 
 def emcee_run(prob, phi, steps, moves, seed=0):
     """Time ``run_emcee`` alone and summarise with ArviZ; returns (seconds, min ess, post, tau)."""
-    from bayescal.posterior import core as P
+    from bayescal.posterior import sampler, summary
 
-    saved = P.MOVES
-    P.MOVES = moves
+    saved = sampler.MOVES
+    sampler.MOVES = moves
     try:
         t = time.perf_counter()
         run = prob.run_emcee(phi, steps, None, seed, False)
         seconds = time.perf_counter() - t
     finally:
-        P.MOVES = saved
-    idata = P.to_datatree(prob, run)
-    post = P.summarise(idata, prob, run, {"weight": 1.0})
+        sampler.MOVES = saved
+    idata = summary.to_datatree(prob, run)
+    post = summary.summarise(idata, prob, run, {"weight": 1.0})
     return seconds, min_ess(post), post, float(np.max(run.tau))
 
 
 def laplace_run(prob, cal, draws=20000, seed=0):
     """Mode + Laplace covariance + independent draws: seconds and the draws' sd per parameter."""
-    from bayescal.posterior import core as P
+    from bayescal.posterior import summary
 
     t = time.perf_counter()
     phi = prob.find_mode(prob.starts(cal.theta))
     cov = prob.laplace(phi)
     z = np.random.default_rng(seed).multivariate_normal(phi, cov, draws)
-    d = P.derived_batch(prob.theta_of(z), prob.gauge)
+    d = summary.derived_batch(prob.theta_of(z), prob.gauge)
     d["sigma"] = prob.sigma_of(z)
     seconds = time.perf_counter() - t
     sd = np.array([np.std(d[k], axis=0)[idx] for k, idx in FREE])
@@ -82,17 +82,17 @@ def cli_wall(n, samples) -> float:
 
 def run(n=2000, steps=3000, cli_samples=5000, cli=True) -> dict:
     import bayescal
-    from bayescal.posterior import core as P, priors
+    from bayescal.posterior import priors, problem, sampler
     from bayescal.sim.sensor import simulate
 
     s = simulate("accel", n=n, noise=0.01, seed=0)
     cal = bayescal.fit(s.readings, sensor="accel")
     pr = priors.resolve(priors.prior_for("accel"), s.readings, 1.0)
-    prob = P.Problem.build(s.readings, 1.0, cal.model, pr, "gaussian")
+    prob = problem.Problem.build(s.readings, 1.0, cal.model, pr, "gaussian")
     phi = prob.find_mode(prob.starts(cal.theta))
     out = {"n": n, "steps": steps, "load": os.getloadavg(), "rows": []}
     reference = None
-    for label, moves in (("emcee, independence (Laplace t) 0.7 + DE 0.3 [default]", P.MOVES),
+    for label, moves in (("emcee, independence (Laplace t) 0.7 + DE 0.3 [default]", sampler.MOVES),
                          ("emcee, DE 0.8 + DE snooker 0.2", (("de", 0.8), ("de-snooker", 0.2))),
                          ("emcee, stretch (emcee's default move)", (("stretch", 1.0),))):
         emcee_run(prob, phi, 100, moves)  # warm-up: compile

@@ -2,7 +2,7 @@
 
 From the accuracy runs (no extra fits): bayescal's Laplace intervals ``estimate ± 1.645·se`` on
 every run, and the posterior's own 90 % intervals on the runs where the posterior was sampled
-(when :mod:`bayescal.posterior.core` exists). A parameter bayescal called undetermined has an
+(when :mod:`bayescal.posterior.sample` exists). A parameter bayescal called undetermined has an
 infinite standard error: its interval covers trivially, so those are counted apart
 (``undetermined %``) and left out of the coverage. So are the parameters the fit reports as held
 by the prior (the prior's share of their precision above ½, ``quality["held_by_prior"]``): their
@@ -91,7 +91,7 @@ def markdown(result: dict) -> str:
     for label, per_cell in (("bayescal fit (estimate ± 1.645 se)", result["laplace"]),
                             ("posterior 90 % intervals", result["posterior"])):
         if not per_cell:
-            parts += ["", f"**{label}**: not run (no `bayescal.posterior.core` yet)." if "posterior" in label else ""]
+            parts += ["", f"**{label}**: not run (no `bayescal.posterior.sample` yet)." if "posterior" in label else ""]
             continue
         rows = []
         for cov in ("full", "band", "cap"):

@@ -5,7 +5,7 @@
 - ``ls``: bayescal's default point fit, :func:`bayescal.fit` (the geometric-residual posterior mode,
   PSIS-checked Laplace errors; key ``ls`` kept so older ``results.json`` files still merge);
 - ``posterior``: the posterior mean, ``bayescal.fit(..., samples=N)`` — only when
-  :mod:`bayescal.posterior.core` exists;
+  :mod:`bayescal.posterior.sample` exists;
 - ``mag_cal`` and ``ctef``: PyPI peers, in their own venv (:mod:`benchmarks.peers`).
 """
 
@@ -40,7 +40,7 @@ class Estimate:
 
 
 def posterior_available() -> bool:
-    return importlib.util.find_spec("bayescal.posterior.core") is not None
+    return importlib.util.find_spec("bayescal.posterior.sample") is not None
 
 
 def names(peers: bool = True) -> list[str]:
@@ -112,7 +112,7 @@ def fit_posterior(bayescal, r, sensor, field, samples):
 
 def posterior_mean(cal) -> tuple[np.ndarray, np.ndarray]:
     """``(offset, matrix)`` of the posterior mean, ``cal.extra["posterior"][key]["mean"]``
-    (:mod:`bayescal.posterior.core`; the calibration's own values stay the least-squares ones)."""
+    (:mod:`bayescal.posterior.sample`; the calibration's own values stay the least-squares ones)."""
     post = cal.extra["posterior"]
     return np.asarray(post["offset"]["mean"], dtype=float), np.asarray(post["matrix"]["mean"], dtype=float)
 

@@ -12,7 +12,7 @@
 3. **End to end**: ``bayescal fit FILE`` on a 10 000-row file, second and later runs (JAX's
    persistent compilation cache warm), against ``python -c "import jax, optimistix"``.
 4. **Import and first call** (trace + compile) costs, in fresh processes.
-5. **Sampler** effective samples per second, when :mod:`bayescal.posterior.core` exists.
+5. **Sampler** effective samples per second, when :mod:`bayescal.posterior.sample` exists.
 """
 
 from __future__ import annotations
@@ -385,7 +385,7 @@ def markdown(result: dict) -> str:
         parts += ["", f"**Sampler**: {sp['samples']} samples in {sp['seconds']:.2f} s; min ESS "
                       f"{fmt(sp['min_ess'])}, **{fmt(sp['ess_per_s'])} effective samples / s**."]
     else:
-        parts += ["", "**Sampler**: not measured (no `bayescal.posterior.core` yet)."]
+        parts += ["", "**Sampler**: not measured (no `bayescal.posterior.sample` yet)."]
     return "\n".join(parts)
 
 

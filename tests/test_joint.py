@@ -11,7 +11,8 @@ from bayescal.pair.align import MAX_DIP_SD_DEG, MAX_SD_DEG, heading, heading_err
 from bayescal.calibration import Calibration
 from bayescal.cli.main import main
 from bayescal.errors import InputError
-from bayescal.pair.joint import accel_of, alignment_of, fit_pair, is_pair, select_static
+from bayescal.pair.joint import accel_of, alignment_of, fit_pair, is_pair
+from bayescal.readings.static import select_static
 from bayescal.fitting.ols import paper_ols
 from bayescal.sim.pair import simulate_pair
 

@@ -14,7 +14,8 @@ import pytest
 
 import bayescal
 from bayescal import model as _model
-from bayescal.posterior import core as posterior, priors
+from bayescal.posterior import checks, priors, summary
+from bayescal.posterior.sample import sample
 from bayescal.cli.main import main
 from bayescal.errors import InputError
 from bayescal.readings.formats import read_readings
@@ -93,7 +94,7 @@ def test_degree3_harmonics_orthonormal_and_orthogonal_to_the_ellipsoid():
     z = 1 - 2 * k / len(k)
     phi = math.pi * (1 + 5 ** 0.5) * k
     u = np.column_stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z])
-    y3 = posterior.harmonics3(u)
+    y3 = checks.harmonics3(u)
     np.testing.assert_allclose(y3.T @ y3 / len(u), np.eye(7), atol=2e-3)
     low = np.column_stack([np.ones(len(u)), u, u[:, [0]] * u, u[:, [1]] * u[:, 1:], u[:, [2]] ** 2])
     assert np.max(np.abs(low.T @ y3 / len(u))) < 2e-3
@@ -102,14 +103,14 @@ def test_degree3_harmonics_orthonormal_and_orthogonal_to_the_ellipsoid():
 def test_model_checks_stay_quiet_on_iid_data_and_fire_on_correlated_data():
     s = simulate("accel", n=2000, seed=11)
     e = np.random.default_rng(0).normal(size=2000)
-    assert posterior.ljung_box(e, 10)[1] > 0.01
+    assert checks.ljung_box(e, 10)[1] > 0.01
     smooth = np.convolve(e, np.ones(25) / 5, mode="same")  # correlated over ~25 rows
-    assert posterior.ljung_box(smooth, 10)[1] < 1e-10
-    basis = posterior.harmonics3(s.directions)
-    s2, lr = posterior.discrepancy_ml(0.01 * e, basis)
-    assert lr < posterior.LR_CRIT
-    s2, lr = posterior.discrepancy_ml(0.01 * e + 0.004 * basis[:, 2], basis)  # a degree-3 misfit
-    assert lr > posterior.LR_CRIT and 1e-3 < math.sqrt(s2) < 1e-2
+    assert checks.ljung_box(smooth, 10)[1] < 1e-10
+    basis = checks.harmonics3(s.directions)
+    s2, lr = checks.discrepancy_ml(0.01 * e, basis)
+    assert lr < checks.LR_CRIT
+    s2, lr = checks.discrepancy_ml(0.01 * e + 0.004 * basis[:, 2], basis)  # a degree-3 misfit
+    assert lr > checks.LR_CRIT and 1e-3 < math.sqrt(s2) < 1e-2
 
 
 # ---------------------------------------------------------------------------
@@ -126,7 +127,7 @@ def test_posterior_agrees_with_least_squares_and_laplace(full_accel):
     s, cal = full_accel
     post = cal.extra["posterior"]
     assert post["converged"] and post["likelihood"]["weight"] == 1.0 and post["likelihood"]["discrepancy_sd"] == 0
-    for key, idx, label in posterior.parameter_names(cal.model):
+    for key, idx, label in summary.parameter_names(cal.model):
         mean, sd = post[key]["mean"][idx], post[key]["sd"][idx]
         ls, laplace = np.asarray(getattr(cal, key))[idx], cal.uncertainty[key][idx]
         assert abs(mean - ls) < sd, label  # posterior mean within one posterior sd of least squares
@@ -169,7 +170,7 @@ def test_posterior_output_layout(full_accel, tmp_path):
 
 def test_sampling_again_replaces_the_report_lines(full_accel):
     s, cal = full_accel
-    posterior.sample(cal, s.readings, samples=200, compare=False, progress=False)
+    sample(cal, s.readings, samples=200, compare=False, progress=False)
     lines = cal.extra["_report_lines"]
     assert sum("posterior: emcee" in line for line in lines) == 1
     assert sum("noise sigma" in line for line in lines) == 1 and "24 walkers x 200 steps" in "".join(lines)

@@ -29,7 +29,7 @@ def register(sub) -> None:
     from bayescal.cli.pair import add_fit_arguments
 
     add_fit_arguments(p)  # --lat/--lon/--alt/--date, --static, --accel-model/--mag-model (issue 5)
-    from bayescal.posterior.core import add_arguments as add_posterior_arguments
+    from bayescal.cli.posterior_options import add_arguments as add_posterior_arguments
 
     add_posterior_arguments(p)  # --samples, --walkers, --robust, --prior, --chain, --seed, --quiet (issue 3)
     p.set_defaults(func=run_fit)
@@ -82,7 +82,7 @@ def run_fit(args) -> int:
     for out in (args.out, getattr(args, "plot", None)):  # fail before the fit, not after it
         if out:
             check_output(out, inputs=[args.file])
-    from bayescal.posterior.core import options_from_args
+    from bayescal.cli.posterior_options import options_from_args
 
     posterior_options = options_from_args(args)  # checks --prior and --chain before the fit
     if args.sensor == "both":

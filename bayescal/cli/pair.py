@@ -52,6 +52,7 @@ def location_of(args) -> dict | None:
 
 def _check_static(args):
     from bayescal.errors import InputError
+    from bayescal.vocabulary import STATIC_MODES
 
     mode = getattr(args, "static", "auto") or "auto"
     if mode not in STATIC_MODES:
@@ -66,7 +67,8 @@ def prepare_single(args, readings, data, sensor):
     to one pose per static interval; a location sets the field (normal gravity
     in m/s² or the model's µT) unless ``--field`` is given.
     """
-    from bayescal.pair.joint import drop_saturated, original_intervals, references, select_static, pose_means
+    from bayescal.geomag import references
+    from bayescal.readings.static import drop_saturated, original_intervals, pose_means, select_static
 
     extra = {}
     field, unit = args.field, None

@@ -3,7 +3,7 @@
 ``d_i = (|A(r_i − b)| − 1) / |Aᵀ ĉ_i|`` (normalised coordinates, ĉ_i the unit calibrated
 vector) is, to first order, the distance of the raw reading ``r_i`` from the ellipsoid
 ``|A(r − b)| = 1``: noise in the raw readings, as the posterior's likelihood
-(:func:`bayescal.posterior.core.distances`) scores it. The radial residual ``|A(r − b)| − 1``
+(:func:`bayescal.posterior.likelihood.distances`) scores it. The radial residual ``|A(r − b)| − 1``
 weighs each reading by ``|Aᵀĉ|``, which differs along the ellipsoid; under partial coverage
 that pulls the fit towards a smaller, flatter ellipsoid (on a 72° cap it moves b_z from 2.2 to
 2.06 field units when started at the truth).
@@ -21,16 +21,14 @@ from __future__ import annotations
 
 from functools import partial
 
-import jax
-import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
 
 from bayescal import model
 from bayescal.fitting.nlls import ATOL, MAX_STEPS, RTOL
+from bayescal.runtime import jax, jnp
 
-jax.config.update("jax_enable_x64", True)
 
 
 def distances_and_jacobian(theta, readings, gauge: str):

@@ -39,7 +39,7 @@ from __future__ import annotations
 import numpy as np
 
 from bayescal import model as _model
-from bayescal.fitting import nlls
+from bayescal.runtime import jax, jnp
 
 _KERNELS: dict = {}
 
@@ -49,8 +49,6 @@ def _kernels():
     if _KERNELS:
         return _KERNELS
 
-    import jax
-    import jax.numpy as jnp
 
     def raw_at(theta_hat, field, dip, psi, gauge):
         """``r(ψ) = b̂ + Â⁻¹ h(ψ)`` for every ψ (H×3)."""

@@ -15,15 +15,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import partial
 
-import jax
-import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
 
 from bayescal import model
-
-jax.config.update("jax_enable_x64", True)
+from bayescal.runtime import jax, jnp
 
 RTOL = 1e-10
 # LM stops when |Δθ'_j| < ATOL + RTOL·|θ'_j| (and likewise for each residual). Normalised offsets and

@@ -8,7 +8,7 @@
    the prior's standardised coordinates at the noise σ of the start, then once more at the σ of
    that solution (:func:`bayescal.fitting.geometric.solve_map`). The start whose result has the highest
    posterior density is kept.
-3. **The exact mode.** Damped Newton steps on the log posterior of :mod:`bayescal.posterior.core` (σ
+3. **The exact mode.** Damped Newton steps on the log posterior of :mod:`bayescal.posterior.likelihood` (σ
    free, the prior's log-Jacobian included) from there: the same density ``fit --samples``
    samples, so the two agree by construction, and under partial coverage the prior holds the
    directions the data leave weak instead of letting the fit run off.
@@ -37,6 +37,7 @@ from dataclasses import dataclass, field as dc_field
 import numpy as np
 from bayescal.errors import NotConverged
 from bayescal.fitting import geometric, ols
+from bayescal.runtime import jnp
 
 PARETO_K_MAX = 0.7  # PSIS: above this the importance weights (and the Laplace approximation) are not reliable
 PSIS_DRAWS = 1000
@@ -70,12 +71,10 @@ class MapFit:
 
 def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0) -> MapFit:
     """The MAP point fit of cleaned readings ``r`` (see the module docstring)."""
-    import jax.numpy as jnp
-
-    from bayescal.posterior import core as posterior, priors as _priors
+    from bayescal.posterior import likelihood, priors as _priors, problem, summary
 
     pr = _priors.resolve(_priors.prior_for(sensor, prior), r, field)
-    prob = posterior.Problem.build(r, field, gauge, pr, "gaussian")
+    prob = problem.Problem.build(r, field, gauge, pr, "gaussian")
     norm, a = prob.norm, prob.args
     prior_arr = geometric.prior_arrays(_priors.params(pr))
     rn, mask = a["r"], a["mask"]
@@ -85,7 +84,7 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
         steps = 0
         ok = False
         for _ in range(2):  # σ of the start, then σ of the solution
-            d = np.asarray(posterior.distances(th_n, rn, gauge, jnp) * mask)
+            d = np.asarray(likelihood.distances(th_n, rn, gauge, jnp) * mask)
             sigma = float(np.sqrt(np.sum(d * d) / max(prob.n, 1)))
             if not math.isfinite(sigma) or sigma <= 0:
                 break
@@ -95,7 +94,7 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
         if not np.all(np.isfinite(th)):
             tried[name] = {"converged": False, "cost": None, "steps": steps}
             continue
-        d = np.asarray(posterior.distances(jnp.asarray(th), rn, gauge, jnp) * mask)
+        d = np.asarray(likelihood.distances(jnp.asarray(th), rn, gauge, jnp) * mask)
         sigma_n = max(float(np.sqrt(np.sum(d * d) / prob.n)), 1e-12)
         candidates.append((np.concatenate([th, [math.log(sigma_n)]]), name, steps, bool(ok)))  # (θ', log σ')
     candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
@@ -134,8 +133,8 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
             cov = np.cov(draws, rowvar=False)
             escalated = {"sampler": "emcee", "steps": run.steps, "walkers": run.walkers,
                          "draws": int(len(draws)), "autocorr_time": float(np.max(run.tau))}
-    share = posterior.prior_share(prob, phi) if converged else {}
-    held = [label for key, idx, label in posterior.parameter_names(gauge) if share and share[key][idx] > PRIOR_HELD]
+    share = summary.prior_share(prob, phi) if converged else {}
+    held = [label for key, idx, label in summary.parameter_names(gauge) if share and share[key][idx] > PRIOR_HELD]
     return MapFit(theta=theta, cov=cov, sigma=sigma, converged=converged, steps=steps, start=start, starts=tried,
                   checks=checks, pareto_k=pareto_k, escalated=escalated, prior=pr.to_json(),
                   prior_share={k: np.asarray(v) for k, v in share.items() if k in ("offset", "scale", "misalignment")},

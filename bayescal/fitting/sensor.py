@@ -7,13 +7,14 @@ import numpy as np
 from bayescal import model as _model
 from bayescal.calibration import Calibration
 from bayescal.errors import CannotCalibrate, InputError, NotConverged
-from bayescal.readings.clean import check_readings, clean, FIT_MAX_ROWS
+from bayescal.readings.clean import FIT_MAX_ROWS, clean
 from bayescal.vocabulary import DEFAULT_MODEL, FIELD_UNITS, INT16_RAILS, SENSORS
 from bayescal.fitting import nlls, ols, quality, verdict as _verdict
 from bayescal.fitting.heading_bound import heading_error_deg, heading_error_from_draws
 from bayescal.fitting.pointfit import fit_map, PARETO_K_MAX
 from bayescal.fitting.verdict import ellipsoid_structure, STILL_MAX
 from bayescal.readings.motioncal_metrics import metrics
+from bayescal.runtime import jax, jnp
 
 RESIDUALS = ("geometric", "radial")
 
@@ -43,7 +44,7 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
     :class:`~bayescal.errors.CannotCalibrate`. ``source`` names the data in error messages. With
     ``raise_on_failure`` a fit that did not converge raises :class:`~bayescal.errors.NotConverged`.
 
-    ``samples=N`` also samples the posterior (see :mod:`bayescal.posterior.core`); further keyword
+    ``samples=N`` also samples the posterior (see :mod:`bayescal.posterior.sample`); further keyword
     arguments go to it.
 
     Before the fit, :func:`bayescal.readings.clean.clean` drops readings at the ADC
@@ -87,7 +88,7 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
         cal.extra["_report_lines"] = cal.extra.get("_report_lines", []) + [
             "", "  posterior: not sampled (the point fit did not converge)"]
     elif samples:
-        from bayescal.posterior.core import sample
+        from bayescal.posterior.sample import sample
 
         sample(cal, r, samples=samples, prior=prior, seed=seed, **posterior_options)
         add_verdict(cal, r, dip_deg=dip_deg)
@@ -113,7 +114,7 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
     theta = m.theta
     values = {k: np.asarray(v) for k, v in _model.derived(theta, gauge, np).items()}
     if m.draws is not None:  # the Laplace approximation failed its check: sds from the short emcee run
-        from bayescal.posterior.core import derived_batch
+        from bayescal.posterior.summary import derived_batch
 
         dd = derived_batch(m.draws, gauge)
         unc = {k: np.std(dd[k], axis=0) for k in ("offset", "scale", "misalignment", "matrix")}
@@ -242,9 +243,6 @@ def derived_uncertainty(theta, cov, gauge: str) -> dict:
     Entries fixed by the gauge get 0; entries that depend on a parameter with
     infinite variance get inf.
     """
-    import jax
-    import jax.numpy as jnp
-
 
     g = np.asarray(jax.jacfwd(lambda t: _model.derived_flat(t, gauge, jnp))(jnp.asarray(theta)))
     return uncertainty_from_jacobian(g, cov, gauge)

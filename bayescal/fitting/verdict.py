@@ -97,7 +97,7 @@ def predicted_field_error(theta, cov, gauge: str, field: float = 1.0, draws=None
     raw = theta[:3] + field * _SPHERE @ np.linalg.inv(a).T
     if draws is not None:
         t = np.asarray(draws, dtype=float)
-        from bayescal.posterior.core import derived_batch
+        from bayescal.posterior.summary import derived_batch
 
         mats = derived_batch(t, gauge)["matrix"]
         c = np.einsum("kij,knj->kni", mats, raw[None, :, :] - t[:, None, :3])

@@ -44,12 +44,10 @@ from __future__ import annotations
 from functools import lru_cache
 from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 
-from bayescal.fitting import nlls  # noqa: F401  (float64 on)
 from bayescal.fitting.nlls import ATOL, POLISH_MAX_STEP, POLISH_STEPS, RTOL
 from bayescal import model
+from bayescal.runtime import jax, jnp
 
 HIGH_CUTOFF, LOW_CUTOFF = 0.99, 0.01  # ClassicalTrustRegion's defaults
 HIGH_CONSTANT, LOW_CONSTANT = 3.5, 0.25

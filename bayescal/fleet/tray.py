@@ -77,6 +77,7 @@ from bayescal.fleet.limits import as_limits
 from bayescal.readings.clean import clean
 from bayescal.readings.formats import read_readings, Readings
 from bayescal.runtime import enable_compilation_cache
+from bayescal.runtime import jax, jnp
 
 FIRST_PASS_STEPS = 32  # LM steps every solve gets before the stragglers are split off (see step 3)
 ROUNDS = (8, 16)  # after these many steps the solves still running are re-batched (see step 3)
@@ -373,8 +374,6 @@ def _solve(jobs, batch_size: int, polish: bool = True) -> list:
 def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
     """:mod:`bayescal.fleet.batch_lm` on every job, in rounds (see :func:`_solve`); unconverged ones come back
     with ``ok`` False, to be solved again."""
-    import jax.numpy as jnp
-
 
     out = [None] * len(jobs)
     groups: dict = {}
@@ -411,8 +410,6 @@ def _in_batches(items, batch_size: int, fn) -> list:
     so two threads keep two cores busy (1.8× on the 2-core machine; one thread dispatching
     asynchronously gained nothing). The first batch runs alone, so a new shape compiles once.
     """
-    import jax
-
     work = []
     for lo in range(0, len(items), batch_size):
         chunk = np.asarray(items[lo:lo + batch_size])
@@ -437,8 +434,6 @@ def _in_batches(items, batch_size: int, fn) -> list:
 
 def _polish_arrays(gauge, theta_n, readings, masks, batch_size):
     """``(theta_n, cost)`` after :func:`bayescal.fleet.batch_lm.polish`, in batches."""
-    import jax.numpy as jnp
-
 
     theta, cost = theta_n.copy(), np.empty(len(theta_n))
     for chunk, res in _in_batches(np.arange(len(theta_n)), batch_size, lambda take: batch_lm.polish(
@@ -508,25 +503,18 @@ def _padded_batch(n: int) -> int:
 
 @lru_cache(maxsize=None)
 def _solver_fn(gauge: str, max_steps: int):
-    import jax
-
 
     return jax.jit(jax.vmap(partial(nlls.solve_normalised, gauge=gauge, max_steps=max_steps)))
 
 
 @lru_cache(maxsize=None)
 def _jacobian_fn(gauge: str):
-    import jax
-
 
     return jax.jit(jax.vmap(partial(nlls.jacobian_normalised, gauge=gauge)))
 
 
 @lru_cache(maxsize=None)
 def _derived_jacobian_fn(gauge: str):
-    import jax
-    import jax.numpy as jnp
-
 
     return jax.jit(jax.vmap(jax.jacfwd(lambda t: _model.derived_flat(t, gauge, jnp))))
 
@@ -564,8 +552,6 @@ def _write_csv(records, path: Path) -> Path:
 
 
 def _write_parquet(records, path: Path) -> Path:
-    import tempfile
-
 
     try:
         import pyarrow as pa

@@ -64,7 +64,7 @@ from bayescal import model as _model
 from bayescal.calibration import Calibration
 from bayescal.fitting import nlls, quality
 from bayescal.fitting.sensor import derived_uncertainty, fit
-from bayescal.geomag import magnetic_field, normal_gravity
+from bayescal.geomag import references
 from bayescal.pair.align import (
     align,
     Alignment,
@@ -74,15 +74,17 @@ from bayescal.pair.align import (
     rotation_from_vector,
     rotation_from_vector_jax as expm,
 )
-from bayescal.readings.clean import FIT_MAX_ROWS, saturated
+from bayescal.readings.clean import FIT_MAX_ROWS
 from bayescal.readings.static import (
-    detect_static,
-    detect_static_rows,
     distinct_poses,
+    drop_saturated,
+    original_intervals,
+    pose_means,
     poses_from_intervals,
-    require_poses,
+    select_static,
 )
-from bayescal.vocabulary import INT16_RAILS, STATIC_MODES
+from bayescal.vocabulary import INT16_RAILS
+from bayescal.runtime import jax, jnp
 
 PAIR_MARK = "both"
 
@@ -147,94 +149,6 @@ def heading_of_calibration(cal, accel, mag, declination_deg=None) -> np.ndarray:
 
 
 # -- the fit -----------------------------------------------------------------------------------
-
-
-def references(location: dict | None) -> dict | None:
-    """``{"location", "model", "gravity_m_s2"}`` for ``location = {lat, lon, alt_m, date}``, or None."""
-    if not location:
-        return None
-
-    missing = [k for k in ("lat", "lon") if location.get(k) is None]
-    if missing:
-        raise InputError(f"a location needs --lat and --lon (missing {' and '.join('--' + k for k in missing)})")
-    alt = float(location.get("alt_m") or 0.0)
-    wmm = magnetic_field(location["lat"], location["lon"], alt, location.get("date"))
-    return {
-        "location": {"lat": float(location["lat"]), "lon": float(location["lon"]), "alt_m": alt,
-                     "date": None if location.get("date") is None else str(location.get("date"))},
-        "model": wmm,
-        "gravity_m_s2": normal_gravity(float(location["lat"]), alt),
-    }
-
-
-def select_static(accel, t, static: str = "auto", minimum: int = 9, source=None, **options):
-    """``(mode, intervals or None)``: ``None`` means every row is a pose.
-
-    Drop saturated rows first (:func:`drop_saturated`): a reading at an ADC rail
-    must not be averaged into a pose. Memory and time stay proportional to the
-    rows with small constants (:mod:`bayescal.readings.static` works block by block).
-    """
-
-    if static not in STATIC_MODES:
-        raise InputError(f"unknown --static {static!r}", hint=f"choose one of {', '.join(STATIC_MODES)}")
-    mode = static
-    if mode == "auto":
-        mode = "time" if t is not None else "all"
-    if mode == "all":
-        return mode, None
-    if mode == "time":
-        if t is None:
-            raise InputError("--static time needs a time column (t, time or timestamp)", path=source,
-                             hint="use --static rows to detect pauses by row index, or --static all")
-        intervals = detect_static(t, accel, **options)
-    else:
-        intervals = detect_static_rows(accel, **options)
-    sp = poses_from_intervals(accel, intervals)
-    require_poses(sp, minimum, path=source)
-    return mode, intervals
-
-
-def pose_means(x, intervals):
-    """The mean reading of each static pose ``intervals = [(start, stop), ...]``, as an (poses, 3) array."""
-    return np.array([x[a:b].mean(axis=0) for a, b in intervals]).reshape(-1, 3)
-
-
-def drop_saturated(arrays: dict, rails: dict, t=None, lines=None):
-    """Drop the rows where any sensor reads an ADC rail, before static poses are averaged.
-
-    ``arrays``: ``{"accel": (n, 3), "mag": (n, 3)}`` (paired rows; one sensor
-    is fine); ``rails``: the rail values of each sensor in its units
-    (:meth:`bayescal.readings.formats.Readings.rails`; ``None`` or ``()`` keeps them).
-    The mask is :func:`bayescal.readings.clean.saturated`, the rows ``clean`` itself
-    drops. Returns ``(arrays, t, lines, info, rows)`` with ``info[sensor] =
-    {"saturated_rows": k[, "saturated_first_line": line]}`` for each sensor
-    that had any, in the form of ``Calibration.quality``, and ``rows`` the
-    original index of each kept row (None when none was dropped).
-    """
-
-    n = len(next(iter(arrays.values())))
-    lines = None if lines is None or len(lines) != n else np.asarray(lines)
-    drop = np.zeros(n, dtype=bool)
-    info = {}
-    for name, x in arrays.items():
-        at = saturated(x, rails.get(name))
-        if at.any():
-            info[name] = {"saturated_rows": int(at.sum())}
-            if lines is not None:
-                info[name]["saturated_first_line"] = int(lines[np.argmax(at)])
-            drop |= at
-    if not drop.any():
-        return arrays, t, lines, info, None
-    keep = ~drop
-    return ({k: x[keep] for k, x in arrays.items()}, None if t is None else np.asarray(t)[keep],
-            None if lines is None else lines[keep], info, np.flatnonzero(keep))
-
-
-def original_intervals(intervals, rows):
-    """Intervals in kept rows ``[(a, b)]`` as rows of the file (``rows``: from :func:`drop_saturated`)."""
-    if rows is None:
-        return [(int(a), int(b)) for a, b in intervals]
-    return [(int(rows[a]), int(rows[b - 1]) + 1) for a, b in intervals]
 
 
 def _thin(n: int) -> slice:
@@ -386,8 +300,6 @@ def _joint(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m, solve: bool = True):
     """
     import dataclasses
 
-    import jax
-    import jax.numpy as jnp
 
 
     ga, gm = acc.model, magc.model
@@ -480,8 +392,6 @@ def _joint_functions(ga: str, gm: str):
     """Jitted ``solve(y0, args) -> (y, ok, steps)``, ``jacobian(y, args)``, the residual ``fn`` and ``expm``."""
     if (ga, gm) in _JOINT_CACHE:
         return _JOINT_CACHE[(ga, gm)]
-    import jax
-    import jax.numpy as jnp
     import optimistix as optx
 
 

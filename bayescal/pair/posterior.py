@@ -5,7 +5,7 @@ in place (``fit_pair(..., samples=N)`` calls it). The calibration's own values
 stay the least-squares ones; the posterior goes beside them:
 
 - ``cal.extra["posterior"]`` (written to the file): the sampler settings and
-  diagnostics (the keys of :func:`bayescal.posterior.core.sampler_summary`), the
+  diagnostics (the keys of :func:`bayescal.posterior.summary.sampler_summary`), the
   likelihood and priors actually used, and for each quantity ``mean``, ``sd``,
   ``hdi_low``, ``hdi_high`` (94 %), ``ess_bulk``, ``r_hat`` (arrays of the
   quantity's shape):
@@ -39,8 +39,8 @@ The joint least-squares problem of :mod:`bayescal.pair.joint` made a posterior o
 ``R = exp([δ]×) R_LS``), the dip ``I`` and **three noise scales**, sampled like
 the single sensor's ``log σ``:
 
-- each sensor: the likelihood of :mod:`bayescal.posterior.core` (the distance to the
-  ellipsoid, Gaussian or Student-t, with that module's model checks: the
+- each sensor: the likelihood of :mod:`bayescal.posterior.likelihood` (the distance to the
+  ellipsoid, Gaussian or Student-t, with the model checks of :mod:`bayescal.posterior.checks`: the
   degree-3 discrepancy term and the time-correlation weight, each applied only
   when the data fail it), its prior from :mod:`bayescal.posterior.priors` (accelerometer
   and magnetometer defaults, or ``prior``);
@@ -60,13 +60,13 @@ The walkers start at the joint least-squares optimum, moved to the posterior
 mode by damped Newton steps, and sample in coordinates whitened by the Laplace
 covariance of the joint posterior there (the joint least-squares covariance
 with the three noise scales added: the inverse Hessian of the log posterior).
-Everything after that is :func:`bayescal.posterior.core.run_ensemble`: the
+Everything after that is :func:`bayescal.posterior.sampler.run_ensemble`: the
 t-independence + differential-evolution moves, a fifth of the steps adapting,
 burn-in of two autocorrelation times, thinning by half of one, a chain shorter
 than 50 autocorrelation times reported with the ``--samples`` that would
 suffice. The walker count defaults to ``2 × 25 + 4 = 54`` (25 dimensions with
 the default gauges). The log posterior is jitted once per shape (readings and
-pairs padded as in :mod:`bayescal.posterior.core`), vmapped over half the ensemble,
+pairs padded as in :func:`bayescal.posterior.sampler.padded_size`), vmapped over half the ensemble,
 float64.
 
 Undetermined alignment
@@ -87,15 +87,23 @@ sit on that point, reporting sds of 1e-8 as if the data determined everything.
 from __future__ import annotations
 
 import math
-import sys
-import warnings
-from functools import partial
 
 import numpy as np
+from jax.scipy.special import gammaln
 
 from bayescal import model as _model
-from bayescal.pair.align import rotation_from_vector, rotation_vectors
 from bayescal.errors import InputError, NotConverged
+from bayescal.pair.align import (MAX_DIP_SD_DEG, alignment_undetermined, rotation_from_vector, rotation_from_vector_jax,
+                                 rotation_vectors)
+from bayescal.posterior import priors as _priors
+from bayescal.posterior.checks import ALPHA, BLOCKS, LJUNG_BOX_LAGS, batch_means_ratio, ljung_box
+from bayescal.posterior.likelihood import FunctionCache, density_functions, log_likelihood
+from bayescal.posterior.problem import Problem
+from bayescal.posterior.sampler import laplace_covariance, newton, padded_size, run_ensemble, sampling_options
+from bayescal.posterior.summary import (ESS_MIN, PRIOR_DOMINATED, RHAT_MAX, chain_line, convergence_warning,
+                                        datatree_of, derived_draws, describe_prior, parameter_names, prior_sd,
+                                        sampler_summary, save_chain, summary_stats)
+from bayescal.runtime import jnp
 
 COLLAPSE = 100.0  # a mode noise scale this many times below the least-squares one: degenerate (check_not_degenerate)
 ALIGN_PRIOR = "flat in the rotation correction delta (rotation vector about the least-squares R) and in the dip on (-90, 90) deg"
@@ -115,8 +123,6 @@ def pair_priors(prior=None):
     sensors, on top of each one's defaults); or one with ``accel`` and/or ``mag`` tables (each applied
     to its own sensor), e.g. ``[accel]\\nnominal_scale = 16384\\n[mag]\\ncoupling_sd = 0.2``.
     """
-    from bayescal.posterior import priors as _priors
-
     where = None
     if isinstance(prior, _priors.Prior):
         return prior, prior
@@ -152,8 +158,6 @@ def _split(phi, pa, pm):
 
 def _invariant(th_a, th_m, d, inc, a, ga, gm, xp):
     """``ĉ_a·(exp([δ]×) R₀ ĉ_m) + sin I`` on the (padded) pairs, times the mask."""
-    from bayescal.pair.align import rotation_from_vector_jax
-
     def unit(x):
         return x / xp.sqrt(xp.sum(x * x, axis=1, keepdims=True))
 
@@ -164,9 +168,6 @@ def _invariant(th_a, th_m, d, inc, a, ga, gm, xp):
 
 
 def _log_lik_invariant(e, log_s, a, kind):
-    import jax.numpy as jnp
-    from jax.scipy.special import gammaln
-
     n = a["qn"]
     s2 = jnp.exp(2 * log_s)
     if kind == "gaussian":
@@ -178,44 +179,20 @@ def _log_lik_invariant(e, log_s, a, kind):
 
 def _log_post(phi, a, ga, gm, kind, kind_i):
     """``log p(θ_a, θ_m, δ, I, log σ_a, log σ_m, log σ_i | data)`` (module docstring)."""
-    import jax.numpy as jnp
-
-    from bayescal.posterior import priors as _priors
-    from bayescal.posterior.core import _log_lik
-
     pa, pm = _model.n_params(ga), _model.n_params(gm)
     th_a, th_m, d, inc, ls_a, ls_m, ls_i = _split(phi, pa, pm)
     acc, mag = a["acc"], a["mag"]
     lp = (_priors.log_density(acc["shift"] + acc["diag"] * th_a, ga, acc["prior"])
           + _priors.log_density(mag["shift"] + mag["diag"] * th_m, gm, mag["prior"]))
-    ll = acc["w"] * _log_lik(th_a, ls_a, acc, ga, kind) + mag["w"] * _log_lik(th_m, ls_m, mag, gm, kind)
+    ll = acc["w"] * log_likelihood(th_a, ls_a, acc, ga, kind) + mag["w"] * log_likelihood(th_m, ls_m, mag, gm, kind)
     e = _invariant(th_a, th_m, d, inc, a, ga, gm, jnp)
     out = lp + ll + a["wi"] * _log_lik_invariant(e, ls_i, a, kind_i)
     out = jnp.where(jnp.abs(inc) < 0.5 * jnp.pi, out, -jnp.inf)  # flat prior on (-90°, 90°)
     return jnp.where(jnp.isfinite(out), out, -jnp.inf)
 
 
-_FUNCS: dict = {}
-
-
-def _fn(name):
-    if not _FUNCS:
-        from bayescal.posterior.core import _jax
-
-        jax = _jax()  # float64 on
-
-        @partial(jax.jit, static_argnames=("ga", "gm", "kind", "kind_i"))
-        def batch(z, mean, chol, a, ga, gm, kind, kind_i):
-            phis = mean[None, :] + z @ chol.T
-            return jax.vmap(lambda ph: _log_post(ph, a, ga, gm, kind, kind_i))(phis)
-
-        @partial(jax.jit, static_argnames=("ga", "gm", "kind", "kind_i"))
-        def vgh(phi, a, ga, gm, kind, kind_i):
-            f = lambda ph: -_log_post(ph, a, ga, gm, kind, kind_i)  # noqa: E731
-            return f(phi), jax.grad(f)(phi), jax.hessian(f)(phi)
-
-        _FUNCS.update({"batch": batch, "vgh": vgh})
-    return _FUNCS[name]
+# the jitted batch and value/gradient/Hessian of _log_post, settings (ga, gm, kind, kind_i), built on first use
+_fn = FunctionCache(lambda: dict(zip(("batch", "vgh"), density_functions(_log_post))))
 
 
 # ---------------------------------------------------------------------------
@@ -223,14 +200,9 @@ def _fn(name):
 # ---------------------------------------------------------------------------
 
 class PairProblem:
-    """Both sensors' :class:`bayescal.posterior.core.Problem` (data, prior, likelihood settings) and the pairs."""
+    """Both sensors' :class:`bayescal.posterior.problem.Problem` (data, prior, likelihood settings) and the pairs."""
 
     def __init__(self, cal, prior, kind):
-        import jax.numpy as jnp
-
-        from bayescal.posterior import priors as _priors
-        from bayescal.posterior.core import Problem, padded_size
-
         acc, al = cal.extra["_accel"], cal.extra["_alignment"]
         rows, pairs = cal.extra.get("_fit_rows"), cal.extra.get("_pairs")
         if rows is None or pairs is None:
@@ -282,13 +254,12 @@ class PairProblem:
         return a
 
     def neg_log_post(self, phi):
-        f, g, h = _fn("vgh")(phi, self._args(), self.ga, self.gm, self.kind, self.kind_i)
+        f, g, h = _fn("vgh")(phi, self._args(), (self.ga, self.gm, self.kind, self.kind_i))
         return float(f), np.asarray(g), np.asarray(h)
 
     def find_mode(self, phi0, max_iter: int = 200):
-        from bayescal.posterior.core import _newton
-
-        phi, f = _newton(self.neg_log_post, np.asarray(phi0, dtype=float), max_iter)
+        """Damped Newton (:func:`~bayescal.posterior.sampler.newton`) from ``phi0`` to the joint mode."""
+        phi, f = newton(self.neg_log_post, np.asarray(phi0, dtype=float), max_iter)
         if not np.isfinite(f):
             raise InputError("the joint posterior is not finite at the least-squares optimum",
                              hint="check the readings, or widen the prior (--prior)")
@@ -307,11 +278,8 @@ class PairProblem:
                                f"{self.n_pairs} pairs are fitted exactly); {hint}")
 
     def laplace(self, phi):
-        _, _, h = self.neg_log_post(phi)
-        h = 0.5 * (h + h.T)
-        w, v = np.linalg.eigh(h)
-        w = np.where(w > max(w.max(), 1.0) * 1e-12, w, max(w.max(), 1.0) * 1e-12)
-        return (v / w) @ v.T
+        """The Laplace covariance at the mode ``phi`` (:func:`~bayescal.posterior.sampler.laplace_covariance`)."""
+        return laplace_covariance(self.neg_log_post(phi)[2])
 
     def parts(self, phis):
         """Per sensor the single-sensor coordinates ``(θ', log σ')`` of joint draws (..., ndim)."""
@@ -320,11 +288,9 @@ class PairProblem:
         return (np.concatenate([phis[..., :pa], phis[..., pa + pm + 4:pa + pm + 5]], axis=-1),
                 np.concatenate([phis[..., pa:pa + pm], phis[..., pa + pm + 5:pa + pm + 6]], axis=-1))
 
-    # -- model checks (bayescal.posterior.core, "Honest on real data") ------------
+    # -- model checks (bayescal.posterior.checks, "Honest on real data") ----------
     def check_dependence(self, phi):
         """Each sensor's checks (its own :meth:`Problem.check_dependence`) and the invariant's time correlation."""
-        from bayescal.posterior.core import ALPHA, BLOCKS, LJUNG_BOX_LAGS, batch_means_ratio, ljung_box
-
         phi_a, phi_m = self.parts(phi)
         self.checks["accel"] = self.prob_a.check_dependence(phi_a)
         self.checks["mag"] = self.prob_m.check_dependence(phi_m)
@@ -347,8 +313,6 @@ class PairProblem:
             ratio = batch_means_ratio(scores, h_lik, 1e-12 * np.trace(h_lik) * np.eye(4), BLOCKS)
             out["variance_ratio"] = ratio.tolist()
             if float(np.max(ratio)) > 1:
-                import jax.numpy as jnp
-
                 out["weight"] = 1.0 / float(np.max(ratio))
                 out["applied"] = True
                 self.args["wi"] = jnp.asarray(out["weight"])
@@ -359,13 +323,10 @@ class PairProblem:
     # -- draws -----------------------------------------------------------------
     def draws(self, phis) -> dict:
         """Every reported quantity for joint draws ``phis`` (..., ndim), numpy."""
-        from bayescal.posterior.core import derived_batch
-
         phi_a, phi_m = self.parts(phis)
         out = {}
         for name, prob, ph in (("accel", self.prob_a, phi_a), ("mag", self.prob_m, phi_m)):
-            d = derived_batch(prob.theta_of(ph), prob.gauge)
-            d["sigma"] = prob.sigma_of(ph)
+            d = derived_draws(prob, ph)
             out.update({f"{name}_{k}": v for k, v in d.items()})
         pa, pm = self.pa, self.pm
         phis = np.asarray(phis)
@@ -384,6 +345,13 @@ class PairProblem:
 # public entry point
 # ---------------------------------------------------------------------------
 
+def _is_pair(cal) -> bool:
+    """:func:`bayescal.pair.joint.is_pair` (``"sensors": "both"``, :data:`bayescal.pair.joint.PAIR_MARK`), inlined:
+    importing :mod:`bayescal.pair.joint`, which imports this module for ``fit_pair(..., samples=N)``, would
+    make a cycle."""
+    return isinstance(cal.extra, dict) and cal.extra.get("sensors") == "both" and "accel" in cal.extra
+
+
 def sample_pair(cal, samples: int = 2000, walkers: int | None = None, robust: bool = False, prior=None, seed: int = 0,
                 progress=None, chain=None, dependence: str = "auto"):
     """Sample the joint posterior of a pair calibration from :func:`bayescal.pair.joint.fit_pair`; fill it in place.
@@ -394,15 +362,10 @@ def sample_pair(cal, samples: int = 2000, walkers: int | None = None, robust: bo
     ``"auto"`` (the model checks) or ``"iid"``. Raises :class:`~bayescal.errors.NotConverged` when the
     alignment is undetermined because a sensor's fit ran off (module docstring). Returns ``cal``.
     """
-    from bayescal.pair.joint import is_pair
-    from bayescal.posterior.core import _check_int, run_ensemble, save_chain
-
-    if not is_pair(cal):
+    if not _is_pair(cal):
         raise InputError("sample_pair needs a calibration of an accelerometer and magnetometer together",
                          hint="fit paired readings with bayescal.pair.joint.fit_pair or 'bayescal fit FILE --sensor both'")
-    samples = _check_int(samples, "samples", 20)
-    if dependence not in ("auto", "iid"):
-        raise ValueError(f"dependence must be 'auto' or 'iid', not {dependence!r}")
+    samples, progress = sampling_options(samples, dependence, progress)
     method = cal.extra["alignment"].get("method")
     if method == "none":
         failed = [n for n, c in (("accelerometer", cal.extra["_accel"]), ("magnetometer", cal)) if not c.converged]
@@ -410,8 +373,6 @@ def sample_pair(cal, samples: int = 2000, walkers: int | None = None, robust: bo
                            f"{'s' if len(failed) > 1 else ''} did not converge, so the rotation and the dip are "
                            "not determined; record poses with the board turned onto its sides and ends (or sample "
                            "each sensor alone with --sensor accel or mag)")
-    if progress is None:
-        progress = bool(getattr(sys.stdout, "isatty", lambda: False)())
     kind = "student-t" if robust else "gaussian"
 
     prob = PairProblem(cal, prior, kind)
@@ -419,11 +380,11 @@ def sample_pair(cal, samples: int = 2000, walkers: int | None = None, robust: bo
     if dependence == "auto" and prob.check_dependence(phi):
         phi = prob.find_mode(phi)
     prob.check_not_degenerate(phi)
-    a, ga, gm = prob._args(), prob.ga, prob.gm
+    a, settings = prob._args(), (prob.ga, prob.gm, kind, prob.kind_i)
     batch = _fn("batch")
 
     def log_prob_half(z, mean_j, chol_j):
-        return batch(z, mean_j, chol_j, a, ga, gm, kind, prob.kind_i)
+        return batch(z, mean_j, chol_j, a, settings)
 
     run = run_ensemble(log_prob_half, phi, prob.laplace(phi), samples, walkers, seed, progress)
     idata = to_datatree(prob, run)
@@ -457,25 +418,16 @@ def to_datatree(prob, run):
     sigma), ``rotation_vector_deg``, ``rotation_perturbation_deg``, ``rotation``, ``dip_deg``,
     ``mag_matrix_in_accel_frame``, ``invariant_sigma``; dims ``axis`` (and ``column``) = x, y, z; walkers are
     the chains."""
-    import arviz as az
-
     post = prob.draws(run.phis)
     dims = {}
     for name, v in post.items():
         extra_dims = v.ndim - 2
         dims[name] = ["axis", "column"][:extra_dims]
-    coords = {"axis": list(_model.AXES), "column": list(_model.AXES)}
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Found chain dimension")
-        return az.from_dict({"posterior": post, "sample_stats": {"lp": run.lp}}, dims=dims, coords=coords)
+    return datatree_of(post, run.lp, dims)
 
 
 def summarise(idata, prob, run, method) -> dict:
     """``posterior`` for the pair calibration file (module docstring)."""
-    from bayescal.posterior import priors as _priors
-    from bayescal.pair.align import MAX_DIP_SD_DEG, alignment_undetermined
-    from bayescal.posterior.core import PRIOR_DOMINATED, _prior_derived, parameter_names, sampler_summary, summary_stats
-
     names = [f"{s}_{k}" for s in ("accel", "mag") for k in SENSOR_KEYS] + list(ALIGN_KEYS)
     stats = summary_stats(idata, names)
     out = sampler_summary(run)
@@ -512,11 +464,10 @@ def summarise(idata, prob, run, method) -> dict:
     # which sensor parameters the prior, not the data, determines (posterior sd above half the prior sd)
     out["from_prior"] = {}
     for name, p in (("accel", prob.prob_a), ("mag", prob.prob_m)):
-        prior_sd = {k: np.std(v, axis=0) for k, v in
-                    _prior_derived(_priors.sample_prior(p.prior, p.gauge, 4000, seed=1), p.gauge).items()}
+        psd = prior_sd(p.prior, p.gauge)
         src = out["accel"] if name == "accel" else out
         out["from_prior"][name] = [label for key, idx, label in parameter_names(p.gauge)
-                                   if prior_sd[key][idx] > 0 and src[key]["sd"][idx] > PRIOR_DOMINATED * prior_sd[key][idx]]
+                                   if psd[key][idx] > 0 and src[key]["sd"][idx] > PRIOR_DOMINATED * psd[key][idx]]
     return out
 
 
@@ -534,13 +485,10 @@ def _fmt_sd(v, fmt=".3g"):
 
 def report_lines(cal, post) -> list[str]:
     """The posterior table of the pair report: the alignment next to its Laplace sd, then both sensors."""
-    from bayescal.posterior.core import ESS_MIN, RHAT_MAX, TAU_FACTOR, _describe_prior
-
     acc, al = cal.extra["_accel"], cal.extra["_alignment"]
     lk = post["likelihood"]
     lines = ["", "posterior (emcee, joint accelerometer + magnetometer)", "-----------------------------------------------------",
-             f"  {post['walkers']} walkers x {post['steps']} steps, burn-in {post['burn_in']}, thin {post['thin']} -> "
-             f"{post['draws']} draws; autocorrelation time {post['autocorr_time']:.1f} steps"]
+             f"  {chain_line(post)}"]
     like = "Student-t (nu %g)" % lk["nu"] if lk["kind"] == "student-t" else "Gaussian"
     notes = []
     for name in ("accel", "mag", "invariant"):
@@ -553,14 +501,11 @@ def report_lines(cal, post) -> list[str]:
     inv = "" if lk.get("invariant_kind", lk["kind"]) == lk["kind"] else " (Gaussian: averaged static poses)"
     lines.append(f"  likelihood: {like}, each sensor on its distance to the ellipsoid, the invariant on "
                  f"c_a.(R c_m) + sin I{inv}; three noise scales sampled" + ("; " + "; ".join(notes) if notes else ""))
-    lines.append(f"  accelerometer {_describe_prior(post['prior']['accel'])}")
-    lines.append(f"  magnetometer {_describe_prior(post['prior']['mag'])}")
+    lines.append(f"  accelerometer {describe_prior(post['prior']['accel'])}")
+    lines.append(f"  magnetometer {describe_prior(post['prior']['mag'])}")
     lines.append(f"  alignment priors: {ALIGN_PRIOR}")
     if not post["converged"]:
-        lines.append(f"  WARNING: the chain ({post['steps'] - post['adaptation_steps']} steps after "
-                     f"{post['adaptation_steps']} of adaptation) is shorter than {TAU_FACTOR} autocorrelation times "
-                     f"({TAU_FACTOR} x {post['autocorr_time']:.1f}): the intervals are not reliable; run --samples "
-                     f"{post['steps_needed']} or more")
+        lines.append(convergence_warning(post))
     lines.append("")
     lines.append(f"  {'parameter':<22}{'least sq.':>12}{'Laplace sd':>11}{'post. mean':>13}{'post. sd':>10}   "
                  f"{'94% HDI':^25}{'ess_bulk':>9}{'r_hat':>7}")

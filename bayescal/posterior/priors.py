@@ -1,4 +1,4 @@
-"""Weakly informative priors for the posterior (:mod:`bayescal.posterior.core`).
+"""Weakly informative priors for the posterior (:mod:`bayescal.posterior.sample`).
 
 The prior is written on "prior coordinates" of ``theta`` that mean the same
 thing in every gauge, each independent and normal:

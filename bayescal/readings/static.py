@@ -41,6 +41,8 @@ from typing import NamedTuple
 import numpy as np
 
 from bayescal.errors import InputError
+from bayescal.readings.clean import saturated
+from bayescal.vocabulary import STATIC_MODES
 
 MIN_POSES = 9
 BLOCK_ROWS = 1 << 16  # rows per block of the sliding variance
@@ -266,3 +268,74 @@ def static_poses(t, accel, minimum: int = MIN_POSES, path=None, **options) -> St
     x = _as_readings(accel)
     intervals = detect_static(t, x, **options)
     return require_poses(poses_from_intervals(x, intervals), minimum, path)
+
+
+# -- poses for a fit ----------------------------------------------------------------------------
+
+
+def select_static(accel, t, static: str = "auto", minimum: int = 9, source=None, **options):
+    """``(mode, intervals or None)``: ``None`` means every row is a pose.
+
+    Drop saturated rows first (:func:`drop_saturated`): a reading at an ADC rail
+    must not be averaged into a pose. Memory and time stay proportional to the
+    rows with small constants (:mod:`bayescal.readings.static` works block by block).
+    """
+    if static not in STATIC_MODES:
+        raise InputError(f"unknown --static {static!r}", hint=f"choose one of {', '.join(STATIC_MODES)}")
+    mode = static
+    if mode == "auto":
+        mode = "time" if t is not None else "all"
+    if mode == "all":
+        return mode, None
+    if mode == "time":
+        if t is None:
+            raise InputError("--static time needs a time column (t, time or timestamp)", path=source,
+                             hint="use --static rows to detect pauses by row index, or --static all")
+        intervals = detect_static(t, accel, **options)
+    else:
+        intervals = detect_static_rows(accel, **options)
+    sp = poses_from_intervals(accel, intervals)
+    require_poses(sp, minimum, path=source)
+    return mode, intervals
+
+
+def pose_means(x, intervals):
+    """The mean reading of each static pose ``intervals = [(start, stop), ...]``, as an (poses, 3) array."""
+    return np.array([x[a:b].mean(axis=0) for a, b in intervals]).reshape(-1, 3)
+
+
+def drop_saturated(arrays: dict, rails: dict, t=None, lines=None):
+    """Drop the rows where any sensor reads an ADC rail, before static poses are averaged.
+
+    ``arrays``: ``{"accel": (n, 3), "mag": (n, 3)}`` (paired rows; one sensor
+    is fine); ``rails``: the rail values of each sensor in its units
+    (:meth:`bayescal.readings.formats.Readings.rails`; ``None`` or ``()`` keeps them).
+    The mask is :func:`bayescal.readings.clean.saturated`, the rows ``clean`` itself
+    drops. Returns ``(arrays, t, lines, info, rows)`` with ``info[sensor] =
+    {"saturated_rows": k[, "saturated_first_line": line]}`` for each sensor
+    that had any, in the form of ``Calibration.quality``, and ``rows`` the
+    original index of each kept row (None when none was dropped).
+    """
+    n = len(next(iter(arrays.values())))
+    lines = None if lines is None or len(lines) != n else np.asarray(lines)
+    drop = np.zeros(n, dtype=bool)
+    info = {}
+    for name, x in arrays.items():
+        at = saturated(x, rails.get(name))
+        if at.any():
+            info[name] = {"saturated_rows": int(at.sum())}
+            if lines is not None:
+                info[name]["saturated_first_line"] = int(lines[np.argmax(at)])
+            drop |= at
+    if not drop.any():
+        return arrays, t, lines, info, None
+    keep = ~drop
+    return ({k: x[keep] for k, x in arrays.items()}, None if t is None else np.asarray(t)[keep],
+            None if lines is None else lines[keep], info, np.flatnonzero(keep))
+
+
+def original_intervals(intervals, rows):
+    """Intervals in kept rows ``[(a, b)]`` as rows of the file (``rows``: from :func:`drop_saturated`)."""
+    if rows is None:
+        return [(int(a), int(b)) for a, b in intervals]
+    return [(int(rows[a]), int(rows[b - 1]) + 1) for a, b in intervals]

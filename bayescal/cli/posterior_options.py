@@ -1,0 +1,73 @@
+"""The posterior options of ``bayescal fit`` (``--samples N``, ``--walkers``, ``--robust``, ``--prior``, ``--chain``,
+``--seed``, ``--quiet``): the argparse group and the keyword arguments for :func:`bayescal.fit` /
+:func:`bayescal.pair.joint.fit_pair` (:func:`bayescal.posterior.sample.sample`,
+:func:`bayescal.pair.posterior.sample_pair`).
+
+Nothing heavy is imported at the top: the parser is built for every command. What checks the options
+(a pair's prior file, the netCDF engine, the sample count) loads jax, and is imported when there is
+something to check.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from bayescal.errors import InputError
+from bayescal.files import check_output
+from bayescal.posterior.priors import prior_for
+
+
+def add_arguments(p) -> None:
+    """The posterior options of ``bayescal fit``."""
+    g = p.add_argument_group("posterior (emcee; see bayescal.posterior.sample)",
+                             "With --samples N the posterior of every parameter and the noise is sampled: the table "
+                             "gains mean, sd, 94% HDI, ess_bulk and r_hat, and the significance of the offset and "
+                             "coupling terms.")
+    g.add_argument("--samples", type=int, default=None, metavar="N",
+                   help="sample the posterior: N steps of every walker (a few thousand; the report says when more "
+                        "are needed)")
+    g.add_argument("--walkers", type=int, default=None, metavar="W", help="emcee walkers (default 2 x dimensions + 4: 24 for 10 parameters, 54 with --sensor both)")
+    g.add_argument("--robust", action="store_true",
+                   help="Student-t likelihood (nu 4) instead of Gaussian: for outliers such as motion")
+    g.add_argument("--prior", default=None, metavar="FILE",
+                   help="TOML or JSON prior settings (nominal_scale, scale_sd, coupling_sd, offset_sd, gain_sd, nu); "
+                        "they shape the point fit (the posterior mode) too")
+    g.add_argument("--chain", default=None, metavar="FILE", help="save the posterior draws as netCDF (ArviZ DataTree)")
+    g.add_argument("--seed", type=int, default=0, help="random seed of the sampler (default 0)")
+    g.add_argument("--quiet", action="store_true", help="no progress bar (none either when stdout is not a terminal)")
+
+
+def options_from_args(args) -> dict:
+    """Keyword arguments for ``bayescal.fit`` from the parsed options: ``{}`` without ``--samples``."""
+    samples = getattr(args, "samples", None)
+    if samples is None:
+        for flag in ("walkers", "chain"):
+            if getattr(args, flag, None) is not None:
+                raise InputError(f"--{flag} needs --samples N", hint="add --samples 2000, for example")
+        if getattr(args, "robust", False):
+            raise InputError("--robust needs --samples N", hint="add --samples 2000, for example")
+        if getattr(args, "prior", None) is None:
+            return {}
+    if args.chain:
+        from bayescal.posterior.summary import netcdf_engine  # imports jax: here, not at the top (module docstring)
+
+        check_output(args.chain, inputs=[args.file])
+        if not str(args.chain).lower().endswith((".nc", ".netcdf", ".h5", ".hdf5")):
+            raise InputError("--chain writes netCDF: give the file a .nc name", path=args.chain)
+        netcdf_engine(args.chain)
+    if args.prior is not None:
+        if getattr(args, "sensor", None) == "both":
+            from bayescal.pair.posterior import pair_priors  # imports jax: here, not at the top
+
+            pair_priors(args.prior)  # both sensors' settings, or [accel] and [mag] tables
+        else:
+            prior_for("accel", args.prior)  # read and check the file now, before the fit
+    if samples is None:  # the priors of the point fit (the MAP estimate) only
+        return {"prior": args.prior}
+    from bayescal.posterior.sampler import check_int  # imports jax: here, not at the top
+
+    return {
+        "samples": check_int(samples, "samples", 20), "walkers": args.walkers, "robust": bool(args.robust),
+        "prior": args.prior, "seed": args.seed, "chain": args.chain,
+        "progress": (not args.quiet) and bool(getattr(sys.stdout, "isatty", lambda: False)()),
+    }

@@ -1,0 +1,88 @@
+"""Posterior of every calibration parameter and the noise, sampled with emcee; summaries and significance with ArviZ.
+
+``sample(cal, readings, samples=N)`` fills a :class:`~bayescal.calibration.Calibration`
+from :func:`bayescal.fit` in place (``bayescal.fit(..., samples=N)`` calls it):
+
+- ``cal.extra["posterior"]``: sampler settings, autocorrelation time, the
+  likelihood actually used, the priors, and for ``offset``, ``scale``,
+  ``misalignment``, ``matrix`` (same shapes as the values) and ``sigma`` the
+  ``mean``, ``sd``, ``hdi_low``, ``hdi_high`` (94 %), ``ess_bulk`` and ``r_hat``;
+- ``cal.extra["significance"]``: per offset and coupling term whether the 94 %
+  HDI excludes 0 and the posterior probability of its sign; PSIS-LOO of the
+  chosen model against ``diagonal`` (the paper's model);
+- ``cal.extra["_idata"]``: the ArviZ ``xarray.DataTree`` (in memory only);
+- ``cal.extra["_report_lines"]``: the table and sentences for ``cal.summary()``.
+
+The calibration's own values stay the point fit's: by default the posterior mode of the same
+density (:mod:`bayescal.fitting.pointfit`), from which the walkers start.
+
+The pieces, one module each:
+
+- :mod:`bayescal.posterior.likelihood`: the log posterior and likelihood (the distance to the
+  ellipsoid, Gaussian or Student-t), pointwise terms, the compiled functions;
+- :mod:`bayescal.posterior.problem`: :class:`~bayescal.posterior.problem.Problem`, the data and
+  settings of one posterior, its mode, Laplace approximation, model checks and chain;
+- :mod:`bayescal.posterior.sampler`: emcee from the Laplace approximation, its moves, damped Newton;
+- :mod:`bayescal.posterior.checks`: the model checks that keep the intervals honest on real data;
+- :mod:`bayescal.posterior.summary`: ArviZ summaries, what the prior holds, the report, the chain file;
+- :mod:`bayescal.posterior.significance`: HDI and sign of each term, PSIS-LOO against ``diagonal``;
+- :mod:`bayescal.posterior.priors`: the weakly informative priors.
+
+The command-line options (``bayescal fit --samples N ...``) are :mod:`bayescal.cli.posterior_options`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bayescal.posterior import priors as _priors
+from bayescal.posterior.problem import Problem
+from bayescal.posterior.sampler import sampling_options
+from bayescal.posterior.significance import compare_diagonal, significance, significance_sentences
+from bayescal.posterior.summary import report_lines, save_chain, summarise, to_datatree
+
+
+def sample(cal, readings, samples: int = 2000, walkers: int | None = None, robust: bool = False, prior=None,
+           seed: int = 0, progress=None, chain=None, dependence: str = "auto", compare: bool = True):
+    """Sample the posterior of ``cal``'s parameters from ``readings`` and fill ``cal`` in place (returned too).
+
+    ``samples`` is the number of ensemble steps (each walker takes that many);
+    ``walkers`` defaults to twice the number of dimensions plus 4 (24 for 9 parameters and σ).
+    ``prior``: None (defaults), a dict of settings, a :class:`~bayescal.posterior.priors.Prior`
+    or the path of a TOML/JSON file (:mod:`bayescal.posterior.priors`). ``progress``:
+    None shows a bar only when stdout is a terminal. ``chain``: a path to save
+    the samples as netCDF (``.nc``) through ArviZ. ``dependence``: ``"auto"``
+    (the two model checks of :mod:`bayescal.posterior.checks`) or ``"iid"``. ``compare``:
+    also sample the ``diagonal`` model and compare by PSIS-LOO.
+    """
+    samples, progress = sampling_options(samples, dependence, progress)
+    r = np.asarray(readings, dtype=float)
+    pr = _priors.resolve(_priors.prior_for(cal.sensor, prior), r, cal.field)
+    kind = "student-t" if robust else "gaussian"
+
+    prob = Problem.build(r, cal.field, cal.model, pr, kind)
+    phi_iid = prob.find_mode(prob.starts(cal.theta))
+    checks = prob.check_dependence(phi_iid) if dependence == "auto" else {"applied": False}
+    phi = prob.find_mode([phi_iid]) if checks["applied"] else phi_iid
+    run = prob.run_emcee(phi, samples, walkers, seed, progress)
+
+    idata = to_datatree(prob, run)
+    post = summarise(idata, prob, run, checks)
+    sig = significance(idata, prob, post)
+    if compare and prob.gauge != "diagonal":
+        sig["loo"] = compare_diagonal(prob, run, samples, seed)
+    sig["sentences"] = significance_sentences(sig, prob.gauge)
+
+    cal.extra["posterior"] = post
+    cal.extra["significance"] = sig
+    cal.extra["_idata"] = idata
+    lines = report_lines(cal, post, sig)
+    base = list(cal.extra.get("_report_lines", []))
+    previous = cal.extra.get("_posterior_lines", [])
+    if previous and base[-len(previous):] == previous:  # sampled again: replace, do not repeat
+        base = base[:-len(previous)]
+    cal.extra["_report_lines"] = base + lines
+    cal.extra["_posterior_lines"] = lines
+    if chain:
+        save_chain(idata, chain)
+    return cal
