@@ -1,9 +1,25 @@
-"""The result you apply: :class:`Calibration`, and its versioned JSON file.
+"""The results you apply: :class:`Calibration` (one sensor) and :class:`PairCalibration` (an
+accelerometer and a magnetometer together), and their versioned JSON file.
 
-Estimating a calibration (:func:`bayescal.fit`) and the calibration you apply
-are different objects; this module holds the second. The file format is
-``{"format": "bayescal.calibration", "version": 1, ...}``; :meth:`Calibration.load`
-checks the format, the version, every shape and that every number is finite.
+Estimating a calibration (:func:`bayescal.fit`, :func:`bayescal.fit_pair`) and the calibration
+you apply are different objects; this module holds the second. :func:`load` reads any
+calibration file; what a loaded object holds, and how it applies, reports and compares, is what
+the fitted one did for everything the file holds. The posterior's draws (``draws``, an ArviZ
+``DataTree``) and the rows a pair was fitted to stay in memory: never written, never compared.
+
+**The file, version 2.** ``{"format": "bayescal.calibration", "version": 2, "kind": ...}``:
+
+- ``kind = "sensor"``: ``sensor``, ``model``, ``field``, ``offset``, ``scale``, ``misalignment``,
+  ``matrix``, ``uncertainty``, ``quality``, ``fit`` at the top level, as version 1 had them, and
+  the optional sections ``objective``, ``posterior``, ``significance``, ``reference`` (location
+  and World Magnetic Model values) and ``static`` (the static poses averaged);
+- ``kind = "pair"``: ``accel`` and ``mag`` (each a sensor section: the keys above without
+  ``format``/``version``/``kind``), ``alignment``, ``reference``, ``static`` and the joint
+  ``posterior``.
+
+Version 1 files (bayescal 0.1.0) load as well: a version 1 pair file was the magnetometer's
+calibration at the top level with ``"sensors": "both"`` and the accelerometer under ``accel``.
+A later version is refused with a message naming it.
 """
 
 from __future__ import annotations
@@ -12,22 +28,36 @@ import json
 import math
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from bayescal import __version__, model as _model, report
+from bayescal import __version__, model as _model
 from bayescal.errors import InputError
 from bayescal.files import write_atomic
-from bayescal.vocabulary import FIELD_UNITS
+from bayescal.pair.align import Alignment, heading as _tilt_heading
+from bayescal.vocabulary import FIELD_UNITS, PAIR, SENSORS
 
 FORMAT = "bayescal.calibration"
-VERSION = 1
+VERSION = 2
+READS = (1, 2)
+KINDS = ("sensor", "pair")
 SHAPES = {"offset": (3,), "scale": (3,), "misalignment": (3, 3), "matrix": (3, 3)}
+SECTIONS = ("objective", "posterior", "significance", "reference", "static")  # a sensor's optional sections
+_HEADER = ("format", "version", "kind", "bayescal_version")
+_CORE = ("sensor", "model", "field", "uncertainty", "quality", "fit", *SHAPES)
 
 
-@dataclass
+@dataclass(eq=False)
 class Calibration:
-    """``c = A (r − b)`` with ``A = M · diag(1/k)``, and how well the data pinned it down."""
+    """``c = A (r − b)`` with ``A = M · diag(1/k)``, and how well the data pinned it down.
+
+    ``objective``: which residual, estimate and priors made it; ``posterior`` and
+    ``significance``: the posterior's summary (``fit(..., samples=N)``); ``reference``: the
+    location and the World Magnetic Model's values (a fit given a location); ``static``: the
+    static poses averaged into an accelerometer's readings; ``draws``: the posterior draws
+    (an ArviZ ``DataTree``, memory only). Two calibrations are equal when their files would be.
+    """
 
     sensor: str
     model: str
@@ -46,7 +76,14 @@ class Calibration:
     theta: np.ndarray | None = None
     cov: np.ndarray | None = None
     field_unit: str = ""
-    extra: dict = dc_field(default_factory=dict)
+    objective: dict | None = None
+    posterior: dict | None = None
+    significance: dict | None = None
+    reference: dict | None = None
+    static: dict | None = None
+    draws: Any = dc_field(default=None, repr=False)
+
+    kind = "sensor"
 
     # -- use -----------------------------------------------------------------
     def apply(self, readings) -> np.ndarray:
@@ -59,22 +96,20 @@ class Calibration:
         return not self.undetermined
 
     def heading(self, accel, mag, declination_deg: float | None = None) -> np.ndarray:
-        """Tilt-compensated heading (degrees, [0, 360)) of raw paired readings, for a calibration from
-        ``fit --sensor both`` (:func:`bayescal.pair.joint.fit_pair`): true north when a declination is known
-        (given, or from the fit's location), magnetic otherwise. See :mod:`bayescal.pair.joint`."""
-
-        from bayescal.pair.joint import heading_of_calibration  # the pair layer builds on this module
-
-        return heading_of_calibration(self, accel, mag, declination_deg)
+        """A heading needs both sensors: only a :class:`PairCalibration` (``fit --sensor both``) gives one."""
+        raise InputError(
+            f"this is a {self.sensor or 'single-sensor'} calibration, not one of an accelerometer and magnetometer together",
+            hint="fit paired readings with 'bayescal fit FILE --sensor both'")
 
     # -- file ----------------------------------------------------------------
     def to_json(self) -> dict:
         """The calibration file's content as a dict (plain lists and floats)."""
+        return {"format": FORMAT, "version": VERSION, "kind": self.kind, "bayescal_version": __version__,
+                **self.section()}
 
+    def section(self) -> dict:
+        """This sensor's keys of the file (a pair file holds two of them, under ``accel`` and ``mag``)."""
         out = {
-            "format": FORMAT,
-            "version": VERSION,
-            "bayescal_version": __version__,
             "sensor": self.sensor,
             "model": self.model,
             "field": {"magnitude": float(self.field), "unit": self.field_unit or FIELD_UNITS.get(self.sensor, "")},
@@ -95,21 +130,28 @@ class Calibration:
                 "covariance": None if self.cov is None else _lst(self.cov),
             },
         }
-        for k, v in self.extra.items():
-            if not k.startswith("_"):  # "_..." keys are in-memory only (report lines, arviz objects)
-                out[k] = _plain(v)
+        for key in SECTIONS:
+            if getattr(self, key) is not None:
+                out[key] = _plain(getattr(self, key))
         return out
 
     @classmethod
     def from_json(cls, data: dict, path=None) -> "Calibration":
-        """Load from a dict as written by :meth:`to_json`, checking format, version and shapes."""
+        """A sensor calibration from a file's content (any version :data:`READS`); a pair file gives its
+        magnetometer only when asked through :func:`load`, so here it is refused."""
         where = path if path is not None else "<calibration>"
-        if not isinstance(data, dict) or data.get("format") != FORMAT:
-            raise InputError("not a bayescal calibration file (no \"format\": \"bayescal.calibration\")", path=where,
-                             hint="pass a file written by 'bayescal fit --out'")
-        if data.get("version") != VERSION:
-            raise InputError(f"calibration format version {data.get('version')!r} is not supported (this bayescal reads version {VERSION})",
-                             path=where, hint="refit with this version of bayescal")
+        version = _check_header(data, where)
+        kind = ("pair" if data.get("sensors") == PAIR else "sensor") if version == 1 else data.get("kind")
+        if kind != "sensor":
+            raise InputError("this is a pair calibration (accelerometer and magnetometer)", path=where,
+                             hint="load it with bayescal.load() or PairCalibration.load()")
+        return cls.from_section(data, where)
+
+    @classmethod
+    def from_section(cls, data: dict, where="<calibration>") -> "Calibration":
+        """One sensor's keys (:meth:`section`), checked: shapes, finiteness, consistency."""
+        if not isinstance(data, dict):
+            raise InputError("a sensor section must be an object", path=where, hint=_DAMAGED)
         values = {}
         for key, shape in SHAPES.items():
             values[key] = _array(data, key, shape, where)
@@ -128,10 +170,9 @@ class Calibration:
         if gauge not in _model.GAUGES:
             raise InputError(f"unknown model {gauge!r}", path=where, hint=f"expected one of {', '.join(_model.GAUGES)}")
         sensor = data.get("sensor", "")
-        if sensor not in ("accel", "mag", ""):
+        if sensor not in (*SENSORS, ""):
             raise InputError(f"unknown sensor {sensor!r}", path=where, hint="expected accel or mag; " + _DAMAGED)
         fit = _section(data, "fit", where)
-        known = {"format", "version", "bayescal_version", "sensor", "model", "field", "uncertainty", "quality", "fit", *SHAPES}
         p = _model.n_params(gauge)
         theta = _optional_array(fit, "theta", (p,), where)
         cov = _optional_array(fit, "covariance", (p, p), where)
@@ -152,54 +193,213 @@ class Calibration:
             undetermined=list(undetermined),
             theta=theta,
             cov=cov,
-            extra={k: v for k, v in data.items() if k not in known},
+            **{key: (_section(data, key, where) or None) if key in data else None for key in SECTIONS},
             **values,
         )
 
     def save(self, path) -> Path:
         """Write the calibration file atomically (temporary file, then rename)."""
-        data = self.to_json()
-        _check_finite(data, path)
-        try:
-            text = json.dumps(data, indent=2, allow_nan=False) + "\n"  # NaN/inf never reach the file
-        except ValueError:
-            raise InputError("refusing to write a calibration holding a NaN or infinite value", path=path,
-                             hint="this is a bug: rerun with --debug and report it") from None
-        return write_atomic(path, text)
+        return _save(self.to_json(), path)
 
     @classmethod
-    def load(cls, path) -> "Calibration":
-        path = Path(path)
-        hint = "pass a file written by 'bayescal fit --out'"
-        try:
-            if path.stat().st_size > MAX_FILE_BYTES:
-                raise InputError(f"too large for a calibration file ({path.stat().st_size:,} bytes)", path=path, hint=hint)
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise InputError("no such file", path=path, hint="check the path of the calibration file") from None
-        except IsADirectoryError:
-            raise InputError("is a folder, not a calibration file", path=path, hint=hint) from None
-        except PermissionError:
-            raise InputError("cannot read the file (permission denied)", path=path, hint="check its permissions") from None
-        except UnicodeDecodeError:
-            raise InputError("not a calibration file (not UTF-8 text)", path=path, hint=hint) from None
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise InputError(f"not valid JSON ({e.msg})", path=path, line=e.lineno, hint=hint) from None
-        except RecursionError:
-            raise InputError("not valid JSON (nested too deeply)", path=path, hint=hint) from None
-        return cls.from_json(data, path=path)
+    def load(cls, path) -> "Calibration | PairCalibration":
+        """Any calibration file (:func:`load`): a pair file gives a :class:`PairCalibration`."""
+        return load(path)
 
     # -- report --------------------------------------------------------------
     def summary(self) -> str:
         """A plain-text report: every parameter with its standard error, residuals, verdict."""
+        from bayescal import report  # its posterior tables load jax; a calibration that is only applied need not
+
         return report.summary(self)
+
+    def __eq__(self, other) -> bool:
+        return type(other) is type(self) and _comparable(self.to_json()) == _comparable(other.to_json())
+
+    __hash__ = None
 
     def __repr__(self) -> str:  # keep notebooks readable
         return (f"Calibration(sensor={self.sensor!r}, model={self.model!r}, field={self.field:g}, "
                 f"offset={np.round(self.offset, 4).tolist()}, scale={np.round(self.scale, 4).tolist()}, "
                 f"residual={self.quality.get('residual_percent', float('nan')):.3g}%, converged={self.converged})")
+
+
+@dataclass(eq=False)
+class PairCalibration:
+    """An accelerometer and a magnetometer of one board (:func:`bayescal.fit_pair`): each sensor's
+    :class:`Calibration` in its own frame, the :class:`~bayescal.pair.align.Alignment` ``R``
+    (magnetometer → accelerometer frame) and dip, the reference field of the location
+    (``reference``), the static poses (``static``) and the joint posterior's summary
+    (``posterior``, with ``samples=N``; ``draws`` its ArviZ ``DataTree``, memory only).
+
+    ``fit_rows`` and ``pairs`` (memory only) are the rows each sensor was fitted to and the pairs
+    of the invariant; a loaded calibration has neither (plots and the posterior need a fit).
+    """
+
+    accel: Calibration
+    mag: Calibration
+    alignment: Alignment
+    reference: dict | None = None
+    static: dict | None = None
+    posterior: dict | None = None
+    draws: Any = dc_field(default=None, repr=False)
+    fit_rows: dict | None = dc_field(default=None, repr=False)
+    pairs: dict | None = dc_field(default=None, repr=False)
+
+    kind = "pair"
+    sensor = PAIR
+
+    @property
+    def converged(self) -> bool:
+        return self.accel.converged and self.mag.converged
+
+    @property
+    def declination_deg(self) -> float | None:
+        """The declination the location gave (degrees east), or None."""
+        wmm = (self.reference or {}).get("model")
+        return wmm.get("declination_deg") if isinstance(wmm, dict) else None
+
+    @property
+    def mag_matrix_in_accel_frame(self) -> np.ndarray:
+        """``R · A_m``: the magnetometer's matrix taking raw readings into the accelerometer frame."""
+        return self.alignment.rotation @ self.mag.matrix
+
+    def apply(self, accel, mag) -> tuple[np.ndarray, np.ndarray]:
+        """Calibrated ``(a, m)`` of raw paired readings, both in the accelerometer frame (``m`` turned by ``R``)."""
+        return self.accel.apply(accel), self.mag.apply(mag) @ self.alignment.rotation.T
+
+    def heading(self, accel, mag, declination_deg: float | None = None) -> np.ndarray:
+        """Tilt-compensated heading (degrees, [0, 360)) of raw paired readings: true north when a
+        declination is known (given, or from the fit's location), magnetic otherwise."""
+        a, m = self.apply(np.asarray(accel, dtype=float), np.asarray(mag, dtype=float))
+        dec = self.declination_deg if declination_deg is None else declination_deg
+        return _tilt_heading(a, m, 0.0 if dec is None else float(dec))
+
+    # -- file ----------------------------------------------------------------
+    def to_json(self) -> dict:
+        al = self.alignment.to_json()
+        al["mag_matrix_in_accel_frame"] = _lst(self.mag_matrix_in_accel_frame)
+        out = {"format": FORMAT, "version": VERSION, "kind": self.kind, "bayescal_version": __version__,
+               "accel": self.accel.section(), "mag": self.mag.section(), "alignment": _plain(al)}
+        for key in ("reference", "static", "posterior"):
+            if getattr(self, key) is not None:
+                out[key] = _plain(getattr(self, key))
+        return out
+
+    @classmethod
+    def from_json(cls, data: dict, path=None) -> "PairCalibration":
+        where = path if path is not None else "<calibration>"
+        version = _check_header(data, where)
+        if version == 1:
+            if data.get("sensors") != PAIR or "accel" not in data:
+                raise InputError("not a pair calibration (no accelerometer in it)", path=where,
+                                 hint="fit paired readings with 'bayescal fit FILE --sensor both'")
+            mag = {k: v for k, v in data.items() if k in _CORE or k == "objective"}
+            accel = data["accel"]
+        else:
+            if data.get("kind") != "pair":
+                raise InputError(f"not a pair calibration (kind {data.get('kind')!r})", path=where,
+                                 hint="fit paired readings with 'bayescal fit FILE --sensor both'")
+            mag, accel = data.get("mag"), data.get("accel")
+        alignment = data.get("alignment")
+        if not isinstance(alignment, dict):
+            raise InputError("a pair calibration needs an alignment section", path=where, hint=_DAMAGED)
+        return cls(accel=Calibration.from_section(accel, f"{where} (accel)"),
+                   mag=Calibration.from_section(mag, f"{where} (mag)"),
+                   alignment=Alignment.from_json(alignment),
+                   **{key: _section(data, key, where) if key in data else None
+                      for key in ("reference", "static", "posterior")})
+
+    def save(self, path) -> Path:
+        return _save(self.to_json(), path)
+
+    @classmethod
+    def load(cls, path) -> "PairCalibration":
+        cal = load(path)
+        if not isinstance(cal, cls):
+            raise InputError(f"this is a {cal.sensor or 'single-sensor'} calibration, not one of an accelerometer "
+                             "and magnetometer together", path=path,
+                             hint="fit paired readings with 'bayescal fit FILE --sensor both'")
+        return cal
+
+    def summary(self) -> str:
+        """The pair report: both sensors, the alignment, the joint posterior, the reference field."""
+        from bayescal import report  # its posterior tables load jax; a calibration that is only applied need not
+
+        return report.pair_summary(self)
+
+    def __eq__(self, other) -> bool:
+        return type(other) is type(self) and _comparable(self.to_json()) == _comparable(other.to_json())
+
+    __hash__ = None
+
+    def __repr__(self) -> str:
+        al = self.alignment
+        return (f"PairCalibration(accel={self.accel!r}, mag={self.mag!r}, rotation={al.angle_deg:.3f} deg, "
+                f"dip={al.dip_deg:.3f} deg)")
+
+
+def from_json(data: dict, path=None) -> "Calibration | PairCalibration":
+    """A calibration of either kind from a file's content (version 1 or 2)."""
+    where = path if path is not None else "<calibration>"
+    version = _check_header(data, where)
+    kind = ("pair" if data.get("sensors") == PAIR else "sensor") if version == 1 else data.get("kind")
+    if kind not in KINDS:
+        raise InputError(f"unknown calibration kind {kind!r}", path=where, hint=f"expected one of {', '.join(KINDS)}")
+    return (PairCalibration if kind == "pair" else Calibration).from_json(data, path=path)
+
+
+def load(path) -> "Calibration | PairCalibration":
+    """Read a calibration file of any version this bayescal reads: a :class:`Calibration` or a
+    :class:`PairCalibration` (by the file's ``kind``)."""
+    path = Path(path)
+    hint = "pass a file written by 'bayescal fit --out'"
+    try:
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise InputError(f"too large for a calibration file ({path.stat().st_size:,} bytes)", path=path, hint=hint)
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError("no such file", path=path, hint="check the path of the calibration file") from None
+    except IsADirectoryError:
+        raise InputError("is a folder, not a calibration file", path=path, hint=hint) from None
+    except PermissionError:
+        raise InputError("cannot read the file (permission denied)", path=path, hint="check its permissions") from None
+    except UnicodeDecodeError:
+        raise InputError("not a calibration file (not UTF-8 text)", path=path, hint=hint) from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"not valid JSON ({e.msg})", path=path, line=e.lineno, hint=hint) from None
+    except RecursionError:
+        raise InputError("not valid JSON (nested too deeply)", path=path, hint=hint) from None
+    return from_json(data, path=path)
+
+
+def _check_header(data, where) -> int:
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise InputError("not a bayescal calibration file (no \"format\": \"bayescal.calibration\")", path=where,
+                         hint="pass a file written by 'bayescal fit --out'")
+    version = data.get("version")
+    if isinstance(version, bool) or version not in READS:
+        newer = isinstance(version, int) and not isinstance(version, bool) and version > VERSION
+        raise InputError(f"calibration format version {version!r} is not supported (this bayescal "
+                         f"{__version__} reads versions {', '.join(map(str, READS))})", path=where,
+                         hint="upgrade bayescal to read it" if newer else "refit with this version of bayescal")
+    return int(version)
+
+
+def _save(data: dict, path) -> Path:
+    _check_finite(data, path)
+    try:
+        text = json.dumps(data, indent=2, allow_nan=False) + "\n"  # NaN/inf never reach the file
+    except ValueError:
+        raise InputError("refusing to write a calibration holding a NaN or infinite value", path=path,
+                         hint="this is a bug: rerun with --debug and report it") from None
+    return write_atomic(path, text)
+
+
+def _comparable(data: dict) -> dict:
+    return {k: v for k, v in data.items() if k != "bayescal_version"}
 
 
 def _array(data, key, shape, where, prefix="", allow_inf=False):
@@ -276,10 +476,11 @@ def _check_consistent(values: dict, where) -> None:
 
 
 def _check_finite(data: dict, path) -> None:
-    for key in SHAPES:
-        if not np.all(np.isfinite(np.asarray(data[key], dtype=float))):
-            raise InputError(f"refusing to write a calibration whose {key} is not finite", path=path,
-                             hint="the fit failed: record more orientations and refit")
+    for section in ([data["accel"], data["mag"]] if data.get("kind") == "pair" else [data]):
+        for key in SHAPES:
+            if not np.all(np.isfinite(np.asarray(section[key], dtype=float))):
+                raise InputError(f"refusing to write a calibration whose {key} is not finite", path=path,
+                                 hint="the fit failed: record more orientations and refit")
 
 
 def _num(x):

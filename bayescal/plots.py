@@ -10,7 +10,7 @@ notebook, so the functions work on a headless machine and inside Jupyter alike.
 - :func:`cloud_2d` — the same as xy, xz, yz projections (ellipse / circle outlines)
 - :func:`residual_histogram` — ``|c| − F`` before (raw cloud about its best sphere) and after
 - :func:`intervals` — per-parameter least-squares intervals and, when sampled, posterior HDIs
-- :func:`corner` — the posterior pair plot (arviz) from ``cal.extra["_idata"]``
+- :func:`corner` — the posterior pair plot (arviz) from ``cal.draws``
 - :func:`summary_figure` — one page for ``bayescal fit FILE --plot out.png``
 - :func:`pair_summary_figure` — the same for an accelerometer + magnetometer pair (``--sensor both``)
 
@@ -28,7 +28,6 @@ import numpy as np
 from bayescal import model as _model
 from bayescal.errors import InputError
 from bayescal.fitting.ols import sphere_fit
-from bayescal.pair.joint import accel_of, alignment_of
 
 RAW_COLOUR = "tab:red"
 CAL_COLOUR = "tab:blue"
@@ -287,8 +286,8 @@ def parameter_entries(gauge: str) -> list[tuple[str, tuple, str]]:
 
 
 def posterior_summary(cal) -> dict | None:
-    """``cal.extra["posterior"]`` as ``{key: {"mean", "sd", "hdi_low", "hdi_high"}}`` arrays, or None."""
-    post = cal.extra.get("posterior") if cal.extra else None
+    """``cal.posterior`` as ``{key: {"mean", "sd", "hdi_low", "hdi_high"}}`` arrays, or None."""
+    post = cal.posterior
     if not isinstance(post, dict):
         return None
     src = post.get("summary", post) if isinstance(post.get("summary"), dict) else post
@@ -302,7 +301,7 @@ def posterior_summary(cal) -> dict | None:
 
 
 def hdi_probability(cal, default: float = 0.94) -> float:
-    post = cal.extra.get("posterior") if cal.extra else None
+    post = cal.posterior
     if isinstance(post, dict):
         for key in ("hdi_prob", "prob", "ci_prob"):
             v = post.get(key)
@@ -395,14 +394,14 @@ def intervals(cal, *, truth=None, raw_unit=None, prob=None, title=None, path=Non
 # -- corner ------------------------------------------------------------------------
 def corner(cal, *, var_names=None, coords=None, reference=None, title=None, path=None, figsize=(9, 9),
            dpi=DEFAULT_DPI, max_draws=1500):
-    """Pair plot of the posterior (arviz's ``plot_pair``) from ``cal.extra["_idata"]``.
+    """Pair plot of the posterior (arviz's ``plot_pair``) from ``cal.draws``.
 
     ``var_names`` picks variables of the posterior group (default: all of them), ``coords`` selects along
     their dimensions (``{"axis": ["x", "y"]}``). ``reference`` maps a variable name to values with the
     variable's shape (for instance the true offset) and draws them as lines.
     """
 
-    idata = cal.extra.get("_idata") if cal.extra else None
+    idata = cal.draws
     if idata is None:
         raise InputError("this calibration holds no posterior samples",
                          hint="fit with samples=N (bayescal.fit(..., samples=2000)); a loaded file keeps only the summary")
@@ -520,9 +519,9 @@ def pair_summary_figure(accel, mag, cal, *, accel_unit=None, mag_unit=None, sour
     and the residual histogram; the title gives the alignment (rotation, dip)."""
 
     plt = pyplot()
-    acc, al = accel_of(cal), alignment_of(cal)
+    acc, al = cal.accel, cal.alignment
     fig = plt.figure(figsize=figsize)
-    for row, (raw, c, unit) in enumerate(((accel, acc, accel_unit), (mag, cal, mag_unit))):
+    for row, (raw, c, unit) in enumerate(((accel, acc, accel_unit), (mag, cal.mag, mag_unit))):
         raw = np.asarray(raw, dtype=float)
         ru, fu = _units(c, unit)
         q = c.quality
@@ -534,7 +533,7 @@ def pair_summary_figure(accel, mag, cal, *, accel_unit=None, mag_unit=None, sour
         _draw_cal_3d(ax2, c.apply(raw), c, fu, f"{name}, calibrated: {q.get('residual_percent', float('nan')):.2f} %")
         residual_histogram(raw, c, ax=ax3, title=f"{name}: |c| − F, before and after")
     head = f"bayescal fit {source}" if source else "bayescal"
-    flags = [*(f"accel {u}" for u in acc.undetermined), *(f"mag {u}" for u in cal.undetermined),
+    flags = [*(f"accel {u}" for u in acc.undetermined), *(f"mag {u}" for u in cal.mag.undetermined),
              *(["rotation partly undetermined"] if al.undetermined else [])]
     fig.suptitle(title or f"{head}: accelerometer + magnetometer; rotation {al.angle_deg:.2f}°, dip "
                  f"{al.dip_deg:.2f} ± {al.dip_sd_deg:.2f}°" + ("; undetermined: " + ", ".join(flags) if flags else ""),

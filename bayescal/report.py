@@ -1,10 +1,19 @@
-"""Plain-text reports for the CLI and ``Calibration.summary()``."""
+"""The plain-text reports of ``Calibration.summary()`` and ``PairCalibration.summary()`` (what the CLI
+prints), rendered from what the calibration holds, so a loaded file reports as the fitted one did.
+
+The posterior tables come from :mod:`bayescal.posterior.summary` and :mod:`bayescal.pair.posterior`
+(which load jax): this module is imported when a report is asked for, not with the calibration.
+"""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from bayescal import model as _model
+from bayescal.pair.posterior import report_lines as pair_posterior_lines
+from bayescal.posterior.summary import report_lines as posterior_lines
 from bayescal.readings.clean import notes
 
 
@@ -64,7 +73,7 @@ def summary(cal) -> str:
         lines.append(f"  MotionCal's figures: gaps {m['gaps']:.1f} %, variance {m['variance']:.2f} %, "
                      f"wobble {m['wobble']:.2f} %, fit error {m['fit_error']:.2f} %")
     lines.append(f"  noise sigma: {cal.sigma:.4g}{unit}")
-    obj = cal.extra.get("objective")
+    obj = cal.objective
     if obj:
         lines.append(f"  estimate: {obj['estimate']} of the {obj['residual']} residual"
                      + (" under the weakly informative priors" if obj.get("prior") else ""))
@@ -82,8 +91,16 @@ def summary(cal) -> str:
     if cal.undetermined or q.get("held_by_prior"):
         lines.append(f"  WARNING: {advice(cal.undetermined, q.get('held_by_prior', []), q.get('coverage'))}")
     lines.extend(f"  note: {note}" for note in notes(q, cal.n))  # saturated rows dropped, thinning, repeats
-    for extra in cal.extra.get("_report_lines", []):
-        lines.append(extra)
+    st = cal.static
+    if st and st.get("intervals") is not None:
+        lines.append(f"  static poses: {st['poses']} detected ({st['mode']})")
+        if st.get("saturated_rows_dropped"):
+            lines.append(f"  {st['saturated_rows_dropped']} readings at the ADC rails dropped before averaging the poses")
+    post = cal.posterior
+    if post and post.get("sampled") is False:
+        lines += ["", f"  posterior: not sampled ({post.get('reason', 'no point fit to start from')})"]
+    elif post and not post.get("joint"):  # a pair's joint posterior is the pair report's table
+        lines += posterior_lines(cal, as_arrays(post), cal.significance or {})
     return "\n".join(lines)
 
 
@@ -104,3 +121,73 @@ def advice(names: list[str], held: list[str] = (), coverage: float | None = None
                 "model (--model diagonal), or run --samples N for intervals that say what the data leave open")
     return (f"the data does not determine {', '.join(names)}: record more orientations, "
             f"pointing the {point} axis both along and against the field (turn the sensor over)")
+
+
+def pair_summary(cal) -> str:
+    """The plain-text report of a :class:`~bayescal.calibration.PairCalibration`."""
+    acc, al = cal.accel, cal.alignment
+    st = cal.static or {}
+    lines = ["accelerometer", "-------------", acc.summary()]
+    if st.get("mode") in ("rows", "time"):
+        lines.append(f"  static poses: {st.get('poses')} detected ({st.get('mode')}), {st.get('distinct')} distinct")
+    else:
+        lines.append(f"  static poses: every row ({st.get('poses')})")
+    lines += ["", "magnetometer (own frame, symmetric gauge)", "-----------------------------------------", cal.mag.summary(), ""]
+    lines += ["alignment (paper §4)", "--------------------", al.summary()]
+    rm = cal.mag_matrix_in_accel_frame
+    rm_sd = None if al.rm_sd is None else np.asarray(al.rm_sd, dtype=float)
+    if rm_sd is not None and not np.isfinite(rm_sd).any():
+        rm_sd = None  # nothing known: say so once
+        lines.append("magnetometer matrix in the accelerometer frame, R·A_m (sd unknown: the alignment is not determined):")
+    else:
+        lines.append("magnetometer matrix in the accelerometer frame, R·A_m" + (" (± sd)" if rm_sd is not None else "") + ":")
+    for i, row in enumerate(rm):
+        cells = [f"{v:>13.6g}" + (f" ± {_sd(rm_sd[i][j], '.2g')}" if rm_sd is not None else "") for j, v in enumerate(row)]
+        lines.append("  [" + "  ".join(cells) + "]")
+    if cal.posterior:
+        lines += pair_posterior_lines(cal, as_arrays(cal.posterior))
+    ref = cal.reference
+    if isinstance(ref, dict):
+        mdl, loc = ref["model"], ref["location"]
+        sd_note = ""
+        if ref.get("dip_minus_model_sd_source") == "posterior":
+            sd_note = f" (posterior sd; Laplace {_sd(ref.get('dip_minus_model_laplace_sd_deg'))})"
+        lines += ["", f"reference at {loc['lat']:.5f}, {loc['lon']:.5f}, {loc['alt_m']:.0f} m ({mdl['edition']}, {mdl['decimal_year']:.2f}):",
+                  f"  field {mdl['total_uT']:.3f} µT, inclination {mdl['inclination_deg']:.3f} ± {mdl.get('inclination_sd_deg') or 0:.2f} deg, "
+                  f"declination {mdl['declination_deg']:.3f} deg; gravity {ref['gravity_m_s2']:.6f} m/s²",
+                  f"  estimated dip - model inclination: {ref['dip_minus_model_deg']:+.3f} ± {_sd(ref['dip_minus_model_sd_deg'])} deg"
+                  + sd_note + ("" if al.dip_determined else " (the dip is not determined: no comparison)")]
+        if mdl.get("warning"):
+            lines.append(f"  WARNING: {mdl['warning']}")
+        if ref["dip_minus_model_deg"] * mdl["inclination_deg"] < 0 and abs(al.dip_deg + mdl["inclination_deg"]) < abs(ref["dip_minus_model_deg"]):
+            lines.append("  the estimated dip has the wrong sign: does the accelerometer report gravity (down) instead of "
+                         "specific force (up at rest)? Negate its axes and refit.")
+    return "\n".join(lines)
+
+
+def _sd(v, fmt=".3f") -> str:
+    """An sd for the report: ``unknown`` when infinite (in memory) or null (from a file)."""
+    return "unknown" if v is None or not math.isfinite(v) else format(v, fmt)
+
+
+_ARRAY_KEYS = {"mean", "sd", "hdi_low", "hdi_high", "ess_bulk", "r_hat", "cov"}
+
+
+def as_arrays(v, key=None):
+    """A posterior summary as the sampler made it: its statistics (lists, from a file) back to float
+    arrays, null to NaN, so that a loaded calibration reports as the fitted one did."""
+    if isinstance(v, dict):
+        return {k: as_arrays(x, k) for k, x in v.items()}
+    if key in _ARRAY_KEYS and isinstance(v, list) and _numeric(v):
+        return np.array(_nan_none(v), dtype=float)
+    return v
+
+
+def _numeric(x) -> bool:
+    if isinstance(x, list):
+        return bool(x) and all(_numeric(y) for y in x)
+    return x is None or (isinstance(x, (int, float)) and not isinstance(x, bool))
+
+
+def _nan_none(x):
+    return [_nan_none(y) for y in x] if isinstance(x, list) else (np.nan if x is None else x)

@@ -78,7 +78,10 @@ def evaluate(est: estimators.Estimate, s, sensor: str) -> dict:
 
 def interval_z(cal, truth: dict) -> dict:
     """``(estimate − truth) / standard error`` per parameter group, in the fit's own gauge (for interval coverage)."""
-    return _group_values(cal, truth, lambda key, est, true, se: (est - true) / se)
+    def z(key, est, true, se):
+        with np.errstate(divide="ignore", invalid="ignore"):  # se 0 (fixed by the gauge) or inf (undetermined)
+            return (est - true) / se
+    return _group_values(cal, truth, z)
 
 
 def prior_held(cal, truth: dict) -> dict:

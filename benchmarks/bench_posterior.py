@@ -111,7 +111,7 @@ def run(n=2000, steps=3000, cli_samples=5000, cli=True) -> dict:
         warnings.simplefilter("ignore")
         t = time.perf_counter()
         full = bayescal.fit(s.readings, sensor="accel", samples=steps, progress=False)
-        out["sample_call"] = {"seconds": time.perf_counter() - t, "min_ess": min_ess(full.extra["posterior"])}
+        out["sample_call"] = {"seconds": time.perf_counter() - t, "min_ess": min_ess(full.posterior)}
     if cli:
         out["cli"] = {"samples": cli_samples, "seconds": cli_wall(n, cli_samples)}
     return out

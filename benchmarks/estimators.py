@@ -59,7 +59,11 @@ def run(name: str, readings, sensor: str, field: float = 1.0, samples: int = 500
     try:
         est = _FITS[name](np.asarray(readings, dtype=float), sensor, field, samples)
     except Exception as e:  # a failing estimator is a result of the benchmark
-        return Estimate(seconds=time.perf_counter() - t, error=f"{type(e).__name__}: {e}"[:200])
+        from bayescal.errors import CannotCalibrate
+
+        # bayescal refusing to calibrate (a board that shows no ellipsoid) is a failure it flags itself
+        return Estimate(seconds=time.perf_counter() - t, error=f"{type(e).__name__}: {e}"[:200],
+                        flagged=isinstance(e, CannotCalibrate))
     est.seconds = time.perf_counter() - t
     return est
 
@@ -111,16 +115,16 @@ def fit_posterior(bayescal, r, sensor, field, samples):
 
 
 def posterior_mean(cal) -> tuple[np.ndarray, np.ndarray]:
-    """``(offset, matrix)`` of the posterior mean, ``cal.extra["posterior"][key]["mean"]``
+    """``(offset, matrix)`` of the posterior mean, ``cal.posterior[key]["mean"]``
     (:mod:`bayescal.posterior.sample`; the calibration's own values stay the least-squares ones)."""
-    post = cal.extra["posterior"]
+    post = cal.posterior
     return np.asarray(post["offset"]["mean"], dtype=float), np.asarray(post["matrix"]["mean"], dtype=float)
 
 
 def posterior_interval(cal, key: str, prob: float = 0.90) -> tuple[np.ndarray, np.ndarray]:
     """Equal-tailed ``prob`` interval of ``key`` (offset, scale, misalignment) from the posterior draws
-    (``cal.extra["_idata"]``, an ArviZ DataTree with dims chain, draw, …)."""
-    draws = np.asarray(cal.extra["_idata"]["posterior"][key].values, dtype=float)
+    (``cal.draws``, an ArviZ DataTree with dims chain, draw, …)."""
+    draws = np.asarray(cal.draws["posterior"][key].values, dtype=float)
     flat = draws.reshape((-1,) + draws.shape[2:])
     lo, hi = np.quantile(flat, [(1 - prob) / 2, (1 + prob) / 2], axis=0)
     return lo, hi

@@ -300,7 +300,7 @@ def sampler(config: Config) -> dict | None:
         seconds = time.perf_counter() - t
     except Exception as e:  # the sampler failing is a result of the benchmark, reported as such
         return {"error": f"{type(e).__name__}: {e}"[:200]}
-    ess = _find(cal.extra.get("posterior"), "ess")
+    ess = _find(cal.posterior, "ess")
     return {"samples": config.posterior_samples, "seconds": seconds, "min_ess": min(ess) if ess else None,
             "ess_per_s": (min(ess) / seconds) if ess else None}
 

@@ -23,7 +23,7 @@ def test_fit_prints_table_and_writes_calibration(accel_csv, tmp_path, capsys):
     for word in ("offset b_x", "scale  k_z", "misalign M_zy", "residual", "converged: yes"):
         assert word in text
     cal = json.loads(out.read_text())
-    assert cal["format"] == "bayescal.calibration" and cal["version"] == 1
+    assert cal["format"] == "bayescal.calibration" and cal["version"] == 2 and cal["kind"] == "sensor"
     assert cal["sensor"] == "accel" and cal["model"] == "triangular"
     assert cal["field"]["magnitude"] == 1.0
     assert np.shape(cal["uncertainty"]["offset"]) == (3,)

@@ -402,7 +402,9 @@ def _set_fit(key, value):
 
 
 BAD_CALIBRATIONS = [
-    ("other version", _set("version", 99), ["calibration format version 99 is not supported", "refit"]),
+    ("future version", _set("version", 99), ["calibration format version 99 is not supported", "reads versions 1, 2",
+                                             "upgrade bayescal"]),
+    ("unknown old version", _set("version", 0), ["calibration format version 0 is not supported", "refit"]),
     ("no version", lambda d: d.pop("version"), ["version None is not supported"]),
     ("not a calibration", lambda d: d.clear() or d.update({"a": 1}), ["not a bayescal calibration file"]),
     ("offset shape", _set("offset", [1.0, 2.0]), ["offset has shape (2,), expected (3,)", "damaged"]),
@@ -539,10 +541,10 @@ def test_nan_never_reaches_a_calibration_file(good_cal, tmp_path):
     assert out.read_text() == "old\n" and list(tmp_path.iterdir()) == [out]
     cal = Calibration.load(good_cal)
     cal.sigma, cal.quality["coverage"] = math.inf, math.nan  # secondary values are written as null
-    cal.extra["note"] = {"x": np.float32("nan")}
+    cal.objective = {"x": np.float32("nan")}
     cal.save(out)
     data = strict_json(out)
-    assert data["fit"]["sigma"] is None and data["quality"]["coverage"] is None and data["note"]["x"] is None
+    assert data["fit"]["sigma"] is None and data["quality"]["coverage"] is None and data["objective"]["x"] is None
 
 
 def test_fit_is_deterministic(good, tmp_path, capsys):

@@ -8,10 +8,10 @@ import pytest
 
 from bayescal import model
 from bayescal.pair.align import MAX_DIP_SD_DEG, MAX_SD_DEG, heading, heading_error, rotation_vector
-from bayescal.calibration import Calibration
+from bayescal.calibration import Calibration, PairCalibration
 from bayescal.cli.main import main
 from bayescal.errors import InputError
-from bayescal.pair.joint import accel_of, alignment_of, fit_pair, is_pair
+from bayescal.pair.joint import fit_pair
 from bayescal.readings.static import select_static
 from bayescal.fitting.ols import paper_ols
 from bayescal.sim.pair import simulate_pair
@@ -51,8 +51,8 @@ def sessions():
 
 def test_rotation_and_dip_recovered_within_4_sd(sessions):
     for s, cal in sessions:
-        al = alignment_of(cal)
-        assert al.converged and al.determined and cal.extra["alignment"]["method"] == "joint"
+        al = cal.alignment
+        assert al.converged and al.determined and al.method == "joint"
         err = np.degrees(rotation_vector(s.truth["rotation"] @ al.rotation.T))
         assert np.all(np.abs(err) <= 4 * al.rotation_sd_deg), (err, al.rotation_sd_deg)
         assert abs(al.dip_deg - 62.0) <= 4 * al.dip_sd_deg, (al.dip_deg, al.dip_sd_deg)
@@ -75,9 +75,9 @@ def test_heading_after_calibration_vs_paper_ols(sessions):
 
 def test_mag_matrix_in_accel_frame(sessions):
     s, cal = sessions[0]
-    a = cal.extra["alignment"]
+    a = cal.to_json()["alignment"]
     rm = np.asarray(a["mag_matrix_in_accel_frame"])
-    np.testing.assert_allclose(rm, alignment_of(cal).rotation @ cal.matrix)
+    np.testing.assert_allclose(rm, cal.alignment.rotation @ cal.mag.matrix)
     truth = s.truth["rotation"] @ s.truth["mag"]["matrix"]
     sd = np.asarray(a["mag_matrix_in_accel_frame_sd"])
     assert np.all(np.abs(rm - truth) <= 4 * sd + 1e-12)
@@ -86,13 +86,13 @@ def test_mag_matrix_in_accel_frame(sessions):
 def test_timed_session_uses_static_poses():
     s = simulate_pair(seed=21, pauses=24, rotation_deg=[2.0, -1.0, 1.5], dip_deg=55.0)
     cal = fit_pair(s.accel, s.mag, s.t)
-    st = cal.extra["static"]
+    st = cal.static
     assert st["mode"] == "time" and st["poses"] == 24 and len(st["intervals"]) == 24
-    acc = accel_of(cal)
-    assert acc.n == 24 and cal.n == len(s.t)  # accelerometer: one pose per pause; magnetometer: every row
+    acc = cal.accel
+    assert acc.n == 24 and cal.mag.n == len(s.t)  # accelerometer: one pose per pause; magnetometer: every row
     for (a, b), (c, d) in zip(s.truth["intervals"], st["intervals"]):
         assert a <= c + 5 and d <= b + 5
-    al = alignment_of(cal)
+    al = cal.alignment
     err = np.degrees(rotation_vector(s.truth["rotation"] @ al.rotation.T))
     assert np.all(np.abs(err) <= 4 * al.rotation_sd_deg)
     assert abs(al.dip_deg - 55.0) <= 4 * al.dip_sd_deg
@@ -105,13 +105,13 @@ def test_timed_session_uses_static_poses():
 def test_location_sets_units_dip_comparison_and_true_north(sessions):
     s, _ = sessions[0]
     cal = fit_pair(s.accel, s.mag, location={"lat": 52.2, "lon": 0.12, "alt_m": 30.0, "date": "2025-06-01"})
-    ref = cal.extra["reference"]
+    ref = cal.reference
     assert ref["model"]["edition"] == "WMM-2025"
-    assert cal.field == pytest.approx(ref["model"]["total_uT"]) and cal.field_unit == "uT"
-    acc = accel_of(cal)
+    assert cal.mag.field == pytest.approx(ref["model"]["total_uT"]) and cal.mag.field_unit == "uT"
+    acc = cal.accel
     assert acc.field == pytest.approx(9.8126, abs=1e-3) and acc.field_unit == "m/s^2"
     # the simulated dip is 62°, the model's about 67°: the difference and its sd are reported
-    al = alignment_of(cal)
+    al = cal.alignment
     assert ref["dip_minus_model_deg"] == pytest.approx(al.dip_deg - ref["model"]["inclination_deg"])
     assert ref["dip_minus_model_sd_deg"] >= 0.2
     h = _held_out(s, 7)
@@ -126,14 +126,15 @@ def test_calibration_file_round_trip(tmp_path, sessions):
     s, cal = sessions[0]
     path = cal.save(tmp_path / "pair.json")
     back = Calibration.load(path)
-    assert is_pair(back) and back.sensor == "mag"
+    assert back.kind == "pair" and back == cal and back.mag.sensor == "mag"
     data = json.loads(path.read_text())
-    assert data["sensors"] == "both" and data["accel"]["sensor"] == "accel"
-    assert "rotation" in data["alignment"] and "_accel" not in data
+    assert data["version"] == 2 and data["kind"] == "pair"
+    assert data["accel"]["sensor"] == "accel" and data["mag"]["sensor"] == "mag"
+    assert "rotation" in data["alignment"] and "offset" not in data
     h = _held_out(s, 8)
     np.testing.assert_allclose(back.heading(h.accel, h.mag), cal.heading(h.accel, h.mag), atol=1e-9)
-    np.testing.assert_allclose(accel_of(back).matrix, accel_of(cal).matrix)
-    np.testing.assert_allclose(alignment_of(back).rotation, alignment_of(cal).rotation)
+    np.testing.assert_allclose(back.accel.matrix, cal.accel.matrix)
+    np.testing.assert_allclose(back.alignment.rotation, cal.alignment.rotation)
 
 
 def test_single_sensor_calibration_has_no_heading(sessions):
@@ -169,7 +170,7 @@ def test_cli_fit_both_heading_apply(tmp_path, capsys, sessions):
     lines = capsys.readouterr().out.strip().splitlines()
     assert lines[0] == "heading_true_deg" and len(lines) == 2001
     hh = np.array([float(v) for v in lines[1:]])
-    truth = use.truth["heading_deg"] + cal.extra["reference"]["model"]["declination_deg"]
+    truth = use.truth["heading_deg"] + cal.reference["model"]["declination_deg"]
     assert _rms(heading_error(hh, truth)) <= 0.5
     assert main(["heading", str(out), str(h_csv), "--magnetic"]) == 0
     assert capsys.readouterr().out.startswith("heading_magnetic_deg\n")
@@ -218,7 +219,7 @@ def test_real_paired_data(capsys):
     # magnetometer raw (gauss) with a large hard-iron offset; hand-held, mostly moving.
     x = np.loadtxt(REAL, delimiter=",", skiprows=1)[::2]
     cal = fit_pair(x[:, :3], x[:, 3:], static="all")
-    al = alignment_of(cal)
+    al = cal.alignment
     assert al.converged
     assert al.rms_after < al.rms_before
     with capsys.disabled():
@@ -256,7 +257,7 @@ def level_board():
 
 def test_level_board_alignment_is_flagged_not_invented(level_board):
     s, cal = level_board
-    al, acc = alignment_of(cal), accel_of(cal)
+    al, acc = cal.alignment, cal.accel
     assert not acc.converged and acc.undetermined  # the cause: the accelerometer calibration ran off
     err = _honest(al, s)
     assert np.max(np.abs(err)) > 5.0 and abs(al.dip_deg - 65.6) > 5.0  # the estimate is wrong here...
@@ -264,17 +265,15 @@ def test_level_board_alignment_is_flagged_not_invented(level_board):
     assert al.undetermined_components == ["rotation about x", "rotation about y", "rotation about z", "dip"]
     assert np.all(np.isinf(al.rotation_sd_deg)) and np.isinf(al.dip_sd_deg)
     assert not al.rotation_determined and not al.dip_determined
-    a = cal.extra["alignment"]
-    assert a["method"] == "none" and a["undetermined_components"] == al.undetermined_components
     data = cal.to_json()  # the file: null sds, the components named
+    a = data["alignment"]
+    assert al.method == a["method"] == "none" and a["undetermined_components"] == al.undetermined_components
     assert data["alignment"]["rotation_sd_deg"] == [None, None, None] and data["alignment"]["dip_sd_deg"] is None
     assert all(v is None for row in data["alignment"]["mag_matrix_in_accel_frame_sd"] for v in row)
-    back = alignment_of(Calibration.from_json(json.loads(json.dumps(data))))
+    back = PairCalibration.from_json(json.loads(json.dumps(data))).alignment
     assert back.undetermined_components == al.undetermined_components and np.isinf(back.dip_sd_deg)
     # the report
-    from bayescal.cli.pair import report_pair
-
-    text = report_pair(cal).split("alignment (paper §4)")[1]
+    text = cal.summary().split("alignment (paper §4)")[1]
     assert "(NOT DETERMINED)" in text and "sd unknown unknown unknown" in text and "±" not in text
     assert "rotation about the accelerometer z axis: not determined" in text
 
@@ -310,8 +309,8 @@ def test_tilted_enough_board_is_right_within_its_sd():
     # Tilted up to 60°, both calibrations converge; the joint Laplace sd carries their uncertainty.
     s = simulate_pair(n=600, seed=0, orientation="level", tilt_deg=60.0, rotation_deg=4.0, dip_deg=65.6)
     cal = fit_pair(s.accel, s.mag)
-    al = alignment_of(cal)
-    assert cal.extra["alignment"]["method"] == "joint" and al.determined
+    al = cal.alignment
+    assert al.method == "joint" and al.determined
     _honest(al, s)
 
 
@@ -326,13 +325,13 @@ def test_rail_readings_are_dropped_before_poses_are_averaged(tmp_path, capsys):
     accel[mid3:mid3 + 3, 0] = 32767.0  # a knock clips the accelerometer inside pause 3
     mag[mid7:mid7 + 2, 2] = -32768.0  # a magnet saturates the magnetometer inside pause 7
     cal = fit_pair(accel, mag, s.t)
-    acc = accel_of(cal)
-    assert acc.quality["saturated_rows"] == 3 and cal.quality["saturated_rows"] == 2
-    st = cal.extra["static"]
+    acc = cal.accel
+    assert acc.quality["saturated_rows"] == 3 and cal.mag.quality["saturated_rows"] == 2
+    st = cal.static
     assert st["poses"] == 12 and st["saturated_rows_dropped"] == {"accel": 3, "mag": 2}
     bad = np.zeros(len(accel), bool)
     bad[mid3:mid3 + 3] = bad[mid7:mid7 + 2] = True
-    poses = cal.extra["_fit_rows"]["accel"]
+    poses = cal.fit_rows["accel"]
     for k, (c, d) in enumerate(st["intervals"]):  # rows of the input; each pose averages its clean rows only
         rows = np.arange(c, d)
         np.testing.assert_allclose(poses[k], accel[rows[~bad[rows]]].mean(axis=0), rtol=1e-12)

@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from bayescal.pair.align import rotation_vector
-from bayescal.calibration import Calibration
+from bayescal.calibration import PairCalibration
 from bayescal.cli.main import main
 from bayescal.errors import InputError, NotConverged
-from bayescal.pair.joint import accel_of, alignment_of, fit_pair
+from bayescal.pair.joint import fit_pair
 from bayescal.pair.posterior import pair_priors, sample_pair
 from bayescal.sim.pair import simulate_pair
 
@@ -41,7 +41,7 @@ def sampled(session):
 
 def test_posterior_recovers_rotation_and_dip_with_laplace_sized_sd(session, sampled, capsys):
     cal, wall = sampled
-    al, post = alignment_of(cal), cal.extra["posterior"]
+    al, post = cal.alignment, cal.posterior
     # the truth as a left perturbation of the least-squares R (what the Laplace rotation_sd_deg is the sd of)
     truth = np.degrees(rotation_vector(session.truth["rotation"] @ al.rotation.T))
     d = post["rotation_perturbation_deg"]
@@ -66,14 +66,14 @@ def test_posterior_recovers_rotation_and_dip_with_laplace_sized_sd(session, samp
     rm = post["mag_matrix_in_accel_frame"]
     true_rm = session.truth["rotation"] @ session.truth["mag"]["matrix"]
     assert np.all(np.abs(rm["mean"] - true_rm) <= 4 * rm["sd"] + 1e-12)
-    lap = np.asarray(al.extra["rm_sd"])
+    lap = np.asarray(al.rm_sd)
     assert np.all((rm["sd"] > 0.6 * lap) & (rm["sd"] < 1.6 * lap))
     assert not post["undetermined"] and post["converged"]
 
 
 def test_posterior_keys_values_and_sensor_summaries(session, sampled):
     cal, _ = sampled
-    post = cal.extra["posterior"]
+    post = cal.posterior
     for key, shape in (("rotation_vector_deg", (3,)), ("rotation_perturbation_deg", (3,)), ("rotation", (3, 3)),
                        ("dip_deg", ()), ("mag_matrix_in_accel_frame", (3, 3)), ("invariant_sigma", ()),
                        ("offset", (3,)), ("scale", (3,)), ("misalignment", (3, 3)), ("matrix", (3, 3)), ("sigma", ())):
@@ -82,19 +82,19 @@ def test_posterior_keys_values_and_sensor_summaries(session, sampled):
     for key in ("offset", "scale", "misalignment", "matrix", "sigma"):
         assert key in post["accel"]
     # the calibration's values stay the least-squares ones; the posterior is beside them
-    acc = accel_of(cal)
-    assert "posterior" in acc.extra and acc.extra["posterior"]["joint"]
-    for c, src in ((acc, post["accel"]), (cal, post)):
+    acc = cal.accel
+    assert acc.posterior["joint"] and cal.mag.posterior["joint"]
+    for c, src in ((acc, post["accel"]), (cal.mag, post)):
         sd = c.uncertainty["offset"]
         assert np.all(np.abs(src["offset"]["mean"] - c.offset) < 0.5 * sd)
         truth = session.truth["accel" if c is acc else "mag"]
         assert np.all(np.abs(src["offset"]["mean"] - truth["offset"]) <= 4 * src["offset"]["sd"])
     # noise scales: the simulated sds (fractions of the field)
     assert post["accel"]["sigma"]["mean"] == pytest.approx(session.noise_accel * acc.field, rel=0.15)
-    assert post["sigma"]["mean"] == pytest.approx(session.noise_mag * cal.field, rel=0.15)
+    assert post["sigma"]["mean"] == pytest.approx(session.noise_mag * cal.mag.field, rel=0.15)
     assert post["walkers"] == 54 and post["prior"]["alignment"].startswith("flat")
     # the DataTree
-    idata = cal.extra["_idata"]
+    idata = cal.draws
     draws = idata["posterior"]
     assert draws["rotation"].shape[:2] == (54, post["draws"] // 54)
     np.testing.assert_allclose(np.asarray(draws["dip_deg"]).mean(), post["dip_deg"]["mean"])
@@ -102,9 +102,9 @@ def test_posterior_keys_values_and_sensor_summaries(session, sampled):
     data = json.loads(json.dumps(cal.to_json()))
     assert "posterior" in data and "_idata" not in data and "_pair_posterior_lines" not in data
     assert data["posterior"]["dip_deg"]["sd"] == pytest.approx(post["dip_deg"]["sd"])
-    assert "posterior" in data["accel"]
-    back = Calibration.from_json(data)
-    np.testing.assert_allclose(alignment_of(back).rotation, alignment_of(cal).rotation)
+    assert "posterior" in data["accel"] and "posterior" in data["mag"]
+    back = PairCalibration.from_json(data)
+    np.testing.assert_allclose(back.alignment.rotation, cal.alignment.rotation)
 
 
 def test_pair_priors_tables_and_shared_settings(tmp_path):
@@ -166,7 +166,7 @@ def test_cli_level_board_with_samples_is_refused(tmp_path, capsys):
     cal = fit_pair(s.accel, s.mag)
     with pytest.raises(NotConverged, match="no posterior sampled"):
         sample_pair(cal, 100)
-    assert "posterior" not in cal.extra and cal.extra["alignment"]["method"] == "none"
+    assert cal.posterior is None and cal.alignment.method == "none"
 
 
 # -- real data ------------------------------------------------------------------------------------
@@ -176,7 +176,7 @@ def test_cli_level_board_with_samples_is_refused(tmp_path, capsys):
 def test_real_paired_data_posterior(capsys):
     x = np.loadtxt(REAL, delimiter=",", skiprows=1)[::2]
     cal = fit_pair(x[:, :3], x[:, 3:], static="all", samples=300, seed=1, progress=False)
-    al, post = alignment_of(cal), cal.extra["posterior"]
+    al, post = cal.alignment, cal.posterior
     rv, dip = post["rotation_vector_deg"], post["dip_deg"]
     lk = post["likelihood"]
     with capsys.disabled():
@@ -198,9 +198,9 @@ def test_robust_on_static_poses_is_not_degenerate():
     Tolerance: sd ratio 0.5-2 (measured 0.82-0.90 at 400 steps; r_hat there is about 1.3, so no tighter)."""
     s = simulate_pair(n=3000, seed=5, pauses=14)
     cal = fit_pair(s.accel, s.mag, s.t)
-    assert cal.extra["static"]["poses"] == 14
+    assert cal.static["poses"] == 14
     sample_pair(cal, 400, robust=True, seed=2, progress=False)
-    al, post = alignment_of(cal), cal.extra["posterior"]
+    al, post = cal.alignment, cal.posterior
     assert post["likelihood"]["kind"] == "student-t" and post["likelihood"]["invariant_kind"] == "gaussian"
     ratio = np.append(np.asarray(post["rotation_perturbation_deg"]["sd"]) / al.rotation_sd_deg,
                       post["dip_deg"]["sd"] / al.dip_sd_deg)

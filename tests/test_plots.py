@@ -125,12 +125,12 @@ def test_corner_from_a_datatree(accel, tmp_path):
         {"offset": (("chain", "draw", "axis"), cal.offset + rng.normal(0, 5, (2, 300, 3))),
          "sigma": (("chain", "draw"), 0.005 + rng.normal(0, 1e-4, (2, 300)))},
         coords={"chain": [0, 1], "draw": np.arange(300), "axis": ["x", "y", "z"]})
-    cal.extra["_idata"] = xr.DataTree.from_dict({"posterior": post})
+    cal.draws = xr.DataTree.from_dict({"posterior": post})
     try:
         out = tmp_path / "corner.png"
         fig = plots.corner(cal, reference={"offset": cal.offset}, path=out, figsize=(7, 7))
     finally:
-        del cal.extra["_idata"]
+        cal.draws = None
     assert_png(out, (7, 7))
     assert len([ax for ax in fig.axes if ax.has_data()]) == 10  # 4 marginals + 6 pairs
 

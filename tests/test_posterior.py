@@ -125,7 +125,7 @@ def full_accel():
 
 def test_posterior_agrees_with_least_squares_and_laplace(full_accel):
     s, cal = full_accel
-    post = cal.extra["posterior"]
+    post = cal.posterior
     assert post["converged"] and post["likelihood"]["weight"] == 1.0 and post["likelihood"]["discrepancy_sd"] == 0
     for key, idx, label in summary.parameter_names(cal.model):
         mean, sd = post[key]["mean"][idx], post[key]["sd"][idx]
@@ -140,7 +140,7 @@ def test_posterior_output_layout(full_accel, tmp_path):
     import xarray as xr
 
     s, cal = full_accel
-    post = cal.extra["posterior"]
+    post = cal.posterior
     for key in KEYS:
         for stat in STATS:
             assert np.shape(post[key][stat]) == np.shape(getattr(cal, key)), (key, stat)
@@ -149,12 +149,12 @@ def test_posterior_output_layout(full_accel, tmp_path):
     assert post["walkers"] == 24 and post["steps"] == 800
     # fixed entries: the unit diagonal of M and the zeros above it
     assert post["misalignment"]["sd"][0, 0] == 0 and np.isnan(post["misalignment"]["r_hat"][0, 1])
-    idata = cal.extra["_idata"]
+    idata = cal.draws
     assert isinstance(idata, xr.DataTree)
     tree = idata["posterior"]
     assert {"offset", "scale", "misalignment", "matrix", "sigma"} <= set(tree.data_vars)
     assert list(tree["offset"].dims) == ["chain", "draw", "axis"] and list(tree["axis"].values) == ["x", "y", "z"]
-    sig = cal.extra["significance"]
+    sig = cal.significance
     assert set(sig["terms"]) == {"x-offset", "y-offset", "z-offset", "misalignment yx", "misalignment zx",
                                  "misalignment zy"}
     # the calibration file gains posterior and significance, in strict JSON, and reads back
@@ -163,7 +163,7 @@ def test_posterior_output_layout(full_accel, tmp_path):
     assert "_idata" not in data and "_report_lines" not in data
     assert np.shape(data["posterior"]["misalignment"]["hdi_low"]) == (3, 3)
     back = bayescal.Calibration.load(path)
-    assert back.extra["significance"]["terms"]["x-offset"]["hdi_excludes_0"] in (True, False)
+    assert back.significance["terms"]["x-offset"]["hdi_excludes_0"] in (True, False)
     text = cal.summary()
     assert "94% HDI" in text and "ess_bulk" in text and "r_hat" in text and "significance:" in text
 
@@ -171,15 +171,16 @@ def test_posterior_output_layout(full_accel, tmp_path):
 def test_sampling_again_replaces_the_report_lines(full_accel):
     s, cal = full_accel
     sample(cal, s.readings, samples=200, compare=False, progress=False)
-    lines = cal.extra["_report_lines"]
+    lines = cal.summary().splitlines()
     assert sum("posterior: emcee" in line for line in lines) == 1
+    lines = lines[[i for i, line in enumerate(lines) if "posterior: emcee" in line][0]:]  # the posterior's part
     assert sum("noise sigma" in line for line in lines) == 1 and "24 walkers x 200 steps" in "".join(lines)
 
 
 def test_short_chain_warns_and_says_how_many_steps_suffice():
     s = simulate("accel", n=1000, noise=0.01, coverage="cap", seed=5)
     cal = _fit(s.readings, samples=60, compare=False)
-    post = cal.extra["posterior"]
+    post = cal.posterior
     assert not post["converged"] and post["steps_needed"] > 60
     assert post["steps_needed"] >= math.ceil(50 * post["autocorr_time"])
     text = cal.summary()
@@ -196,7 +197,7 @@ def _coverage(sensor, sessions, n, steps, first_seed):
     for seed in range(first_seed, first_seed + sessions):
         s = simulate(sensor, n=n, noise=0.01, seed=seed)
         cal = _fit(s.readings, sensor=sensor, samples=steps, compare=False)
-        draws = cal.extra["_idata"]["posterior"]
+        draws = cal.draws["posterior"]
         for key in hits:
             d = np.asarray(draws[key].values).reshape((-1,) + np.shape(s.truth[key]))
             lo, hi = np.quantile(d, [0.05, 0.95], axis=0)  # central 90 % credible interval
@@ -239,7 +240,7 @@ def _truth_with_misalignment(deg, seed):
 def test_one_degree_misalignment_is_significant():
     s = simulate("accel", n=2000, noise=0.01, seed=31, truth=_truth_with_misalignment(1.0, 31))
     cal = _fit(s.readings, samples=400)
-    sig = cal.extra["significance"]
+    sig = cal.significance
     assert sig["loo"]["supported"] and sig["loo"]["elpd_diff"] > 2 * sig["loo"]["se"]
     for term in ("misalignment yx", "misalignment zx", "misalignment zy"):
         assert sig["terms"][term]["hdi_excludes_0"] and sig["terms"][term]["p_sign"] > 0.999
@@ -251,9 +252,9 @@ def test_zero_misalignment_is_not_significant_in_90_percent_of_seeds():
     for seed in range(10):
         s = simulate("accel", n=150, noise=0.01, seed=300 + seed, misalignment_deg=0.0)
         cal = _fit(s.readings, samples=200)
-        verdicts.append(cal.extra["significance"]["loo"]["supported"])
+        verdicts.append(cal.significance["loo"]["supported"])
     assert sum(verdicts) <= 1, verdicts
-    assert any("not supported" in line for line in cal.extra["significance"]["sentences"])
+    assert any("not supported" in line for line in cal.significance["sentences"])
 
 
 # ---------------------------------------------------------------------------
@@ -268,7 +269,7 @@ def test_robust_likelihood_keeps_the_offset_with_5_percent_outliers():
     r[bad] += np.array([1.0, 0.3, 0.0]) * rng.uniform(0.3, 0.6, (len(bad), 1)) * s.truth["scale"]
     z = {}
     for robust in (False, True):
-        post = _fit(r, samples=300, robust=robust, compare=False).extra["posterior"]
+        post = _fit(r, samples=300, robust=robust, compare=False).posterior
         z[robust] = np.abs(post["offset"]["mean"] - s.truth["offset"]) / post["offset"]["sd"]
         assert post["likelihood"]["kind"] == ("student-t" if robust else "gaussian")
     assert np.all(z[True] < 3), z[True]
@@ -286,11 +287,11 @@ def test_band_session_stays_finite_and_names_what_the_prior_decides():
     s = simulate("accel", n=1000, noise=0.01, coverage="band", seed=2)
     cal = _fit(s.readings, samples=300, compare=False)
     assert not cal.converged or cal.undetermined  # least squares runs off
-    post = cal.extra["posterior"]
+    post = cal.posterior
     for key in KEYS:
         assert np.all(np.isfinite(post[key]["mean"])) and np.all(np.isfinite(post[key]["sd"]))
     assert post["from_prior"], "a 15° band cannot determine everything"
-    assert any("comes from the prior, not the data" in line for line in cal.extra["_report_lines"])
+    assert "comes from the prior, not the data" in cal.summary()
     assert 0.5 < float(np.mean(post["scale"]["mean"])) / 16384 < 2  # not run off
 
 
@@ -302,7 +303,7 @@ def test_cap_session_posterior_no_worse_than_least_squares_from_the_truth():
     for seed in (0, 1):
         s = simulate("mag", n=1000, noise=0.01, coverage="cap", soft_iron=0.08, seed=seed)
         cal = _fit(s.readings, sensor="mag", samples=400, compare=False)
-        post = cal.extra["posterior"]
+        post = cal.posterior
         good = nlls.solve(s.readings, 1.0, cal.model, s.truth["theta"])  # least squares from a good start
         err_ls = _shape_error(good.theta[:3], _model.matrix(good.theta, cal.model, np), s.truth)
         err_post = _shape_error(post["offset"]["mean"], post["matrix"]["mean"], s.truth)
@@ -340,7 +341,7 @@ def split_halves(steps, dependence="auto", recordings=RECORDINGS):
     for rel, sensor, full in recordings:
         r = _recording(rel, sensor)
         h = len(r) // 2
-        halves = [_fit(part, sensor=sensor, samples=steps, compare=False, dependence=dependence).extra["posterior"]
+        halves = [_fit(part, sensor=sensor, samples=steps, compare=False, dependence=dependence).posterior
                   for part in (r[:h], r[h:])]
         a, b = halves
         z = (a["offset"]["mean"] - b["offset"]["mean"]) / np.hypot(a["offset"]["sd"], b["offset"]["sd"])
@@ -376,7 +377,7 @@ def test_real_data_full_coverage_offsets_stay_below_one_percent_of_the_field():
     for rel, sensor, full in RECORDINGS:
         if not full:
             continue
-        post = _fit(_recording(rel, sensor), sensor=sensor, samples=300, compare=False).extra["posterior"]
+        post = _fit(_recording(rel, sensor), sensor=sensor, samples=300, compare=False).posterior
         sd_percent = 100 * np.max(post["offset"]["sd"]) / np.mean(post["scale"]["mean"])
         assert sd_percent < 1.0, (rel, sensor, sd_percent)
 

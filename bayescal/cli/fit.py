@@ -92,30 +92,22 @@ def run_fit(args) -> int:
     _check_choice(args.sensor, SENSORS + ("both",), "--sensor")
     _check_choice(args.model, _model.GAUGES, "--model")
     readings, data, sensor = load_session(args, args.sensor)
-    from bayescal.cli.pair import prepare_single
+    from bayescal.cli.pair import location_of
 
-    data, field, unit, extra = prepare_single(args, readings, data, sensor)  # location, static poses
+    location = location_of(args)
     from bayescal import runtime
 
     runtime.enable_compilation_cache()
     from bayescal.fitting.sensor import fit
 
-    same_rows = data is readings.data(sensor)  # static poses are means: their rows have no line
-    dip = extra.get("reference", {}).get("model", {}).get("inclination_deg") if sensor == "mag" else None
     if posterior_options and args.residual == "radial":
         from bayescal.errors import InputError
 
         raise InputError("--samples samples the geometric likelihood; --residual radial is the point fit only",
                          hint="drop --residual radial, or drop --samples")
-    cal = fit(data, sensor=sensor, model=args.model, field=field, source=args.file,
-              lines=readings.lines if same_rows else None, rails=readings.rails(sensor), residual=args.residual,
-              dip_deg=dip, **posterior_options)
-    if unit:
-        cal.field_unit = unit
-    lines = extra.pop("_report_lines", []) + cal.extra.get("_report_lines", [])  # static poses, then the posterior
-    cal.extra.update(extra)
-    if lines:
-        cal.extra["_report_lines"] = lines
+    cal = fit(data, sensor=sensor, model=args.model, field=args.field, source=args.file, lines=readings.lines,
+              rails=readings.rails(sensor), residual=args.residual, t=readings.time,
+              static=getattr(args, "static", None) or "auto", location=location, **posterior_options)
     if readings.skipped:
         cal.quality["skipped_rows"] = readings.skipped
     refused = cal.quality.get("verdict") == "redo" or not cal.converged
@@ -125,7 +117,10 @@ def run_fit(args) -> int:
     if args.plot:
         from bayescal.plots import summary_figure
 
-        summary_figure(data, cal, source=Path(args.file).name, path=args.plot)
+        from bayescal.readings.static import pose_means
+
+        rows = pose_means(data, cal.static["intervals"]) if cal.static else data  # what the fit saw
+        summary_figure(rows, cal, source=Path(args.file).name, path=args.plot)
     if args.json and not refused:
         print(json.dumps(cal.to_json(), indent=2))
     elif not args.json:
@@ -158,15 +153,13 @@ def run_fit(args) -> int:
 
 
 def run_apply(args) -> int:
-    from bayescal.calibration import Calibration
+    from bayescal.calibration import load
     from bayescal.files import check_output, write_output
 
     if args.out:
         check_output(args.out, inputs=[args.file, args.calibration])
-    cal = Calibration.load(args.calibration)
-    from bayescal.pair.joint import is_pair
-
-    if is_pair(cal):  # accelerometer + magnetometer: both, in the accelerometer frame
+    cal = load(args.calibration)
+    if cal.kind == "pair":  # accelerometer + magnetometer: both, in the accelerometer frame
         from bayescal.cli.pair import run_apply_both
 
         return run_apply_both(args, cal)

@@ -60,42 +60,6 @@ def _check_static(args):
     return mode
 
 
-def prepare_single(args, readings, data, sensor):
-    """For a one-sensor fit: ``(rows to fit, field, unit, extra)`` from the location and ``--static``.
-
-    An accelerometer with a time column (or ``--static rows/time``) is reduced
-    to one pose per static interval; a location sets the field (normal gravity
-    in m/s² or the model's µT) unless ``--field`` is given.
-    """
-    from bayescal.geomag import references
-    from bayescal.readings.static import drop_saturated, original_intervals, pose_means, select_static
-
-    extra = {}
-    field, unit = args.field, None
-    ref = references(location_of(args))
-    if ref is not None:
-        extra["reference"] = ref
-        if field is None:
-            field, unit = (ref["gravity_m_s2"], "m/s^2") if sensor == "accel" else (ref["model"]["total_uT"], "uT")
-    mode = _check_static(args)
-    if sensor == "accel" and not (mode == "auto" and readings.time is None):
-        # readings at the ADC rails go before the poses are averaged (the fit only sees the means)
-        arrays, t, _, sat, rows = drop_saturated({"accel": data}, {"accel": readings.rails(sensor)}, readings.time,
-                                           readings.lines)
-        kept = arrays["accel"]
-        mode, intervals = select_static(kept, t, mode, source=args.file)
-        if intervals is not None:
-            extra["static"] = {"mode": mode, "poses": len(intervals),
-                               "intervals": [list(iv) for iv in original_intervals(intervals, rows)]}
-            extra["_report_lines"] = [f"  static poses: {len(intervals)} detected ({mode})"]
-            if sat:
-                k = sat["accel"]["saturated_rows"]
-                extra["static"]["saturated_rows_dropped"] = k
-                extra["_report_lines"].append(f"  {k} readings at the ADC rails dropped before averaging the poses")
-            data = pose_means(kept, intervals)
-    return data, field, unit, extra
-
-
 def run_fit_both(args, posterior_options=None) -> int:
     """``bayescal fit FILE --sensor both`` (with ``--samples N``: the joint posterior, :mod:`bayescal.pair.posterior`).
 
@@ -125,10 +89,9 @@ def run_fit_both(args, posterior_options=None) -> int:
                    accel_model=args.accel_model, mag_model=args.mag_model, location=location_of(args),
                    source=args.file, rails={k: readings.rails(k) for k in ("accel", "mag")}, lines=readings.lines)
     from bayescal.readings.clean import notes
-    from bayescal.pair.joint import accel_of
 
-    acc = accel_of(cal)
-    converged = cal.converged and acc.converged
+    acc, mag = cal.accel, cal.mag
+    converged = cal.converged
     if posterior_options and converged:
         from bayescal.errors import NotConverged
         from bayescal.pair.posterior import sample_pair
@@ -138,36 +101,37 @@ def run_fit_both(args, posterior_options=None) -> int:
         except NotConverged as e:  # a degenerate posterior (joint_posterior.check_not_degenerate): name the file
             raise NotConverged(f"{args.file}: {e}; no calibration written") from None
     if readings.skipped:
-        cal.quality["skipped_rows"] = readings.skipped
+        for c in (acc, mag):
+            c.quality["skipped_rows"] = readings.skipped
     written = bool(args.out) and converged  # never a calibration that ran off
     if written:
         cal.save(args.out)
     if args.plot:
         from bayescal.plots import pair_summary_figure
 
-        rows = cal.extra.get("_fit_rows", {})  # the rows each sensor was fitted to (static poses, no rails)
+        rows = cal.fit_rows or {}  # the rows each sensor was fitted to (static poses, no rails)
         pair_summary_figure(rows.get("accel", readings.arrays["accel"]), rows.get("mag", readings.arrays["mag"]), cal,
                             source=Path(args.file).name, path=args.plot, title=_undetermined_title(cal, args.file))
     if args.json:
         print(json.dumps(cal.to_json(), indent=2))
     else:
         print(f"{args.file}: {readings.n} paired readings" + (f" ({readings.skipped} bad rows skipped)" if readings.skipped else ""))
-        print(report_pair(cal))
+        print(cal.summary())
         if written:
             print(f"calibration written to {args.out}")
         if args.plot:
             print(f"figure written to {args.plot}")
-    al = cal.extra["_alignment"]
+    al = cal.alignment
     warnings = [*(f"accelerometer: {n}" for n in notes(acc.quality, acc.n, warnings_only=True)),
-                *(f"magnetometer: {n}" for n in notes(cal.quality, cal.n, warnings_only=True)),
+                *(f"magnetometer: {n}" for n in notes(mag.quality, mag.n, warnings_only=True)),
                 *([f"accelerometer: {', '.join(acc.undetermined)} undetermined"] if acc.undetermined else []),
-                *([f"magnetometer: {', '.join(cal.undetermined)} undetermined"] if cal.undetermined else []),
+                *([f"magnetometer: {', '.join(mag.undetermined)} undetermined"] if mag.undetermined else []),
                 *(f"alignment: {u}" for u in al.undetermined),
-                *(f"alignment (posterior): {u}" for u in cal.extra.get("posterior", {}).get("undetermined", []))]
+                *(f"alignment (posterior): {u}" for u in (cal.posterior or {}).get("undetermined", []))]
     for w in warnings:  # also when a fit did not converge: say what is not determined
         print(f"bayescal fit: warning: {args.file}: {w}", file=sys.stderr)
     if not converged:
-        failed = [n for n, c in (("accelerometer", acc.converged), ("magnetometer", cal.converged)) if not c]
+        failed = [n for n, c in (("accelerometer", acc.converged), ("magnetometer", mag.converged)) if not c]
         print(f"bayescal fit: error: {args.file}: the {' and '.join(failed)} fit{'s' if len(failed) > 1 else ''} "
               "did not converge, so neither the rotation nor the "
               "dip is determined" + (f"; no calibration written to {args.out}" if args.out else "")
@@ -179,16 +143,14 @@ def run_fit_both(args, posterior_options=None) -> int:
 
 def _undetermined_title(cal, file):
     """A one-line figure title naming what is undetermined (None: the figure's own title, when all is determined)."""
-    from bayescal.pair.joint import accel_of
-
-    acc, al = accel_of(cal), cal.extra["_alignment"]
-    if not (al.undetermined or acc.undetermined or cal.undetermined):
+    acc, al = cal.accel, cal.alignment
+    if not (al.undetermined or acc.undetermined or cal.mag.undetermined):
         return None
     comps = al.undetermined_components
     rot = [c.replace("rotation about ", "") for c in comps if c.startswith("rotation")]
     named = ([f"rotation about {', '.join(rot)}"] if rot else []) + [c for c in comps if not c.startswith("rotation")]
     parts = [f"alignment NOT DETERMINED ({'; '.join(named)})"] if named else []
-    for name, c in (("accel", acc), ("mag", cal)):
+    for name, c in (("accel", acc), ("mag", cal.mag)):
         if c.undetermined:
             parts.append(f"{name}: {len(c.undetermined)} parameters undetermined" + ("" if c.converged else " (ran off)"))
     return f"bayescal fit {Path(file).name}: " + "; ".join(parts)
@@ -197,49 +159,6 @@ def _undetermined_title(cal, file):
 def _sd(v, fmt=".3f") -> str:
     """An sd for the report: ``unknown`` when infinite (in memory) or null (from a file)."""
     return "unknown" if v is None or not math.isfinite(v) else format(v, fmt)
-
-
-def report_pair(cal) -> str:
-    """The plain-text report of a pair calibration."""
-    from bayescal.pair.joint import accel_of, alignment_of
-
-    acc, al = accel_of(cal), alignment_of(cal)
-    st = cal.extra.get("static", {})
-    lines = ["accelerometer", "-------------", acc.summary()]
-    if st.get("mode") in ("rows", "time"):
-        lines.append(f"  static poses: {st.get('poses')} detected ({st.get('mode')}), {st.get('distinct')} distinct")
-    else:
-        lines.append(f"  static poses: every row ({st.get('poses')})")
-    lines += ["", "magnetometer (own frame, symmetric gauge)", "-----------------------------------------", cal.summary(), ""]
-    lines += ["alignment (paper §4)", "--------------------", al.summary()]
-    rm = cal.extra["alignment"].get("mag_matrix_in_accel_frame")
-    rm_sd = cal.extra["alignment"].get("mag_matrix_in_accel_frame_sd")
-    if rm_sd and all(v is None or not math.isfinite(v) for row in rm_sd for v in row):
-        rm_sd = None  # nothing known: say so once
-        lines.append("magnetometer matrix in the accelerometer frame, R·A_m (sd unknown: the alignment is not determined):")
-    else:
-        lines.append("magnetometer matrix in the accelerometer frame, R·A_m" + (" (± sd)" if rm_sd else "") + ":")
-    for i, row in enumerate(rm):
-        cells = [f"{v:>13.6g}" + (f" ± {_sd(rm_sd[i][j], '.2g')}" if rm_sd else "") for j, v in enumerate(row)]
-        lines.append("  [" + "  ".join(cells) + "]")
-    lines += cal.extra.get("_pair_posterior_lines", [])
-    ref = cal.extra.get("reference")
-    if isinstance(ref, dict):
-        mdl, loc = ref["model"], ref["location"]
-        sd_note = ""
-        if ref.get("dip_minus_model_sd_source") == "posterior":
-            sd_note = f" (posterior sd; Laplace {_sd(ref.get('dip_minus_model_laplace_sd_deg'))})"
-        lines += ["", f"reference at {loc['lat']:.5f}, {loc['lon']:.5f}, {loc['alt_m']:.0f} m ({mdl['edition']}, {mdl['decimal_year']:.2f}):",
-                  f"  field {mdl['total_uT']:.3f} µT, inclination {mdl['inclination_deg']:.3f} ± {mdl.get('inclination_sd_deg') or 0:.2f} deg, "
-                  f"declination {mdl['declination_deg']:.3f} deg; gravity {ref['gravity_m_s2']:.6f} m/s²",
-                  f"  estimated dip - model inclination: {ref['dip_minus_model_deg']:+.3f} ± {_sd(ref['dip_minus_model_sd_deg'])} deg"
-                  + sd_note + ("" if al.dip_determined else " (the dip is not determined: no comparison)")]
-        if mdl.get("warning"):
-            lines.append(f"  WARNING: {mdl['warning']}")
-        if ref["dip_minus_model_deg"] * mdl["inclination_deg"] < 0 and abs(al.dip_deg + mdl["inclination_deg"]) < abs(ref["dip_minus_model_deg"]):
-            lines.append("  the estimated dip has the wrong sign: does the accelerometer report gravity (down) instead of "
-                         "specific force (up at rest)? Negate its axes and refit.")
-    return "\n".join(lines)
 
 
 # -- bayescal heading ---------------------------------------------------------------------------
@@ -274,13 +193,12 @@ def _paired(path, skip_bad_rows):
 
 
 def run_heading(args) -> int:
-    from bayescal.calibration import Calibration
+    from bayescal.calibration import load
     from bayescal.files import write_output
-    from bayescal.pair.joint import alignment_of, declination_of, heading_of_calibration, is_pair
 
-    cal = Calibration.load(args.calibration)
-    if is_pair(cal) and alignment_of(cal).undetermined:
-        for u in alignment_of(cal).undetermined:
+    cal = load(args.calibration)
+    if cal.kind == "pair" and cal.alignment.undetermined:
+        for u in cal.alignment.undetermined:
             print(f"bayescal heading: warning: {args.calibration}: alignment: {u}; headings may be off by it",
                   file=sys.stderr)
     readings = _paired(args.file, args.skip_bad_rows)
@@ -289,9 +207,9 @@ def run_heading(args) -> int:
     elif args.declination is not None:
         dec, north = args.declination, "true"
     else:
-        dec = declination_of(cal)
+        dec = getattr(cal, "declination_deg", None)
         north = "magnetic" if dec is None else "true"
-    h = heading_of_calibration(cal, readings.arrays["accel"], readings.arrays["mag"], dec)
+    h = cal.heading(readings.arrays["accel"], readings.arrays["mag"], dec)
     cols = (["t"] if readings.time is not None else []) + [f"heading_{north}_deg"]
     lines = [",".join(cols)]
     for i, v in enumerate(h):
@@ -304,10 +222,9 @@ def run_heading(args) -> int:
 def run_apply_both(args, cal) -> int:
     """``bayescal apply`` with a pair calibration: both sensors, the magnetometer turned into the accelerometer frame."""
     from bayescal.files import write_output
-    from bayescal.pair.joint import apply_pair
 
     readings = _paired(args.file, args.skip_bad_rows)
-    a, m = apply_pair(cal, readings.arrays["accel"], readings.arrays["mag"])
+    a, m = cal.apply(readings.arrays["accel"], readings.arrays["mag"])
     cols = (["t"] if readings.time is not None else []) + ["ax", "ay", "az", "mx", "my", "mz"]
     lines = [",".join(cols)]
     for i in range(len(a)):

@@ -27,6 +27,7 @@ import optimistix as optx
 
 from bayescal import model
 from bayescal.fitting.nlls import ATOL, MAX_STEPS, RTOL
+from bayescal.posterior import priors as _priors
 from bayescal.runtime import jax, jnp
 
 
@@ -84,8 +85,6 @@ _masked_distances.defjvp(_masked_distances_jvp, symbolic_zeros=True)
 
 def _prior_residuals(th_n, shift, diag, prior, gauge: str):
     """The prior's standardised coordinates ``u`` (``-½|u|²`` is its log density, less the log-Jacobian)."""
-    from bayescal.posterior import priors as _priors
-
     theta = shift + diag * th_n
     u = _priors.coordinates(theta, gauge)
     o, lk = u[:3] / prior["offset_sd"], u[3:6] - prior["log_k_mean"]

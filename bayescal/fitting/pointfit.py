@@ -38,6 +38,7 @@ import numpy as np
 from bayescal.errors import NotConverged
 from bayescal.fitting import geometric, ols
 from bayescal.runtime import jnp
+from bayescal.posterior import likelihood, priors as _priors, problem, summary
 
 PARETO_K_MAX = 0.7  # PSIS: above this the importance weights (and the Laplace approximation) are not reliable
 PSIS_DRAWS = 1000
@@ -71,7 +72,6 @@ class MapFit:
 
 def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0) -> MapFit:
     """The MAP point fit of cleaned readings ``r`` (see the module docstring)."""
-    from bayescal.posterior import likelihood, priors as _priors, problem, summary
 
     pr = _priors.resolve(_priors.prior_for(sensor, prior), r, field)
     prob = problem.Problem.build(r, field, gauge, pr, "gaussian")

@@ -7,14 +7,18 @@ import numpy as np
 from bayescal import model as _model
 from bayescal.calibration import Calibration
 from bayescal.errors import CannotCalibrate, InputError, NotConverged
-from bayescal.readings.clean import FIT_MAX_ROWS, clean
-from bayescal.vocabulary import DEFAULT_MODEL, FIELD_UNITS, INT16_RAILS, SENSORS
 from bayescal.fitting import nlls, ols, quality, verdict as _verdict
 from bayescal.fitting.heading_bound import heading_error_deg, heading_error_from_draws
-from bayescal.fitting.pointfit import fit_map, PARETO_K_MAX
-from bayescal.fitting.verdict import ellipsoid_structure, STILL_MAX
+from bayescal.fitting.pointfit import PARETO_K_MAX, fit_map
+from bayescal.fitting.verdict import STILL_MAX, ellipsoid_structure
+from bayescal.geomag import references
+from bayescal.posterior.sample import sample
+from bayescal.posterior.summary import derived_batch
+from bayescal.readings.clean import FIT_MAX_ROWS, clean
 from bayescal.readings.motioncal_metrics import metrics
+from bayescal.readings.static import drop_saturated, original_intervals, pose_means, select_static
 from bayescal.runtime import jax, jnp
+from bayescal.vocabulary import DEFAULT_MODEL, FIELD_UNITS, INT16_RAILS, SENSORS, STATIC_MODES
 
 RESIDUALS = ("geometric", "radial")
 
@@ -22,7 +26,8 @@ RESIDUALS = ("geometric", "radial")
 def fit(readings, sensor: str = "accel", model: str | None = None, field: float | None = None, *,
         source=None, raise_on_failure: bool = False, samples: int | None = None, lines=None,
         rails=INT16_RAILS, max_rows: int | None = FIT_MAX_ROWS, residual: str = "geometric", prior=None,
-        dip_deg: float | None = None, seed: int = 0, **posterior_options) -> Calibration:
+        dip_deg: float | None = None, seed: int = 0, t=None, static: str = "auto", location: dict | None = None,
+        **posterior_options) -> Calibration:
     """Calibrate one sensor from raw ``readings`` (n×3).
 
     ``model`` is the gauge (``triangular`` default for an accelerometer,
@@ -52,6 +57,12 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
     thins more than ``max_rows`` readings to every k-th, and counts repeated
     rows; the counts go to ``quality``. ``lines`` (each row's line in the file)
     makes errors name the line.
+
+    ``location`` (``{"lat", "lon", "alt_m", "date"}``) sets the field, unless ``field`` is given, to
+    the World Magnetic Model's total (µT) or WGS-84 normal gravity (m/s²), the dip of the heading
+    bound to the model's inclination, and ``cal.reference`` to both. An accelerometer with a time
+    column ``t`` (or ``static="rows"`` / ``"time"``) is reduced to one reading per static pose
+    (:func:`bayescal.readings.static.select_static`; rails dropped first), recorded in ``cal.static``.
     """
 
     if sensor not in SENSORS:
@@ -59,6 +70,14 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
     if residual not in RESIDUALS:
         raise ValueError(f"unknown residual {residual!r}: choose one of {', '.join(RESIDUALS)}")
     gauge = _model.check_gauge(model or DEFAULT_MODEL[sensor])
+    reference, unit = references(location), ""
+    if reference is not None:
+        if field is None:
+            field, unit = ((reference["gravity_m_s2"], "m/s^2") if sensor == "accel"
+                           else (reference["model"]["total_uT"], "uT"))
+        if dip_deg is None and sensor == "mag":
+            dip_deg = reference["model"]["inclination_deg"]
+    readings, lines, poses = _static_poses(readings, sensor, t, static, rails, lines, source)
     field = 1.0 if field is None else float(field)
     if not np.isfinite(field) or field <= 0:
         raise InputError(f"field must be a positive number, not {field!r}", hint="pass --field F with F > 0")
@@ -82,19 +101,39 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
             continued = nlls.solve(r, field, gauge, best.theta, start="continued", norm=norm)
         cov, sigma = nlls.laplace(best.theta, r, field, gauge, norm=norm)
         cal = calibration_from(r, sensor, gauge, field, tried, best, cov, sigma, continued=continued, cleaning=cleaning)
-        cal.extra["objective"] = {"residual": "radial", "estimate": "least squares", "prior": None}
+        cal.objective = {"residual": "radial", "estimate": "least squares", "prior": None}
         add_verdict(cal, r, dip_deg=dip_deg)
     if samples and not cal.converged:  # no mode to start from: the point fit says why
-        cal.extra["_report_lines"] = cal.extra.get("_report_lines", []) + [
-            "", "  posterior: not sampled (the point fit did not converge)"]
+        cal.posterior = {"sampled": False, "reason": "the point fit did not converge"}
     elif samples:
-        from bayescal.posterior.sample import sample
-
         sample(cal, r, samples=samples, prior=prior, seed=seed, **posterior_options)
         add_verdict(cal, r, dip_deg=dip_deg)
     elif posterior_options:
         raise TypeError(f"unexpected options without samples=: {', '.join(posterior_options)}")
+    cal.reference, cal.static = reference, poses
+    if unit:
+        cal.field_unit = unit
     return cal
+
+
+def _static_poses(readings, sensor, t, static, rails, lines, source):
+    """``(rows to fit, their lines, cal.static)``: an accelerometer with a time column (or ``static``
+    rows/time) becomes one reading per static pose, rails dropped before the poses are averaged."""
+    if static not in STATIC_MODES:
+        raise InputError(f"unknown --static {static!r}", hint=f"choose one of {', '.join(STATIC_MODES)}")
+    if sensor != "accel" or (static == "auto" and t is None):
+        return readings, lines, None
+    r = np.asarray(readings, dtype=float)
+    arrays, t, _, saturation, rows = drop_saturated({"accel": r}, {"accel": rails}, t, lines)
+    kept = arrays["accel"]
+    mode, intervals = select_static(kept, t, static, source=source)
+    if intervals is None:
+        return readings, lines, None
+    poses = {"mode": mode, "poses": len(intervals),
+             "intervals": [list(iv) for iv in original_intervals(intervals, rows)]}
+    if saturation:
+        poses["saturated_rows_dropped"] = saturation["accel"]["saturated_rows"]
+    return pose_means(kept, intervals), None, poses  # a pose is a mean: it has no line
 
 
 def check_structure(r, source=None) -> None:
@@ -114,8 +153,6 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
     theta = m.theta
     values = {k: np.asarray(v) for k, v in _model.derived(theta, gauge, np).items()}
     if m.draws is not None:  # the Laplace approximation failed its check: sds from the short emcee run
-        from bayescal.posterior.summary import derived_batch
-
         dd = derived_batch(m.draws, gauge)
         unc = {k: np.std(dd[k], axis=0) for k in ("offset", "scale", "misalignment", "matrix")}
     else:
@@ -137,7 +174,7 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
         steps=m.steps, sigma=m.sigma, n=len(r), undetermined=undetermined, theta=theta, cov=m.cov,
         field_unit=FIELD_UNITS.get(sensor, ""), **values,
     )
-    cal.extra["objective"] = {"residual": "geometric", "estimate": "posterior mode (MAP)", "prior": m.prior}
+    cal.objective = {"residual": "geometric", "estimate": "posterior mode (MAP)", "prior": m.prior}
     add_verdict(cal, r, dip_deg=dip_deg, draws=m.draws)
     return cal
 
@@ -147,11 +184,11 @@ def add_verdict(cal: Calibration, r, dip_deg: float | None = None, draws=None) -
     metrics, the sample-to-sample noise and the verdict with its reasons (:mod:`bayescal.fitting.verdict`)."""
 
     q = cal.quality
-    post = cal.extra.get("posterior")
+    post = cal.posterior if cal.draws is not None else None  # sampled: the posterior's draws decide
     theta = np.asarray(cal.theta, dtype=float)
     cov = np.asarray(cal.cov, dtype=float) if cal.cov is not None else None
     held = list(q.get("held_by_prior", []))
-    if post and "_idata" in cal.extra:  # sampled: the posterior's draws decide
+    if post:
         draws = _theta_draws(cal)
         held = list(dict.fromkeys(held + list(post.get("from_prior", []))))
     if draws is not None:
@@ -185,7 +222,7 @@ VERDICT_DRAWS = 2000  # posterior draws the verdict's field error and heading bo
 
 def _theta_draws(cal) -> np.ndarray:
     """At most :data:`VERDICT_DRAWS` θ draws (sensor units) from a sampled calibration's DataTree."""
-    post = cal.extra["_idata"]["posterior"]
+    post = cal.draws["posterior"]
     off = np.asarray(post["offset"].values).reshape(-1, 3)
     mat = np.asarray(post["matrix"].values).reshape(-1, 3, 3)
     keep = np.unique(np.linspace(0, len(off) - 1, min(len(off), VERDICT_DRAWS)).astype(int))

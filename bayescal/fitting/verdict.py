@@ -28,6 +28,7 @@ import math
 import numpy as np
 
 from bayescal import model as _model
+from bayescal.posterior.summary import derived_batch
 
 RESIDUAL_MAX = 0.05  # σ as a fraction of the field
 MOTION_RATIO = 3.0  # σ over the sample-to-sample noise (time-ordered readings only)
@@ -97,7 +98,6 @@ def predicted_field_error(theta, cov, gauge: str, field: float = 1.0, draws=None
     raw = theta[:3] + field * _SPHERE @ np.linalg.inv(a).T
     if draws is not None:
         t = np.asarray(draws, dtype=float)
-        from bayescal.posterior.summary import derived_batch
 
         mats = derived_batch(t, gauge)["matrix"]
         c = np.einsum("kij,knj->kni", mats, raw[None, :, :] - t[:, None, :3])

@@ -153,7 +153,9 @@ class Alignment:
     converged: bool = True
     steps: int = 0
     undetermined: list = dc_field(default_factory=list)
-    extra: dict = dc_field(default_factory=dict, repr=False)  # in memory only (e.g. the joint fit's R·A_m sd)
+    method: str = ""  # "joint" (refined with both calibrations), "sequential", or "none" (a calibration ran off)
+    rm_sd: np.ndarray | None = dc_field(default=None, repr=False)  # sd of R·A_m (the joint fit's covariance)
+    sequential: dict | None = dc_field(default=None, repr=False)  # the invariant alone, given the calibrations
 
     @property
     def rotation_vector_deg(self) -> np.ndarray:
@@ -210,6 +212,11 @@ class Alignment:
             "steps": self.steps,
             "undetermined": list(self.undetermined),
             "undetermined_components": self.undetermined_components,
+            **({"method": self.method} if self.method else {}),
+            **({} if self.rm_sd is None else
+               {"mag_matrix_in_accel_frame_sd": [[float(c) if np.isfinite(c) else None for c in row]
+                                                 for row in np.asarray(self.rm_sd)]}),
+            **({} if self.sequential is None else {"sequential": self.sequential}),
         }
 
     @classmethod
@@ -227,7 +234,11 @@ class Alignment:
                 dip_sd_deg=np.inf if d["dip_sd_deg"] is None else float(d["dip_sd_deg"]), rotation_sd_deg=sd,
                 cov=cov, sigma=float(d["sigma"]), rms_before=float(d["rms_before"]), rms_after=float(d["rms_after"]),
                 n=int(d["n"]), converged=bool(d.get("converged", True)), steps=int(d.get("steps", 0)),
-                undetermined=list(d.get("undetermined", [])),
+                undetermined=list(d.get("undetermined", [])), method=str(d.get("method", "")),
+                rm_sd=None if d.get("mag_matrix_in_accel_frame_sd") is None else np.array(
+                    [[np.inf if c is None else c for c in row] for row in d["mag_matrix_in_accel_frame_sd"]],
+                    dtype=float),
+                sequential=d.get("sequential"),
             )
         except (KeyError, TypeError, ValueError) as e:
             raise InputError(f"bad alignment in calibration file ({e})") from None
@@ -373,7 +384,7 @@ def not_determined(al: "Alignment", reason: str, advice: str = "") -> "Alignment
     msgs = [f"rotation about the accelerometer {ax} axis: not determined ({reason})" for ax in AXES]
     msgs.append(f"dip: not determined ({reason})" + (f"; {advice}" if advice else ""))
     return dataclasses.replace(al, rotation_sd_deg=np.full(3, np.inf), dip_sd_deg=np.inf, cov=np.full((4, 4), np.inf),
-                               undetermined=msgs, extra={**al.extra, "rm_sd": np.full((3, 3), np.inf)})
+                               undetermined=msgs, rm_sd=np.full((3, 3), np.inf))
 
 
 def _laplace(ah, mh, rot, dip, max_sd_deg):

@@ -1,4 +1,4 @@
-"""Accelerometer and magnetometer of one board, calibrated together (paper §4, issue 5).
+"""Accelerometer and magnetometer of one board, calibrated together (the paper's section 4).
 
 :func:`fit_pair` runs the pipeline:
 
@@ -38,30 +38,29 @@ and the dip named in ``undetermined``). Otherwise a rotation direction whose sd
 exceeds :data:`bayescal.pair.align.MAX_SD_DEG`, or a dip whose sd exceeds
 :data:`bayescal.pair.align.MAX_DIP_SD_DEG`, is named undetermined.
 
-The result is the magnetometer's :class:`~bayescal.calibration.Calibration`
-(symmetric gauge, its own frame) carrying the rest in ``extra``: ``"accel"``
-(the accelerometer's complete calibration), ``"alignment"`` (``R``, dip, their
-sds, ``R·A_m`` — the magnetometer matrix in the accelerometer frame — and the
-invariant residual before and after), ``"reference"`` (location, model values,
-dip − model inclination ± sd) and ``"static"`` (how poses were chosen, how many).
-:func:`is_pair`, :func:`accel_of`, :func:`alignment_of` read them back from a
-loaded file; :func:`heading_of_calibration` is ``Calibration.heading``.
+The result is a :class:`~bayescal.calibration.PairCalibration`: ``accel`` and ``mag`` (each
+sensor's :class:`~bayescal.calibration.Calibration` in its own frame), ``alignment`` (``R``, dip,
+their sds, the method, the sd of ``R·A_m`` — the magnetometer matrix in the accelerometer frame —
+and the invariant residual before and after), ``reference`` (location, model values, dip − model
+inclination ± sd) and ``static`` (how poses were chosen, how many). ``heading`` and ``apply`` use
+it; a loaded file (:func:`bayescal.load`) gives the same object.
 
 **Posterior.** ``fit_pair(..., samples=N)`` (``bayescal fit --sensor both --samples N``)
 also samples the joint problem with emcee (:mod:`bayescal.pair.posterior`); the
-results go to ``extra["posterior"]`` beside the least-squares values. It is refused
+results go to ``posterior`` (and ``draws``) beside the least-squares values. It is refused
 (``NotConverged``) when the alignment is undetermined (``method = "none"``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 
-from bayescal.errors import InputError
 from bayescal import model as _model
-from bayescal.calibration import Calibration
+from bayescal.calibration import PairCalibration
+from bayescal.errors import InputError
 from bayescal.fitting import nlls, quality
 from bayescal.fitting.sensor import derived_uncertainty, fit
 from bayescal.geomag import references
@@ -69,7 +68,6 @@ from bayescal.pair.align import (
     align,
     Alignment,
     alignment_undetermined,
-    heading,
     not_determined,
     rotation_from_vector,
     rotation_from_vector_jax as expm,
@@ -83,70 +81,9 @@ from bayescal.readings.static import (
     poses_from_intervals,
     select_static,
 )
-from bayescal.vocabulary import INT16_RAILS
+from bayescal.pair.posterior import sample_pair
 from bayescal.runtime import jax, jnp
-
-PAIR_MARK = "both"
-
-
-# -- reading a pair calibration back -----------------------------------------------------------
-
-
-def is_pair(cal) -> bool:
-    return isinstance(cal.extra, dict) and cal.extra.get("sensors") == PAIR_MARK and "accel" in cal.extra
-
-
-def _require_pair(cal):
-    if not is_pair(cal):
-        raise InputError(
-            f"this is a {cal.sensor or 'single-sensor'} calibration, not one of an accelerometer and magnetometer together",
-            hint="fit paired readings with 'bayescal fit FILE --sensor both'",
-        )
-
-
-def accel_of(cal):
-    """The accelerometer :class:`Calibration` held by a pair calibration."""
-    _require_pair(cal)
-    if "_accel" in cal.extra:
-        return cal.extra["_accel"]
-
-    return Calibration.from_json(cal.extra["accel"], path="<calibration accel>")
-
-
-def alignment_of(cal):
-    """The :class:`~bayescal.pair.align.Alignment` held by a pair calibration."""
-    _require_pair(cal)
-    if "_alignment" in cal.extra:
-        return cal.extra["_alignment"]
-
-    return Alignment.from_json(cal.extra["alignment"])
-
-
-def apply_pair(cal, accel, mag) -> tuple[np.ndarray, np.ndarray]:
-    """Calibrated ``(a, m)``, both in the accelerometer frame (``m`` turned by ``R``)."""
-    acc = accel_of(cal)
-    rot = alignment_of(cal).rotation
-    return acc.apply(accel), cal.apply(mag) @ rot.T
-
-
-def declination_of(cal):
-    ref = cal.extra.get("reference") if isinstance(cal.extra, dict) else None
-    if isinstance(ref, dict) and isinstance(ref.get("model"), dict):
-        return ref["model"].get("declination_deg")
-    return None
-
-
-def heading_of_calibration(cal, accel, mag, declination_deg=None) -> np.ndarray:
-    """Tilt-compensated heading (degrees, [0, 360)) for raw paired readings.
-
-    True north when a declination is known (``declination_deg``, or the one the
-    calibration's location gave), magnetic north otherwise.
-    """
-
-    a, m = apply_pair(cal, np.asarray(accel, dtype=float), np.asarray(mag, dtype=float))
-    dec = declination_of(cal) if declination_deg is None else declination_deg
-    return heading(a, m, 0.0 if dec is None else float(dec))
-
+from bayescal.vocabulary import INT16_RAILS
 
 # -- the fit -----------------------------------------------------------------------------------
 
@@ -169,9 +106,7 @@ def fit_pair(accel, mag, t=None, *, static: str = "auto", accel_model: str | Non
     ``accel_field``/``mag_field`` are given. ``rails``: ``{"accel": values,
     "mag": values}`` that mean a saturated ADC (default ±32767/−32768 counts for
     both; ``{}`` keeps every row); ``lines``: each row's line in the file (for
-    messages). Returns the magnetometer's
-    :class:`~bayescal.calibration.Calibration` with the accelerometer, the
-    alignment and the references in ``extra``.
+    messages). Returns a :class:`~bayescal.calibration.PairCalibration`.
 
     ``samples=N`` also samples the joint posterior (:func:`bayescal.pair.posterior.sample_pair`,
     which takes the other keyword arguments: ``walkers``, ``robust``, ``prior``, ``seed``,
@@ -250,28 +185,32 @@ def fit_pair(accel, mag, t=None, *, static: str = "auto", accel_model: str | Non
         c.quality.update(saturation.get(name, {}))
         if every_n > 1 and (name == "mag" or intervals is None):
             c.quality["thinned"] = {"rows": int(n_rows), "every": int(every_n)}
-    _attach(magc, acc, al, sequential, method, ref, mode, intervals, accel, a_fit, saturation, kept_rows)
-    magc.extra["_fit_rows"] = {"accel": a_fit, "mag": m_fit}  # in memory: what each sensor was fitted to (plots)
-    magc.extra["_pairs"] = {"accel": pairs_a, "mag": pairs_m}  # in memory: the pairs of the invariant (posterior)
+    # the invariant alone, taking the calibrations as exact: its sds are conditional on them
+    al = dataclasses.replace(al, method=method, sequential={
+        "rotation_vector_deg": sequential.rotation_vector_deg.tolist(),
+        "rotation_sd_deg_given_calibrations": [float(v) if np.isfinite(v) else None for v in sequential.rotation_sd_deg],
+        "dip_deg": sequential.dip_deg,
+        "dip_sd_deg_given_calibrations": sequential.dip_sd_deg if np.isfinite(sequential.dip_sd_deg) else None})
+    pair = PairCalibration(accel=acc, mag=magc, alignment=al, reference=_dip_reference(ref, al),
+                           static=_static_section(mode, intervals, accel, a_fit, saturation, kept_rows),
+                           fit_rows={"accel": a_fit, "mag": m_fit},  # what each sensor was fitted to (plots)
+                           pairs={"accel": pairs_a, "mag": pairs_m})  # the pairs of the invariant (posterior)
     if samples is not None:
-        from bayescal.pair.posterior import sample_pair
-
-        sample_pair(magc, samples, **posterior_options)
-    return magc
+        sample_pair(pair, samples, **posterior_options)
+    return pair
 
 
-def _attach(magc, acc, al, sequential, method, ref, mode, intervals, accel, a_fit, saturation, kept_rows):
-    rm = al.rotation @ magc.matrix
-    align_json = al.to_json()
-    align_json.update({
-        "method": method,
-        "mag_matrix_in_accel_frame": rm.tolist(),
-        "mag_matrix_in_accel_frame_sd": None if "rm_sd" not in al.extra else np.asarray(al.extra["rm_sd"]).tolist(),
-        # the invariant alone, taking the calibrations as exact: its sds are conditional on them
-        "sequential": {"rotation_vector_deg": sequential.rotation_vector_deg.tolist(),
-                       "rotation_sd_deg_given_calibrations": np.asarray(sequential.rotation_sd_deg).tolist(),
-                       "dip_deg": sequential.dip_deg, "dip_sd_deg_given_calibrations": sequential.dip_sd_deg},
-    })
+def _dip_reference(ref, al):
+    """The location's references, with the estimated dip minus the model's inclination and its sd."""
+    if ref is None:
+        return None
+    wmm = ref["model"]
+    diff = al.dip_deg - wmm["inclination_deg"]
+    sd = float(np.hypot(al.dip_sd_deg, wmm.get("inclination_sd_deg") or 0.0))
+    return {**ref, "dip_minus_model_deg": diff, "dip_minus_model_sd_deg": sd}
+
+
+def _static_section(mode, intervals, accel, a_fit, saturation, kept_rows) -> dict:
     static_json = {"mode": mode, "poses": int(len(a_fit))}
     if saturation:
         static_json["saturated_rows_dropped"] = {k: v["saturated_rows"] for k, v in saturation.items()}
@@ -280,14 +219,7 @@ def _attach(magc, acc, al, sequential, method, ref, mode, intervals, accel, a_fi
         static_json.update({"distinct": distinct_poses(sp.poses),  # intervals: rows of the input, saturated ones skipped
                             "intervals": [list(iv) for iv in original_intervals(intervals, kept_rows)],
                             "pose_sd": sp.sd.tolist(), "pose_samples": sp.counts.tolist()})
-    extra = {"sensors": PAIR_MARK, "accel": acc.to_json(), "alignment": align_json, "static": static_json,
-             "_accel": acc, "_alignment": al}
-    if ref is not None:
-        wmm = ref["model"]
-        diff = al.dip_deg - wmm["inclination_deg"]
-        sd = float(np.hypot(al.dip_sd_deg, wmm.get("inclination_sd_deg") or 0.0))
-        extra["reference"] = {**ref, "dip_minus_model_deg": diff, "dip_minus_model_sd_deg": sd}
-    magc.extra.update(extra)
+    return static_json
 
 
 def _joint(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m, solve: bool = True):
@@ -380,7 +312,7 @@ def _joint(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m, solve: bool = True):
         dip_sd_deg=float(np.degrees(np.sqrt(cov_o[3, 3]))) if cov_o[3, 3] >= 0 else np.inf,
         rotation_sd_deg=sd_r, cov=cov_o, sigma=float(np.sqrt(np.mean(e_inv**2))), rms_before=al.rms_before,
         rms_after=float(np.sqrt(np.mean(e_inv**2))), n=al.n, converged=converged,
-        steps=int(steps), undetermined=undetermined, extra={"rm_sd": rm_sd, "chi2": chi2},
+        steps=int(steps), undetermined=undetermined, rm_sd=rm_sd,
     )
     return acc2, mag2, al2
 

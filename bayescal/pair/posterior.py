@@ -1,20 +1,19 @@
-"""The posterior of the joint accelerometer + magnetometer fit (issue 5, ``fit --sensor both --samples N``).
+"""The posterior of the joint accelerometer + magnetometer fit (``fit --sensor both --samples N``).
 
-:func:`sample_pair` fills a pair calibration from :func:`bayescal.pair.joint.fit_pair`
-in place (``fit_pair(..., samples=N)`` calls it). The calibration's own values
-stay the least-squares ones; the posterior goes beside them:
+:func:`sample_pair` fills a :class:`~bayescal.calibration.PairCalibration` from
+:func:`bayescal.pair.joint.fit_pair` in place (``fit_pair(..., samples=N)`` calls it). The
+calibration's own values stay the least-squares ones; the posterior goes beside them:
 
-- ``cal.extra["posterior"]`` (written to the file): the sampler settings and
+- ``pair.posterior`` (written to the file): the sampler settings and
   diagnostics (the keys of :func:`bayescal.posterior.summary.sampler_summary`), the
   likelihood and priors actually used, and for each quantity ``mean``, ``sd``,
   ``hdi_low``, ``hdi_high`` (94 %), ``ess_bulk``, ``r_hat`` (arrays of the
   quantity's shape):
 
   - the magnetometer's ``offset``, ``scale``, ``misalignment``, ``matrix`` and
-    ``sigma`` at the top level (the pair calibration *is* the magnetometer's, so
-    the layout is that of a single-sensor posterior), the accelerometer's
-    under ``"accel"`` (also in the accelerometer sub-calibration's own
-    ``posterior``);
+    ``sigma`` at the top level (the layout of a single-sensor posterior), the
+    accelerometer's under ``"accel"``; each sensor's part is also its own
+    calibration's ``posterior`` (with ``"joint": true``);
   - ``rotation_vector_deg`` (``log R`` in degrees, about the accelerometer x, y,
     z axes), ``rotation_perturbation_deg`` (the left perturbation ``δ`` of
     ``R = exp([δ]×) R_LS``: what the Laplace ``rotation_sd_deg`` is the sd of),
@@ -24,11 +23,9 @@ stay the least-squares ones; the posterior goes beside them:
     posterior covariance of ``(δ_x, δ_y, δ_z, I)`` in radians (4×4); and
     ``undetermined``: the rotation directions / dip whose *posterior* sd exceeds
     :data:`bayescal.pair.align.MAX_SD_DEG` / :data:`~bayescal.pair.align.MAX_DIP_SD_DEG`;
-- ``cal.extra["_idata"]``: the ArviZ ``xarray.DataTree`` (memory only; ``chain=``
+- ``pair.draws``: the ArviZ ``xarray.DataTree`` (memory only; ``chain=``
   writes it as netCDF);
-- ``cal.extra["_pair_posterior_lines"]``: the report's table (printed by
-  :func:`bayescal.cli.pair.report_pair`);
-- with a location, ``extra["reference"]["dip_minus_model_sd_deg"]`` becomes the
+- with a location, ``pair.reference["dip_minus_model_sd_deg"]`` becomes the
   posterior one (the Laplace one stays as ``dip_minus_model_laplace_sd_deg``).
 
 Model
@@ -203,25 +200,25 @@ class PairProblem:
     """Both sensors' :class:`bayescal.posterior.problem.Problem` (data, prior, likelihood settings) and the pairs."""
 
     def __init__(self, cal, prior, kind):
-        acc, al = cal.extra["_accel"], cal.extra["_alignment"]
-        rows, pairs = cal.extra.get("_fit_rows"), cal.extra.get("_pairs")
+        acc, al = cal.accel, cal.alignment
+        rows, pairs = cal.fit_rows, cal.pairs
         if rows is None or pairs is None:
             raise InputError("the posterior needs the readings of the fit: sample a pair calibration from fit_pair, "
                              "not one loaded from a file", hint="bayescal fit FILE --sensor both --samples N")
         prior_a, prior_m = pair_priors(prior)
-        self.acc, self.mag, self.al, self.kind = acc, cal, al, kind
+        self.acc, self.mag, self.al, self.kind = acc, cal.mag, al, kind
         # Averaged static poses carry no motion outliers, and with few of them a Student-t invariant
         # lets (δ, I) and the accelerometer fit all but a few pairs exactly: σ_i → 0, an unbounded
         # density (found on a 14-pose session). So the invariant on poses is Gaussian.
-        self.poses_averaged = "intervals" in (cal.extra.get("static") or {})
+        self.poses_averaged = "intervals" in (cal.static or {})
         self.kind_i = "gaussian" if self.poses_averaged else kind
         self.prior_nu = float(prior_a.nu)
-        self.ga, self.gm = acc.model, cal.model
+        self.ga, self.gm = acc.model, cal.mag.model
         self.pa, self.pm = _model.n_params(self.ga), _model.n_params(self.gm)
         self.prob_a = Problem.build(rows["accel"], acc.field, self.ga,
                                     _priors.resolve(prior_a, rows["accel"], acc.field), kind)
-        self.prob_m = Problem.build(rows["mag"], cal.field, self.gm,
-                                    _priors.resolve(prior_m, rows["mag"], cal.field), kind)
+        self.prob_m = Problem.build(rows["mag"], cal.mag.field, self.gm,
+                                    _priors.resolve(prior_m, rows["mag"], cal.mag.field), kind)
         qa = self.prob_a.norm.readings(pairs["accel"])
         qm = self.prob_m.norm.readings(pairs["mag"])
         n = len(qa)
@@ -345,13 +342,6 @@ class PairProblem:
 # public entry point
 # ---------------------------------------------------------------------------
 
-def _is_pair(cal) -> bool:
-    """:func:`bayescal.pair.joint.is_pair` (``"sensors": "both"``, :data:`bayescal.pair.joint.PAIR_MARK`), inlined:
-    importing :mod:`bayescal.pair.joint`, which imports this module for ``fit_pair(..., samples=N)``, would
-    make a cycle."""
-    return isinstance(cal.extra, dict) and cal.extra.get("sensors") == "both" and "accel" in cal.extra
-
-
 def sample_pair(cal, samples: int = 2000, walkers: int | None = None, robust: bool = False, prior=None, seed: int = 0,
                 progress=None, chain=None, dependence: str = "auto"):
     """Sample the joint posterior of a pair calibration from :func:`bayescal.pair.joint.fit_pair`; fill it in place.
@@ -362,13 +352,13 @@ def sample_pair(cal, samples: int = 2000, walkers: int | None = None, robust: bo
     ``"auto"`` (the model checks) or ``"iid"``. Raises :class:`~bayescal.errors.NotConverged` when the
     alignment is undetermined because a sensor's fit ran off (module docstring). Returns ``cal``.
     """
-    if not _is_pair(cal):
+    if getattr(cal, "kind", None) != "pair":
         raise InputError("sample_pair needs a calibration of an accelerometer and magnetometer together",
                          hint="fit paired readings with bayescal.pair.joint.fit_pair or 'bayescal fit FILE --sensor both'")
     samples, progress = sampling_options(samples, dependence, progress)
-    method = cal.extra["alignment"].get("method")
+    method = cal.alignment.method
     if method == "none":
-        failed = [n for n, c in (("accelerometer", cal.extra["_accel"]), ("magnetometer", cal)) if not c.converged]
+        failed = [n for n, c in (("accelerometer", cal.accel), ("magnetometer", cal.mag)) if not c.converged]
         raise NotConverged(f"no posterior sampled: the {' and '.join(failed) or 'sensor'} fit"
                            f"{'s' if len(failed) > 1 else ''} did not converge, so the rotation and the dip are "
                            "not determined; record poses with the board turned onto its sides and ends (or sample "
@@ -390,20 +380,18 @@ def sample_pair(cal, samples: int = 2000, walkers: int | None = None, robust: bo
     idata = to_datatree(prob, run)
     post = summarise(idata, prob, run, method)
 
-    acc = cal.extra["_accel"]
-    acc.extra["posterior"] = {**{k: v for k, v in post.items() if k not in ALIGN_KEYS + SENSOR_KEYS + ("accel",)},
-                              **post["accel"], "joint": True}
-    cal.extra["accel"] = acc.to_json()
-    cal.extra["posterior"] = post
-    cal.extra["_idata"] = idata
-    ref = cal.extra.get("reference")
+    common = {k: v for k, v in post.items() if k not in ALIGN_KEYS + SENSOR_KEYS + ("accel",)}
+    cal.accel.posterior = {**common, **post["accel"], "joint": True}
+    cal.mag.posterior = {**common, **{k: post[k] for k in SENSOR_KEYS if k in post}, "joint": True}
+    cal.posterior = post
+    cal.draws = idata
+    ref = cal.reference
     if isinstance(ref, dict):
         inc_sd = ref["model"].get("inclination_sd_deg") or 0.0
         ref.setdefault("dip_minus_model_laplace_sd_deg", ref["dip_minus_model_sd_deg"])
         ref["dip_minus_model_sd_deg"] = float(np.hypot(post["dip_deg"]["sd"], inc_sd))
         ref["dip_minus_model_posterior_mean_deg"] = post["dip_deg"]["mean"] - ref["model"]["inclination_deg"]
         ref["dip_minus_model_sd_source"] = "posterior"
-    cal.extra["_pair_posterior_lines"] = report_lines(cal, post)
     if chain:
         save_chain(idata, chain)
     return cal
@@ -485,7 +473,7 @@ def _fmt_sd(v, fmt=".3g"):
 
 def report_lines(cal, post) -> list[str]:
     """The posterior table of the pair report: the alignment next to its Laplace sd, then both sensors."""
-    acc, al = cal.extra["_accel"], cal.extra["_alignment"]
+    acc, al = cal.accel, cal.alignment
     lk = post["likelihood"]
     lines = ["", "posterior (emcee, joint accelerometer + magnetometer)", "-----------------------------------------------------",
              f"  {chain_line(post)}"]
@@ -514,7 +502,7 @@ def report_lines(cal, post) -> list[str]:
     for k, ax in enumerate(_model.AXES):
         rows.append((f"rotation {ax} (deg)", rv[k], rsd[k], post["rotation_vector_deg"], (k,)))
     rows.append(("dip (deg)", al.dip_deg, al.dip_sd_deg, post["dip_deg"], ()))
-    for name, c, src in (("accel", acc, post["accel"]), ("mag", cal, post)):
+    for name, c, src in (("accel", acc, post["accel"]), ("mag", cal.mag, post)):
         for k, ax in enumerate(_model.AXES):
             rows.append((f"{name} offset b_{ax}", c.offset[k], c.uncertainty["offset"][k], src["offset"], (k,)))
         for k, ax in enumerate(_model.AXES):

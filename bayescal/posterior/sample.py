@@ -3,15 +3,15 @@
 ``sample(cal, readings, samples=N)`` fills a :class:`~bayescal.calibration.Calibration`
 from :func:`bayescal.fit` in place (``bayescal.fit(..., samples=N)`` calls it):
 
-- ``cal.extra["posterior"]``: sampler settings, autocorrelation time, the
+- ``cal.posterior``: sampler settings, autocorrelation time, the
   likelihood actually used, the priors, and for ``offset``, ``scale``,
   ``misalignment``, ``matrix`` (same shapes as the values) and ``sigma`` the
   ``mean``, ``sd``, ``hdi_low``, ``hdi_high`` (94 %), ``ess_bulk`` and ``r_hat``;
-- ``cal.extra["significance"]``: per offset and coupling term whether the 94 %
+- ``cal.significance``: per offset and coupling term whether the 94 %
   HDI excludes 0 and the posterior probability of its sign; PSIS-LOO of the
   chosen model against ``diagonal`` (the paper's model);
-- ``cal.extra["_idata"]``: the ArviZ ``xarray.DataTree`` (in memory only);
-- ``cal.extra["_report_lines"]``: the table and sentences for ``cal.summary()``.
+- ``cal.draws``: the ArviZ ``xarray.DataTree`` (in memory only; ``cal.summary()`` renders the
+  posterior's table and sentences from ``posterior`` and ``significance``).
 
 The calibration's own values stay the point fit's: by default the posterior mode of the same
 density (:mod:`bayescal.fitting.pointfit`), from which the walkers start.
@@ -39,7 +39,7 @@ from bayescal.posterior import priors as _priors
 from bayescal.posterior.problem import Problem
 from bayescal.posterior.sampler import sampling_options
 from bayescal.posterior.significance import compare_diagonal, significance, significance_sentences
-from bayescal.posterior.summary import report_lines, save_chain, summarise, to_datatree
+from bayescal.posterior.summary import save_chain, summarise, to_datatree
 
 
 def sample(cal, readings, samples: int = 2000, walkers: int | None = None, robust: bool = False, prior=None,
@@ -73,16 +73,7 @@ def sample(cal, readings, samples: int = 2000, walkers: int | None = None, robus
         sig["loo"] = compare_diagonal(prob, run, samples, seed)
     sig["sentences"] = significance_sentences(sig, prob.gauge)
 
-    cal.extra["posterior"] = post
-    cal.extra["significance"] = sig
-    cal.extra["_idata"] = idata
-    lines = report_lines(cal, post, sig)
-    base = list(cal.extra.get("_report_lines", []))
-    previous = cal.extra.get("_posterior_lines", [])
-    if previous and base[-len(previous):] == previous:  # sampled again: replace, do not repeat
-        base = base[:-len(previous)]
-    cal.extra["_report_lines"] = base + lines
-    cal.extra["_posterior_lines"] = lines
+    cal.posterior, cal.significance, cal.draws = post, sig, idata
     if chain:
         save_chain(idata, chain)
     return cal

@@ -3,7 +3,7 @@
 :func:`significance`: per term whether the 94 % HDI excludes 0 and the posterior probability of its
 sign; :func:`compare_diagonal`: PSIS-LOO of the chosen model against ``diagonal`` (the paper's model)
 on the same data, sampled again; :func:`significance_sentences`: both in words for the report. They
-fill ``cal.extra["significance"]`` (:mod:`bayescal.posterior.sample`).
+fill ``cal.significance`` (:mod:`bayescal.posterior.sample`).
 """
 
 from __future__ import annotations
