@@ -26,16 +26,19 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from bayescal import __version__, model as _model
+from bayescal import __version__
+from bayescal import model as _model
 from bayescal.errors import InputError
 from bayescal.files import write_atomic
-from bayescal.pair.align import Alignment, heading as _tilt_heading
+from bayescal.pair.align import Alignment
+from bayescal.pair.align import heading as _tilt_heading
 from bayescal.vocabulary import FIELD_UNITS, PAIR, SENSORS
 
 FORMAT = "bayescal.calibration"

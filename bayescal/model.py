@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from bayescal.vocabulary import AXES
-
 GAUGES = ("triangular", "symmetric", "diagonal")
 
 PARAM_NAMES = {

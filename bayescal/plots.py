@@ -28,6 +28,7 @@ import numpy as np
 from bayescal import model as _model
 from bayescal.errors import InputError
 from bayescal.fitting.ols import sphere_fit
+from bayescal.vocabulary import AXES
 
 RAW_COLOUR = "tab:red"
 CAL_COLOUR = "tab:blue"
@@ -276,12 +277,12 @@ def residual_histogram(raw, cal, *, others=None, title=None, path=None, figsize=
 # -- intervals ---------------------------------------------------------------------
 def parameter_entries(gauge: str) -> list[tuple[str, tuple, str]]:
     """The free parameters to show: ``(key, index, label)`` with key offset / scale / misalignment."""
-    out = [("offset", (i,), f"offset b_{ax}") for i, ax in enumerate(_model.AXES)]
-    out += [("scale", (i,), f"scale k_{ax}") for i, ax in enumerate(_model.AXES)]
+    out = [("offset", (i,), f"offset b_{ax}") for i, ax in enumerate(AXES)]
+    out += [("scale", (i,), f"scale k_{ax}") for i, ax in enumerate(AXES)]
     for i, j in _model.FREE_MISALIGNMENT[gauge]:
         if gauge == "symmetric" and i < j:
             continue
-        out.append(("misalignment", (i, j), f"M_{_model.AXES[i]}{_model.AXES[j]}"))
+        out.append(("misalignment", (i, j), f"M_{AXES[i]}{AXES[j]}"))
     return out
 
 
@@ -416,9 +417,8 @@ def corner(cal, *, var_names=None, coords=None, reference=None, title=None, path
     if ndraw > max_draws and "draw" in ds.dims:
         step = int(np.ceil(ndraw / max_draws))
         ds = ds.isel(draw=slice(None, None, step))
-    import xarray as xr
-
     import arviz_base
+    import xarray as xr
 
     sel = ds[names] if coords is None else ds[names].sel(coords)
     tree = xr.DataTree.from_dict({"posterior": sel})

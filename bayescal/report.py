@@ -15,6 +15,7 @@ from bayescal import model as _model
 from bayescal.pair.posterior import report_lines as pair_posterior_lines
 from bayescal.posterior.summary import report_lines as posterior_lines
 from bayescal.readings.clean import notes
+from bayescal.vocabulary import AXES
 
 
 def _pm(v, sd, width=12):
@@ -45,14 +46,14 @@ def summary(cal) -> str:
         "",
         "  parameter        value ± standard error",
     ]
-    for i, ax in enumerate(_model.AXES):
+    for i, ax in enumerate(AXES):
         lines.append(f"  offset b_{ax}  {_pm(cal.offset[i], u['offset'][i])}")
-    for i, ax in enumerate(_model.AXES):
+    for i, ax in enumerate(AXES):
         lines.append(f"  scale  k_{ax}  {_pm(cal.scale[i], u['scale'][i])}")
     for i in range(3):
         for j in range(3):
             if i != j and (i, j) in _model.FREE_MISALIGNMENT[cal.model]:
-                name = f"M_{_model.AXES[i]}{_model.AXES[j]}"
+                name = f"M_{AXES[i]}{AXES[j]}"
                 lines.append(f"  misalign {name} {_pm(cal.misalignment[i, j], u['misalignment'][i, j], 11)}")
     lines.append("")
     lines.append("  matrix A:")

@@ -21,9 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import crlb, estimators, peers as _peers
-from .common import (DISTORTION_TEXT, DISTORTIONS, PHI_GROUPS, Config, cells, fmt, kbar_of, phi, session,
-                     table)
+from . import crlb, estimators
+from . import peers as _peers
+from .common import DISTORTION_TEXT, DISTORTIONS, PHI_GROUPS, Config, cells, fmt, kbar_of, phi, session, table
 
 HEADINGS = np.deg2rad(np.arange(0.0, 360.0, 10.0))
 DIP_DEG = 60.0

@@ -52,9 +52,9 @@ def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, 
           straggler_sensors: int = 192) -> dict:
     import jax
 
-    from bayescal.fleet import tray as fleet
     from bayescal import fit
     from bayescal.fitting import nlls
+    from bayescal.fleet import tray as fleet
     from bayescal.vocabulary import DEFAULT_MODEL
 
     from .speed import scipy_fit

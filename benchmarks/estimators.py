@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import importlib.util
 import time
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 
 import numpy as np
 

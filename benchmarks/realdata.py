@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import estimators, peers as _peers
+from . import estimators
+from . import peers as _peers
 from .common import REALDATA, Config, fmt, table
 
 REFERENCE = {"tomisuarez-qmc5883l": "paramters_mag.csv"}

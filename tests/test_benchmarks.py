@@ -13,11 +13,11 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from benchmarks import accuracy, crlb, peers, run, speed  # noqa: E402
-from benchmarks.common import Config, kbar_of, phi, session  # noqa: E402
 from bayescal import model  # noqa: E402
 from bayescal.fitting import nlls, ols
 from bayescal.sim import sensor as simulate
+from benchmarks import accuracy, crlb, peers, run, speed  # noqa: E402
+from benchmarks.common import Config, kbar_of, phi, session  # noqa: E402
 
 
 def test_tiny_grid_runs_every_section_and_writes_the_report(tmp_path):

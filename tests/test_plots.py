@@ -65,8 +65,8 @@ def test_ellipse_outline_touches_the_cloud(accel):
 
 def test_residual_histogram(accel, tmp_path):
     s, cal = accel
-    from bayescal.fitting.ols import paper_ols
     from bayescal import model
+    from bayescal.fitting.ols import paper_ols
 
     b, a = paper_ols(s.readings)
     out = tmp_path / "h.png"

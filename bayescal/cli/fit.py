@@ -28,10 +28,10 @@ def register(sub) -> None:
                    help="also write a summary figure (clouds before/after, residual histogram) as a PNG")
     from bayescal.cli.pair import add_fit_arguments
 
-    add_fit_arguments(p)  # --lat/--lon/--alt/--date, --static, --accel-model/--mag-model (issue 5)
+    add_fit_arguments(p)  # --lat/--lon/--alt/--date, --static, --accel-model/--mag-model
     from bayescal.cli.posterior_options import add_arguments as add_posterior_arguments
 
-    add_posterior_arguments(p)  # --samples, --walkers, --robust, --prior, --chain, --seed, --quiet (issue 3)
+    add_posterior_arguments(p)  # --samples, --walkers, --robust, --prior, --chain, --seed, --quiet
     p.set_defaults(func=run_fit)
 
     a = sub.add_parser("apply", help="write calibrated readings as CSV",
@@ -116,7 +116,6 @@ def run_fit(args) -> int:
         cal.save(args.out)
     if args.plot:
         from bayescal.plots import summary_figure
-
         from bayescal.readings.static import pose_means
 
         rows = pose_means(data, cal.static["intervals"]) if cal.static else data  # what the fit saw
@@ -180,8 +179,8 @@ def run_apply(args) -> int:
 
 def run_simulate(args) -> int:
     from bayescal import model as _model
-    from bayescal.files import check_output
     from bayescal.errors import InputError
+    from bayescal.files import check_output
     from bayescal.readings.formats import MAX_ROWS
     from bayescal.sim.sensor import COVERAGES, SENSORS, simulate
 

@@ -13,7 +13,6 @@ import sys
 from pathlib import Path
 
 
-
 def add_fit_arguments(p) -> None:
     """The joint-fit, reference and static options of ``bayescal fit``."""
     g = p.add_argument_group(
@@ -66,9 +65,9 @@ def run_fit_both(args, posterior_options=None) -> int:
     When a sensor's fit ran off, the alignment is undetermined and no posterior is sampled: the
     least-squares report is printed, then one error line, exit code 1 (as without ``--samples``).
     """
-    from bayescal.runtime import enable_compilation_cache
     from bayescal.errors import InputError
     from bayescal.readings.formats import read_readings
+    from bayescal.runtime import enable_compilation_cache
 
     if args.columns is not None:
         raise InputError("--columns picks one sensor's three columns; --sensor both reads ax..az and mx..mz",

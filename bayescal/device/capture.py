@@ -43,15 +43,16 @@ import re
 import signal
 import threading
 import time
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from pathlib import Path
 
 import numpy as np
 
 from bayescal.errors import DeviceError, InputError
 from bayescal.readings.columns import AXIS_NAMES, KNOWN, TRIPLES, canonical_name
-from bayescal.vocabulary import RAW_COLUMNS, RAW_COUNTS_PER_UNIT, RAW_PREFIX, STREAM_SENSORS
 from bayescal.readings.sphere_coverage import SessionCoverage
+from bayescal.vocabulary import RAW_COLUMNS, RAW_COUNTS_PER_UNIT, RAW_PREFIX, STREAM_SENSORS
 
 FORMATS = ("auto", "raw", "csv")
 SENSORS = STREAM_SENSORS

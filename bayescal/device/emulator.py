@@ -48,10 +48,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bayescal.pair.align import rotation_from_vector
 from bayescal import model as _model
 from bayescal.device.motioncal_packet import PacketReceiver
 from bayescal.files import write_atomic
+from bayescal.pair.align import rotation_from_vector
 from bayescal.sim.sensor import distort, random_truth
 from bayescal.vocabulary import RAW_COUNTS
 

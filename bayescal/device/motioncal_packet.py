@@ -53,9 +53,8 @@ from pathlib import Path
 
 import numpy as np
 
-from bayescal.errors import InputError
-from bayescal.errors import DeviceError
 from bayescal.device.capture import open_port
+from bayescal.errors import DeviceError, InputError
 
 SIGNATURE = bytes([117, 84])
 PACKET_SIZE = 68

@@ -31,7 +31,6 @@ from bayescal.posterior import priors as _priors
 from bayescal.runtime import jax, jnp
 
 
-
 def distances_and_jacobian(theta, readings, gauge: str):
     """``(d, ∂d/∂theta)`` of the geometric residual in closed form (normalised coordinates).
 

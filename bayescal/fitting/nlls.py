@@ -20,6 +20,7 @@ import numpy as np
 import optimistix as optx
 
 from bayescal import model
+from bayescal.linalg import inverse_psd
 from bayescal.runtime import jax, jnp
 
 RTOL = 1e-10
@@ -225,23 +226,6 @@ def covariance_from(jtj, sum_e2: float, n: int, field: float, gauge: str, norm: 
     """
     p = model.n_params(gauge)
     sigma2 = float(sum_e2) / max(n - p, 1)
-    cov_n = sigma2 * _inverse_psd(np.asarray(jtj))
+    cov_n = sigma2 * inverse_psd(np.asarray(jtj))
     d = norm.diag(gauge)
     return cov_n * np.outer(d, d), float(np.sqrt(sigma2)) * field
-
-
-def _inverse_psd(h: np.ndarray) -> np.ndarray:
-    """Inverse of a symmetric PSD matrix; directions with no information get infinite variance."""
-    w, v = np.linalg.eigh(0.5 * (h + h.T))
-    tiny = w.max() * 1e-14 if w.max() > 0 else 1.0
-    inv_w = np.where(w > tiny, 1.0 / np.where(w > tiny, w, 1.0), np.inf)
-    with np.errstate(invalid="ignore"):
-        out = (v * inv_w) @ v.T
-    # a direction with infinite variance makes every parameter it touches infinite
-    bad = ~np.isfinite(inv_w)
-    if bad.any():
-        touched = np.any(np.abs(v[:, bad]) > 1e-8, axis=1)
-        out[touched, :] = np.inf
-        out[:, touched] = np.inf
-        out[np.ix_(touched, touched)] = np.inf
-    return out

@@ -7,6 +7,7 @@ starting points for the nonlinear fit in :mod:`bayescal.fitting.nlls`.
 from __future__ import annotations
 
 import numpy as np
+
 from bayescal.model import theta_from
 
 

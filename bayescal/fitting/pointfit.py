@@ -32,13 +32,17 @@ metric of the Hessian) and the Hessian is positive definite.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 
 import numpy as np
+
 from bayescal.errors import NotConverged
 from bayescal.fitting import geometric, ols
+from bayescal.linalg import positive_definite_inverse
+from bayescal.posterior import likelihood, problem, summary
+from bayescal.posterior import priors as _priors
 from bayescal.runtime import jnp
-from bayescal.posterior import likelihood, priors as _priors, problem, summary
 
 PARETO_K_MAX = 0.7  # PSIS: above this the importance weights (and the Laplace approximation) are not reliable
 PSIS_DRAWS = 1000
@@ -148,11 +152,8 @@ def checked_laplace(prob, phi):
     h = 0.5 * (h + h.T)
     if not (np.isfinite(f) and np.all(np.isfinite(h)) and np.all(np.isfinite(g))):
         return None
-    w, v = np.linalg.eigh(h)
-    if not w.min() > 0:
-        return None
-    cov = (v / w) @ v.T
-    return cov if float(g @ cov @ g) < GRADIENT_TOL else None
+    cov = positive_definite_inverse(h)
+    return cov if cov is not None and float(g @ cov @ g) < GRADIENT_TOL else None
 
 
 def laplace_pareto_k(prob, phi, cov_phi, seed: int = 0) -> float:

@@ -7,7 +7,8 @@ import numpy as np
 from bayescal import model as _model
 from bayescal.calibration import Calibration
 from bayescal.errors import CannotCalibrate, InputError, NotConverged
-from bayescal.fitting import nlls, ols, quality, verdict as _verdict
+from bayescal.fitting import nlls, ols, quality
+from bayescal.fitting import verdict as _verdict
 from bayescal.fitting.heading_bound import heading_error_deg, heading_error_from_draws
 from bayescal.fitting.pointfit import PARETO_K_MAX, fit_map
 from bayescal.fitting.verdict import STILL_MAX, ellipsoid_structure

@@ -44,9 +44,8 @@ from __future__ import annotations
 from functools import lru_cache
 from typing import NamedTuple
 
-
-from bayescal.fitting.nlls import ATOL, POLISH_MAX_STEP, POLISH_STEPS, RTOL
 from bayescal import model
+from bayescal.fitting.nlls import ATOL, POLISH_MAX_STEP, POLISH_STEPS, RTOL
 from bayescal.runtime import jax, jnp
 
 HIGH_CUTOFF, LOW_CUTOFF = 0.99, 0.01  # ClassicalTrustRegion's defaults

@@ -45,10 +45,9 @@ from pathlib import Path
 
 import numpy as np
 
-from bayescal.vocabulary import AXES
-
-from bayescal.errors import InputError
 from bayescal import model as _model
+from bayescal.errors import InputError
+from bayescal.vocabulary import AXES
 
 # table -> key -> kind ("number", "number3": a number or [x, y, z], "bool")
 SCHEMA = {

@@ -58,16 +58,15 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from functools import lru_cache, partial
 from pathlib import Path
 
 import numpy as np
 
-from bayescal.vocabulary import AXES, DEFAULT_MODEL, SENSORS
-
-from bayescal.errors import BayescalError, InputError
 from bayescal import model as _model
+from bayescal.errors import BayescalError, InputError
 from bayescal.files import write_atomic, write_atomic_with
 from bayescal.fitting import nlls, ols
 from bayescal.fitting.nlls import Solve
@@ -75,9 +74,9 @@ from bayescal.fitting.sensor import best_solve, calibration_from, uncertainty_fr
 from bayescal.fleet import batch_lm
 from bayescal.fleet.limits import as_limits
 from bayescal.readings.clean import clean
-from bayescal.readings.formats import read_readings, Readings
-from bayescal.runtime import enable_compilation_cache
-from bayescal.runtime import jax, jnp
+from bayescal.readings.formats import Readings, read_readings
+from bayescal.runtime import enable_compilation_cache, jax, jnp
+from bayescal.vocabulary import AXES, DEFAULT_MODEL, SENSORS
 
 FIRST_PASS_STEPS = 32  # LM steps every solve gets before the stragglers are split off (see step 3)
 ROUNDS = (8, 16)  # after these many steps the solves still running are re-batched (see step 3)

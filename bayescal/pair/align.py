@@ -52,13 +52,13 @@ Importing this module imports only numpy; jax and optimistix load in :func:`alig
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 
 import numpy as np
 
-from bayescal.vocabulary import AXES
-
 from bayescal.errors import InputError, NotConverged
+from bayescal.vocabulary import AXES
 
 _COMPONENT = re.compile(r"^(rotation about the accelerometer (?:[xyz] axis|direction \([^)]*\))|dip)")
 MAX_SD_DEG = 2.0  # a rotation direction with a larger sd is reported undetermined

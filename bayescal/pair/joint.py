@@ -64,14 +64,16 @@ from bayescal.errors import InputError
 from bayescal.fitting import nlls, quality
 from bayescal.fitting.sensor import derived_uncertainty, fit
 from bayescal.geomag import references
+from bayescal.linalg import inverse_psd
 from bayescal.pair.align import (
-    align,
     Alignment,
+    align,
     alignment_undetermined,
     not_determined,
     rotation_from_vector,
-    rotation_from_vector_jax as expm,
 )
+from bayescal.pair.align import rotation_from_vector_jax as expm
+from bayescal.pair.posterior import sample_pair
 from bayescal.readings.clean import FIT_MAX_ROWS
 from bayescal.readings.static import (
     distinct_poses,
@@ -81,7 +83,6 @@ from bayescal.readings.static import (
     poses_from_intervals,
     select_static,
 )
-from bayescal.pair.posterior import sample_pair
 from bayescal.runtime import jax, jnp
 from bayescal.vocabulary import INT16_RAILS
 
@@ -258,7 +259,7 @@ def _joint(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m, solve: bool = True):
     e = np.asarray(fn(jnp.asarray(y), args))
     dof = max(len(e) - len(y), 1)
     chi2 = float(e @ e) / dof
-    cov_n = chi2 * nlls._inverse_psd(jac.T @ jac)
+    cov_n = chi2 * inverse_psd(jac.T @ jac)
     d = np.concatenate([na_.diag(ga), nm_.diag(gm), np.ones(4)])
     with np.errstate(invalid="ignore"):
         cov = cov_n * np.outer(d, d)

@@ -90,17 +90,35 @@ from jax.scipy.special import gammaln
 
 from bayescal import model as _model
 from bayescal.errors import InputError, NotConverged
-from bayescal.pair.align import (MAX_DIP_SD_DEG, alignment_undetermined, rotation_from_vector, rotation_from_vector_jax,
-                                 rotation_vectors)
+from bayescal.pair.align import (
+    MAX_DIP_SD_DEG,
+    alignment_undetermined,
+    rotation_from_vector,
+    rotation_from_vector_jax,
+    rotation_vectors,
+)
 from bayescal.posterior import priors as _priors
 from bayescal.posterior.checks import ALPHA, BLOCKS, LJUNG_BOX_LAGS, batch_means_ratio, ljung_box
 from bayescal.posterior.likelihood import FunctionCache, density_functions, log_likelihood
 from bayescal.posterior.problem import Problem
 from bayescal.posterior.sampler import laplace_covariance, newton, padded_size, run_ensemble, sampling_options
-from bayescal.posterior.summary import (ESS_MIN, PRIOR_DOMINATED, RHAT_MAX, chain_line, convergence_warning,
-                                        datatree_of, derived_draws, describe_prior, parameter_names, prior_sd,
-                                        sampler_summary, save_chain, summary_stats)
+from bayescal.posterior.summary import (
+    ESS_MIN,
+    PRIOR_DOMINATED,
+    RHAT_MAX,
+    chain_line,
+    convergence_warning,
+    datatree_of,
+    derived_draws,
+    describe_prior,
+    parameter_names,
+    prior_sd,
+    sampler_summary,
+    save_chain,
+    summary_stats,
+)
 from bayescal.runtime import jnp
+from bayescal.vocabulary import AXES
 
 COLLAPSE = 100.0  # a mode noise scale this many times below the least-squares one: degenerate (check_not_degenerate)
 ALIGN_PRIOR = "flat in the rotation correction delta (rotation vector about the least-squares R) and in the dip on (-90, 90) deg"
@@ -499,18 +517,18 @@ def report_lines(cal, post) -> list[str]:
                  f"{'94% HDI':^25}{'ess_bulk':>9}{'r_hat':>7}")
     rows = []
     rv, rsd = al.rotation_vector_deg, al.rotation_sd_deg
-    for k, ax in enumerate(_model.AXES):
+    for k, ax in enumerate(AXES):
         rows.append((f"rotation {ax} (deg)", rv[k], rsd[k], post["rotation_vector_deg"], (k,)))
     rows.append(("dip (deg)", al.dip_deg, al.dip_sd_deg, post["dip_deg"], ()))
     for name, c, src in (("accel", acc, post["accel"]), ("mag", cal.mag, post)):
-        for k, ax in enumerate(_model.AXES):
+        for k, ax in enumerate(AXES):
             rows.append((f"{name} offset b_{ax}", c.offset[k], c.uncertainty["offset"][k], src["offset"], (k,)))
-        for k, ax in enumerate(_model.AXES):
+        for k, ax in enumerate(AXES):
             rows.append((f"{name} scale k_{ax}", c.scale[k], c.uncertainty["scale"][k], src["scale"], (k,)))
         for i, j in _model.FREE_MISALIGNMENT[c.model]:
             if c.model == "symmetric" and i < j:
                 continue
-            lbl = f"{name} misalign M_{_model.AXES[i]}{_model.AXES[j]}"
+            lbl = f"{name} misalign M_{AXES[i]}{AXES[j]}"
             rows.append((lbl, c.misalignment[i, j], c.uncertainty["misalignment"][i, j], src["misalignment"], (i, j)))
         rows.append((f"{name} noise sigma", c.sigma, float("nan"), src["sigma"], ()))
     rows.append(("invariant noise sigma", al.sigma, float("nan"), post["invariant_sigma"], ()))

@@ -9,7 +9,8 @@ posterior; :mod:`bayescal.fitting.pointfit` uses the same problem for the point 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 
 import numpy as np
 
@@ -17,8 +18,16 @@ from bayescal import model as _model
 from bayescal.errors import InputError
 from bayescal.fitting import nlls, ols
 from bayescal.posterior import priors as _priors
-from bayescal.posterior.checks import (ALPHA, BLOCKS, LJUNG_BOX_LAGS, LR_CRIT, batch_means_ratio, discrepancy_ml,
-                                       harmonics3, ljung_box)
+from bayescal.posterior.checks import (
+    ALPHA,
+    BLOCKS,
+    LJUNG_BOX_LAGS,
+    LR_CRIT,
+    batch_means_ratio,
+    discrepancy_ml,
+    harmonics3,
+    ljung_box,
+)
 from bayescal.posterior.likelihood import compiled, distances
 from bayescal.posterior.sampler import Run, laplace_covariance, newton, padded_size, run_ensemble
 from bayescal.runtime import jnp

@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bayescal.errors import InputError
+from bayescal.linalg import floored_inverse
 from bayescal.runtime import jnp
 
 TAU_FACTOR = 50  # emcee: trust the autocorrelation time only for chains longer than 50 τ
@@ -216,11 +217,7 @@ def padded_size(n: int) -> int:
 def laplace_covariance(h) -> np.ndarray:
     """The inverse of the Hessian ``h`` of the negative log posterior at the mode (symmetrised), its eigenvalues
     floored at 1e-12 of the largest (or of 1): finite even where the data leave directions undetermined."""
-    h = 0.5 * (h + h.T)
-    w, v = np.linalg.eigh(h)
-    floor = max(w.max(), 1.0) * 1e-12
-    w = np.where(w > floor, w, floor)
-    return (v / w) @ v.T
+    return floored_inverse(h, 1e-12)
 
 
 def steps_needed(run) -> int:

@@ -17,10 +17,12 @@ import numpy as np
 
 from bayescal import model as _model
 from bayescal.errors import InputError
+from bayescal.linalg import pinv_psd
 from bayescal.posterior import priors as _priors
 from bayescal.posterior.likelihood import compiled
 from bayescal.posterior.sampler import TAU_FACTOR, steps_needed
 from bayescal.runtime import jax, jnp
+from bayescal.vocabulary import AXES
 
 CI_PROB = 0.94
 RHAT_MAX = 1.01
@@ -69,7 +71,7 @@ def datatree_of(draws, lp, dims):
     walkers are the chains, ``dims`` name the trailing dimensions, ``axis`` and ``column`` are x, y, z."""
     import arviz as az  # heavy: imported when there are draws
 
-    coords = {"axis": list(_model.AXES), "column": list(_model.AXES)}
+    coords = {"axis": list(AXES), "column": list(AXES)}
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Found chain dimension")  # walkers are the chains
         return az.from_dict({"posterior": draws, "sample_stats": {"lp": lp}}, dims=dims, coords=coords)
@@ -165,12 +167,12 @@ def prior_sd(prior, gauge) -> dict:
 
 def parameter_names(gauge):
     """``(key, index, label)`` of every free parameter in the report's order."""
-    out = [("offset", (i,), f"{ax}-offset") for i, ax in enumerate(_model.AXES)]
-    out += [("scale", (i,), f"{ax}-scale") for i, ax in enumerate(_model.AXES)]
+    out = [("offset", (i,), f"{ax}-offset") for i, ax in enumerate(AXES)]
+    out += [("scale", (i,), f"{ax}-scale") for i, ax in enumerate(AXES)]
     for i, j in _model.FREE_MISALIGNMENT[gauge]:
         if gauge == "symmetric" and i < j:
             continue
-        out.append(("misalignment", (i, j), f"misalignment {_model.AXES[i]}{_model.AXES[j]}"))
+        out.append(("misalignment", (i, j), f"misalignment {AXES[i]}{AXES[j]}"))
     return out
 
 
@@ -190,7 +192,7 @@ def prior_share(prob, phi) -> dict:
     shift, diag = np.asarray(a["shift"]), np.asarray(a["diag"])
     g = np.asarray(jax.jacfwd(lambda t: _model.derived_flat(jnp.asarray(shift) + jnp.asarray(diag) * t,
                                                             prob.gauge, jnp))(jnp.asarray(th_n)))
-    var_post = np.einsum("ja,ab,jb->j", g, _pinv_psd(h_post_t), g)
+    var_post = np.einsum("ja,ab,jb->j", g, pinv_psd(h_post_t), g)
     w, v = np.linalg.eigh(0.5 * (h_lik_t + h_lik_t.T))
     tiny = max(float(np.max(np.abs(w))), 1e-300) * 1e-10
     proj = g @ v  # derived entries on the eigenvectors of the likelihood's information
@@ -199,13 +201,6 @@ def prior_share(prob, phi) -> dict:
     with np.errstate(invalid="ignore", divide="ignore"):
         share = np.where(var_post > 0, 1.0 - var_post / var_lik, 0.0)
     return _model.unflatten_derived(np.clip(np.nan_to_num(share, nan=0.0), 0.0, 1.0))
-
-
-def _pinv_psd(h):
-    """Pseudo-inverse of a symmetric positive semi-definite ``h``: eigenvalues below 1e-14 of the largest dropped."""
-    w, v = np.linalg.eigh(0.5 * (h + h.T))
-    w = np.where(w > max(w.max(), 1e-300) * 1e-14, w, np.inf)
-    return (v / w) @ v.T
 
 
 def _from_prior(post, gauge):
@@ -240,8 +235,8 @@ def report_lines(cal, post, sig) -> list[str]:
     lines.append("")
     lines.append(f"  {'parameter':<18}{'mean':>13}{'sd':>11}   {'94% HDI':^25}{'ess_bulk':>9}{'r_hat':>7}")
     bad_rhat, bad_ess = [], []
-    rows = [("offset", (i,), f"offset b_{ax}") for i, ax in enumerate(_model.AXES)]
-    rows += [("scale", (i,), f"scale  k_{ax}") for i, ax in enumerate(_model.AXES)]
+    rows = [("offset", (i,), f"offset b_{ax}") for i, ax in enumerate(AXES)]
+    rows += [("scale", (i,), f"scale  k_{ax}") for i, ax in enumerate(AXES)]
     rows += [(key, idx, f"misalign M_{label.split()[1]}") for key, idx, label in parameter_names(cal.model)
              if key == "misalignment"]
     for key, idx, label in rows + [("sigma", (), "noise sigma")]:

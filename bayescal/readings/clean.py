@@ -1,6 +1,6 @@
 """Cleaning before the fit: the rows a calibration must not see, dropped and counted.
 
-:func:`clean` is the first step of :func:`bayescal.fit` (DESIGN §2, step 1):
+:func:`clean` is the first step of :func:`bayescal.fit`:
 
 - a NaN, infinite or absurdly large value (beyond ±1e12) is an error naming the row;
 - a reading with a component at a 16-bit ADC rail (+32767, −32767 or −32768

@@ -22,7 +22,8 @@ import math
 import os
 import re
 from array import array
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from pathlib import Path
 
 import numpy as np

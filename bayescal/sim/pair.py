@@ -20,13 +20,14 @@ of the body x axis, clockwise from magnetic north seen from above, in
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from pathlib import Path
 
 import numpy as np
 
-from bayescal.sim.sensor import distort, level_rotations, random_truth
 from bayescal.pair.align import rotation_from_vector, rotation_vector
+from bayescal.sim.sensor import distort, level_rotations, random_truth
 
 ORIENTATIONS = ("full", "level")
 

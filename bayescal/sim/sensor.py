@@ -25,7 +25,8 @@ calibrated frame (``noise_in="field"``, the default) or in raw counts
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from pathlib import Path
 
 import numpy as np

@@ -1,9 +1,16 @@
 """How the v1 golden files were written: run with bayescal 0.1.0 (commit 6589d1a, before the layout change); kept for the record, not run by the tests."""
-import json, sys, numpy as np, tempfile, pathlib
-from bayescal.cli.main import main
+import json
+import pathlib
+import sys
+import tempfile
+
+import numpy as np
+from bayescal.simulate import simulate
+from bayescal.simulate_pair import simulate_pair
+
 from bayescal.calibration import Calibration
-from bayescal.sim.sensor import simulate
-from bayescal.sim.pair import simulate_pair
+from bayescal.cli import main
+
 G = pathlib.Path("tests/golden"); tmp = pathlib.Path(tempfile.mkdtemp())
 expected = {}
 probe = np.random.default_rng(7).normal(size=(16, 3)) * 0.8 + 0.3

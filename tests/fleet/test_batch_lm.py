@@ -12,12 +12,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bayescal.fleet import batch_lm
 from bayescal import model
-from bayescal.fitting import nlls
-from bayescal.sim import sensor as sim
+from bayescal.fitting import nlls, ols
 from bayescal.fitting.ols import closed_form_starts
-from bayescal.fitting import ols
+from bayescal.fleet import batch_lm
+from bayescal.sim import sensor as sim
 
 N_PAD = 256
 CASES = [(sensor, gauge, coverage, seed)

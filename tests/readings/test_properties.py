@@ -18,14 +18,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings, strategies as st
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
 
 import bayescal
 from bayescal.calibration import Calibration
 from bayescal.errors import InputError
 from bayescal.readings.formats import iter_readings, read_readings
-from bayescal.vocabulary import MAX_ABS
 from bayescal.sim.sensor import random_truth, simulate
+from bayescal.vocabulary import MAX_ABS
 
 READER = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from bayescal.errors import InputError
-from bayescal.sim.pair import simulate_pauses
 from bayescal.readings.static import detect_static, detect_static_rows, distinct_poses, sliding_variance, static_poses
+from bayescal.sim.pair import simulate_pauses
 
 WINDOW_S = 1.0
 

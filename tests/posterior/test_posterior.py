@@ -14,14 +14,14 @@ import pytest
 
 import bayescal
 from bayescal import model as _model
-from bayescal.posterior import checks, priors, summary
-from bayescal.posterior.sample import sample
 from bayescal.cli.main import main
 from bayescal.errors import InputError
+from bayescal.posterior import checks, priors, summary
+from bayescal.posterior.sample import sample
 from bayescal.readings.formats import read_readings
 from bayescal.sim.sensor import directions, distort, simulate
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "realdata"
 KEYS = ("offset", "scale", "misalignment", "matrix")
 STATS = ("mean", "sd", "hdi_low", "hdi_high", "ess_bulk", "r_hat")
 FREE = {"triangular": [(1, 0), (2, 0), (2, 1)], "symmetric": [(1, 0), (2, 0), (2, 1)]}

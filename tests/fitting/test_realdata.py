@@ -8,7 +8,7 @@ import pytest
 import bayescal
 from bayescal.readings.formats import read_readings
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata"
+REAL = Path(__file__).resolve().parents[2].parent / "shared" / "realdata"
 RECORDINGS = [
     ("ckexplorer-accmag/acc_log.csv", "accel"),
     ("ckexplorer-accmag/acc_mag_log.csv", "mag"),

@@ -46,8 +46,8 @@ def field_error(offset, a, truth, m: int = 4000) -> float:
 
 def crlb_field_error(session) -> float:
     """The RMS field error over the sphere that the Cramér–Rao bound of this session's geometry implies."""
-    from benchmarks import crlb
     from bayescal.fitting.verdict import predicted_field_error
+    from benchmarks import crlb
 
     t = session.truth
     theta = _model.theta_from(t["offset"], t["matrix"], "triangular")

@@ -179,3 +179,29 @@ def test_bad_readings_get_clear_errors():
         bayescal.fit(s.readings, sensor="gyro")
     with pytest.raises(ValueError, match="unknown model"):
         bayescal.fit(s.readings, model="cubic")
+
+
+def test_what_the_cli_writes_the_library_produces(tmp_path):
+    """``bayescal fit FILE --lat .. --lon ..`` (a timed accelerometer with pauses, a magnetometer) writes
+    exactly what ``bayescal.fit(..., location=, t=)`` returns: the same file, the same report."""
+    import bayescal
+    from bayescal.cli.main import main
+    from bayescal.readings.formats import read_readings
+    from bayescal.sim.pair import simulate_pair
+
+    place = {"lat": 48.1, "lon": 11.6, "alt_m": 520.0, "date": "2026-03-01"}
+    csv = simulate_pair(seed=31, pauses=12, rotation_deg=2.0).to_csv(tmp_path / "timed.csv")
+    readings = read_readings(csv)
+    for sensor in ("accel", "mag"):
+        out = tmp_path / f"{sensor}.json"
+        assert main(["fit", str(csv), "--sensor", sensor, "--lat", "48.1", "--lon", "11.6", "--alt", "520",
+                     "--date", "2026-03-01", "--out", str(out)]) == 0
+        cal = bayescal.fit(readings.data(sensor), sensor=sensor, location=place, t=readings.time,
+                           lines=readings.lines, rails=readings.rails(sensor), source=str(csv))
+        assert cal == bayescal.load(out)
+        assert cal.reference["model"]["edition"].startswith("WMM")
+        assert cal.field_unit == ("m/s^2" if sensor == "accel" else "uT")
+        if sensor == "accel":
+            assert cal.static["poses"] == 12 and cal.n == 12 and "static poses: 12 detected (time)" in cal.summary()
+        else:
+            assert cal.static is None and cal.n == readings.n

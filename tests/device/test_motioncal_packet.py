@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bayescal.device import motioncal_packet as mc
 from bayescal.cli.main import main
+from bayescal.device import motioncal_packet as mc
 from bayescal.sim.sensor import directions, distort, random_truth
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def sketch_crc16_update(crc, a):

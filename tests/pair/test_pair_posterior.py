@@ -13,15 +13,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bayescal.pair.align import rotation_vector
 from bayescal.calibration import PairCalibration
 from bayescal.cli.main import main
 from bayescal.errors import InputError, NotConverged
+from bayescal.pair.align import rotation_vector
 from bayescal.pair.joint import fit_pair
 from bayescal.pair.posterior import pair_priors, sample_pair
 from bayescal.sim.pair import simulate_pair
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "ckexplorer-accmag" / "acc_mag_log.csv"
+REAL = Path(__file__).resolve().parents[3] / "shared" / "realdata" / "ckexplorer-accmag" / "acc_mag_log.csv"
 STATS = ("mean", "sd", "hdi_low", "hdi_high", "ess_bulk", "r_hat")
 N = 600
 

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from bayescal import model
-from bayescal.pair.align import Alignment, align, heading, heading_error, rotation_from_vector, rotation_vector
 from bayescal.errors import InputError
+from bayescal.pair.align import Alignment, align, heading, heading_error, rotation_from_vector, rotation_vector
 from bayescal.sim.pair import heading_of, random_rotations, simulate_pair
 
 

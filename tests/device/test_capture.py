@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bayescal.device import capture as bs
 from bayescal.cli.main import main
+from bayescal.device import capture as bs
 from bayescal.errors import InputError
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
 
 

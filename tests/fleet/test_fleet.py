@@ -17,12 +17,12 @@ import numpy as np
 import pytest
 
 from bayescal import fit, model
-from bayescal.sim import sensor as sim
 from bayescal.cli.main import main
 from bayescal.errors import InputError
+from bayescal.fleet.limits import Limits
 from bayescal.fleet.tray import COLUMNS, fit_many, table
 from bayescal.readings.formats import read_readings
-from bayescal.fleet.limits import Limits
+from bayescal.sim import sensor as sim
 
 LSB = sim.ACCEL_LSB_PER_G
 LENGTHS = (160, 250, 330, 410, 500)

@@ -7,16 +7,16 @@ import numpy as np
 import pytest
 
 from bayescal import model
-from bayescal.pair.align import MAX_DIP_SD_DEG, MAX_SD_DEG, heading, heading_error, rotation_vector
 from bayescal.calibration import Calibration, PairCalibration
 from bayescal.cli.main import main
 from bayescal.errors import InputError
+from bayescal.fitting.ols import paper_ols
+from bayescal.pair.align import MAX_DIP_SD_DEG, MAX_SD_DEG, heading, heading_error, rotation_vector
 from bayescal.pair.joint import fit_pair
 from bayescal.readings.static import select_static
-from bayescal.fitting.ols import paper_ols
 from bayescal.sim.pair import simulate_pair
 
-REAL = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "ckexplorer-accmag" / "acc_mag_log.csv"
+REAL = Path(__file__).resolve().parents[3] / "shared" / "realdata" / "ckexplorer-accmag" / "acc_mag_log.csv"
 N = 1500
 
 
