@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from bayescal.vocabulary import AXES
+
 GAUGES = ("triangular", "symmetric", "diagonal")
 
 PARAM_NAMES = {
@@ -168,3 +170,25 @@ def _xp(x):
     import jax.numpy as jnp
 
     return jnp
+
+
+def derived_label(key: str, index) -> str:
+    """The name of one derived entry in reports, files and limits: ``x-offset``, ``y-scale``,
+    ``misalignment zx``."""
+    if key == "misalignment":
+        i, j = index
+        return f"misalignment {AXES[i]}{AXES[j]}"
+    i = index[0] if isinstance(index, tuple) else index
+    return f"{AXES[i]}-{key}"
+
+
+def derived_labels(gauge: str) -> list[tuple[str, tuple, str]]:
+    """``(key, index, label)`` of every free derived parameter in the report's order: offsets, scales,
+    then the free misalignment entries (a symmetric gauge's couplings once, as the lower entry)."""
+    out = [("offset", (i,), derived_label("offset", i)) for i in range(3)]
+    out += [("scale", (i,), derived_label("scale", i)) for i in range(3)]
+    for i, j in FREE_MISALIGNMENT[gauge]:
+        if gauge == "symmetric" and i < j:
+            continue
+        out.append(("misalignment", (i, j), derived_label("misalignment", (i, j))))
+    return out

@@ -216,6 +216,8 @@ def _time_cmd(cmd, env=None, repeats=3) -> tuple[float, list[float], int]:
         out = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=str(ROOT), timeout=600)
         times.append(time.perf_counter() - t)
         rc = rc or out.returncode
+        if out.returncode != 0:  # a command that failed was not what we meant to time
+            raise RuntimeError(f"{' '.join(map(str, cmd))[:120]} exited {out.returncode}: {out.stderr.strip()[-300:]}")
     return statistics.median(times), times, rc
 
 
@@ -238,7 +240,7 @@ _FIRST_CALL = r"""
 import time, sys
 t0 = time.perf_counter()
 import jax, jax.numpy as jnp
-from bayescal import nlls
+from bayescal.fitting import nlls
 t1 = time.perf_counter()
 sys.path.insert(0, {root!r})
 from benchmarks.speed import problem

@@ -5,7 +5,7 @@ Run: `make data` (or `python data/make_sessions.py`). Deterministic: fixed seeds
 
 from pathlib import Path
 
-from bayescal.simulate import simulate
+from bayescal.sim.sensor import simulate
 
 HERE = Path(__file__).parent
 SESSIONS = {

@@ -182,7 +182,8 @@ def run_simulate(args) -> int:
     from bayescal.errors import InputError
     from bayescal.files import check_output
     from bayescal.readings.formats import MAX_ROWS
-    from bayescal.sim.sensor import COVERAGES, SENSORS, simulate
+    from bayescal.sim.sensor import COVERAGES, simulate
+    from bayescal.vocabulary import SENSORS
 
     _check_choice(args.sensor, SENSORS + ("both",), "--sensor")
     _check_choice(args.coverage, COVERAGES, "--coverage")

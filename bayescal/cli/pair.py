@@ -8,7 +8,6 @@ The ``fit`` parser itself lives in :mod:`bayescal.cli.fit`; it calls
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -153,14 +152,6 @@ def _undetermined_title(cal, file):
         if c.undetermined:
             parts.append(f"{name}: {len(c.undetermined)} parameters undetermined" + ("" if c.converged else " (ran off)"))
     return f"bayescal fit {Path(file).name}: " + "; ".join(parts)
-
-
-def _sd(v, fmt=".3f") -> str:
-    """An sd for the report: ``unknown`` when infinite (in memory) or null (from a file)."""
-    return "unknown" if v is None or not math.isfinite(v) else format(v, fmt)
-
-
-# -- bayescal heading ---------------------------------------------------------------------------
 
 
 def register(sub) -> None:

@@ -146,7 +146,9 @@ class PacketReceiver:
 
 # -- from bayescal calibrations ------------------------------------------------
 
-def _load(path) -> dict:
+def _load(path) -> list[dict]:
+    """Each sensor a calibration file holds (a pair file, version 2, holds two), read leniently: only the
+    offset, matrix and field the packet needs."""
     path = Path(path)
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
@@ -156,6 +158,16 @@ def _load(path) -> dict:
         raise InputError("not a calibration file (not JSON)", path=path, hint="pass a file written by 'bayescal fit --out'") from None
     if not isinstance(data, dict) or data.get("format") != "bayescal.calibration":
         raise InputError("not a bayescal calibration file", path=path, hint="pass a file written by 'bayescal fit --out'")
+    if data.get("kind") == "pair":
+        return [_sensor(data.get("mag"), path), _sensor(data.get("accel"), path)]
+    if data.get("sensors") == "both":  # version 1: the magnetometer's keys, the accelerometer under "accel"
+        return [_sensor(data, path), _sensor(data.get("accel"), path)]
+    return [_sensor(data, path)]
+
+
+def _sensor(data, path) -> dict:
+    if not isinstance(data, dict):
+        raise InputError("calibration file lacks a sensor section", path=path)
     try:
         off = np.asarray(data["offset"], dtype=float).reshape(3)
         mat = np.asarray(data["matrix"], dtype=float).reshape(3, 3)
@@ -173,13 +185,14 @@ def load_calibrations(paths) -> tuple[dict | None, dict | None]:
     """Read one or two calibration files; returns (mag, accel) by their ``sensor`` key."""
     mag = accel = None
     for p in paths:
-        c = _load(p)
-        if c["sensor"] == "mag" and mag is None:
-            mag = c
-        elif c["sensor"] == "accel" and accel is None:
-            accel = c
-        else:
-            raise InputError(f"sensor {c['sensor']!r} (expected one mag and at most one accel calibration)", path=p)
+        for c in _load(p):
+            if c["sensor"] == "mag" and mag is None:
+                mag = c
+            elif c["sensor"] == "accel" and accel is None:
+                accel = c
+            else:
+                raise InputError(f"sensor {c['sensor']!r} (expected one mag and at most one accel calibration)",
+                                 path=p)
     if mag is None and accel is None:
         raise InputError("no calibration given")
     return mag, accel

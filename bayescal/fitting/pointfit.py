@@ -40,6 +40,7 @@ import numpy as np
 from bayescal.errors import NotConverged
 from bayescal.fitting import geometric, ols
 from bayescal.linalg import positive_definite_inverse
+from bayescal.model import derived_labels
 from bayescal.posterior import likelihood, problem, summary
 from bayescal.posterior import priors as _priors
 from bayescal.runtime import jnp
@@ -138,7 +139,7 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
             escalated = {"sampler": "emcee", "steps": run.steps, "walkers": run.walkers,
                          "draws": int(len(draws)), "autocorr_time": float(np.max(run.tau))}
     share = summary.prior_share(prob, phi) if converged else {}
-    held = [label for key, idx, label in summary.parameter_names(gauge) if share and share[key][idx] > PRIOR_HELD]
+    held = [label for key, idx, label in derived_labels(gauge) if share and share[key][idx] > PRIOR_HELD]
     return MapFit(theta=theta, cov=cov, sigma=sigma, converged=converged, steps=steps, start=start, starts=tried,
                   checks=checks, pareto_k=pareto_k, escalated=escalated, prior=pr.to_json(),
                   prior_share={k: np.asarray(v) for k, v in share.items() if k in ("offset", "scale", "misalignment")},

@@ -7,7 +7,6 @@ import numpy as np
 from bayescal import model as _model
 from bayescal.fitting.ols import sphere_residual_percent
 from bayescal.readings.sphere_coverage import session_coverage
-from bayescal.vocabulary import AXES
 
 # Relative standard errors above these mean "the data does not determine it".
 UNDETERMINED_OFFSET = 0.05  # offset sd as a fraction of the field
@@ -54,15 +53,9 @@ def undetermined(values: dict, unc: dict, gauge: str, drift: dict | None = None)
 
     k = np.abs(np.asarray(values["scale"], dtype=float))
     k_mean = float(np.mean(k))
-    for i, ax in enumerate(AXES):
-        if bad("offset", i, UNDETERMINED_OFFSET * k_mean):
-            names.append(f"{ax}-offset")
-    for i, ax in enumerate(AXES):
-        if bad("scale", i, UNDETERMINED_SCALE * k[i]):
-            names.append(f"{ax}-scale")
-    for i, j in _model.FREE_MISALIGNMENT[gauge]:
-        if gauge == "symmetric" and i < j:
-            continue  # A symmetric: report each coupling once, as the lower entry
-        if bad("misalignment", (i, j), UNDETERMINED_COUPLING):
-            names.append(f"misalignment {AXES[i]}{AXES[j]}")
+    limit = {"offset": lambda i: UNDETERMINED_OFFSET * k_mean, "scale": lambda i: UNDETERMINED_SCALE * k[i[0]],
+             "misalignment": lambda i: UNDETERMINED_COUPLING}
+    for key, idx, label in _model.derived_labels(gauge):  # a symmetric gauge's couplings once, as the lower entry
+        if bad(key, idx if key == "misalignment" else idx[0], limit[key](idx)):
+            names.append(label)
     return names

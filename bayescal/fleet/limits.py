@@ -47,6 +47,7 @@ import numpy as np
 
 from bayescal import model as _model
 from bayescal.errors import InputError
+from bayescal.model import derived_label
 from bayescal.vocabulary import AXES
 
 # table -> key -> kind ("number", "number3": a number or [x, y, z], "bool")
@@ -151,16 +152,18 @@ class Limits:
         unc = cal.uncertainty
         k = np.abs(np.asarray(cal.scale, dtype=float))
         # bounds on the standard errors first: an undetermined parameter's value is not checked
-        for i, ax in enumerate(AXES):
+        for i in range(3):
+            name = derived_label("offset", i)
             if self.sd_offset is not None and not unc["offset"][i] <= self.sd_offset[i]:
-                fail(f"{ax}-offset", f"{ax}-offset undetermined (sd {_g(unc['offset'][i])} > {_g(self.sd_offset[i])})")
-        for i, ax in enumerate(AXES):
+                fail(name, f"{name} undetermined (sd {_g(unc['offset'][i])} > {_g(self.sd_offset[i])})")
+        for i in range(3):
+            name = derived_label("scale", i)
             if self.sd_scale is not None and not unc["scale"][i] <= self.sd_scale * k[i]:
-                fail(f"{ax}-scale", f"{ax}-scale undetermined (sd {_g(100 * unc['scale'][i] / k[i])}% "
+                fail(name, f"{name} undetermined (sd {_g(100 * unc['scale'][i] / k[i])}% "
                                     f"> {_g(100 * self.sd_scale)}%)")
         free = _free_offdiagonal(cal.model)
         for i, j in free:
-            name = f"misalignment {AXES[i]}{AXES[j]}"
+            name = derived_label("misalignment", (i, j))
             if self.sd_misalignment is not None and not unc["misalignment"][i, j] <= self.sd_misalignment:
                 fail(name, f"{name} undetermined (sd {_g(unc['misalignment'][i, j])} > {_g(self.sd_misalignment)})")
         if self.require_determined:
@@ -168,20 +171,20 @@ class Limits:
                 fail(name, f"{name} undetermined")
         # values
         if self.offset_max is not None:
-            for i, ax in enumerate(AXES):
-                b = float(cal.offset[i])
-                if f"{ax}-offset" not in seen and not abs(b) <= self.offset_max[i]:
-                    fail(f"{ax}-offset", f"{ax}-offset {_g(b)} outside ±{_g(self.offset_max[i])}")
+            for i in range(3):
+                b, name = float(cal.offset[i]), derived_label("offset", i)
+                if name not in seen and not abs(b) <= self.offset_max[i]:
+                    fail(name, f"{name} {_g(b)} outside ±{_g(self.offset_max[i])}")
         if self.scale_max_deviation is not None:
             nominal = np.full(3, float(np.mean(k))) if self.scale_nominal is None else np.asarray(self.scale_nominal)
             for i, ax in enumerate(AXES):
                 dev = k[i] / nominal[i] - 1.0
-                if f"{ax}-scale" not in seen and not abs(dev) <= self.scale_max_deviation:
-                    fail(f"{ax}-scale", f"{ax}-scale deviation {_g(100 * dev, signed=True)}% "
+                if derived_label("scale", i) not in seen and not abs(dev) <= self.scale_max_deviation:
+                    fail(derived_label("scale", i), f"{derived_label('scale', i)} deviation {_g(100 * dev, signed=True)}% "
                                         f"beyond ±{_g(100 * self.scale_max_deviation)}%")
         if self.misalignment_max is not None:
             for i, j in free:
-                name = f"misalignment {AXES[i]}{AXES[j]}"
+                name = derived_label("misalignment", (i, j))
                 m = float(cal.misalignment[i, j])
                 if name not in seen and not abs(m) <= self.misalignment_max:
                     fail(name, f"{name} {_g(m)} outside ±{_g(self.misalignment_max)}")

@@ -111,7 +111,6 @@ from bayescal.posterior.summary import (
     datatree_of,
     derived_draws,
     describe_prior,
-    parameter_names,
     prior_sd,
     sampler_summary,
     save_chain,
@@ -472,7 +471,7 @@ def summarise(idata, prob, run, method) -> dict:
     for name, p in (("accel", prob.prob_a), ("mag", prob.prob_m)):
         psd = prior_sd(p.prior, p.gauge)
         src = out["accel"] if name == "accel" else out
-        out["from_prior"][name] = [label for key, idx, label in parameter_names(p.gauge)
+        out["from_prior"][name] = [label for key, idx, label in _model.derived_labels(p.gauge)
                                    if psd[key][idx] > 0 and src[key]["sd"][idx] > PRIOR_DOMINATED * psd[key][idx]]
     return out
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from bayescal import model as _model
 from bayescal.posterior.problem import Problem
-from bayescal.posterior.summary import CI_PROB, parameter_names
+from bayescal.posterior.summary import CI_PROB
 
 LOO_DRAWS = 240  # draws used for PSIS-LOO (memory and time: draws × n)
 LOO_MAX_ROWS = 20000  # ... and at most this many (evenly spaced) readings
@@ -25,7 +25,7 @@ def significance(idata, prob, post) -> dict:
     """Per offset and coupling term: does the 94 % HDI exclude 0, and the posterior probability of its sign."""
     draws = idata["posterior"]
     out = {"ci_prob": CI_PROB, "null": 0.0, "terms": {}}
-    for key, idx, label in parameter_names(prob.gauge):
+    for key, idx, label in _model.derived_labels(prob.gauge):
         if key == "scale":
             continue
         x = np.asarray(draws[key].values)[(..., *idx)].ravel()

@@ -10,13 +10,13 @@ the joint accelerometer + magnetometer posterior (:mod:`bayescal.pair.posterior`
 from __future__ import annotations
 
 import math
-import os
 import warnings
 
 import numpy as np
 
 from bayescal import model as _model
 from bayescal.errors import InputError
+from bayescal.files import write_atomic_with
 from bayescal.linalg import pinv_psd
 from bayescal.posterior import priors as _priors
 from bayescal.posterior.likelihood import compiled
@@ -165,17 +165,6 @@ def prior_sd(prior, gauge) -> dict:
     return {k: np.std(v, axis=0) for k, v in prior_derived(draws, gauge).items()}
 
 
-def parameter_names(gauge):
-    """``(key, index, label)`` of every free parameter in the report's order."""
-    out = [("offset", (i,), f"{ax}-offset") for i, ax in enumerate(AXES)]
-    out += [("scale", (i,), f"{ax}-scale") for i, ax in enumerate(AXES)]
-    for i, j in _model.FREE_MISALIGNMENT[gauge]:
-        if gauge == "symmetric" and i < j:
-            continue
-        out.append(("misalignment", (i, j), f"misalignment {AXES[i]}{AXES[j]}"))
-    return out
-
-
 def prior_share(prob, phi) -> dict:
     """Per derived entry, the fraction of the posterior precision that comes from the prior (Laplace at ``phi``).
 
@@ -207,7 +196,7 @@ def _from_prior(post, gauge):
     """Parameters whose uncertainty comes from the prior: the prior carries more than half the precision,
     or the posterior sd is above half the prior sd."""
     names = []
-    for key, idx, label in parameter_names(gauge):
+    for key, idx, label in _model.derived_labels(gauge):
         sd, prior_sd = post[key]["sd"][idx], post["prior_sd"][key][idx]
         share = post["prior_share"][key][idx]
         if share > PRIOR_SHARE or (prior_sd > 0 and sd > PRIOR_DOMINATED * prior_sd):
@@ -237,7 +226,7 @@ def report_lines(cal, post, sig) -> list[str]:
     bad_rhat, bad_ess = [], []
     rows = [("offset", (i,), f"offset b_{ax}") for i, ax in enumerate(AXES)]
     rows += [("scale", (i,), f"scale  k_{ax}") for i, ax in enumerate(AXES)]
-    rows += [(key, idx, f"misalign M_{label.split()[1]}") for key, idx, label in parameter_names(cal.model)
+    rows += [(key, idx, f"misalign M_{label.split()[1]}") for key, idx, label in _model.derived_labels(cal.model)
              if key == "misalignment"]
     for key, idx, label in rows + [("sigma", (), "noise sigma")]:
         st = post[key]
@@ -308,10 +297,4 @@ def save_chain(idata, path) -> None:
     if not (path.parent if str(path.parent) else Path(".")).is_dir():
         raise InputError("the folder for --chain does not exist", path=path)
     engine = netcdf_engine(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        idata.to_netcdf(tmp, engine=engine)
-        os.replace(tmp, path)  # atomic: a reader never sees half a file
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    write_atomic_with(path, lambda tmp: idata.to_netcdf(tmp, engine=engine))  # a reader never sees half a file

@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from bayescal import model as _model
+from bayescal.vocabulary import SENSORS
 
-SENSORS = ("accel", "mag")
 COVERAGES = ("full", "band", "cap")
 ACCEL_LSB_PER_G = 16384.0
 MAG_LSB_PER_FIELD = 50.0 / 0.15  # a 50 µT field at 0.15 µT/LSB

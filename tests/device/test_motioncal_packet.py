@@ -197,3 +197,15 @@ def test_the_emulated_sketch_stores_and_echoes_what_send_writes(tmp_path, capsys
         emu.send_signal(signal.SIGINT)
         _, err = emu.communicate(timeout=20)
     assert "received a calibration packet (CRC good)" in err
+
+
+def test_a_pair_calibration_gives_both_sensors_to_the_packet(tmp_path):
+    """A version 2 pair file (and the version 1 golden one) carries the magnetometer and the accelerometer."""
+    from bayescal.calibration import load
+
+    golden = ROOT / "tests" / "golden" / "v1_pair.json"
+    pair = load(golden)
+    for path in (golden, pair.save(tmp_path / "v2_pair.json")):
+        mag, accel = mc.load_calibrations([path])
+        np.testing.assert_array_equal(mag["offset"], pair.mag.offset)
+        np.testing.assert_array_equal(accel["offset"], pair.accel.offset)

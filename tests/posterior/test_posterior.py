@@ -16,7 +16,7 @@ import bayescal
 from bayescal import model as _model
 from bayescal.cli.main import main
 from bayescal.errors import InputError
-from bayescal.posterior import checks, priors, summary
+from bayescal.posterior import checks, priors
 from bayescal.posterior.sample import sample
 from bayescal.readings.formats import read_readings
 from bayescal.sim.sensor import directions, distort, simulate
@@ -127,7 +127,7 @@ def test_posterior_agrees_with_least_squares_and_laplace(full_accel):
     s, cal = full_accel
     post = cal.posterior
     assert post["converged"] and post["likelihood"]["weight"] == 1.0 and post["likelihood"]["discrepancy_sd"] == 0
-    for key, idx, label in summary.parameter_names(cal.model):
+    for key, idx, label in _model.derived_labels(cal.model):
         mean, sd = post[key]["mean"][idx], post[key]["sd"][idx]
         ls, laplace = np.asarray(getattr(cal, key))[idx], cal.uncertainty[key][idx]
         assert abs(mean - ls) < sd, label  # posterior mean within one posterior sd of least squares
