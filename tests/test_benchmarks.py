@@ -1,4 +1,4 @@
-"""Issue 6: the benchmark code runs (tiny grid), the CRLB is right, and the faster solver gives the same answers."""
+"""The benchmark code runs (tiny grid), the CRLB is right, and the faster solver gives the same answers."""
 
 import sys
 from functools import partial

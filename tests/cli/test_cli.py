@@ -1,4 +1,4 @@
-"""Issue 2: the fit / apply / simulate command line through main([...])."""
+"""The fit / apply / simulate command line through main([...])."""
 
 import json
 

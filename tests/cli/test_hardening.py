@@ -1,4 +1,4 @@
-"""Issue 8: every bad input gets a clear error; no calibration file is ever wrong or half-written.
+"""Every bad input gets a clear error; no calibration file is ever wrong or half-written.
 
 Each row of the table in docs/errors.md is a test here, through ``main([...])``:
 the exit code, and the one line on stderr naming the file, the line where it
@@ -325,7 +325,7 @@ def _peak_rss_mb(code: str) -> float:
 
 def test_reader_memory_is_the_readings_not_the_text(million):
     """1 M rows: the arrays take 40 MB (3 + 1 columns and a line number, 8 bytes each); reading the text whole
-    (the reader before issue 8) took 4-5 times the file's 38 MB on top."""
+    (the reader before it streamed blocks) took 4-5 times the file's 38 MB on top."""
     grown = _peak_rss_mb(f"r = bayescal.readings.formats.read_readings({str(million)!r}); assert r.n == 1_000_000")
     assert grown < 70, f"reading 1 M rows grew the process by {grown:.0f} MB"
 

@@ -1,4 +1,4 @@
-"""heading_bound: the 95 % level-compass heading error caused by a calibration's own parameter uncertainty."""
+"""The heading bound: 95 % level-compass heading error caused by a calibration's own parameter uncertainty."""
 
 import numpy as np
 import pytest

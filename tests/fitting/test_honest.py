@@ -1,4 +1,4 @@
-"""Issue 13: honest by default on any coverage.
+"""Honest by default on any coverage.
 
 The default point fit is the posterior mode of the geometric residual with a checked Laplace
 covariance; every calibration gets a verdict; data that cannot give a calibration give none.

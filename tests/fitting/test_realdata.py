@@ -1,4 +1,4 @@
-"""Issue 2 on real recordings in ../shared/realdata (skipped when the folder is absent)."""
+"""The fit on real recordings in ../shared/realdata (skipped when the folder is absent)."""
 
 from pathlib import Path
 
@@ -48,7 +48,7 @@ def test_not_above_published_reference_calibration():
     assert default.quality["residual_percent"] <= 1.02 * ref
 
 
-# -- issue 13: the point fit's own standard errors hold on real data -----------------
+# -- the point fit's own standard errors hold on real data -----------------
 
 HALVES = [  # every recording, both sensors where there are two
     ("ckexplorer-accmag/acc_log.csv", "accel"),

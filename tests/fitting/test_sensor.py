@@ -1,4 +1,4 @@
-"""Issue 2: the model, the paper's OLS, the optimistix fit and its standard errors."""
+"""The model, the paper's OLS, the optimistix fit and its standard errors."""
 
 import numpy as np
 import pytest

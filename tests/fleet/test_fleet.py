@@ -1,4 +1,4 @@
-"""Fleet calibration (issue 9): fit_many against fit, limits, the fit-many command, Dask.
+"""Fleet calibration: fit_many against fit, limits, the fit-many command, Dask.
 
 The tray: 200 simulated accelerometer sessions of five lengths (160 to 500 rows,
 padded to 256 and 512), 150 good boards and 50 with one planted limit

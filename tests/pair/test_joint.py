@@ -1,4 +1,4 @@
-"""Accelerometer + magnetometer together (issue 5): joint fit, alignment, references, heading, CLI."""
+"""Accelerometer + magnetometer together: joint fit, alignment, references, heading, CLI."""
 
 import json
 from pathlib import Path

@@ -1,4 +1,4 @@
-"""Issue 5, the posterior of the joint accelerometer + magnetometer fit (``fit --sensor both --samples N``).
+"""The posterior of the joint accelerometer + magnetometer fit (``fit --sensor both --samples N``).
 
 Fixed seeds. Tolerances: posterior means within 4 posterior sd of the truth; posterior sd of the rotation
 components and the dip within 0.6-1.6 of the joint Laplace sd (full coverage: the posterior is close to

@@ -1,4 +1,4 @@
-"""Issue 3: the posterior (emcee + ArviZ), priors, significance, honesty on real data, and ``fit --samples``.
+"""The posterior (emcee + ArviZ), priors, significance, honesty on real data, and ``fit --samples``.
 
 Statistical tests use fixed seeds and state their tolerances. The slowest runs (more sessions, longer
 chains, the full recordings) are marked ``slow``; a smaller version of each stays in the default run.

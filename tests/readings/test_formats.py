@@ -1,4 +1,4 @@
-"""Issue 2: readers for CSV with a header, headerless columns, Raw: lines, comments."""
+"""Readers for CSV with a header, headerless columns, Raw: lines, comments."""
 
 import numpy as np
 import pytest

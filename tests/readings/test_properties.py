@@ -1,4 +1,4 @@
-"""Issue 8: property-based tests (hypothesis).
+"""Property-based tests (hypothesis).
 
 - the readers, on arbitrary bytes and text and on generated CSV-like files, either
   return finite (n, 3) arrays or raise the project's own InputError, never
