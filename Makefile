@@ -19,6 +19,10 @@ venv: $(VENV)/.installed
 
 demo: venv
 	$(VENV)/bin/bayescal fit data/mpu9265_accel_full.csv --out /tmp/bayescal-demo-cal.json
+	@echo
+	@echo "The calibration is in /tmp/bayescal-demo-cal.json. bayescal is installed in $(VENV):"
+	@echo "  run $(VENV)/bin/bayescal --help, or 'source $(VENV)/bin/activate' and then bayescal --help;"
+	@echo "  'pip install .' (or 'pipx install .') installs the bayescal command for your user."
 
 test: venv
 	$(PY) -m pytest -n 2 tests

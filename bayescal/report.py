@@ -93,7 +93,9 @@ def summary(cal) -> str:
         lines.append(f"  WARNING: {advice(cal.undetermined, q.get('held_by_prior', []), q.get('coverage'))}")
     lines.extend(f"  note: {note}" for note in notes(q, cal.n))  # saturated rows dropped, thinning, repeats
     st = cal.static
-    if st and st.get("intervals") is not None:
+    if st and st.get("mode") == "low-motion":
+        lines.append(f"  WARNING: {st['warning']} ({st['rows']} of {st['of']} rows)")
+    elif st and st.get("intervals") is not None:
         lines.append(f"  static poses: {st['poses']} detected ({st['mode']})")
         if st.get("saturated_rows_dropped"):
             lines.append(f"  {st['saturated_rows_dropped']} readings at the ADC rails dropped before averaging the poses")
@@ -129,7 +131,9 @@ def pair_summary(cal) -> str:
     acc, al = cal.accel, cal.alignment
     st = cal.static or {}
     lines = ["accelerometer", "-------------", acc.summary()]
-    if st.get("mode") in ("rows", "time"):
+    if st.get("mode") == "low-motion":
+        lines.append(f"  static poses: none; {st.get('poses')} low-motion rows of {st.get('of')}. WARNING: {st.get('warning')}")
+    elif st.get("mode") in ("rows", "time"):
         lines.append(f"  static poses: {st.get('poses')} detected ({st.get('mode')}), {st.get('distinct')} distinct")
     else:
         lines.append(f"  static poses: every row ({st.get('poses')})")

@@ -13,7 +13,8 @@ def register(sub) -> None:
     p.add_argument("file", help="CSV with a header, headerless numeric columns, or MotionCal Raw: lines")
     p.add_argument("--sensor", default=None,
                    help="accel, mag, or both (paired ax..az,mx..mz: the two calibrations and their alignment); "
-                        "default: from the column names, else accel")
+                        "default: from the column names (both when the file has both; docs/columns.md), else from "
+                        "the readings' size (1 g or 9.8 m/s^2: accel; 20-70 uT or 0.2-0.7 G: mag), said in a note")
     p.add_argument("--model", default=None,
                    help="gauge: triangular (accel default), symmetric (mag default) or diagonal (the paper's model)")
     p.add_argument("--field", type=float, default=None, help="magnitude of the reference field (default 1: g or normalised)")
@@ -51,9 +52,13 @@ def register(sub) -> None:
                    help="with --sensor both: a timed session (t column) of this many static pauses with motion between")
     s.add_argument("--n", type=int, default=2000, help="number of readings")
     s.add_argument("--noise", type=float, default=0.01, help="noise sd as a fraction of the field")
-    s.add_argument("--coverage", default="full", help="full, band or cap")
-    s.add_argument("--model", default=None, help="gauge of the simulated distortion")
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--coverage", default="full",
+                   help="which directions the readings cover: full (the whole sphere: a board turned every way), "
+                        "band (a board kept level, turned in heading and tilted up to 15 degrees), cap (the "
+                        "directions within 60 degrees of one axis: a board that cannot be turned over)")
+    s.add_argument("--model", default=None,
+                   help="gauge of the simulated distortion (default: triangular for accel, symmetric for mag)")
+    s.add_argument("--seed", type=int, default=0, help="random seed")
     s.add_argument("--out", required=True, help="output CSV")
     s.set_defaults(func=run_simulate)
 
@@ -66,12 +71,50 @@ def _check_choice(value, choices, flag):
 
 
 def load_session(args, sensor=None):
-    """Read ``args.file`` and return ``(readings, array, sensor)``."""
+    """Read ``args.file`` and return ``(readings, sensor, notes)``: without ``--sensor``, the sensor the
+    file holds (:mod:`bayescal.readings.infer`); ``notes`` say what was assumed, with the flag that
+    changes it, and what was passed over (printed once the fit has run: an error stays one line)."""
     from bayescal.readings.formats import read_readings
+    from bayescal.readings.infer import infer_sensor
 
     readings = read_readings(args.file, columns=args.columns, skip_bad_rows=args.skip_bad_rows)
-    sensor = sensor or readings.guess_sensor() or "accel"
-    return readings, readings.data(sensor), sensor
+    notes = []
+    if readings.ignored:
+        notes.append(f"{readings.ignored} lines that are not readings (Uni:, Cal1:, Cal2: …) passed over")
+    if sensor is None:
+        sensor, why = infer_sensor(readings)
+        if sensor == "both" and (args.model is not None or args.field is not None):
+            from bayescal.errors import InputError
+
+            raise InputError("the file holds accelerometer and magnetometer readings, and --model/--field set one "
+                             "sensor's", path=args.file, hint="pass --sensor accel or --sensor mag")
+        if sensor == "both":
+            sensor, why = _calibratable(readings, why)
+        notes.append(why)
+    return readings, sensor, notes
+
+
+def _calibratable(readings, why):
+    """Both sensors in the file: together, unless one of them cannot be calibrated (stuck, still, flat);
+    then the other alone, and the reason."""
+    from bayescal.errors import InputError
+    from bayescal.fitting.sensor import check_structure
+    from bayescal.readings.clean import check_readings
+
+    reasons = {}
+    for name in ("accel", "mag"):
+        try:
+            check_structure(check_readings(readings.arrays[name]))
+        except InputError as e:
+            reasons[name] = e.what
+    if len(reasons) == 1:
+        bad = next(iter(reasons))
+        good = "mag" if bad == "accel" else "accel"
+        word = {"accel": "accelerometer", "mag": "magnetometer"}
+        return good, (f"accelerometer and magnetometer columns, but the {word[bad]} cannot be calibrated "
+                      f"({reasons[bad]}): calibrating the {word[good]} alone; pass --sensor to choose")
+    return "both", why
+
 
 
 def run_fit(args) -> int:
@@ -85,13 +128,18 @@ def run_fit(args) -> int:
     from bayescal.cli.posterior_options import options_from_args
 
     posterior_options = options_from_args(args)  # checks --prior and --chain before the fit
+    _check_choice(args.sensor, SENSORS + ("both",), "--sensor")
+    _check_choice(args.model, _model.GAUGES, "--model")
     if args.sensor == "both":
         from bayescal.cli.pair import run_fit_both
 
         return run_fit_both(args, posterior_options)
-    _check_choice(args.sensor, SENSORS + ("both",), "--sensor")
-    _check_choice(args.model, _model.GAUGES, "--model")
-    readings, data, sensor = load_session(args, args.sensor)
+    readings, sensor, assumed = load_session(args, args.sensor)
+    if sensor == "both":
+        from bayescal.cli.pair import run_fit_both
+
+        return run_fit_both(args, posterior_options, readings, assumed)
+    data = readings.data(sensor)
     from bayescal.cli.pair import location_of
 
     location = location_of(args)
@@ -111,6 +159,10 @@ def run_fit(args) -> int:
     if readings.skipped:
         cal.quality["skipped_rows"] = readings.skipped
     refused = cal.quality.get("verdict") == "redo" or not cal.converged
+    if not refused:  # an error (raised, or a refusal) stays one line
+        from bayescal.cli.pair import print_notes
+
+        print_notes(args, assumed)
     written = bool(args.out) and not refused  # never a calibration that cannot be trusted
     if written:
         cal.save(args.out)
@@ -118,7 +170,7 @@ def run_fit(args) -> int:
         from bayescal.plots import summary_figure
         from bayescal.readings.static import pose_means
 
-        rows = pose_means(data, cal.static["intervals"]) if cal.static else data  # what the fit saw
+        rows = pose_means(data, cal.static["intervals"]) if cal.static and "intervals" in cal.static else data
         summary_figure(rows, cal, source=Path(args.file).name, path=args.plot)
     if args.json and not refused:
         print(json.dumps(cal.to_json(), indent=2))

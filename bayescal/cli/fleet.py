@@ -90,7 +90,7 @@ def run_fit_many(args) -> int:
                 raise InputError("writing Parquet needs pyarrow", path=args.out,
                                  hint="pip install 'bayescal[fleet]', or name the output .csv") from None
         check_output(args.out)
-    files = expand_paths(args.paths)
+    files = expand_paths(args.paths, exclude=[args.out] if args.out else [])
     if args.workers is not None:
         workers = args.workers
     else:
@@ -121,13 +121,14 @@ def run_fit_many(args) -> int:
     return 0
 
 
-def expand_paths(paths) -> list[str]:
+def expand_paths(paths, exclude=()) -> list[str]:
     """Files in the order given: a folder gives its session files (sorted, not recursive), a glob its
     matches (sorted; ``**`` recurses), anything else is taken as a file (a missing one becomes an error
-    row). Duplicates are dropped. No file at all is an :class:`InputError`."""
+    row). Duplicates are dropped, and so are, from folders and globs, ``exclude`` (the ``--out`` table)
+    and any results table fit-many wrote before. No file at all is an :class:`InputError`."""
     from bayescal.errors import InputError
 
-    out, seen, empty = [], set(), []
+    out, seen, empty = [], {os.path.realpath(e) for e in exclude}, []
     for p in paths:
         p = str(p)
         if any(ch in p for ch in "*?["):
@@ -136,11 +137,14 @@ def expand_paths(paths) -> list[str]:
             found = sorted(str(f) for f in Path(p).iterdir() if f.is_file() and f.suffix.lower() in SESSION_SUFFIXES)
         else:
             found = [p]
+        listed = found is not None and found != [p]
+        if listed:
+            found = [f for f in found if not _is_results_table(f)]
         if not found:
             empty.append(p)
         for f in found:
-            if f not in seen:
-                seen.add(f)
+            if os.path.realpath(f) not in seen:
+                seen.add(os.path.realpath(f))
                 out.append(f)
     if not out:
         raise InputError(f"no session files in {', '.join(paths)}",
@@ -148,6 +152,18 @@ def expand_paths(paths) -> list[str]:
     for p in empty:
         print(f"bayescal fit-many: warning: {p}: no session files", file=sys.stderr)
     return out
+
+
+def _is_results_table(path) -> bool:
+    """A table fit-many wrote (its header is the table's columns), not a session."""
+    from bayescal.fleet.table_columns import COLUMNS
+
+    try:
+        with open(path, "rb") as f:
+            first = f.readline(4096).decode("utf-8", "replace").strip()
+    except OSError:
+        return False
+    return first == ",".join(COLUMNS)
 
 
 def batches(files: list, workers: int, batch_files: int | None) -> list[list]:

@@ -29,8 +29,9 @@ def add_fit_arguments(p) -> None:
     j = p.add_argument_group("static poses (accelerometer) and --sensor both")
     j.add_argument("--static", default="auto", metavar="MODE",
                    help="which accelerometer rows are static poses: auto (time if the file has a time column, "
-                        "else all), all (every row is a pose), rows (detect pauses by row index), "
-                        "time (detect pauses with the time column)")
+                        "else all; a timed recording without enough pauses uses its calmer half, with a warning), "
+                        "all (every row is a pose), rows (detect pauses by row index), "
+                        "time (detect pauses with the time column; too few is an error)")
     j.add_argument("--accel-model", default=None, help="gauge for the accelerometer with --sensor both (default triangular)")
     j.add_argument("--mag-model", default=None, help="gauge for the magnetometer with --sensor both (default symmetric)")
 
@@ -48,6 +49,12 @@ def location_of(args) -> dict | None:
     return {"lat": lat, "lon": lon, "alt_m": getattr(args, "alt", 0.0) or 0.0, "date": getattr(args, "date", None)}
 
 
+def print_notes(args, notes) -> None:
+    """What was assumed or passed over (``load_session``), one ``note:`` line each on stderr."""
+    for note in notes:
+        print(f"bayescal {args.command}: note: {args.file}: {note}", file=sys.stderr)
+
+
 def _check_static(args):
     from bayescal.errors import InputError
     from bayescal.vocabulary import STATIC_MODES
@@ -58,7 +65,7 @@ def _check_static(args):
     return mode
 
 
-def run_fit_both(args, posterior_options=None) -> int:
+def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int:
     """``bayescal fit FILE --sensor both`` (with ``--samples N``: the joint posterior, :mod:`bayescal.pair.posterior`).
 
     When a sensor's fit ran off, the alignment is undetermined and no posterior is sampled: the
@@ -76,7 +83,8 @@ def run_fit_both(args, posterior_options=None) -> int:
     if args.field is not None:
         raise InputError("--field sets one sensor's field", hint="with --sensor both give a location (--lat/--lon) instead")
     mode = _check_static(args)
-    readings = read_readings(args.file, skip_bad_rows=args.skip_bad_rows)
+    if readings is None:
+        readings = read_readings(args.file, skip_bad_rows=args.skip_bad_rows)
     if not {"accel", "mag"} <= set(readings.arrays):
         raise InputError(f"--sensor both needs accelerometer and magnetometer columns (found {', '.join(readings.columns)})",
                          path=args.file, hint="a CSV header ax,ay,az,mx,my,mz (optionally t), or MotionCal Raw: lines")
@@ -90,6 +98,8 @@ def run_fit_both(args, posterior_options=None) -> int:
 
     acc, mag = cal.accel, cal.mag
     converged = cal.converged
+    if converged:  # an error (raised, or a refusal) stays one line
+        print_notes(args, assumed)
     if posterior_options and converged:
         from bayescal.errors import NotConverged
         from bayescal.pair.posterior import sample_pair

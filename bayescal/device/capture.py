@@ -580,6 +580,7 @@ class _RowWriter:
         self.fd = None
         self.rows = 0
         self.started = False
+        self.last_t = -float("inf")  # the last t_host written
         self._last_sync = time.monotonic()
         self._times: list[tuple[float, int]] = []
 
@@ -596,7 +597,12 @@ class _RowWriter:
     def write(self, rows):
         if not rows:
             return
-        text = "".join(f"{t:.6f},{','.join(f)}\n" for t, f in rows)
+        out = []
+        for t, f in rows:  # lines read together share a host time: 1 µs apart, so t_host strictly increases
+            t = max(round(t, 6), self.last_t + 1e-6)
+            self.last_t = t
+            out.append(f"{t:.6f},{','.join(f)}\n")
+        text = "".join(out)
         self._write(text.encode())
         self.rows += len(rows)
         now = time.monotonic()

@@ -17,7 +17,14 @@ from bayescal.posterior.sample import sample
 from bayescal.posterior.summary import derived_batch
 from bayescal.readings.clean import FIT_MAX_ROWS, clean
 from bayescal.readings.motioncal_metrics import metrics
-from bayescal.readings.static import drop_saturated, original_intervals, pose_means, select_static
+from bayescal.readings.static import (
+    LOW_MOTION,
+    LOW_MOTION_WARNING,
+    drop_saturated,
+    original_intervals,
+    pose_means,
+    select_static,
+)
 from bayescal.runtime import jax, jnp
 from bayescal.vocabulary import DEFAULT_MODEL, FIELD_UNITS, INT16_RAILS, SENSORS, STATIC_MODES
 
@@ -130,6 +137,11 @@ def _static_poses(readings, sensor, t, static, rails, lines, source):
     mode, intervals = select_static(kept, t, static, source=source)
     if intervals is None:
         return readings, lines, None
+    if mode == LOW_MOTION:  # no pauses: the calmer rows themselves, each with its line
+        keep = np.array([a for a, _ in intervals], dtype=np.int64)
+        kept_lines = None if lines is None else np.asarray(lines)[keep if rows is None else rows[keep]]
+        return kept[keep], kept_lines, {"mode": mode, "rows": int(len(keep)), "of": int(len(r)),
+                                        "warning": LOW_MOTION_WARNING}
     poses = {"mode": mode, "poses": len(intervals),
              "intervals": [list(iv) for iv in original_intervals(intervals, rows)]}
     if saturation:

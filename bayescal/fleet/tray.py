@@ -73,10 +73,12 @@ from bayescal.fitting.nlls import Solve
 from bayescal.fitting.sensor import best_solve, calibration_from, uncertainty_from_jacobian
 from bayescal.fleet import batch_lm
 from bayescal.fleet.limits import as_limits
+from bayescal.fleet.table_columns import COLUMNS, OFF_DIAGONAL
 from bayescal.readings.clean import clean
 from bayescal.readings.formats import Readings, read_readings
+from bayescal.readings.infer import infer_sensor
 from bayescal.runtime import enable_compilation_cache, jax, jnp
-from bayescal.vocabulary import AXES, DEFAULT_MODEL, SENSORS
+from bayescal.vocabulary import AXES, DEFAULT_MODEL, PAIR, SENSORS
 
 FIRST_PASS_STEPS = 32  # LM steps every solve gets before the stragglers are split off (see step 3)
 ROUNDS = (8, 16)  # after these many steps the solves still running are re-batched (see step 3)
@@ -84,16 +86,6 @@ BATCH_SIZE = 64  # solves per batched call (measured in benchmarks/bench_fleet.p
 MIN_ROWS_PADDED = 16
 THREADS = max(1, min(4, os.cpu_count() or 1))  # threads running batches (see _in_batches)
 CHUNK_SESSIONS = 1024  # sessions prepared and fitted together (memory: their padded readings and Jacobians)
-
-OFF_DIAGONAL = [(i, j) for i in range(3) for j in range(3) if i != j]
-COLUMNS = (
-    ["id", "sensor", "model", "n", "converged", "residual_percent", "coverage"]
-    + [f"offset_{a}" for a in AXES] + [f"scale_{a}" for a in AXES]
-    + [f"misalignment_{AXES[i]}{AXES[j]}" for i, j in OFF_DIAGONAL]
-    + [f"sd_offset_{a}" for a in AXES] + [f"sd_scale_{a}" for a in AXES]
-    + [f"sd_misalignment_{AXES[i]}{AXES[j]}" for i, j in OFF_DIAGONAL]
-    + ["undetermined", "pass", "reasons", "error"]
-)
 
 
 @dataclass
@@ -263,7 +255,11 @@ def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_mo
     if isinstance(item, (str, os.PathLike)):
         item = read_readings(item, columns=columns, skip_bad_rows=skip_bad_rows)
     if isinstance(item, Readings):
-        sensor = sensor or item.guess_sensor() or "accel"
+        if sensor is None:
+            sensor, _ = infer_sensor(item)  # named columns, or the sphere's radius
+            if sensor == PAIR:
+                raise InputError("accelerometer and magnetometer columns: fit-many fits one sensor a file",
+                                 path=item.path, hint="pass --sensor accel or --sensor mag")
         data = item.data(sensor)
         lines, rails, source = item.lines, item.rails(sensor), item.path
         skipped = item.skipped

@@ -76,6 +76,8 @@ from bayescal.pair.align import rotation_from_vector_jax as expm
 from bayescal.pair.posterior import sample_pair
 from bayescal.readings.clean import FIT_MAX_ROWS
 from bayescal.readings.static import (
+    LOW_MOTION,
+    LOW_MOTION_WARNING,
     distinct_poses,
     drop_saturated,
     original_intervals,
@@ -215,7 +217,9 @@ def _static_section(mode, intervals, accel, a_fit, saturation, kept_rows) -> dic
     static_json = {"mode": mode, "poses": int(len(a_fit))}
     if saturation:
         static_json["saturated_rows_dropped"] = {k: v["saturated_rows"] for k, v in saturation.items()}
-    if intervals is not None:
+    if mode == LOW_MOTION:
+        static_json.update({"of": int(len(accel)), "warning": LOW_MOTION_WARNING})
+    elif intervals is not None:
         sp = poses_from_intervals(accel, intervals)
         static_json.update({"distinct": distinct_poses(sp.poses),  # intervals: rows of the input, saturated ones skipped
                             "intervals": [list(iv) for iv in original_intervals(intervals, kept_rows)],

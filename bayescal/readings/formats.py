@@ -29,7 +29,15 @@ from pathlib import Path
 import numpy as np
 
 from bayescal.errors import InputError
-from bayescal.readings.columns import TIME_NAMES, TRIPLES, canonical_name
+from bayescal.readings.columns import (
+    TIME,
+    TRIPLES,
+    canonical_name,
+    is_units_row,
+    parse_name,
+    seconds_per_unit,
+    unit_of,
+)
 from bayescal.vocabulary import INT16_RAILS, MAX_ABS, RAW_PREFIX, RAW_SCALE
 
 _NUM = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$|^[+-]?(nan|inf|infinity)$", re.IGNORECASE)
@@ -52,6 +60,9 @@ class Readings:
     preamble: list = dc_field(default_factory=list)
     lines: np.ndarray | None = None  # source line number of each row
     unit_scale: dict = dc_field(default_factory=dict)  # sensor -> unit per ADC count, where the reader scaled counts
+    units: dict = dc_field(default_factory=dict)  # sensor (or "t") -> the unit the file names for it ("uT", "us")
+    ignored: int = 0  # lines that are not readings and were passed over (Uni:/Cal1:/Cal2: lines of a Raw: log)
+    names: dict = dc_field(default_factory=dict)  # sensor -> the file's own names of its three columns
 
     @property
     def n(self) -> int:
@@ -205,6 +216,7 @@ class _Store:
         self.arrays = {k: np.empty((capacity, 3)) for k in part.arrays}
         self.time = np.empty(capacity) if part.time is not None else None
         self.lines = np.empty(capacity, dtype=np.int64)
+        self.ignored = 0
 
     def _grow(self, need: int) -> None:
         cap = max(need, int(self.cap * 1.5))
@@ -229,12 +241,14 @@ class _Store:
             self.time[sl] = part.time
         self.lines[sl] = part.lines
         self.n += m
+        self.ignored += part.ignored
 
     def readings(self, skipped_lines: list) -> "Readings":
         f, n = self.first, self.n
         return Readings(f.path, {k: a[:n] for k, a in self.arrays.items()},
                         None if self.time is None else self.time[:n], f.columns, f.format, len(skipped_lines),
-                        skipped_lines, f.preamble, self.lines[:n], dict(f.unit_scale))
+                        skipped_lines, f.preamble, self.lines[:n], dict(f.unit_scale), units=dict(f.units),
+                        ignored=self.ignored, names=dict(f.names))
 
 
 class _Source:
@@ -328,11 +342,12 @@ class _RawParser:
         self.path, self.skip_bad_rows, self.rows = path, skip_bad_rows, 0
 
     def parse(self, lines, no) -> "Readings":
-        rows, where, skipped = array("d"), array("q"), []
+        rows, where, skipped, ignored = array("d"), array("q"), [], 0
         for k, line in enumerate(lines):
             s = line.strip()
             if not s.startswith(RAW_PREFIX):
-                continue  # MotionCal sketches also print Uni:/Cal1: lines; they are not raw data
+                ignored += bool(s)  # MotionCal sketches also print Uni:/Cal1:/Cal2: lines; they are not raw data
+                continue
             fields = [f.strip() for f in s[len(RAW_PREFIX):].split(",")]
             problem = None
             if len(fields) != 9:
@@ -357,7 +372,9 @@ class _RawParser:
         arrays = {"accel": data[:, 0:3] * RAW_SCALE["accel"], "gyro": data[:, 3:6] * RAW_SCALE["gyro"],
                   "mag": data[:, 6:9] * RAW_SCALE["mag"]}
         return Readings(self.path, arrays, None, ["ax", "ay", "az", "gx", "gy", "gz", "mx", "my", "mz"], "raw",
-                        len(skipped), skipped, [], np.frombuffer(where, dtype=np.int64).copy(), dict(RAW_SCALE))
+                        len(skipped), skipped, [], np.frombuffer(where, dtype=np.int64).copy(), dict(RAW_SCALE),
+                        units={"accel": "g", "gyro": "deg/s", "mag": "uT"}, ignored=ignored,
+                        names={k: list(TRIPLES[k]) for k in ("accel", "gyro", "mag")})
 
     def finish(self) -> None:
         if self.rows == 0:
@@ -368,6 +385,8 @@ def _split(line: str, delim: str | None) -> list[str]:
 
 
 def _delimiter(line: str) -> str | None:
+    if ";" in line and _decimal_comma_row(_split(line, ";")):
+        return ";"  # 1,5;2,5;3,5: a spreadsheet's decimal commas, not comma delimiters
     if "," in line:
         return ","
     if "\t" in line:
@@ -378,20 +397,25 @@ def _delimiter(line: str) -> str | None:
 
 
 def _is_numeric_line(fields) -> bool:
-    return bool(fields) and all(_NUM.match(f) for f in fields)
+    fields = _trim(fields)
+    return bool(fields) and all(_NUM.match(f) or _DECIMAL_COMMA.match(f) for f in fields)
 
 
 _DECIMAL_COMMA = re.compile(r"^[+-]?\d+,\d+([eE][+-]?\d+)?$")
 
 
-def _check_decimal_commas(s: str, path: str, line: int) -> None:
-    """``1,5;2,5;3,5`` (a European spreadsheet export) is numbers with decimal commas, not a header."""
-    for sep in (";", "\t", None):
-        fields = _split(s, sep)
-        if len(fields) > 1 and all(_DECIMAL_COMMA.match(f) or _NUM.match(f) for f in fields) \
-                and any(_DECIMAL_COMMA.match(f) for f in fields):
-            raise InputError("numbers with decimal commas (1,5)", path=path, line=line,
-                             hint="export with a decimal point (1.5) and comma or tab delimiters")
+def _decimal_comma_row(fields) -> bool:
+    fields = _trim(fields)
+    return len(fields) > 1 and all(_DECIMAL_COMMA.match(f) or _NUM.match(f) for f in fields) \
+        and any(_DECIMAL_COMMA.match(f) for f in fields)
+
+
+def _trim(fields):
+    """Fields without the empty ones a trailing delimiter leaves at the end."""
+    end = len(fields)
+    while end > 1 and fields[end - 1] == "":
+        end -= 1
+    return fields[:end]
 
 
 def _other_delimiter(s: str, delim: str | None) -> bool:
@@ -399,21 +423,47 @@ def _other_delimiter(s: str, delim: str | None) -> bool:
 
 
 class _TableParser:
-    """CSV with a header or headerless numeric columns; one instance per file, fed block by block."""
+    """CSV with a header or headerless numeric columns; one instance per file, fed block by block.
 
-    def __init__(self, path, names, delim, width, cols, skip_bad_rows, preamble, line):
+    What loggers and spreadsheets write is read as it is: quoted names, a trailing delimiter (empty
+    columns are ignored), one row of units under the header, ``;`` with decimal commas, a time
+    column in seconds, milliseconds or microseconds (``TimeUS``)."""
+
+    def __init__(self, path, header, delim, width, cols, skip_bad_rows, preamble, line, units_row=None,
+                 decimal_comma=False):
+        parsed = [parse_name(n) for n in header] if header is not None else None
+        names = [c.name for c in parsed] if parsed is not None else None
         self.path, self.names, self.delim, self.width = path, names, delim, width
-        self.skip_bad_rows, self.preamble = skip_bad_rows, preamble
-        self.select, self.spec, self.time_idx = _choose_columns(names, width, cols, path, line)
+        self.skip_bad_rows, self.preamble, self.decimal_comma = skip_bad_rows, preamble, decimal_comma
+        self.select, self.spec, self.time_idx = _choose_columns(names, width, cols, path, line,
+                                                                originals=header)
         self.columns = names or [str(i) for i in range(width)]
+        units = [c.unit for c in parsed] if parsed is not None else [None] * width
+        if units_row is not None:
+            units = [u or (unit_of(f) if f else None) for u, f in zip(units, list(units_row) + [""] * width)]
+        self.units, self.names_of = {}, {}
+        for key, pos in self.spec.items():
+            idx = [self.select[p] for p in pos]
+            found = {units[i] for i in idx if units[i]}
+            if len(found) == 1:
+                self.units[key] = found.pop()
+            if header is not None:
+                self.names_of[key] = [header[i].strip().strip('"') for i in idx]
+        self.time_scale = 1.0
+        if self.time_idx is not None:
+            tu = units[self.select[self.time_idx]]
+            if tu:
+                self.units["t"] = tu
+            self.time_scale = seconds_per_unit(tu)
 
     @classmethod
     def start(cls, stream, path, cols, skip_bad_rows):
-        """Find the first data line; the last non-comment line before it is the header.
+        """Find the first data line; the last non-comment line before it is the header (or, when that
+        line is a row of units, the line before it).
 
         Returns the parser and the stream of blocks from the first data line on.
         """
-        header, preamble, texts, found = None, [], 0, None
+        texts_seen, preamble, texts, found = [], [], 0, None
         for no, lines in stream:
             for k, line in enumerate(lines):
                 s = line.strip()
@@ -423,35 +473,37 @@ class _TableParser:
                 if _is_numeric_line(_split(s, d)):
                     found = (no, lines, k, d)
                     break
-                _check_decimal_commas(s, path, no + k)
-                if header is not None and len(preamble) < 1000:
-                    preamble.append(header[1])
-                header = (no + k, s, d)
+                texts_seen.append((no + k, s, d))
                 texts += 1
             if found:
                 break
         if found is None:
-            if header is None:
+            if not texts_seen:
                 raise InputError("the file is empty (no readings)", path=path, hint="record a session first")
             if texts == 1:
-                raise InputError("no numeric rows after the header", path=path, line=header[0],
+                raise InputError("no numeric rows after the header", path=path, line=texts_seen[-1][0],
                                  hint="the file holds a header only: record readings")
             raise InputError(f"no numeric rows in {texts} lines of text", path=path,
                              hint="is this a file of readings? expected a header such as ax,ay,az, then one reading a line")
         no, lines, k, delim = found
         start = no + k
+        units_row = None
+        header = texts_seen[-1] if texts_seen else None
+        if header is not None and len(texts_seen) > 1 and is_units_row(_split(header[1], header[2])):
+            units_row, header = _split(header[1], header[2]), texts_seen[-2]
+        preamble = [t[1] for t in texts_seen[:-1 - (units_row is not None)]][-1000:]
+        decimal_comma = delim != "," and any(_DECIMAL_COMMA.match(f) for f in _split(lines[k].strip(), delim))
+        width = len(_trim(_split(lines[k].strip(), delim)))
+        names = None
         if header is not None:
-            names = [canonical_name(n) for n in _split(header[1], header[2])]
-            if header[2] != delim:
+            if header[2] != delim and not (delim == ";" and header[2] is None):
                 raise InputError("the header and the first data row use different delimiters", path=path,
                                  line=start, hint="use one delimiter (comma) throughout")
-        else:
-            names = None
-        width = len(_split(lines[k].strip(), delim))
-        if names is not None and len(names) != width:
-            raise InputError(f"the header has {len(names)} columns but the first row has {width}", path=path,
-                             line=start, hint="fix the header or the row")
-        parser = cls(path, names, delim, width, cols, skip_bad_rows, preamble, start)
+            names = _trim(_split(header[1], delim))
+            if len(names) != width:
+                raise InputError(f"the header has {len(names)} columns but the first row has {width}", path=path,
+                                 line=start, hint="fix the header or the row")
+        parser = cls(path, names, delim, width, cols, skip_bad_rows, preamble, start, units_row, decimal_comma)
 
         def rest():
             yield start, lines[k:]
@@ -460,14 +512,17 @@ class _TableParser:
         return parser, rest()
 
     def parse(self, lines, no) -> "Readings":
+        if self.decimal_comma:
+            lines = [line.replace(",", ".") for line in lines]
         data = self._fast(lines) if lines else None
         if data is not None:
             where, skipped = np.arange(no, no + len(lines), dtype=np.int64), []
         else:
             data, where, skipped = self._slow(lines, no)
         arrays = {key: data[:, idx] for key, idx in self.spec.items()}
-        time = data[:, self.time_idx] if self.time_idx is not None else None
-        return Readings(self.path, arrays, time, self.columns, "csv", len(skipped), skipped, self.preamble, where)
+        time = data[:, self.time_idx] * self.time_scale if self.time_idx is not None else None
+        return Readings(self.path, arrays, time, self.columns, "csv", len(skipped), skipped, self.preamble, where,
+                        units=dict(self.units), names=dict(self.names_of))
 
     def finish(self) -> None:
         pass
@@ -475,13 +530,17 @@ class _TableParser:
     def _fast(self, lines):
         """numpy's parser for a block of plain rows; None when the block needs the line-by-line parser
         (comments, blank lines, a bad row), which then names the line."""
+        d = self.delim
+        w = self.width - 1
+        if d is not None and not all(line.count(d) == w or (line.count(d) == w + 1 and line.rstrip().endswith(d))
+                                     for line in lines):
+            return None  # a row with another number of fields: the slow path names it
         try:
-            a = np.loadtxt(lines, delimiter=self.delim, comments=None, ndmin=2, dtype=float)
+            a = np.loadtxt(lines, delimiter=d, comments=None, ndmin=2, dtype=float, usecols=self.select)
         except ValueError:
             return None
-        if a.shape != (len(lines), self.width):
+        if a.shape != (len(lines), len(self.select)):
             return None
-        a = a[:, self.select]
         if not np.isfinite(a).all() or np.abs(a).max(initial=0.0) > MAX_ABS:
             return None
         return a
@@ -495,7 +554,7 @@ class _TableParser:
             s = line.strip()
             if not s or s.startswith("#"):
                 continue
-            fields = _split(s, self.delim)
+            fields = _trim(_split(s, self.delim))
             problem, vals = None, []
             if len(fields) != self.width:
                 problem = (f"expected {self.width} fields, found {len(fields)}"
@@ -525,7 +584,7 @@ class _TableParser:
         return data, np.frombuffer(where, dtype=np.int64).copy(), skipped
 
 
-def _choose_columns(names, width, cols, path, line):
+def _choose_columns(names, width, cols, path, line, originals=None):
     """Which fields to parse: returns (selected field indices, {sensor: positions in selection}, time position)."""
     select: list[int] = []
 
@@ -535,11 +594,8 @@ def _choose_columns(names, width, cols, path, line):
         return select.index(i)
 
     time_pos = None
-    if names is not None:
-        for t in TIME_NAMES:
-            if t in names:
-                time_pos = pos(names.index(t))
-                break
+    if names is not None and TIME in names:
+        time_pos = pos(names.index(TIME))
     if cols is not None:
         if all(isinstance(c, int) for c in cols):
             bad = [c for c in cols if c >= width]
@@ -564,8 +620,10 @@ def _choose_columns(names, width, cols, path, line):
             if all(t in names for t in triple):
                 spec[key] = [pos(names.index(t)) for t in triple]
         if not spec:
-            raise InputError(f"no x,y,z columns in the header ({', '.join(names)})", path=path, line=line - 1,
-                             hint="name them ax,ay,az / mx,my,mz / x,y,z, or pick them with --columns I,J,K")
+            seen = [o.strip().strip('"') for o in originals] if originals is not None else names
+            raise InputError(f"no x,y,z columns in the header ({', '.join(seen)})", path=path, line=line - 1,
+                             hint="name them ax,ay,az / mx,my,mz / x,y,z (or MagX, acc_x, …: docs/columns.md), "
+                                  "or pick them with --columns I,J,K")
         return select, spec, time_pos
     # headerless
     if width == 3:

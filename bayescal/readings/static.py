@@ -42,7 +42,7 @@ import numpy as np
 
 from bayescal.errors import InputError
 from bayescal.readings.clean import saturated
-from bayescal.vocabulary import STATIC_MODES
+from bayescal.vocabulary import MIN_ROWS, STATIC_MODES
 
 MIN_POSES = 9
 BLOCK_ROWS = 1 << 16  # rows per block of the sliding variance
@@ -176,23 +176,33 @@ def detect_static_rows(accel, window: int = 101, threshold: float = 6.0, min_row
     return [(a, b) for a, b in runs if b - a >= max(min_rows, 2)]
 
 
-def sample_interval(t) -> float:
-    """The median sampling interval of a time column (seconds), checking it increases."""
+def sample_interval(t, path=None) -> float:
+    """The median sampling interval of a time column (seconds), checking it never goes back.
+
+    Equal timestamps (two readings that arrived in one read of the port) are one instant: they
+    are allowed, and left out of the median. Host timestamps taken per read come in bursts (lines
+    microseconds apart, then a gap): when the median is under half the mean interval, the mean is
+    the sampling interval."""
     t = np.asarray(t, dtype=float)
     if t.ndim != 1 or len(t) < 2 or not np.all(np.isfinite(t)):
-        raise InputError("the time column must be finite numbers, one per row")
+        raise InputError("the time column must be finite numbers, one per row", path=path)
     for start in range(0, len(t) - 1, SAMPLE_ROWS):  # block by block: no n-long temporaries
         d = np.diff(t[start:start + SAMPLE_ROWS + 1])
-        if np.any(d <= 0):
-            i = start + int(np.flatnonzero(d <= 0)[0])
-            raise InputError(f"time does not increase at row {i + 2} ({t[i]} then {t[i + 1]})",
-                             hint="sort the rows by time or drop repeats")
+        if np.any(d < 0):
+            i = start + int(np.flatnonzero(d < 0)[0])
+            raise InputError(f"time goes back at row {i + 2} ({t[i]} then {t[i + 1]})", path=path,
+                             hint="sort the rows by time")
     i = _sample_rows(len(t) - 1)
-    return float(np.median(np.diff(t) if isinstance(i, slice) else t[i + 1] - t[i]))
+    d = np.diff(t) if isinstance(i, slice) else t[i + 1] - t[i]
+    d = d[d > 0]
+    if not d.size:
+        raise InputError("every row has the same time", path=path, hint="is the time column right?")
+    median, mean = float(np.median(d)), float(t[-1] - t[0]) / (len(t) - 1)
+    return mean if median < 0.5 * mean else median
 
 
 def detect_static(t, accel, window_s: float = 1.0, threshold: float = 6.0, min_duration_s: float = 0.5,
-                  max_quiet_ratio: float = 50.0) -> list[tuple[int, int]]:
+                  max_quiet_ratio: float = 50.0, path=None) -> list[tuple[int, int]]:
     """Static intervals ``[(start, stop)]`` (row indices, ``stop`` exclusive) of a timed accelerometer session.
 
     ``t``: time in seconds (``None``: by row index, :func:`detect_static_rows`
@@ -204,8 +214,8 @@ def detect_static(t, accel, window_s: float = 1.0, threshold: float = 6.0, min_d
     if t is None:
         return detect_static_rows(x, threshold=threshold, max_quiet_ratio=max_quiet_ratio)
     if len(t) != len(x):
-        raise InputError(f"{len(t)} times for {len(x)} readings")
-    dt = sample_interval(t)
+        raise InputError(f"{len(t)} times for {len(x)} readings", path=path)
+    dt = sample_interval(t, path)
     window = max(5, int(round(window_s / dt)))
     min_rows = max(2, int(round(min_duration_s / dt)))
     return detect_static_rows(x, window, threshold, min_rows, max_quiet_ratio)
@@ -276,6 +286,11 @@ def static_poses(t, accel, minimum: int = MIN_POSES, path=None, **options) -> St
 def select_static(accel, t, static: str = "auto", minimum: int = 9, source=None, **options):
     """``(mode, intervals or None)``: ``None`` means every row is a pose.
 
+    With ``static="auto"`` and a time column, pauses are detected; a recording with too few of them
+    (hand-turned without stopping) gives ``mode = "low-motion"`` and one single-row interval per row
+    of its calmer half (:func:`low_motion_rows`) instead of an error. An explicit ``"time"`` or
+    ``"rows"`` still needs ``minimum`` distinct poses.
+
     Drop saturated rows first (:func:`drop_saturated`): a reading at an ADC rail
     must not be averaged into a pose. Memory and time stay proportional to the
     rows with small constants (:mod:`bayescal.readings.static` works block by block).
@@ -291,12 +306,42 @@ def select_static(accel, t, static: str = "auto", minimum: int = 9, source=None,
         if t is None:
             raise InputError("--static time needs a time column (t, time or timestamp)", path=source,
                              hint="use --static rows to detect pauses by row index, or --static all")
-        intervals = detect_static(t, accel, **options)
+        intervals = detect_static(t, accel, path=source, **options)
     else:
         intervals = detect_static_rows(accel, **options)
     sp = poses_from_intervals(accel, intervals)
+    if static == "auto" and distinct_poses(sp.poses) < max(minimum, MIN_ROWS):  # too few to fit on
+        # a hand-turned recording without pauses: its calmest rows, the rest of the motion in the noise
+        return LOW_MOTION, [(int(i), int(i) + 1) for i in low_motion_rows(accel, t)]
     require_poses(sp, minimum, path=source)
     return mode, intervals
+
+
+LOW_MOTION = "low-motion"
+LOW_MOTION_KEEP = 0.5  # the calmer half of the rows
+LOW_MOTION_WARNING = ("no pauses found: the accelerometer is fitted to the calmer half of the rows, and the motion "
+                      "left in them counts as noise; for a better calibration hold the board still for 2-3 s in "
+                      "each of 12 or more orientations")
+
+
+def low_motion_rows(accel, t=None, window_s: float = 0.5, window_rows: int = 51) -> np.ndarray:
+    """The row indices (in order) of the calmer half of a continuous accelerometer recording: those
+    whose sliding-window variance (half a second, or ``window_rows``) is at most its median."""
+    x = _as_readings(accel)
+    window = window_rows
+    if t is not None and len(t) == len(x):
+        try:
+            window = int(round(window_s / sample_interval(t)))
+        except InputError:
+            pass
+    window = max(5, min(window, len(x) - (len(x) + 1) % 2))
+    window += 1 - window % 2
+    if len(x) < window:
+        return np.arange(len(x))
+    v, full = sliding_variance(x, window)
+    v = np.where(full, v, np.inf)
+    keep = v <= np.quantile(v[full], LOW_MOTION_KEEP)
+    return np.flatnonzero(keep)
 
 
 def pose_means(x, intervals):

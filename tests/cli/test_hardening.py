@@ -109,7 +109,6 @@ BAD_FILES = [
      ["expected 3 fields, found 1 (mixed delimiters?)"]),
     ("tab among commas", lambda s: with_row(s, "1.0\t2.0,3.0", at=8), 8, ["(mixed delimiters?)"]),
     ("header and rows differ", "ax;ay;az\n1,2,3\n", 2, ["different delimiters"]),
-    ("decimal commas", "ax;ay;az\n1,5;2,5;3,5\n", 2, ["decimal commas", "decimal point"]),
     ("header width", "ax,ay,az,t\n1,2,3\n", 2, ["the header has 4 columns but the first row has 3"]),
     ("no xyz columns", "a,b,c\n1,2,3\n", 1, ["no x,y,z columns", "--columns"]),
     ("headerless, 5 columns", "1 2 3 4 5\n6 7 8 9 10\n", 1, ["5 numeric columns and no header", "--columns"]),

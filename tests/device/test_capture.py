@@ -485,6 +485,30 @@ def test_emulate_record_fit_recovers_the_truth(tmp_path):
             assert np.all(err[~mask] < 1e-9)
 
 
+def test_emulate_record_fit_closes_without_flags(tmp_path, capsys):
+    """The capture loop: emulate -> record (host times strictly increasing) -> fit FILE, with no flags and
+    with --sensor both; a hand-turned session has no pauses, so the accelerometer uses its calmer rows."""
+    from bayescal.cli.main import main
+
+    emu = spawn(["-m", "bayescal.cli.main", "emulate", "--rate", "200", "--seed", "5", "--duration", "60"])
+    try:
+        port = readline(emu.stdout).strip()
+        out = tmp_path / "session.csv"
+        bs.record(port, out, samples=3000)
+    finally:
+        emu.send_signal(signal.SIGINT)
+        emu.communicate(timeout=20)
+    t = np.loadtxt(out, delimiter=",", skiprows=1, usecols=0)
+    assert len(t) == 3000 and np.all(np.diff(t) > 0)
+    rc = main(["fit", str(out)])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert "calibrating both together" in cap.err and "no pauses found" in cap.out
+    for sensor in ("both", "mag"):
+        rc = main(["fit", str(out), "--sensor", sensor])
+        assert rc == 0, (sensor, capsys.readouterr().err)
+
+
 @pytest.mark.parametrize("fmt, sensor, header", [
     ("raw", "accel", ["t_host", *bs.RAW_COLUMNS]),
     ("csv", "mag", ["t_host", "mx", "my", "mz"]),

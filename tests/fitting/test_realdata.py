@@ -113,7 +113,6 @@ def test_real_caps_of_72_degrees_are_calibrated_not_refused():
     a real cap. None is refused, and its field error (against the full recording's fit) is within 1.5× that of
     scipy on the geometric residual, the best of the other tools on the issue's real caps. Measured figures are
     printed on failure."""
-    from bayescal import model as _model
 
     rows = []
     for rel in ("ckexplorer-accmag/acc_mag_log.csv", "sunsided-mpu6050-hmc5883l/set2_full-sphere_hmc5883l_compass_derived.csv",

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bayescal import model
-from bayescal.fitting import nlls, ols
+from bayescal.fitting import nlls
 from bayescal.fitting.ols import closed_form_starts
 from bayescal.fleet import batch_lm
 from bayescal.sim import sensor as sim

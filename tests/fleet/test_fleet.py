@@ -23,6 +23,7 @@ from bayescal.fleet.limits import Limits
 from bayescal.fleet.tray import COLUMNS, fit_many, table
 from bayescal.readings.formats import read_readings
 from bayescal.sim import sensor as sim
+from bayescal.sim.sensor import simulate
 
 LSB = sim.ACCEL_LSB_PER_G
 LENGTHS = (160, 250, 330, 410, 500)
@@ -305,3 +306,21 @@ def test_other_gauges_match_fit(sensor, gauge):
         if one.converged:
             assert _close(cal.cov, one.cov), row.id
     assert {r.calibration.converged for r in rows} == {True, False}
+
+
+def test_fit_many_skips_its_own_table_when_run_twice_in_a_folder(tmp_path, capsys):
+    folder = tmp_path / "tray"
+    folder.mkdir()
+    for i in range(3):
+        simulate("mag", n=300, noise=0.01, seed=40 + i).to_csv(folder / f"board_{i}.csv", truth_sidecar=False)
+    out = folder / "results.csv"
+    tables = []
+    for _ in range(2):
+        assert main(["fit-many", str(folder), "--sensor", "mag", "--out", str(out), "--workers", "1",
+                     "--no-progress"]) == 0
+        tables.append(out.read_text())
+    assert tables[0] == tables[1] and len(tables[0].strip().splitlines()) == 4  # header + 3 boards
+    other = folder / "old_table.csv"  # a table written before under another name is not a session either
+    other.write_text(tables[0])
+    assert main(["fit-many", str(folder), "--sensor", "mag", "--workers", "1", "--no-progress"]) == 0
+    assert capsys.readouterr().out == tables[0]

@@ -1,7 +1,6 @@
 """How the v1 golden files were written: run with bayescal 0.1.0 (commit 6589d1a, before the layout change); kept for the record, not run by the tests."""
 import json
 import pathlib
-import sys
 import tempfile
 
 import numpy as np

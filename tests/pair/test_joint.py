@@ -96,10 +96,14 @@ def test_timed_session_uses_static_poses():
     err = np.degrees(rotation_vector(s.truth["rotation"] @ al.rotation.T))
     assert np.all(np.abs(err) <= 4 * al.rotation_sd_deg)
     assert abs(al.dip_deg - 55.0) <= 4 * al.dip_sd_deg
-    # With only 6 pauses the accelerometer cannot be fitted: a clear error.
+    # With only 6 pauses, --static time cannot fit the accelerometer: a clear error; the default
+    # falls back to the calmer half of the rows, and says so.
     few = simulate_pair(seed=22, pauses=6)
     with pytest.raises(InputError, match="distinct static poses"):
-        fit_pair(few.accel, few.mag, few.t)
+        fit_pair(few.accel, few.mag, few.t, static="time")
+    cal = fit_pair(few.accel, few.mag, few.t)
+    assert cal.static["mode"] == "low-motion" and 0.4 < cal.static["poses"] / len(few.t) < 0.6
+    assert "no pauses found" in cal.summary()
 
 
 def test_location_sets_units_dip_comparison_and_true_north(sessions):

@@ -100,8 +100,10 @@ def test_sliding_variance_matches_direct():
 def test_bad_time_column():
     s = simulate_pauses(n_poses=10, seed=0)
     t = s.t.copy()
-    t[100] = t[99]
-    with pytest.raises(InputError, match="time does not increase at row 101"):
+    t[100] = t[99]  # equal timestamps (lines read together) are one instant: fine
+    assert detect_static(t, s.accel) == detect_static(s.t, s.accel)
+    t[100] = t[98]
+    with pytest.raises(InputError, match="time goes back at row 101"):
         detect_static(t, s.accel)
     with pytest.raises(InputError, match="fewer than one static window"):
         detect_static(s.t[:50], s.accel[:50])
