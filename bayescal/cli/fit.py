@@ -185,6 +185,8 @@ def run_fit(args) -> int:
 
     for note in notes(cal.quality, cal.n, warnings_only=True):
         print(f"bayescal fit: warning: {args.file}: {note}", file=sys.stderr)
+    if (cal.static or {}).get("mode") == "low-motion":
+        print(f"bayescal fit: warning: {args.file}: {cal.static['warning']}", file=sys.stderr)
     if refused:
         from bayescal.report import advice
 

@@ -135,7 +135,8 @@ def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int
                 *([f"accelerometer: {', '.join(acc.undetermined)} undetermined"] if acc.undetermined else []),
                 *([f"magnetometer: {', '.join(mag.undetermined)} undetermined"] if mag.undetermined else []),
                 *(f"alignment: {u}" for u in al.undetermined),
-                *(f"alignment (posterior): {u}" for u in (cal.posterior or {}).get("undetermined", []))]
+                *(f"alignment (posterior): {u}" for u in (cal.posterior or {}).get("undetermined", [])),
+                *([f"accelerometer: {cal.static['warning']}"] if (cal.static or {}).get("mode") == "low-motion" else [])]
     for w in warnings:  # also when a fit did not converge: say what is not determined
         print(f"bayescal fit: warning: {args.file}: {w}", file=sys.stderr)
     if not converged:
