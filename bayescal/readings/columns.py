@@ -29,9 +29,11 @@ AXIS_NAMES = frozenset(n for t in TRIPLES.values() for n in t) | frozenset(RAW_C
 KNOWN = AXIS_NAMES | {TIME, TEMPERATURE}
 
 PREFIXES = {  # the words a logger puts before the axis letter
-    "a": ("a", "acc", "accel", "accl", "acceleration", "accelerometer", "imu_acc", "imu_a"),
+    "a": ("a", "acc", "accel", "accl", "acceleration", "accelerometer", "imu_acc", "imu_a",
+          "acceleration_including_gravity", "accelerationincludinggravity"),
     "g": ("g", "gyr", "gyro", "gyroscope", "w", "omega", "imu_gyr", "imu_g"),
-    "m": ("m", "mag", "magn", "magnetometer", "compass", "b", "h", "imu_mag", "imu_m"),
+    "m": ("m", "mag", "magn", "magnetometer", "compass", "b", "h", "imu_mag", "imu_m", "magnetic_field",
+          "magneticfield", "mag_field", "magnetic", "field"),
     "": ("",),
 }
 UNITS = {  # unit words a name may end with (lower case) -> the unit as reported

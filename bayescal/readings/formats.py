@@ -541,7 +541,8 @@ class _TableParser:
             return None
         if a.shape != (len(lines), len(self.select)):
             return None
-        if not np.isfinite(a).all() or np.abs(a).max(initial=0.0) > MAX_ABS:
+        sensors = a if self.time_idx is None else np.delete(a, self.time_idx, axis=1)  # epoch ns exceed MAX_ABS
+        if not np.isfinite(a).all() or np.abs(sensors).max(initial=0.0) > MAX_ABS:
             return None
         return a
 
@@ -560,7 +561,7 @@ class _TableParser:
                 problem = (f"expected {self.width} fields, found {len(fields)}"
                            + (" (mixed delimiters?)" if _other_delimiter(s, self.delim) else ""))
             else:
-                for i in self.select:
+                for j, i in enumerate(self.select):
                     try:
                         v = float(fields[i])
                     except ValueError:
@@ -568,7 +569,8 @@ class _TableParser:
                         if _DECIMAL_COMMA.match(fields[i]):
                             problem += " (a decimal comma? use a point)"
                         break
-                    problem = _bad_value(fields[i], v, self._column(i))
+                    problem = _bad_value(fields[i], v if j != self.time_idx or not math.isfinite(v) else 0.0,
+                                         self._column(i))
                     if problem:
                         break
                     vals.append(v)

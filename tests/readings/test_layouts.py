@@ -48,6 +48,15 @@ LAYOUTS = {
     "CR line endings": lambda m: "mx,my,mz\r" + _rows(m, end="\r"),
     "tabs, headerless": lambda m: _rows(m, sep="\t"),
     "ArduPilot TimeUS": lambda m: "TimeUS,MagX,MagY,MagZ\n" + _rows(m, lead=lambda i: str(1_000_000 + 10_000 * i)),
+    "ArduPilot MAG message": lambda m: "TimeUS,I,MagX,MagY,MagZ,OfsX,OfsY,OfsZ\n"
+                                       + _rows(m, lead=lambda i: f"{1_000_000 + 10_000 * i},0", trail=",1,2,3"),
+    "phyphox export": lambda m: '"Time (s)","Magnetic Field x (µT)","Magnetic Field y (µT)","Magnetic Field z (µT)",'
+                                '"Absolute field (µT)"\n'
+                                + "".join(f"{0.01 * i:.2f},{a:.6f},{b:.6f},{c:.6f},{np.sqrt(a*a+b*b+c*c):.6f}\n"
+                                          for i, (a, b, c) in enumerate(m)),
+    "Sensor Logger (ns time, z,y,x)": lambda m: "time,seconds_elapsed,z,y,x\n"
+                                                + "".join(f"{1_700_000_000_000_000_000 + 10_000_000 * i},{0.01 * i:.2f},"
+                                                          f"{c:.6f},{b:.6f},{a:.6f}\n" for i, (a, b, c) in enumerate(m)),
 }
 
 
