@@ -116,7 +116,6 @@ def _calibratable(readings, why):
     return "both", why
 
 
-
 def run_fit(args) -> int:
     from bayescal import model as _model
     from bayescal.files import check_output
