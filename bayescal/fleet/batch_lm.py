@@ -13,7 +13,7 @@ batch is a few passes over its readings: 15–20 µs a sensor for 500 readings o
 the 2-core machine (``benchmarks/bench_fleet.py``).
 
 The iteration is optimistix's, step for step (``optimistix/_solver/gauss_newton.py``,
-``levenberg_marquardt.py``, ``trust_region.py`` of optimistix 0.1.0; ``tests/test_batch_lm.py``
+``levenberg_marquardt.py``, ``trust_region.py`` of optimistix 0.1.0; ``tests/fleet/test_batch_lm.py``
 checks it against the optimistix installed):
 
 - the step ``δ = −(JᵀJ + I/Δ)⁻¹ Jᵀe`` from the last accepted point, ``Δ`` the
@@ -29,7 +29,7 @@ Rounding differs (sums are ordered differently), so the last accepted steps
 can differ from optimistix's and a solve can stop a step earlier or later;
 both stop inside the same tolerance, and the Gauss–Newton polish
 (:func:`bayescal.fitting.nlls._polish`) that ends every converged solve takes both to
-the same point to about 1e-12 (``tests/test_batch_lm.py``). A solve that does not converge within its
+the same point to about 1e-12 (``tests/fleet/test_batch_lm.py``). A solve that does not converge within its
 budget is not reported from here: the caller (:mod:`bayescal.fleet.tray`) solves it
 again with optimistix, exactly as :func:`bayescal.fit` does, because where a
 run-off solve ends after 256 steps depends on every rounding on the way.
