@@ -47,7 +47,6 @@ READS = (1, 2)
 KINDS = ("sensor", "pair")
 SHAPES = {"offset": (3,), "scale": (3,), "misalignment": (3, 3), "matrix": (3, 3)}
 SECTIONS = ("objective", "posterior", "significance", "reference", "static")  # a sensor's optional sections
-_HEADER = ("format", "version", "kind", "bayescal_version")
 _CORE = ("sensor", "model", "field", "uncertainty", "quality", "fit", *SHAPES)
 
 
@@ -143,8 +142,7 @@ class Calibration:
         """A sensor calibration from a file's content (any version :data:`READS`); a pair file gives its
         magnetometer only when asked through :func:`load`, so here it is refused."""
         where = path if path is not None else "<calibration>"
-        version = _check_header(data, where)
-        kind = ("pair" if data.get("sensors") == PAIR else "sensor") if version == 1 else data.get("kind")
+        _, kind = _check_header(data, where)
         if kind != "sensor":
             raise InputError("this is a pair calibration (accelerometer and magnetometer)", path=where,
                              hint="load it with bayescal.load() or PairCalibration.load()")
@@ -292,18 +290,11 @@ class PairCalibration:
     @classmethod
     def from_json(cls, data: dict, path=None) -> "PairCalibration":
         where = path if path is not None else "<calibration>"
-        version = _check_header(data, where)
-        if version == 1:
-            if data.get("sensors") != PAIR or "accel" not in data:
-                raise InputError("not a pair calibration (no accelerometer in it)", path=where,
-                                 hint="fit paired readings with 'bayescal fit FILE --sensor both'")
-            mag = {k: v for k, v in data.items() if k in _CORE or k == "objective"}
-            accel = data["accel"]
-        else:
-            if data.get("kind") != "pair":
-                raise InputError(f"not a pair calibration (kind {data.get('kind')!r})", path=where,
-                                 hint="fit paired readings with 'bayescal fit FILE --sensor both'")
-            mag, accel = data.get("mag"), data.get("accel")
+        version, kind = _check_header(data, where)
+        if kind != "pair":
+            raise InputError(f"not a pair calibration (kind {kind!r})", path=where,
+                             hint="fit paired readings with 'bayescal fit FILE --sensor both'")
+        mag, accel = sensor_sections(data)
         alignment = data.get("alignment")
         if not isinstance(alignment, dict):
             raise InputError("a pair calibration needs an alignment section", path=where, hint=_DAMAGED)
@@ -345,8 +336,7 @@ class PairCalibration:
 def from_json(data: dict, path=None) -> "Calibration | PairCalibration":
     """A calibration of either kind from a file's content (version 1 or 2)."""
     where = path if path is not None else "<calibration>"
-    version = _check_header(data, where)
-    kind = ("pair" if data.get("sensors") == PAIR else "sensor") if version == 1 else data.get("kind")
+    _, kind = _check_header(data, where)
     if kind not in KINDS:
         raise InputError(f"unknown calibration kind {kind!r}", path=where, hint=f"expected one of {', '.join(KINDS)}")
     return (PairCalibration if kind == "pair" else Calibration).from_json(data, path=path)
@@ -378,7 +368,24 @@ def load(path) -> "Calibration | PairCalibration":
     return from_json(data, path=path)
 
 
-def _check_header(data, where) -> int:
+def file_kind(data: dict) -> str | None:
+    """``"sensor"`` or ``"pair"`` for a calibration file's content of either version (version 1 had no
+    ``kind``: a pair file was marked ``"sensors": "both"``)."""
+    if data.get("version") == 1:
+        return "pair" if data.get("sensors") == PAIR else "sensor"
+    return data.get("kind")
+
+
+def sensor_sections(data: dict) -> tuple:
+    """``(mag, accel)`` sections of a pair file's content, either version (version 1: the magnetometer's
+    keys at the top level, the accelerometer's under ``accel``)."""
+    if data.get("version") == 1:
+        return {k: v for k, v in data.items() if k in _CORE or k == "objective"}, data.get("accel")
+    return data.get("mag"), data.get("accel")
+
+
+def _check_header(data, where) -> tuple[int, str | None]:
+    """``(version, kind)`` of a calibration file's content, or the error that says why it cannot be read."""
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise InputError("not a bayescal calibration file (no \"format\": \"bayescal.calibration\")", path=where,
                          hint="pass a file written by 'bayescal fit --out'")
@@ -388,7 +395,7 @@ def _check_header(data, where) -> int:
         raise InputError(f"calibration format version {version!r} is not supported (this bayescal "
                          f"{__version__} reads versions {', '.join(map(str, READS))})", path=where,
                          hint="upgrade bayescal to read it" if newer else "refit with this version of bayescal")
-    return int(version)
+    return int(version), file_kind(data)
 
 
 def _save(data: dict, path) -> Path:

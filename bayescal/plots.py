@@ -27,7 +27,7 @@ import numpy as np
 
 from bayescal import model as _model
 from bayescal.errors import InputError
-from bayescal.fitting.ols import sphere_fit
+from bayescal.readings.sphere_coverage import sphere_fit
 from bayescal.vocabulary import AXES
 
 RAW_COLOUR = "tab:red"

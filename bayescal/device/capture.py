@@ -580,7 +580,7 @@ class _RowWriter:
         self.fd = None
         self.rows = 0
         self.started = False
-        self.last_t = -float("inf")  # the last t_host written
+        self.last_us = -1  # the last t_host written, in whole microseconds
         self._last_sync = time.monotonic()
         self._times: list[tuple[float, int]] = []
 
@@ -599,9 +599,9 @@ class _RowWriter:
             return
         out = []
         for t, f in rows:  # lines read together share a host time: 1 µs apart, so t_host strictly increases
-            t = max(round(t, 6), self.last_t + 1e-6)
-            self.last_t = t
-            out.append(f"{t:.6f},{','.join(f)}\n")
+            us = max(int(round(t * 1e6)), self.last_us + 1)  # integer µs: float steps of 1e-6 at 1.8e9 s drift
+            self.last_us = us
+            out.append(f"{us // 1_000_000}.{us % 1_000_000:06d},{','.join(f)}\n")
         text = "".join(out)
         self._write(text.encode())
         self.rows += len(rows)

@@ -53,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bayescal.calibration import file_kind, sensor_sections
 from bayescal.device.capture import open_port
 from bayescal.errors import DeviceError, InputError
 
@@ -158,10 +159,8 @@ def _load(path) -> list[dict]:
         raise InputError("not a calibration file (not JSON)", path=path, hint="pass a file written by 'bayescal fit --out'") from None
     if not isinstance(data, dict) or data.get("format") != "bayescal.calibration":
         raise InputError("not a bayescal calibration file", path=path, hint="pass a file written by 'bayescal fit --out'")
-    if data.get("kind") == "pair":
-        return [_sensor(data.get("mag"), path), _sensor(data.get("accel"), path)]
-    if data.get("sensors") == "both":  # version 1: the magnetometer's keys, the accelerometer under "accel"
-        return [_sensor(data, path), _sensor(data.get("accel"), path)]
+    if file_kind(data) == "pair":
+        return [_sensor(section, path) for section in sensor_sections(data)]
     return [_sensor(data, path)]
 
 

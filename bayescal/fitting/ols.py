@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from bayescal.model import theta_from
+from bayescal.readings.sphere_coverage import sphere_fit
 
 
 def paper_ols(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -66,18 +67,6 @@ def algebraic_fit(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]
         raise ValueError("the algebraic fit is not an ellipsoid (the data may cover too little of the sphere)")
     root = (vec * np.sqrt(w)) @ vec.T
     return mu + s * x0, field * root / s
-
-
-def sphere_fit(readings) -> tuple[np.ndarray, float]:
-    """Best sphere by linear least squares on ``|r|² = 2 r·c + (R² − |c|²)``: returns ``(centre, radius)``."""
-    r = np.asarray(readings, dtype=float)
-    mu = r.mean(axis=0)
-    x = r - mu
-    design = np.column_stack([2 * x, np.ones(len(r))])
-    sol, *_ = np.linalg.lstsq(design, np.sum(x * x, axis=1), rcond=None)
-    c = sol[:3]
-    radius = float(np.sqrt(max(sol[3] + c @ c, 0.0)))
-    return mu + c, radius
 
 
 def sphere_residual_percent(readings) -> float:

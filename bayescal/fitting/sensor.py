@@ -138,7 +138,7 @@ def _static_poses(readings, sensor, t, static, rails, lines, source):
     if intervals is None:
         return readings, lines, None
     if mode == LOW_MOTION:  # no pauses: the calmer rows themselves, each with its line
-        keep = np.array([a for a, _ in intervals], dtype=np.int64)
+        keep = intervals
         kept_lines = None if lines is None else np.asarray(lines)[keep if rows is None else rows[keep]]
         return kept[keep], kept_lines, {"mode": mode, "rows": int(len(keep)), "of": int(len(r)),
                                         "warning": LOW_MOTION_WARNING}

@@ -149,6 +149,9 @@ def fit_pair(accel, mag, t=None, *, static: str = "auto", accel_model: str | Non
     if intervals is None:
         a_fit, pairs_a, pairs_m = accel[every], accel[every], m_fit
         a_lines = None if lines is None else lines[every]
+    elif mode == LOW_MOTION:  # no pauses: the calmer rows (indices), each paired with its magnetometer row
+        a_fit, pairs_a, pairs_m = accel[intervals], accel[intervals], mag[intervals]
+        a_lines = None if lines is None else lines[intervals]
     else:
         a_fit = pose_means(accel, intervals)
         pairs_a, pairs_m, a_lines = a_fit, pose_means(mag, intervals), None

@@ -16,7 +16,7 @@ import numpy as np
 
 from bayescal import model as _model
 from bayescal.errors import InputError
-from bayescal.fitting import nlls, ols
+from bayescal.fitting import nlls
 from bayescal.posterior import priors as _priors
 from bayescal.posterior.checks import (
     ALPHA,
@@ -30,6 +30,7 @@ from bayescal.posterior.checks import (
 )
 from bayescal.posterior.likelihood import compiled, distances
 from bayescal.posterior.sampler import Run, laplace_covariance, newton, padded_size, run_ensemble
+from bayescal.readings.sphere_coverage import sphere_fit
 from bayescal.runtime import jnp
 
 
@@ -114,7 +115,7 @@ class Problem:
         if theta_ls is not None and np.all(np.isfinite(theta_ls)):
             thetas.append(np.asarray(theta_ls, dtype=float))
         try:
-            c, radius = ols.sphere_fit(self.r)
+            c, radius = sphere_fit(self.r)
             thetas.append(_model.theta_from(c, np.eye(3) * self.field / max(radius, 1e-300), self.gauge))
         except (ValueError, np.linalg.LinAlgError):
             pass

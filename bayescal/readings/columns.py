@@ -97,7 +97,7 @@ def canonical_name(text: str) -> str:
     return parse_name(text).name
 
 
-def seconds_per_unit(unit: str | None, values=None) -> float:
+def seconds_per_unit(unit: str | None) -> float:
     """Seconds per unit of a time column: from its unit (``us``, ``ms``, ``s``), else 1."""
     return SECONDS_PER.get(unit or "s", 1.0)
 

@@ -324,14 +324,14 @@ def _decode(piece: bytes, first: bool, path: str, no: int) -> str:
         raise InputError("not UTF-8 text", path=path, line=line, hint="save the file as UTF-8 (or plain ASCII) CSV") from None
 
 
-def _bad_value(text: str, value: float, column: str) -> str | None:
-    """Why a parsed number cannot be a reading, or None."""
+def _bad_value(text: str, value: float, column: str, limit: float = MAX_ABS) -> str | None:
+    """Why a parsed number cannot be a reading (beyond ``limit``, NaN, infinite), or None."""
     if math.isnan(value) or (math.isinf(value) and "inf" in text.lower()):
         return f"NaN or infinite value in column {column}"
     if math.isinf(value):
         return f"value {text[:24]} in column {column} is too large for floating point"
-    if abs(value) > MAX_ABS:
-        return f"value {text[:24]} in column {column} is beyond any sensor's range (|value| > {MAX_ABS:.0e})"
+    if abs(value) > limit:
+        return f"value {text[:24]} in column {column} is beyond any sensor's range (|value| > {limit:.0e})"
     return None
 
 
@@ -569,8 +569,8 @@ class _TableParser:
                         if _DECIMAL_COMMA.match(fields[i]):
                             problem += " (a decimal comma? use a point)"
                         break
-                    problem = _bad_value(fields[i], v if j != self.time_idx or not math.isfinite(v) else 0.0,
-                                         self._column(i))
+                    limit = math.inf if j == self.time_idx else MAX_ABS  # epoch ns exceed any sensor's range
+                    problem = _bad_value(fields[i], v, self._column(i), limit)
                     if problem:
                         break
                     vals.append(v)

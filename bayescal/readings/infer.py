@@ -11,9 +11,9 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from bayescal.errors import InputError
+from bayescal.readings.clean import check_readings, distinct_rows
+from bayescal.readings.sphere_coverage import sphere_fit
 from bayescal.vocabulary import MIN_ROWS, PAIR
 
 # (low, high, sensor, what the radius looks like)
@@ -26,19 +26,6 @@ RADIUS_RANGES = (
     *((0.9 * c, 1.1 * c, "accel", f"1 g at {c} counts/g") for c in (2048, 4096, 8192, 16384)),
 )
 SENSOR_WORDS = {"accel": "accelerometer", "mag": "magnetometer", PAIR: "accelerometer and magnetometer"}
-
-
-def sphere_radius(r) -> float:
-    """Radius of the least-squares sphere through the readings (|r − c|² = R²), or NaN."""
-    r = np.asarray(r, dtype=float)
-    r = r[np.all(np.isfinite(r), axis=1)]
-    if len(r) < 4:
-        return float("nan")
-    a = np.column_stack([2 * r, np.ones(len(r))])
-    sol, *_ = np.linalg.lstsq(a, np.sum(r * r, axis=1), rcond=None)
-    c, k = sol[:3], sol[3]
-    r2 = k + c @ c
-    return float(np.sqrt(r2)) if r2 > 0 else float("nan")
 
 
 def infer_sensor(readings) -> tuple[str, str]:
@@ -64,7 +51,7 @@ def infer_sensor(readings) -> tuple[str, str]:
 def _by_radius(r, path, unit=None) -> tuple[str, str]:
     if _degenerate(r):  # too few, stuck or flat: the fit's own checks say what is wrong
         return "accel", "unnamed columns taken as the accelerometer; pass --sensor mag if they are not"
-    radius = sphere_radius(r)
+    _, radius = sphere_fit(r)
     hits = [(s, what) for lo, hi, s, what in RADIUS_RANGES if lo <= radius <= hi]
     sensors = {s for s, _ in hits}
     if len(sensors) != 1:
@@ -78,10 +65,9 @@ def _by_radius(r, path, unit=None) -> tuple[str, str]:
 
 
 def _degenerate(r) -> bool:
-    """Readings no sphere can be told from: fewer than :data:`MIN_ROWS` distinct rows, or on a line or plane."""
-    r = np.asarray(r, dtype=float)
-    r = r[np.all(np.isfinite(r), axis=1)]
-    if len(np.unique(r, axis=0)) < MIN_ROWS:
+    """Readings no sphere can be told from: what :func:`~bayescal.readings.clean.check_readings` refuses
+    (too few, non-finite, stuck, on a line or plane), or fewer than :data:`MIN_ROWS` distinct rows."""
+    try:
+        return distinct_rows(check_readings(r)) < MIN_ROWS
+    except InputError:
         return True
-    sv = np.linalg.svd(r - r.mean(axis=0), compute_uv=False)
-    return not sv[2] >= 0.05 * sv[0]

@@ -340,3 +340,15 @@ def _trusted_centre(sums, m):
     if spread < (SPREAD_MIN * rho) ** 2:
         return None
     return c * s0
+
+
+def sphere_fit(readings) -> tuple[np.ndarray, float]:
+    """Best sphere by linear least squares on ``|r|² = 2 r·c + (R² − |c|²)``: returns ``(centre, radius)``."""
+    r = np.asarray(readings, dtype=float)
+    mu = r.mean(axis=0)
+    x = r - mu
+    design = np.column_stack([2 * x, np.ones(len(r))])
+    sol, *_ = np.linalg.lstsq(design, np.sum(x * x, axis=1), rcond=None)
+    c = sol[:3]
+    radius = float(np.sqrt(max(sol[3] + c @ c, 0.0)))
+    return mu + c, radius

@@ -284,11 +284,11 @@ def static_poses(t, accel, minimum: int = MIN_POSES, path=None, **options) -> St
 
 
 def select_static(accel, t, static: str = "auto", minimum: int = 9, source=None, **options):
-    """``(mode, intervals or None)``: ``None`` means every row is a pose.
+    """``(mode, intervals or None)``: ``None`` means every row is a pose (for ``"low-motion"``: row indices).
 
     With ``static="auto"`` and a time column, pauses are detected; a recording with too few of them
-    (hand-turned without stopping) gives ``mode = "low-motion"`` and one single-row interval per row
-    of its calmer half (:func:`low_motion_rows`) instead of an error. An explicit ``"time"`` or
+    (hand-turned without stopping) gives ``mode = "low-motion"`` and, in place of intervals, the row
+    indices of its calmer half (:func:`low_motion_rows`) instead of an error. An explicit ``"time"`` or
     ``"rows"`` still needs ``minimum`` distinct poses.
 
     Drop saturated rows first (:func:`drop_saturated`): a reading at an ADC rail
@@ -312,7 +312,7 @@ def select_static(accel, t, static: str = "auto", minimum: int = 9, source=None,
     sp = poses_from_intervals(accel, intervals)
     if static == "auto" and distinct_poses(sp.poses) < max(minimum, MIN_ROWS):  # too few to fit on
         # a hand-turned recording without pauses: its calmest rows, the rest of the motion in the noise
-        return LOW_MOTION, [(int(i), int(i) + 1) for i in low_motion_rows(accel, t)]
+        return LOW_MOTION, low_motion_rows(accel, t)
     require_poses(sp, minimum, path=source)
     return mode, intervals
 

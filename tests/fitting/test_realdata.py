@@ -83,7 +83,7 @@ def _scipy_geometric(r):
     from scipy.optimize import least_squares
 
     from bayescal import model as _model
-    from bayescal.fitting.ols import sphere_fit
+    from bayescal.readings.sphere_coverage import sphere_fit
 
     c, radius = sphere_fit(r)
     mu, s = r.mean(axis=0), np.sqrt(np.mean(np.sum((r - r.mean(axis=0)) ** 2, axis=1)))

@@ -141,7 +141,7 @@ def test_the_pair_columns_are_calibrated_together_without_flags(tmp_path, capsys
 
 @pytest.mark.parametrize("text, name, unit", [
     ("MagX", "mx", None), ("mag_x", "mx", None), ("mag.x", "mx", None), ("Mag X", "mx", None), ("magX", "mx", None),
-    ("Bz", "mz", None), ("hy", "mz" if False else "my", None), ("m_x", "mx", None),
+    ("Bz", "mz", None), ("hy", "my", None), ("m_x", "mx", None),
     ("AccX", "ax", None), ("acc_x", "ax", None), ("accel.y", "ay", None), ("a_z", "az", None), ("ax (g)", "ax", "g"),
     ("GyroZ", "gz", None), ("gyr_x", "gx", None), ("gy", "gy", None),
     ("x", "x", None), ("X_gauss", "x", "G"),
