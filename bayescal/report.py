@@ -82,8 +82,7 @@ def summary(cal) -> str:
     if lc and np.isfinite(lc.get("pareto_k", np.nan)):
         esc = lc.get("escalated")
         lines.append(f"  Laplace check: Pareto k {lc['pareto_k']:.2f}"
-                     + (f" > {lc['threshold']:g}: standard errors from a short emcee run ({esc['walkers']} walkers x "
-                        f"{esc['steps']} steps); use --samples N for a full posterior" if esc else
+                     + (f" > {lc['threshold']:g}: {_escalation(esc)}; use --samples N for a full posterior" if esc else
                         f" <= {lc['threshold']:g}: the Laplace standard errors hold"))
     if q.get("likelihood", {}).get("weight", 1.0) < 1:
         lk = q["likelihood"]
@@ -196,3 +195,13 @@ def _numeric(x) -> bool:
 
 def _nan_none(x):
     return [_nan_none(y) for y in x] if isinstance(x, list) else (np.nan if x is None else x)
+
+
+def _escalation(esc: dict) -> str:
+    """What replaced the Laplace standard errors (a bootstrap now; a short emcee run in files before 0.2)."""
+    if esc.get("method") == "parametric bootstrap":
+        if esc.get("used") is False:
+            return (f"only {esc['converged']} of {esc['replicates']} bootstrap refits converged, so the Laplace "
+                    "standard errors stay and may be too small")
+        return f"standard errors widened by a parametric bootstrap ({esc['converged']} refits of simulated sessions)"
+    return f"standard errors from a short emcee run ({esc.get('walkers')} walkers x {esc.get('steps')} steps)"

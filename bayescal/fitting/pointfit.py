@@ -20,8 +20,8 @@
    cost up to 2.8× in field error on real caps (8.2 % against 2.9 % on the ckexplorer z cap).
 5. **Laplace, checked.** The covariance is the inverse Hessian at the mode. Pareto-smoothed
    importance sampling from a multivariate t (5 degrees of freedom) on it gives k̂; above
-   :data:`PARETO_K_MAX` the Laplace intervals are not reported: a short emcee run
-   (:data:`ESCALATE_STEPS` steps) replaces them.
+   :data:`PARETO_K_MAX` the Laplace intervals are not reported as they are: a parametric bootstrap
+   (:mod:`bayescal.fitting.bootstrap`, 100 refits of simulated sessions) widens them.
 6. **Prior share.** Each parameter's share of the posterior precision that comes from the prior;
    above one half the parameter is *held by the prior*, and is named.
 
@@ -33,12 +33,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from dataclasses import field as dc_field
 
 import numpy as np
 
 from bayescal.errors import NotConverged
-from bayescal.fitting import geometric, ols
+from bayescal.fitting import bootstrap, geometric, ols
 from bayescal.linalg import positive_definite_inverse
 from bayescal.model import derived_labels
 from bayescal.posterior import likelihood, problem, summary
@@ -49,7 +48,6 @@ PARETO_K_MAX = 0.7  # PSIS: above this the importance weights (and the Laplace a
 PSIS_DRAWS = 1000
 PSIS_CHUNK = 250  # draws per compiled call
 PSIS_DF = 5.0
-ESCALATE_STEPS = 400
 GRADIENT_TOL = 1e-6  # gᵀ H⁻¹ g at a converged mode (half the squared Newton decrement)
 START_SLOTS = 4  # closed-form starts + the sampler's sphere start, padded to one compiled shape
 PRIOR_HELD = 0.5  # prior share of the precision above which a parameter is "held by the prior"
@@ -60,7 +58,7 @@ class MapFit:
     """What :func:`fit_map` found, in sensor units."""
 
     theta: np.ndarray
-    cov: np.ndarray  # p×p, θ in sensor units (Laplace, or from the escalation draws)
+    cov: np.ndarray  # p×p, θ in sensor units (Laplace, or widened by the bootstrap)
     sigma: float  # field units
     converged: bool
     steps: int
@@ -72,7 +70,6 @@ class MapFit:
     prior: dict
     prior_share: dict
     held: list
-    draws: np.ndarray | None = dc_field(default=None, repr=False)  # θ draws of the escalation run
 
 
 def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0) -> MapFit:
@@ -129,21 +126,23 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
     sigma = float(prob.sigma_of(phi))
     cov = cov_phi[:p, :p] * np.outer(d, d) if converged else np.full((p, p), np.inf)
     cov_phi = cov_phi if converged else None
-    pareto_k, escalated, draws = float("nan"), None, None
+    pareto_k, escalated = float("nan"), None
     if converged:
         pareto_k = laplace_pareto_k(prob, phi_cov, cov_phi, seed)
         if not pareto_k <= PARETO_K_MAX:
-            run = prob.run_emcee(phi_cov, ESCALATE_STEPS, None, seed, False)
-            draws = prob.theta_of(run.phis.reshape(-1, p + 1))
-            cov = np.cov(draws, rowvar=False)
-            escalated = {"sampler": "emcee", "steps": run.steps, "walkers": run.walkers,
-                         "draws": int(len(draws)), "autocorr_time": float(np.max(run.tau))}
+            th_b, ok = bootstrap.replicates(phi[:p], float(np.exp(phi[p])), a["r"], mask, a["shift"], a["diag"],
+                                            prior_arr, gauge, seed=seed)
+            escalated = {"method": "parametric bootstrap", "replicates": bootstrap.REPLICATES, "converged": ok}
+            if ok >= bootstrap.MIN_OK * bootstrap.REPLICATES:
+                cov = bootstrap.widened(cov, prob.theta_of(th_b))
+            else:
+                escalated["used"] = False  # too few refits converged: the Laplace covariance stays, flagged
     share = summary.prior_share(prob, phi) if converged else {}
     held = [label for key, idx, label in derived_labels(gauge) if share and share[key][idx] > PRIOR_HELD]
     return MapFit(theta=theta, cov=cov, sigma=sigma, converged=converged, steps=steps, start=start, starts=tried,
                   checks=checks, pareto_k=pareto_k, escalated=escalated, prior=pr.to_json(),
                   prior_share={k: np.asarray(v) for k, v in share.items() if k in ("offset", "scale", "misalignment")},
-                  held=held, draws=draws)
+                  held=held)
 
 
 def checked_laplace(prob, phi):

@@ -14,7 +14,6 @@ from bayescal.fitting.pointfit import PARETO_K_MAX, fit_map
 from bayescal.fitting.verdict import STILL_MAX, ellipsoid_structure
 from bayescal.geomag import references
 from bayescal.posterior.sample import sample
-from bayescal.posterior.summary import derived_batch
 from bayescal.readings.clean import FIT_MAX_ROWS, clean
 from bayescal.readings.motioncal_metrics import metrics
 from bayescal.readings.static import (
@@ -165,11 +164,7 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
     m = fit_map(r, field, gauge, sensor, prior=prior, seed=seed)
     theta = m.theta
     values = {k: np.asarray(v) for k, v in _model.derived(theta, gauge, np).items()}
-    if m.draws is not None:  # the Laplace approximation failed its check: sds from the short emcee run
-        dd = derived_batch(m.draws, gauge)
-        unc = {k: np.std(dd[k], axis=0) for k in ("offset", "scale", "misalignment", "matrix")}
-    else:
-        unc = derived_uncertainty(theta, m.cov, gauge)
+    unc = derived_uncertainty(theta, m.cov, gauge)
     undetermined = quality.undetermined(values, unc, gauge)
     calibrated = _model.apply(r, values["offset"], values["matrix"])
     q = quality.report(r, calibrated, field)
@@ -188,11 +183,11 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
         field_unit=FIELD_UNITS.get(sensor, ""), **values,
     )
     cal.objective = {"residual": "geometric", "estimate": "posterior mode (MAP)", "prior": m.prior}
-    add_verdict(cal, r, dip_deg=dip_deg, draws=m.draws)
+    add_verdict(cal, r, dip_deg=dip_deg)
     return cal
 
 
-def add_verdict(cal: Calibration, r, dip_deg: float | None = None, draws=None) -> None:
+def add_verdict(cal: Calibration, r, dip_deg: float | None = None) -> None:
     """Fill ``quality`` with the predicted field error, the heading bound (magnetometer), MotionCal's
     metrics, the sample-to-sample noise and the verdict with its reasons (:mod:`bayescal.fitting.verdict`)."""
 
@@ -201,6 +196,7 @@ def add_verdict(cal: Calibration, r, dip_deg: float | None = None, draws=None) -
     theta = np.asarray(cal.theta, dtype=float)
     cov = np.asarray(cal.cov, dtype=float) if cal.cov is not None else None
     held = list(q.get("held_by_prior", []))
+    draws = None
     if post:
         draws = _theta_draws(cal)
         held = list(dict.fromkeys(held + list(post.get("from_prior", []))))
@@ -226,7 +222,8 @@ def add_verdict(cal: Calibration, r, dip_deg: float | None = None, draws=None) -
     sigma = float(post["sigma"]["mean"]) if post else cal.sigma  # sampled (perhaps Student-t): its noise scale
     v, reasons = _verdict.judge(converged=cal.converged, sigma_fraction=sigma / cal.field,
                                 noise_fraction=noise_fraction, field_error=fe, held=held,
-                                undetermined=list(cal.undetermined), coverage=q.get("coverage"), heading_deg=heading)
+                                undetermined=list(cal.undetermined), coverage=q.get("coverage"), heading_deg=heading,
+                                laplace=None if post else q.get("laplace_check"))
     q["verdict"], q["reasons"] = v, reasons
 
 

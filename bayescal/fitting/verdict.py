@@ -16,7 +16,9 @@ Each reason names the check, its number and its threshold. The rules (docs/verdi
 
 ``limited``: a parameter held by the prior (prior share above ½) or undetermined (sd above 5 % of
 the field or scale), coverage below :data:`COVERAGE_MIN`, a predicted field error above
-:data:`FIELD_ERROR_LIMITED`, or a heading bound above :data:`HEADING_MAX_DEG`.
+:data:`FIELD_ERROR_LIMITED`, a heading bound above :data:`HEADING_MAX_DEG`, or Laplace intervals that
+failed their PSIS check where the bootstrap that should replace them could not be run
+(:mod:`bayescal.fitting.bootstrap`).
 
 ``good`` otherwise.
 """
@@ -34,7 +36,7 @@ RESIDUAL_MAX = 0.05  # σ as a fraction of the field
 MOTION_RATIO = 3.0  # σ over the sample-to-sample noise (time-ordered readings only)
 TIME_ORDERED = 0.3  # consecutive readings closer than this fraction of the cloud's spread: time-ordered
 STILL_MAX = 0.40  # ellipsoid_structure above this: no ellipsoid in the readings (noise around a point: 0.37 to 1.4)
-FIELD_ERROR_REDO = 25.0  # percent of the field, RMS over the sphere
+FIELD_ERROR_REDO = 50.0  # percent of the field, RMS over the sphere (25 refused a usable real cap: docs/verdict.md)
 FIELD_ERROR_LIMITED = 2.0
 COVERAGE_MIN = 0.60
 HEADING_MAX_DEG = 2.0
@@ -118,7 +120,8 @@ def predicted_field_error(theta, cov, gauge: str, field: float = 1.0, draws=None
 
 
 def judge(*, converged: bool, sigma_fraction: float, noise_fraction: float | None, field_error: float,
-          held: list, undetermined: list, coverage: float | None, heading_deg: float | None = None) -> tuple[str, list]:
+          held: list, undetermined: list, coverage: float | None, heading_deg: float | None = None,
+          laplace: dict | None = None) -> tuple[str, list]:
     """``(verdict, reasons)`` from the checks' numbers (module docstring)."""
     redo, limited = [], []
     if not converged:
@@ -146,6 +149,11 @@ def judge(*, converged: bool, sigma_fraction: float, noise_fraction: float | Non
                        "(in directions the readings did not cover)")
     if heading_deg is not None and not heading_deg <= HEADING_MAX_DEG:
         limited.append(f"heading bound {heading_deg:.2f} deg > {HEADING_MAX_DEG:g} deg")
+    esc = (laplace or {}).get("escalated") or {}
+    if esc.get("used") is False:
+        limited.append(f"Laplace check: Pareto k {laplace['pareto_k']:.2f} > {laplace['threshold']:g} and only "
+                       f"{esc['converged']} of {esc['replicates']} bootstrap refits converged: the standard errors "
+                       "may be too small; run --samples N")
     if redo:
         return "redo", redo + limited
     return ("limited", limited) if limited else ("good", [])

@@ -184,8 +184,15 @@ def test_verdict_rules_each():
     assert v == "redo" and "residual 8.00 % of the field > 5 %" in reasons[0]
     v, reasons = judge(**{**ok, "noise_fraction": 0.002})
     assert v == "redo" and "5.0x the sample-to-sample noise" in reasons[0]
-    v, reasons = judge(**{**ok, "field_error": 40.0})
-    assert v == "redo" and "field error 40.00 % > 25 %" in reasons[0]
+    v, reasons = judge(**{**ok, "field_error": 60.0})
+    assert v == "redo" and "field error 60.00 % > 50 %" in reasons[0]
+    assert judge(**{**ok, "field_error": 40.0})[0] == "limited"
+    failed = {"pareto_k": 0.9, "threshold": 0.7,
+              "escalated": {"method": "parametric bootstrap", "replicates": 100, "converged": 41, "used": False}}
+    v, reasons = judge(**{**ok, "laplace": failed})
+    assert v == "limited" and reasons == ["Laplace check: Pareto k 0.90 > 0.7 and only 41 of 100 bootstrap refits "
+                                          "converged: the standard errors may be too small; run --samples N"]
+    assert judge(**{**ok, "laplace": {**failed, "escalated": {**failed["escalated"], "used": True}}})[0] == "good"
     v, reasons = judge(**{**ok, "held": ["z-offset"], "coverage": 0.31})
     assert v == "limited" and reasons == ["z-offset held by the prior (prior share > 50 %)", "coverage 31 % < 60 %"]
     assert judge(**{**ok, "heading_deg": 3.0})[0] == "limited"
