@@ -9,14 +9,20 @@ modules that need it only on first use.
 
 from __future__ import annotations
 
+import hashlib
 import os
+from functools import partial
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-__all__ = ["jax", "jnp", "enable_compilation_cache", "cache_folder"]
+__all__ = ["jax", "jnp", "enable_compilation_cache", "cache_folder", "traced_once"]
+
+_EXPORTS: dict = {"folder": None}  # where traced functions are kept (set with the compilation cache)
 
 
 def cache_folder() -> str:
@@ -34,5 +40,79 @@ def enable_compilation_cache() -> None:
     except OSError:
         return
     jax.config.update("jax_compilation_cache_dir", folder)
+    _EXPORTS["folder"] = Path(folder) / "traced"
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def traced_once(fn, name: str):
+    """``fn`` (jitted; static arguments by keyword) traced once per machine, not once per process.
+
+    With the persistent cache on (:func:`enable_compilation_cache`, as the CLI does), the first call
+    for each set of argument shapes and static values saves the traced, lowered program
+    (``jax.export``) under the cache folder; later processes load it and skip tracing, which costs
+    more than computing on a file of 10⁴ readings. The key holds the shapes and dtypes, the static
+    values, jax's version and a hash of bayescal's own source, so an edit or an upgrade traces again.
+    Without the cache, or for a call under another transformation, ``fn`` runs as it is.
+    """
+    memo: dict = {}
+
+    def call(*args, **static):
+        folder = _EXPORTS["folder"]
+        leaves, tree = jax.tree_util.tree_flatten(args)
+        if folder is None or any(isinstance(x, jax.core.Tracer) for x in leaves):
+            return fn(*args, **static)
+        key = (name, tuple(sorted(static.items())), str(tree),
+               tuple((np.shape(x), _dtype(x)) for x in leaves))
+        if key not in memo:
+            memo[key] = _exported(fn, static, args, folder, name, key)
+        exported = memo[key]
+        return fn(*args, **static) if exported is None else exported.call(*args)
+
+    return call
+
+
+def _dtype(x) -> str:
+    d = getattr(x, "dtype", None)
+    return np.dtype(d).str if d is not None else np.result_type(x).str
+
+
+def _exported(fn, static, args, folder, name, key):
+    """The saved program for ``key``, loaded or made and saved; None where jax cannot export it."""
+    digest = hashlib.sha256(repr((key, jax.__version__, _source_hash())).encode()).hexdigest()[:24]
+    path = folder / f"{name}-{digest}.jaxexport"
+    try:
+        return jax.export.deserialize(bytearray(path.read_bytes()))
+    except FileNotFoundError:
+        pass
+    except Exception:  # noqa: BLE001 - a damaged or foreign file: made again below
+        pass
+    try:
+        exported = jax.export.export(jax.jit(partial(fn, **static)))(*args)
+        blob = exported.serialize()
+    except Exception:  # noqa: BLE001 - e.g. serialisation support missing: trace as usual
+        return None
+    _save(path, blob)
+    return exported
+
+
+def _save(path: Path, blob) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_bytes(bytes(blob))
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a folder that cannot be written: traced again next time, not wrong
+
+
+_SOURCE: dict = {}
+
+
+def _source_hash() -> str:
+    if "hash" not in _SOURCE:
+        h = hashlib.sha256()
+        for f in sorted(Path(__file__).resolve().parent.rglob("*.py")):
+            h.update(f.read_bytes())
+        _SOURCE["hash"] = h.hexdigest()
+    return _SOURCE["hash"]

@@ -40,16 +40,19 @@ from bayescal.errors import NotConverged
 from bayescal.fitting import bootstrap, geometric, ols
 from bayescal.linalg import positive_definite_inverse
 from bayescal.model import derived_labels
-from bayescal.posterior import likelihood, problem, summary
+from bayescal.posterior import likelihood, problem, psis, summary
 from bayescal.posterior import priors as _priors
-from bayescal.runtime import jnp
+from bayescal.runtime import jnp, traced_once
 
+_solve_map = traced_once(geometric.solve_map, "solve_map")
 PARETO_K_MAX = 0.7  # PSIS: above this the importance weights (and the Laplace approximation) are not reliable
 PSIS_DRAWS = 1000
 PSIS_CHUNK = 250  # draws per compiled call
 PSIS_DF = 5.0
 GRADIENT_TOL = 1e-6  # gᵀ H⁻¹ g at a converged mode (half the squared Newton decrement)
 START_SLOTS = 4  # closed-form starts + the sampler's sphere start, padded to one compiled shape
+START_ROWS = 16384  # above this many readings the starts race on an evenly spaced subsample of this size
+PSIS_ROWS = 16384  # likewise the PSIS check, when the subsample passes it (see laplace_check)
 PRIOR_HELD = 0.5  # prior share of the precision above which a parameter is "held by the prior"
 
 
@@ -66,6 +69,7 @@ class MapFit:
     starts: dict
     checks: dict
     pareto_k: float
+    pareto_rows: int  # the readings the PSIS check ran on
     escalated: dict | None
     prior: dict
     prior_share: dict
@@ -79,38 +83,25 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
     prob = problem.Problem.build(r, field, gauge, pr, "gaussian")
     norm, a = prob.norm, prob.args
     prior_arr = geometric.prior_arrays(_priors.params(pr))
-    rn, mask = a["r"], a["mask"]
-    tried, candidates = {}, []
-    for name, theta0 in ols.closed_form_starts(r, field, gauge):
-        th_n = jnp.asarray(norm.to_normalised(theta0, gauge))
-        steps = 0
-        ok = False
-        for _ in range(2):  # σ of the start, then σ of the solution
-            d = np.asarray(likelihood.distances(th_n, rn, gauge, jnp) * mask)
-            sigma = float(np.sqrt(np.sum(d * d) / max(prob.n, 1)))
-            if not math.isfinite(sigma) or sigma <= 0:
-                break
-            th_n, ok, k, _ = geometric.solve_map(th_n, rn, mask, a["shift"], a["diag"], prior_arr, sigma, gauge)
-            steps += int(k)
-        th = np.asarray(th_n)
-        if not np.all(np.isfinite(th)):
-            tried[name] = {"converged": False, "cost": None, "steps": steps}
-            continue
-        d = np.asarray(likelihood.distances(jnp.asarray(th), rn, gauge, jnp) * mask)
-        sigma_n = max(float(np.sqrt(np.sum(d * d) / prob.n)), 1e-12)
-        candidates.append((np.concatenate([th, [math.log(sigma_n)]]), name, steps, bool(ok)))  # (θ', log σ')
+    sub = evenly_spaced(len(r), START_ROWS)
+    if sub is None:
+        candidates, tried = _solved_starts(prob, prior_arr)
+    else:  # the starts race on a subsample; the winner alone is solved on every row
+        prob_s = problem.Problem.build(r[sub], field, gauge, pr, "gaussian")
+        cands, tried = _solved_starts(prob_s, prior_arr)
+        if not cands:
+            raise NotConverged("no start could be computed from the readings; check the columns and units")
+        phi_s, name, steps, _ = cands[_best(prob_s, cands, tried)]
+        th_n, ok, k = _lm_rounds(prob, jnp.asarray(prob.to_phi(prob_s.theta_of(phi_s), prob_s.sigma_of(phi_s))[:prob.p]),
+                                 prior_arr, rounds=1)
+        candidates = [(_with_sigma(prob, th_n), name, steps + k, ok)] if np.all(np.isfinite(th_n)) else []
     candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
     if not candidates:
         raise NotConverged("no start could be computed from the readings; check the columns and units")
-    # the log posterior of every candidate in one compiled call (mean 0, identity: z is phi itself)
-    z = np.stack([c[0] for c in candidates] + [candidates[0][0]] * (START_SLOTS - len(candidates)))[:START_SLOTS]
-    lp = prob.log_post_whitened(z, np.zeros(z.shape[1]), np.eye(z.shape[1]))[:len(candidates)]
-    for (_, name, steps, ok), value in zip(candidates, lp):
-        if name not in tried:
-            tried[name] = {"converged": ok, "cost": float(-value) if math.isfinite(value) else None, "steps": steps}
-    if not np.any(np.isfinite(lp)):
+    best = _best(prob, candidates, tried)
+    if best is None:
         raise NotConverged("the posterior has no finite value at any start; check the columns and units")
-    phi, start, steps, _ = candidates[int(np.argmax(np.where(np.isfinite(lp), lp, -np.inf)))]
+    phi, start, steps, _ = candidates[best]
     phi = prob.find_mode([phi])
     cov_phi = checked_laplace(prob, phi)  # the i.i.d. mode: the estimate
     checks = prob.check_dependence(phi)  # (changes the likelihood when a check applies)
@@ -126,11 +117,11 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
     sigma = float(prob.sigma_of(phi))
     cov = cov_phi[:p, :p] * np.outer(d, d) if converged else np.full((p, p), np.inf)
     cov_phi = cov_phi if converged else None
-    pareto_k, escalated = float("nan"), None
+    pareto_k, pareto_rows, escalated = float("nan"), prob.n, None
     if converged:
-        pareto_k = laplace_pareto_k(prob, phi_cov, cov_phi, seed)
+        pareto_k, pareto_rows = laplace_check(prob, phi_cov, cov_phi, seed, bool(checks.get("applied")))
         if not pareto_k <= PARETO_K_MAX:
-            th_b, ok = bootstrap.replicates(phi[:p], float(np.exp(phi[p])), a["r"], mask, a["shift"], a["diag"],
+            th_b, ok = bootstrap.replicates(phi[:p], float(np.exp(phi[p])), a["r"], a["mask"], a["shift"], a["diag"],
                                             prior_arr, gauge, seed=seed)
             escalated = {"method": "parametric bootstrap", "replicates": bootstrap.REPLICATES, "converged": ok}
             if ok >= bootstrap.MIN_OK * bootstrap.REPLICATES:
@@ -140,9 +131,63 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
     share = summary.prior_share(prob, phi) if converged else {}
     held = [label for key, idx, label in derived_labels(gauge) if share and share[key][idx] > PRIOR_HELD]
     return MapFit(theta=theta, cov=cov, sigma=sigma, converged=converged, steps=steps, start=start, starts=tried,
-                  checks=checks, pareto_k=pareto_k, escalated=escalated, prior=pr.to_json(),
+                  checks=checks, pareto_k=pareto_k, pareto_rows=pareto_rows, escalated=escalated, prior=pr.to_json(),
                   prior_share={k: np.asarray(v) for k, v in share.items() if k in ("offset", "scale", "misalignment")},
                   held=held)
+
+
+def evenly_spaced(n: int, rows: int):
+    """Indices of ``rows`` evenly spaced readings of ``n`` (None when ``n <= rows``: use them all)."""
+    return None if n <= rows else np.linspace(0, n - 1, rows).round().astype(int)
+
+
+def _lm_rounds(prob, th_n, prior_arr, rounds: int = 2):
+    """Levenberg–Marquardt on the MAP at fixed σ: σ of the start, then (``rounds=2``) σ of that solution.
+    Returns ``(θ', converged, steps)``."""
+    a = prob.args
+    steps, ok = 0, False
+    for _ in range(rounds):
+        d = likelihood.distances(np.asarray(th_n), prob.rn, prob.gauge, np)
+        sigma = float(np.sqrt(np.sum(d * d) / max(prob.n, 1)))
+        if not math.isfinite(sigma) or sigma <= 0:
+            break
+        th_n, ok, k, _ = _solve_map(jnp.asarray(th_n), a["r"], a["mask"], a["shift"], a["diag"], prior_arr,
+                                    jnp.asarray(sigma), gauge=prob.gauge)
+        steps += int(k)
+    return np.asarray(th_n), bool(ok), steps
+
+
+def _with_sigma(prob, th):
+    """``(θ', log σ')`` with σ' the RMS geometric distance at ``θ'``."""
+    d = likelihood.distances(np.asarray(th), prob.rn, prob.gauge, np)
+    return np.concatenate([th, [math.log(max(float(np.sqrt(np.sum(d * d) / prob.n)), 1e-12))]])
+
+
+def _solved_starts(prob, prior_arr):
+    """Each closed-form start solved by :func:`_lm_rounds` on ``prob``: ``(candidates, tried)``."""
+    tried, candidates = {}, []
+    for name, theta0 in ols.closed_form_starts(prob.r, prob.field, prob.gauge):
+        th, ok, steps = _lm_rounds(prob, jnp.asarray(prob.norm.to_normalised(theta0, prob.gauge)), prior_arr)
+        if not np.all(np.isfinite(th)):
+            tried[name] = {"converged": False, "cost": None, "steps": steps}
+            continue
+        candidates.append((_with_sigma(prob, th), name, steps, ok))  # (θ', log σ')
+    return candidates, tried
+
+
+def _best(prob, candidates, tried=None):
+    """Index of the candidate with the highest log posterior (one compiled call for all), None if none is
+    finite; records each one's cost in ``tried``."""
+    z = np.stack([c[0] for c in candidates] + [candidates[0][0]] * (START_SLOTS - len(candidates)))[:START_SLOTS]
+    lp = prob.log_post_whitened(z, np.zeros(z.shape[1]), np.eye(z.shape[1]))[:len(candidates)]
+    if tried is not None:
+        for (_, name, steps, ok), value in zip(candidates, lp):
+            if name not in tried:
+                tried[name] = {"converged": ok, "cost": float(-value) if math.isfinite(value) else None,
+                               "steps": steps}
+    if not np.any(np.isfinite(lp)):
+        return None
+    return int(np.argmax(np.where(np.isfinite(lp), lp, -np.inf)))
 
 
 def checked_laplace(prob, phi):
@@ -156,6 +201,26 @@ def checked_laplace(prob, phi):
     return cov if cov is not None and float(g @ cov @ g) < GRADIENT_TOL else None
 
 
+def laplace_check(prob, phi, cov_phi, seed: int, applied: bool) -> tuple[float, int]:
+    """``(k̂, rows)``: :func:`laplace_pareto_k` on :data:`PSIS_ROWS` evenly spaced readings when there are
+    more and no real-data check changed the likelihood (the subsample's own mode and Laplace
+    approximation), else, or when the subsample fails, on every reading.
+
+    The posterior of more readings of the same coverage is closer to Gaussian (Bernstein–von Mises),
+    so a subsample that passes speaks for the whole; one that fails is checked again on the whole.
+    """
+    sub = evenly_spaced(prob.n, PSIS_ROWS)
+    if sub is not None and not applied:
+        prob_s = problem.Problem.build(prob.r[sub], prob.field, prob.gauge, prob.prior, prob.kind)
+        phi_s = prob_s.find_mode([prob_s.to_phi(prob.theta_of(phi), float(prob.sigma_of(phi)))])
+        cov_s = checked_laplace(prob_s, phi_s)
+        if cov_s is not None:
+            k = laplace_pareto_k(prob_s, phi_s, cov_s, seed)
+            if k <= PARETO_K_MAX:
+                return k, len(sub)
+    return laplace_pareto_k(prob, phi, cov_phi, seed), prob.n
+
+
 def laplace_pareto_k(prob, phi, cov_phi, seed: int = 0) -> float:
     """k̂ of Pareto-smoothed importance sampling from a multivariate t on the Laplace approximation.
 
@@ -163,8 +228,6 @@ def laplace_pareto_k(prob, phi, cov_phi, seed: int = 0) -> float:
     importance sampling from it) to be trusted; above, it is not (Vehtari et al., "Pareto smoothed
     importance sampling", 2024).
     """
-    from arviz_stats.base import array_stats
-
     ndim = len(phi)
     rng = np.random.default_rng(seed + 7)
     chol = np.linalg.cholesky(0.5 * (cov_phi + cov_phi.T))
@@ -176,5 +239,4 @@ def laplace_pareto_k(prob, phi, cov_phi, seed: int = 0) -> float:
     if not finite.any():
         return float("inf")
     log_ratio = np.where(finite, log_ratio, np.min(log_ratio[finite]) - 700.0) - np.max(log_ratio[finite])
-    _, k = array_stats.psislw(-log_ratio)  # arviz-stats takes the negated log ratios (LOO's log-likelihood)
-    return float(k)
+    return psis.pareto_k(log_ratio)

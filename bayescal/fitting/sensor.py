@@ -14,6 +14,7 @@ from bayescal.fitting.pointfit import PARETO_K_MAX, fit_map
 from bayescal.fitting.verdict import STILL_MAX, ellipsoid_structure
 from bayescal.geomag import references
 from bayescal.posterior.sample import sample
+from bayescal.posterior.summary import derived_jacobian
 from bayescal.readings.clean import FIT_MAX_ROWS, clean
 from bayescal.readings.motioncal_metrics import metrics
 from bayescal.readings.static import (
@@ -24,7 +25,7 @@ from bayescal.readings.static import (
     pose_means,
     select_static,
 )
-from bayescal.runtime import jax, jnp
+from bayescal.runtime import jnp
 from bayescal.vocabulary import DEFAULT_MODEL, FIELD_UNITS, INT16_RAILS, SENSORS, STATIC_MODES
 
 RESIDUALS = ("geometric", "radial")
@@ -171,7 +172,8 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
     q["starts"] = m.starts
     q["start"] = m.start
     q.update(cleaning or {})
-    q["laplace_check"] = {"pareto_k": m.pareto_k, "threshold": PARETO_K_MAX, "escalated": m.escalated}
+    q["laplace_check"] = {"pareto_k": m.pareto_k, "threshold": PARETO_K_MAX, "escalated": m.escalated,
+                          "rows": m.pareto_rows}
     q["prior_share"] = m.prior_share
     q["held_by_prior"] = m.held
     q["likelihood"] = {"weight": float(m.checks.get("weight", 1.0)), "n_eff": float(m.checks.get("weight", 1.0) * len(r)),
@@ -291,7 +293,7 @@ def derived_uncertainty(theta, cov, gauge: str) -> dict:
     infinite variance get inf.
     """
 
-    g = np.asarray(jax.jacfwd(lambda t: _model.derived_flat(t, gauge, jnp))(jnp.asarray(theta)))
+    g = np.asarray(derived_jacobian(jnp.asarray(theta, dtype=float), gauge))
     return uncertainty_from_jacobian(g, cov, gauge)
 
 

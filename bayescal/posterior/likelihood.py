@@ -32,7 +32,7 @@ from jax.scipy.special import gammaln
 
 from bayescal import model as _model
 from bayescal.posterior import priors as _priors
-from bayescal.runtime import jax, jnp
+from bayescal.runtime import jax, jnp, traced_once
 
 
 def log_posterior(phi, a, gauge: str, kind: str):
@@ -132,8 +132,12 @@ def density_functions(log_post):
 
     @partial(jax.jit, static_argnames=("settings",))
     def value_grad_hess(phi, a, settings):
-        f = lambda ph: -log_post(ph, a, *settings)  # noqa: E731
-        return f(phi), jax.grad(f)(phi), jax.hessian(f)(phi)
+        def grad_with_value(ph):
+            v, g = jax.value_and_grad(lambda q: -log_post(q, a, *settings))(ph)
+            return g, (v, g)
+
+        h, (v, g) = jax.jacfwd(grad_with_value, has_aux=True)(phi)  # one trace of the density, not three
+        return v, g, h
 
     return batch, value_grad_hess
 
@@ -174,8 +178,8 @@ def _build():
     def prior_hess(th_n, shift, diag, prior, gauge):
         return -jax.hessian(lambda t: _priors.log_density(shift + diag * t, gauge, prior))(th_n)
 
-    return {"batch": batch, "vgh": value_grad_hess, "pointwise": pointwise, "scores": scores,
-            "prior_hess": prior_hess}
+    return {"batch": traced_once(batch, "batch"), "vgh": traced_once(value_grad_hess, "vgh"), "pointwise": pointwise,
+            "scores": scores, "prior_hess": traced_once(prior_hess, "prior_hess")}
 
 
 compiled = FunctionCache(_build)  # compiled(name): the single-sensor functions of _build

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from dataclasses import field as dc_field
+from functools import cached_property
 
 import numpy as np
 
@@ -48,6 +49,7 @@ class Problem:
     n: int
     p: int
     checks: dict = dc_field(default_factory=dict)
+    _last: tuple | None = dc_field(default=None, repr=False)
 
     @classmethod
     def build(cls, readings, field, gauge, prior, kind, w=1.0, basis=None, s2d=0.0):
@@ -81,6 +83,11 @@ class Problem:
         self.args["phi_v"] = jnp.asarray(np.concatenate([basis @ v, np.zeros((size - self.n, basis.shape[1]))]))  # Φ V: columns orthogonal, squared norms g
         self.args["g_eig"] = jnp.asarray(np.clip(g, 0, None))
         self.args["s2d"] = jnp.asarray(float(s2d))
+
+    @cached_property
+    def rn(self) -> np.ndarray:
+        """The normalised readings (n × 3, numpy, unpadded)."""
+        return self.norm.readings(self.r)
 
     # -- coordinates ---------------------------------------------------------
     def to_phi(self, theta, sigma):
@@ -128,12 +135,17 @@ class Problem:
     def log_post_whitened(self, z, mean, chol) -> np.ndarray:
         """The log posterior at ``phi = mean + chol z`` for each row of ``z`` (one compiled call per shape)."""
         return np.asarray(compiled("batch")(jnp.asarray(z), jnp.asarray(mean), jnp.asarray(chol), self.args,
-                                            (self.gauge, self.kind)))
+                                            settings=(self.gauge, self.kind)))
 
     def neg_log_post(self, phi):
-        """``(−log p, gradient, Hessian)`` at ``phi``."""
-        f, g, h = compiled("vgh")(phi, self.args, (self.gauge, self.kind))
-        return float(f), np.asarray(g), np.asarray(h)
+        """``(−log p, gradient, Hessian)`` at ``phi``; the last point is remembered (the mode's Hessian
+        serves the Laplace covariance, the prior share and the checks)."""
+        key = (np.asarray(phi, dtype=float).tobytes(), float(self.args["w"]), float(self.args["s2d"]),
+               id(self.args["phi_v"]))
+        if self._last is None or self._last[0] != key:
+            f, g, h = compiled("vgh")(jnp.asarray(phi, dtype=float), self.args, settings=(self.gauge, self.kind))
+            self._last = (key, (float(f), np.asarray(g), np.asarray(h)))
+        return self._last[1]
 
     def find_mode(self, starts, max_iter: int = 200):
         """Damped Newton on the log posterior from each start; the best mode."""
@@ -156,7 +168,7 @@ class Problem:
         """Discrepancy and time-correlation checks at the i.i.d. mode; updates the likelihood settings."""
         th_n, log_s = phi[:self.p], phi[self.p]
         theta = self.theta_of(phi)
-        e = np.asarray(distances(th_n, self.norm.readings(self.r), self.gauge, np))
+        e = np.asarray(distances(np.asarray(th_n), self.rn, self.gauge, np))
         out = {"applied": False, "discrepancy_sd": 0.0, "weight": 1.0}
         basis, s2d = None, 0.0
         if self.kind == "gaussian":
@@ -183,7 +195,7 @@ class Problem:
         if pval < ALPHA:
             g = np.asarray(compiled("scores")(jnp.asarray(th_n), jnp.asarray(log_s), self.args, self.gauge, self.kind))
             a = self.args
-            h_pri = np.asarray(compiled("prior_hess")(jnp.asarray(th_n), a["shift"], a["diag"], a["prior"], self.gauge))
+            h_pri = np.asarray(compiled("prior_hess")(jnp.asarray(th_n), a["shift"], a["diag"], a["prior"], gauge=self.gauge))
             h_lik = self.neg_log_post(phi)[2][:self.p, :self.p] - h_pri  # the weight is still 1 here
             ratio = batch_means_ratio(g[:self.n], h_lik, h_pri, BLOCKS)
             out["variance_ratio"] = ratio.tolist()
@@ -203,7 +215,7 @@ class Problem:
         args, settings = self.args, (self.gauge, self.kind)
 
         def log_prob_half(z, mean_j, chol_j):
-            return batch(z, mean_j, chol_j, args, settings)
+            return batch(z, mean_j, chol_j, args, settings=settings)
 
         return run_ensemble(log_prob_half, phi, self.laplace(phi), steps, walkers, seed, progress)
 

@@ -175,6 +175,16 @@ def _t_independence_proposal(coords, random):
     return z, logq(coords) - logq(z)
 
 
+DECREMENT_TOL = 1e-12  # gᵀH⁻¹g at which Newton stops: within 1e-6 posterior sd of the mode
+
+
+def _decrement(g, h) -> float:
+    try:
+        return float(g @ np.linalg.solve(h, g)) if np.all(np.isfinite(h)) else np.inf
+    except np.linalg.LinAlgError:
+        return np.inf
+
+
 def newton(fun, phi, max_iter):
     """Damped Newton (Levenberg-style, on the diagonal of the Hessian) minimising ``fun`` from ``phi``.
 
@@ -186,6 +196,8 @@ def newton(fun, phi, max_iter):
         return phi, np.inf
     lam = 1e-3
     for _ in range(max_iter):
+        if 0 <= _decrement(g, h) < DECREMENT_TOL:  # converged (a saddle gives a negative decrement)
+            break
         d = np.abs(np.diag(h)) + 1e-12
         try:
             step = -np.linalg.solve(h + lam * np.diag(d), g)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from functools import partial
 
 import numpy as np
 
@@ -165,6 +166,13 @@ def prior_sd(prior, gauge) -> dict:
     return {k: np.std(v, axis=0) for k, v in prior_derived(draws, gauge).items()}
 
 
+@partial(jax.jit, static_argnames=("gauge",))
+def derived_jacobian(theta, gauge: str):
+    """``∂ derived_flat / ∂ theta`` (24 × p) at ``theta``: jitted once per gauge and process (tracing jax's
+    ``jacfwd`` eagerly compiled some twenty small programs on every call, more than a point fit costs)."""
+    return jax.jacfwd(lambda t: _model.derived_flat(t, gauge, jnp))(theta)
+
+
 def prior_share(prob, phi) -> dict:
     """Per derived entry, the fraction of the posterior precision that comes from the prior (Laplace at ``phi``).
 
@@ -175,12 +183,11 @@ def prior_share(prob, phi) -> dict:
     th_n = np.asarray(phi[:p])
     a = prob.args
     h_post = prob.neg_log_post(phi)[2]
-    h_pri = np.asarray(compiled("prior_hess")(jnp.asarray(th_n), a["shift"], a["diag"], a["prior"], prob.gauge))
+    h_pri = np.asarray(compiled("prior_hess")(jnp.asarray(th_n), a["shift"], a["diag"], a["prior"], gauge=prob.gauge))
     h_post_t = h_post[:p, :p] - np.outer(h_post[:p, p], h_post[p, :p]) / h_post[p, p]  # σ profiled out
     h_lik_t = h_post_t - h_pri
     shift, diag = np.asarray(a["shift"]), np.asarray(a["diag"])
-    g = np.asarray(jax.jacfwd(lambda t: _model.derived_flat(jnp.asarray(shift) + jnp.asarray(diag) * t,
-                                                            prob.gauge, jnp))(jnp.asarray(th_n)))
+    g = np.asarray(derived_jacobian(jnp.asarray(shift + diag * th_n), prob.gauge)) * diag[None, :]
     var_post = np.einsum("ja,ab,jb->j", g, pinv_psd(h_post_t), g)
     w, v = np.linalg.eigh(0.5 * (h_lik_t + h_lik_t.T))
     tiny = max(float(np.max(np.abs(w))), 1e-300) * 1e-10
