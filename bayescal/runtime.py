@@ -65,9 +65,10 @@ def traced_once(fn, name: str):
         key = (name, tuple(sorted(static.items())), str(tree),
                tuple((np.shape(x), _dtype(x)) for x in leaves))
         if key not in memo:
-            memo[key] = _exported(fn, static, args, folder, name, key)
-        exported = memo[key]
-        return fn(*args, **static) if exported is None else exported.call(*args)
+            exported = _exported(fn, static, args, folder, name, key)
+            memo[key] = None if exported is None else jax.jit(exported.call)  # jit: the fast dispatch per call
+        run = memo[key]
+        return fn(*args, **static) if run is None else run(*args)
 
     return call
 

@@ -26,3 +26,5 @@ RAW_SCALE = {k: 1 / v for k, v in RAW_COUNTS.items()}  # units per count
 MIN_ROWS = 10  # fewer readings cannot pin down a calibration
 MAX_ABS = 1e12  # no sensor reads more: a larger value is a wrong column or a corrupt row
 INT16_RAILS = (-32768.0, -32767.0, 32767.0)  # a 16-bit sensor's saturated values
+
+ESS_DEFAULT = 400.0  # effective samples of every parameter at which --samples N stops (at most N steps)

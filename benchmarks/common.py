@@ -64,6 +64,10 @@ class Config:
     batch_scipy_sensors: int = 1000  # scipy loop measured on this many and scaled
     cli_rows: int = 10_000
     cli_repeats: int = 5
+    goal_rows: int = 100_000  # issue 16: bayescal.fit against one scipy solve
+    goal_fleet: tuple = (1000, 500)  # issue 16: fit_many sessions × rows against a scipy loop
+    goal_samples: int = 2000  # issue 16: bayescal fit --samples on a magnetometer file of goal_mag_rows
+    goal_mag_rows: int = 2000
     # slow estimators fit an evenly spaced subsample of a real recording (None: not run on real data)
     realdata_subsample: dict = dc_field(default_factory=lambda: {"ctef": 2000, "posterior": 2000})
     realdata: bool = True
@@ -91,7 +95,7 @@ class Config:
             name="tiny", coverages=("full", "cap"), noises=(0.01,), ns=(60,), distortions=("misaligned", "soft_iron"),
             seeds=2, limits={"ctef": (1, 60), "posterior": (1, 60)}, posterior_samples=100, crlb_seeds=8,
             crlb_n=60, speed_ns=(500,), speed_repeats=1, batch=(8, 60), batch_scipy_sensors=4, cli_rows=200,
-            cli_repeats=1, realdata=False, out_dir=Path(out_dir), figures=True, install_peers=False,
+            cli_repeats=1, goal_rows=2000, goal_fleet=(4, 60), goal_samples=200, goal_mag_rows=300, realdata=False, out_dir=Path(out_dir), figures=True, install_peers=False,
             realdata_subsample={"ctef": 300, "posterior": None},
         )
         base.update(kw)

@@ -334,8 +334,10 @@ def _numeric(v) -> bool:
 
 def run(config: Config, progress=None) -> dict:
     out = {}
-    for name, fn in (("points", point_fits), ("batch", batch), ("end_to_end", end_to_end), ("startup", startup),
-                     ("sampler", sampler)):
+    from . import speed_goals
+
+    for name, fn in (("goals", speed_goals.run), ("points", point_fits), ("batch", batch), ("end_to_end", end_to_end),
+                     ("startup", startup), ("sampler", sampler)):
         out[name] = fn(config)
         if progress:
             progress(name)
@@ -351,8 +353,10 @@ def markdown(result: dict) -> str:
                      fmt(max(r["scipy_trf_maxrel"], r["scipy_lm_maxrel"]), 2),
                      f"{1e3 * r['optimistix_default_s']:.1f}" if "optimistix_default_s" in r else "–",
                      f"{1e3 * r['compile_s']:.0f}"])
+    from . import speed_goals
+
     b, e, st = result["batch"], result["end_to_end"], result["startup"]
-    parts = [
+    parts = ([speed_goals.markdown(result["goals"]), ""] if "goals" in result else []) + [
         "Point fits (warm; times in ms, best of 3–5 interleaved repeats). *speed-up* = best "
         "scipy (faster of trf and lm) / bayescal, best against best; *median of paired ratios* compares the runs "
         "made back to back, which is steadier when the shared machine's load changes during the run. "

@@ -15,6 +15,7 @@ import sys
 from bayescal.errors import InputError
 from bayescal.files import check_output
 from bayescal.posterior.priors import prior_for
+from bayescal.vocabulary import ESS_DEFAULT
 
 
 def add_arguments(p) -> None:
@@ -24,8 +25,11 @@ def add_arguments(p) -> None:
                              "gains mean, sd, 94% HDI, ess_bulk and r_hat, and the significance of the offset and "
                              "coupling terms.")
     g.add_argument("--samples", type=int, default=None, metavar="N",
-                   help="sample the posterior: N steps of every walker (a few thousand; the report says when more "
-                        "are needed)")
+                   help="sample the posterior: at most N steps of every walker (a few thousand; the report says "
+                        "when more are needed)")
+    g.add_argument("--ess", type=float, default=None, metavar="E",
+                   help="stop sampling once every parameter has E effective samples (default 400; 0 runs all N "
+                        "steps)")
     g.add_argument("--walkers", type=int, default=None, metavar="W", help="emcee walkers (default 2 x dimensions + 4: 24 for 10 parameters, 54 with --sensor both)")
     g.add_argument("--robust", action="store_true",
                    help="Student-t likelihood (nu 4) instead of Gaussian: for outliers such as motion")
@@ -41,7 +45,7 @@ def options_from_args(args) -> dict:
     """Keyword arguments for ``bayescal.fit`` from the parsed options: ``{}`` without ``--samples``."""
     samples = getattr(args, "samples", None)
     if samples is None:
-        for flag in ("walkers", "chain"):
+        for flag in ("walkers", "chain", "ess"):
             if getattr(args, flag, None) is not None:
                 raise InputError(f"--{flag} needs --samples N", hint="add --samples 2000, for example")
         if getattr(args, "robust", False):
@@ -68,6 +72,16 @@ def options_from_args(args) -> dict:
 
     return {
         "samples": check_int(samples, "samples", 20), "walkers": args.walkers, "robust": bool(args.robust),
+        "ess": _ess(getattr(args, "ess", None)),
         "prior": args.prior, "seed": args.seed, "chain": args.chain,
         "progress": (not args.quiet) and bool(getattr(sys.stdout, "isatty", lambda: False)()),
     }
+
+
+def _ess(value) -> float | None:
+    if value is None:
+        return ESS_DEFAULT
+    if not (value == 0 or value >= 20):
+        raise InputError(f"--ess {value:g}: give 0 (run every step) or at least 20 effective samples",
+                         hint="--ess 400 is the default")
+    return float(value) if value else None

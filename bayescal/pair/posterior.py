@@ -101,7 +101,14 @@ from bayescal.posterior import priors as _priors
 from bayescal.posterior.checks import ALPHA, BLOCKS, LJUNG_BOX_LAGS, batch_means_ratio, ljung_box
 from bayescal.posterior.likelihood import FunctionCache, density_functions, log_likelihood
 from bayescal.posterior.problem import Problem
-from bayescal.posterior.sampler import laplace_covariance, newton, padded_size, run_ensemble, sampling_options
+from bayescal.posterior.sampler import (
+    check_ess,
+    laplace_covariance,
+    newton,
+    padded_size,
+    run_ensemble,
+    sampling_options,
+)
 from bayescal.posterior.summary import (
     ESS_MIN,
     PRIOR_DOMINATED,
@@ -117,7 +124,7 @@ from bayescal.posterior.summary import (
     summary_stats,
 )
 from bayescal.runtime import jnp
-from bayescal.vocabulary import AXES
+from bayescal.vocabulary import AXES, ESS_DEFAULT
 
 COLLAPSE = 100.0  # a mode noise scale this many times below the least-squares one: degenerate (check_not_degenerate)
 ALIGN_PRIOR = "flat in the rotation correction delta (rotation vector about the least-squares R) and in the dip on (-90, 90) deg"
@@ -360,10 +367,11 @@ class PairProblem:
 # ---------------------------------------------------------------------------
 
 def sample_pair(cal, samples: int = 2000, walkers: int | None = None, robust: bool = False, prior=None, seed: int = 0,
-                progress=None, chain=None, dependence: str = "auto"):
+                progress=None, chain=None, dependence: str = "auto", ess: float | None = ESS_DEFAULT):
     """Sample the joint posterior of a pair calibration from :func:`bayescal.pair.joint.fit_pair`; fill it in place.
 
-    ``samples``: ensemble steps (each walker takes that many); ``walkers``: default ``2 × dimensions + 4``
+    ``samples``: the most ensemble steps (each walker takes that many; ``ess`` stops sooner, as for
+    :func:`bayescal.posterior.sample.sample`); ``walkers``: default ``2 × dimensions + 4``
     (54 with the default gauges); ``robust``: Student-t likelihoods (nu from the accelerometer prior, 4);
     ``prior``: see :func:`pair_priors`; ``chain``: a ``.nc`` path for the draws; ``dependence``:
     ``"auto"`` (the model checks) or ``"iid"``. Raises :class:`~bayescal.errors.NotConverged` when the
@@ -393,7 +401,7 @@ def sample_pair(cal, samples: int = 2000, walkers: int | None = None, robust: bo
     def log_prob_half(z, mean_j, chol_j):
         return batch(z, mean_j, chol_j, a, settings)
 
-    run = run_ensemble(log_prob_half, phi, prob.laplace(phi), samples, walkers, seed, progress)
+    run = run_ensemble(log_prob_half, phi, prob.laplace(phi), samples, walkers, seed, progress, check_ess(ess))
     idata = to_datatree(prob, run)
     post = summarise(idata, prob, run, method)
 

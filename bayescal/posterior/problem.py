@@ -209,7 +209,7 @@ class Problem:
         return out
 
     # -- sampling ------------------------------------------------------------
-    def run_emcee(self, phi, steps, walkers, seed, progress) -> Run:
+    def run_emcee(self, phi, steps, walkers, seed, progress, ess: float | None = None) -> Run:
         """emcee from the Laplace approximation at the mode ``phi`` (:func:`run_ensemble`)."""
         batch = compiled("batch")
         args, settings = self.args, (self.gauge, self.kind)
@@ -217,7 +217,7 @@ class Problem:
         def log_prob_half(z, mean_j, chol_j):
             return batch(z, mean_j, chol_j, args, settings=settings)
 
-        return run_ensemble(log_prob_half, phi, self.laplace(phi), steps, walkers, seed, progress)
+        return run_ensemble(log_prob_half, phi, self.laplace(phi), steps, walkers, seed, progress, ess)
 
     def pointwise(self, phis, chunk: int = 64):
         """Per-reading log-likelihood for draws ``phis`` (k, p + 1) -> (k, n), in chunks of one compiled size."""

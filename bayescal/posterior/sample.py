@@ -37,16 +37,20 @@ import numpy as np
 
 from bayescal.posterior import priors as _priors
 from bayescal.posterior.problem import Problem
-from bayescal.posterior.sampler import sampling_options
+from bayescal.posterior.sampler import check_ess, sampling_options
 from bayescal.posterior.significance import compare_diagonal, significance, significance_sentences
 from bayescal.posterior.summary import save_chain, summarise, to_datatree
+from bayescal.vocabulary import ESS_DEFAULT
 
 
 def sample(cal, readings, samples: int = 2000, walkers: int | None = None, robust: bool = False, prior=None,
-           seed: int = 0, progress=None, chain=None, dependence: str = "auto", compare: bool = True):
+           seed: int = 0, progress=None, chain=None, dependence: str = "auto", compare: bool = True,
+           ess: float | None = ESS_DEFAULT):
     """Sample the posterior of ``cal``'s parameters from ``readings`` and fill ``cal`` in place (returned too).
 
-    ``samples`` is the number of ensemble steps (each walker takes that many);
+    ``samples`` is the most ensemble steps (each walker takes that many); with ``ess`` (default
+    :data:`~bayescal.vocabulary.ESS_DEFAULT`, 400) the chain stops sooner, once every
+    coordinate's effective sample size reaches it; ``ess=None`` or 0 runs all ``samples`` steps.
     ``walkers`` defaults to twice the number of dimensions plus 4 (24 for 9 parameters and σ).
     ``prior``: None (defaults), a dict of settings, a :class:`~bayescal.posterior.priors.Prior`
     or the path of a TOML/JSON file (:mod:`bayescal.posterior.priors`). ``progress``:
@@ -64,7 +68,7 @@ def sample(cal, readings, samples: int = 2000, walkers: int | None = None, robus
     phi_iid = prob.find_mode(prob.starts(cal.theta))
     checks = prob.check_dependence(phi_iid) if dependence == "auto" else {"applied": False}
     phi = prob.find_mode([phi_iid]) if checks["applied"] else phi_iid
-    run = prob.run_emcee(phi, samples, walkers, seed, progress)
+    run = prob.run_emcee(phi, samples, walkers, seed, progress, check_ess(ess))
 
     idata = to_datatree(prob, run)
     post = summarise(idata, prob, run, checks)

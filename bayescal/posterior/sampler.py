@@ -65,9 +65,11 @@ class Run:
     moves: str
     mode: np.ndarray | None = None  # the posterior mode the walkers started from
     kept_steps: int = 0  # steps after adaptation: the chain whose autocorrelation time is measured
+    max_steps: int = 0  # the cap (--samples N); steps is what ran
+    ess_target: float | None = None  # the effective sample size the run stopped at (None: ran every step)
 
 
-def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress) -> Run:
+def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress, ess: float | None = None) -> Run:
     """emcee from the Laplace approximation ``N(phi, cov)`` at the mode ``phi``, in two stages.
 
     ``log_prob_half(z, mean, chol)`` is the (jitted, vmapped) log posterior of half the ensemble at
@@ -75,7 +77,10 @@ def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress) -> Run
     adaptation: it starts in coordinates whitened by ``cov``, then the coordinates are whitened again
     by the covariance of its second half (a curved posterior, as under partial coverage, is wider
     than its Laplace approximation). The rest is the chain that is kept, less a burn-in of two
-    autocorrelation times, thinned by half the shortest one. Shared by
+    autocorrelation times, thinned by half the shortest one. With ``ess``, the kept chain runs in
+    blocks of :data:`ESS_BLOCK` steps and stops once every coordinate's effective sample size (ess_bulk,
+    and r_hat of the sampled coordinates, :func:`_run_to_ess`) reaches ``ess``, or at ``steps`` in
+    all. Shared by
     :class:`~bayescal.posterior.problem.Problem` and the joint
     accelerometer + magnetometer posterior (:mod:`bayescal.pair.posterior`).
     """
@@ -86,7 +91,7 @@ def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress) -> Run
     half = walkers // 2
     rng = np.random.default_rng(seed)
     state = np.random.RandomState(seed).get_state()
-    adapt = min(max(50, steps // 5), steps // 2)
+    adapt = min(max(50, steps // 5), steps // 2, ESS_ADAPT if ess else steps)
     main = steps - adapt
 
     mean, chol = np.asarray(phi, dtype=float), np.linalg.cholesky(0.5 * (cov + cov.T))
@@ -106,7 +111,11 @@ def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress) -> Run
         z0 = np.linalg.solve(chol, (positions - mean).T).T
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # -inf proposals outside the prior's domain
-            sampler.run_mcmc(z0, length, progress=bool(progress))
+            if stage == "main" and ess:
+                length = _run_to_ess(sampler, z0, length, walkers, ess, progress)
+                main = length
+            else:
+                sampler.run_mcmc(z0, length, progress=bool(progress))
         state = sampler.random_state
         chain = mean + sampler.get_chain() @ chol.T  # (steps, walkers, ndim)
         positions = chain[-1]
@@ -129,8 +138,40 @@ def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress) -> Run
     z = sampler.get_chain(discard=burn, thin=thin)  # (draws, walkers, ndim)
     lp = sampler.get_log_prob(discard=burn, thin=thin)
     phis = mean + z @ chol.T
-    return Run(np.swapaxes(phis, 0, 1), np.swapaxes(lp, 0, 1), tau, walkers, steps, adapt + burn, thin,
-               accepted / (walkers * steps), describe_moves(MOVES), np.asarray(phi), main)
+    return Run(np.swapaxes(phis, 0, 1), np.swapaxes(lp, 0, 1), tau, walkers, adapt + main, adapt + burn, thin,
+               accepted / (walkers * (adapt + main)), describe_moves(MOVES), np.asarray(phi), main, steps, ess)
+
+
+ESS_BLOCK = 100  # steps between effective-sample-size checks
+ESS_MARGIN = 1.25  # the smallest ess_bulk (over the sampled coordinates) must exceed the target by this
+RHAT_STOP = 1.008  # and the largest r_hat be below this (the report warns above 1.01)
+ESS_ADAPT = 200  # adaptation steps at most when stopping at a target ESS
+ESS_MIN_TAUS = 50  # and the kept chain at least this many autocorrelation times (emcee's advice for τ itself)
+
+
+def _run_to_ess(sampler, z0, cap, walkers, ess, progress) -> int:
+    """Run ``sampler`` from ``z0`` in blocks until ArviZ's rank-normalised ess_bulk of every coordinate
+    (the walkers as chains, after a burn-in of two autocorrelation times) reaches ``ess`` × the margin
+    and its r_hat is below :data:`RHAT_STOP`, or for ``cap`` steps. Returns the steps run."""
+    from arviz_stats.base import array_stats
+
+    done = 0
+    state = z0
+    while done < cap:
+        block = min(ESS_BLOCK, cap - done)
+        state = sampler.run_mcmc(state, block, progress=bool(progress))
+        done += block
+        tau = np.asarray(sampler.get_autocorr_time(tol=0, quiet=True), dtype=float)
+        if not np.all(np.isfinite(tau)) or done < ESS_MIN_TAUS * float(tau.max()):
+            continue
+        burn = min(int(math.ceil(2 * float(tau.max()))), done // 2)
+        chains = np.moveaxis(sampler.get_chain(discard=burn), 0, -1)  # (walkers, ndim, draws)
+        chains = np.moveaxis(chains, 1, 0)  # (ndim, walkers, draws)
+        e = array_stats.ess(chains, chain_axis=-2, draw_axis=-1, method="bulk")
+        rh = array_stats.rhat(chains, chain_axis=-2, draw_axis=-1)
+        if np.all(np.isfinite(e)) and np.min(e) >= ESS_MARGIN * ess and np.max(rh) < RHAT_STOP:
+            break
+    return done
 
 
 # Moves, in whitened coordinates where the posterior is close to N(0, I): an independence proposal from a
@@ -254,6 +295,15 @@ def check_int(value, name, minimum):
     if value < minimum:
         raise InputError(f"--{name} must be at least {minimum}, not {value}")
     return int(value)
+
+
+def check_ess(ess) -> float | None:
+    """``ess`` checked: None or 0 (run every step), else a number of effective samples of at least 20."""
+    if ess is None or ess == 0:
+        return None
+    if isinstance(ess, bool) or not isinstance(ess, (int, float)) or not math.isfinite(ess) or ess < 20:
+        raise ValueError(f"ess must be 0 (no early stop) or a number of at least 20, not {ess!r}")
+    return float(ess)
 
 
 def sampling_options(samples, dependence, progress):

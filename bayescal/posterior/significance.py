@@ -9,11 +9,11 @@ fill ``cal.significance`` (:mod:`bayescal.posterior.sample`).
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 
 from bayescal import model as _model
+from bayescal.posterior import psis
 from bayescal.posterior.problem import Problem
 from bayescal.posterior.summary import CI_PROB
 
@@ -41,7 +41,7 @@ def significance(idata, prob, post) -> dict:
 
 def compare_diagonal(prob, run, samples, seed) -> dict:
     """PSIS-LOO of ``prob``'s model against ``diagonal`` on the same data, likelihood and checks."""
-    import arviz as az  # heavy: imported when the models are compared
+    from arviz_stats.base import array_stats  # heavy: imported when the models are compared
 
     diag = Problem.build(prob.r, prob.field, "diagonal", prob.prior, prob.kind, w=float(prob.args["w"]))
     diag.args["phi_v"], diag.args["g_eig"], diag.args["s2d"] = prob.args["phi_v"], prob.args["g_eig"], prob.args["s2d"]
@@ -55,28 +55,24 @@ def compare_diagonal(prob, run, samples, seed) -> dict:
 
     rows = np.unique(np.linspace(0, prob.n - 1, min(prob.n, LOO_MAX_ROWS)).astype(int))  # memory: draws × rows
     factor = prob.n / len(rows)  # LOO on evenly spaced readings when there are many: sums scale up
-    elpd = {}
+    elpd_i, k_bad = {}, 0
     for name, pr, rn in ((prob.gauge, prob, run), ("diagonal", diag, drun)):
         phis = _subsample(rn.phis, LOO_DRAWS)
         ll = np.stack([pr.pointwise(c)[:, rows] for c in phis])  # (chain, draw, reading)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # walkers are the chains: more chains than draws is expected here
-            tree = az.from_dict({"posterior": {"sigma": pr.sigma_of(phis)}, "log_likelihood": {"e": ll}},
-                                dims={"e": ["reading"]})
-            elpd[name] = az.loo(tree, pointwise=True)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        table = az.compare(elpd)
+        sig = pr.sigma_of(phis)  # r_eff as ArviZ's loo takes it: the relative ESS of the posterior's variables
+        r_eff = float(array_stats.ess(sig, chain_axis=-2, draw_axis=-1, method="mean")) / sig.size
+        elpd_i[name], k = psis.loo_pointwise(ll.reshape(-1, len(rows)), r_eff)
+        k_bad += int(np.sum(k > 0.7))
     w = float(prob.args["w"])
-    other = [k for k in table.index if str(k) != str(table.index[0])][0]
-    dse = float(table.loc[other, "dse"])
-    diff = factor * float(elpd[prob.gauge].elpd - elpd["diagonal"].elpd)
+    d = elpd_i[prob.gauge] - elpd_i["diagonal"]
+    d = d[np.isfinite(d)]
+    dse = float(np.sqrt(d.size * np.var(d)))  # ArviZ's compare: the sd of the pointwise differences
+    diff = factor * float(np.sum(d))
     se = factor * dse / math.sqrt(w)  # correlated readings: the pointwise differences are not independent
-    k_bad = int(sum(np.sum(np.asarray(e.pareto_k) > 0.7) for e in elpd.values()))
     return {
         "model": prob.gauge, "against": "diagonal", "elpd_diff": diff, "se": se,
         "supported": bool(diff > 2 * se and diff > 2.0),
-        "elpd": {k: factor * float(v.elpd) for k, v in elpd.items()},
+        "elpd": {k: factor * float(np.sum(v)) for k, v in elpd_i.items()},
         "pareto_k_above_0.7": k_bad, "diagonal_steps": steps, "readings_used": int(len(rows)),
     }
 

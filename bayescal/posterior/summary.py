@@ -97,6 +97,8 @@ def sampler_summary(run) -> dict:
         "moves": run.moves,
         "walkers": run.walkers,
         "steps": run.steps,
+        "max_steps": run.max_steps,
+        "ess_target": run.ess_target,
         "burn_in": run.burn,
         "thin": run.thin,
         "draws": int(run.phis.shape[0] * run.phis.shape[1]),

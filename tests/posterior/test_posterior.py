@@ -146,7 +146,7 @@ def test_posterior_output_layout(full_accel, tmp_path):
             assert np.shape(post[key][stat]) == np.shape(getattr(cal, key)), (key, stat)
     assert set(STATS) <= set(post["sigma"]) and np.ndim(post["sigma"]["mean"]) == 0
     assert {"walkers", "steps", "autocorr_time", "burn_in", "thin", "draws", "likelihood", "prior"} <= set(post)
-    assert post["walkers"] == 24 and post["steps"] == 800
+    assert post["walkers"] == 24 and post["steps"] <= post["max_steps"] == 800 and post["ess_target"] == 400
     # fixed entries: the unit diagonal of M and the zeros above it
     assert post["misalignment"]["sd"][0, 0] == 0 and np.isnan(post["misalignment"]["r_hat"][0, 1])
     idata = cal.draws
@@ -423,11 +423,12 @@ def test_cli_robust_prior_walkers(session_csv, tmp_path, capsys):
     prior = tmp_path / "prior.toml"
     prior.write_text("scale_sd = 0.02\nnominal_scale = 16384\n")
     code = main(["fit", str(session_csv), "--samples", "200", "--robust", "--prior", str(prior), "--walkers", "30",
-                 "--quiet", "--json"])
+                 "--quiet", "--json", "--ess", "0"])
     captured = capsys.readouterr()
     assert code == 0, captured.err
     post = json.loads(captured.out)["posterior"]
     assert post["likelihood"]["kind"] == "student-t" and post["walkers"] == 30
+    assert post["steps"] == 200 and post["ess_target"] is None  # --ess 0: every step
     assert post["prior"]["scale_sd"] == 0.02 and post["prior"]["nominal_scale"] == [16384.0] * 3
 
 
@@ -435,6 +436,8 @@ def test_cli_robust_prior_walkers(session_csv, tmp_path, capsys):
     (["--walkers", "20"], "--walkers needs --samples"),
     (["--robust"], "--robust needs --samples"),
     (["--samples", "5"], "--samples must be at least 20"),
+    (["--ess", "400"], "--ess needs --samples"),
+    (["--samples", "100", "--ess", "5"], "--ess 5: give 0 (run every step) or at least 20"),
     (["--samples", "100", "--prior", "missing.toml"], "no such prior file"),
     (["--samples", "100", "--chain", "chain.txt"], "give the file a .nc name"),
 ])
@@ -444,3 +447,18 @@ def test_cli_posterior_option_errors(session_csv, argv, message, capsys, tmp_pat
     err = capsys.readouterr().err
     assert code == 2 and message in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_sampling_stops_at_the_target_ess_and_runs_every_step_without_one():
+    """--ess (default 400): fewer steps than the cap, every parameter's ess_bulk at the target and r_hat below
+    1.01; --ess 0: every one of the N steps."""
+    s = simulate("mag", n=1500, noise=0.01, seed=8)
+    post = _fit(s.readings, sensor="mag", samples=1500, compare=False).posterior
+    assert post["steps"] < 1500, post["steps"]
+    for key in KEYS:
+        e, rh = np.asarray(post[key]["ess_bulk"], dtype=float), np.asarray(post[key]["r_hat"], dtype=float)
+        free = np.isfinite(e)
+        assert np.all(e[free] >= 400) and np.all(rh[free] < 1.01), key
+    assert post["sigma"]["ess_bulk"] >= 400
+    every = _fit(s.readings, sensor="mag", samples=300, ess=0, compare=False).posterior
+    assert every["steps"] == every["max_steps"] == 300 and every["ess_target"] is None

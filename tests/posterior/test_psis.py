@@ -22,3 +22,25 @@ def test_pareto_k_orders_tails():
     light = pareto_k(rng.normal(size=1000) * 0.1)
     heavy = pareto_k(np.log(rng.pareto(0.8, size=1000) + 1))  # tail index 0.8: k = 1.25
     assert light < 0.3 < 0.7 < heavy
+
+
+def test_loo_pointwise_matches_arviz():
+    import arviz as az
+
+    from bayescal.posterior.psis import loo_pointwise
+
+    rng = np.random.default_rng(5)
+    chains, draws, n = 24, 12, 300
+    theta = rng.normal(size=(chains, draws, 1)) * 0.1
+    y = rng.standard_t(3, size=n)
+    ll = -0.5 * (y[None, None, :] - theta) ** 2 - 0.5 * np.log(2 * np.pi)
+    ll[..., :5] *= 40  # a few readings with heavy importance tails (k̂ above 0.7)
+    tree = az.from_dict({"posterior": {"theta": theta[..., 0]}, "log_likelihood": {"e": ll}}, dims={"e": ["reading"]})
+    ref = az.loo(tree, pointwise=True)
+    from arviz_stats.base import array_stats
+
+    r_eff = float(array_stats.ess(theta[..., 0], chain_axis=-2, draw_axis=-1, method="mean")) / (chains * draws)
+    elpd_i, k = loo_pointwise(ll.reshape(-1, n), r_eff)
+    np.testing.assert_allclose(elpd_i, np.asarray(ref.elpd_i), rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(k, np.asarray(ref.pareto_k), rtol=1e-10, atol=1e-10)
+    assert np.max(k) > 0.7

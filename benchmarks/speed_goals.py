@@ -1,0 +1,106 @@
+"""The four speed ratios of issue 16, each measured side by side in one run (warm: compiled, cache filled).
+
+1. ``bayescal fit F --samples N`` on a magnetometer file, against ``python -c "import jax, optimistix"``.
+2. ``bayescal.fit`` on 10⁵ accelerometer rows (everything it does), against one
+   ``scipy.optimize.least_squares(method="lm")`` with the analytic Jacobian, from the data-mean start
+   (centre the mean, every scale the RMS radius, no misalignment): the ten lines a user would write.
+3. ``bayescal.fit_many`` of sessions × rows, against a Python loop of that same scipy solve.
+4. ``bayescal fit F`` on a 10 000-row accelerometer file, against the same import floor.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .common import Config, best_time
+from .speed import _cli, _time_cmd, residual_and_jacobian_np
+
+
+def scipy_one_start(r) -> np.ndarray:
+    """The user's ten lines: triangular radial least squares by scipy's LM from the data-mean start."""
+    from scipy.optimize import least_squares
+
+    mu = r.mean(axis=0)
+    k = float(np.sqrt(np.mean(np.sum((r - mu) ** 2, axis=1))))
+    th0 = np.concatenate([mu, [k, k, k], [0.0, 0.0, 0.0]])
+    cache = {}
+
+    def both(x):
+        key = x.tobytes()
+        if key not in cache:
+            cache.clear()
+            cache[key] = residual_and_jacobian_np(x, r)
+        return cache[key]
+
+    return least_squares(lambda x: both(x)[0], th0, jac=lambda x: both(x)[1], method="lm").x
+
+
+def run(config: Config) -> dict:
+    import bayescal
+    from bayescal.sim import sensor as simulate
+
+    out = {}
+    reps = max(1, config.cli_repeats)
+    with tempfile.TemporaryDirectory(prefix="bayescal-goals-") as tmp:
+        tmp = Path(tmp)
+        env = {**os.environ, "BAYESCAL_CACHE_DIR": str(tmp / "cache")}
+        floor = _time_cmd([sys.executable, "-c", "import jax, optimistix"], env, reps)[0]
+        mag = simulate.simulate("mag", n=config.goal_mag_rows, noise=0.01, seed=11).to_csv(tmp / "mag.csv")
+        cmd = _cli() + ["fit", str(mag), "--samples", str(config.goal_samples), "--out", str(tmp / "m.json")]
+        _time_cmd(cmd, env, 1)  # fills the caches
+        out["samples"] = {"rows": config.goal_mag_rows, "samples": config.goal_samples,
+                          "seconds": _time_cmd(cmd, env, reps)[0], "floor_s": floor}
+        acc = simulate.simulate("accel", n=config.cli_rows, noise=0.01, seed=5).to_csv(tmp / "acc.csv")
+        cmd = _cli() + ["fit", str(acc), "--out", str(tmp / "a.json")]
+        _time_cmd(cmd, env, 1)
+        out["cli"] = {"rows": config.cli_rows, "seconds": _time_cmd(cmd, env, reps)[0], "floor_s": floor}
+    r = simulate.simulate("accel", n=config.goal_rows, noise=0.01, seed=3, noise_in="raw").readings
+    bayescal.fit(r, sensor="accel")  # compiled for this shape
+    t_fit, cal = best_time(lambda: bayescal.fit(r, sensor="accel"), config.speed_repeats)
+    t_sp, th = best_time(lambda: scipy_one_start(r), config.speed_repeats)
+    out["fit"] = {"rows": config.goal_rows, "bayescal_s": t_fit, "scipy_s": t_sp,
+                  "offset_diff": float(np.max(np.abs(np.asarray(cal.offset) - th[:3])))}
+    sessions, m = config.goal_fleet
+    batch = [simulate.simulate("accel", n=m, noise=0.01, seed=1000 + i, noise_in="raw").readings
+             for i in range(sessions)]
+    bayescal.fit_many(batch[:2], sensor="accel")
+    t_many, _ = best_time(lambda: bayescal.fit_many(batch, sensor="accel"), max(1, min(config.speed_repeats, 3)))
+    t = time.perf_counter()
+    for x in batch:
+        scipy_one_start(x)
+    out["fleet"] = {"sessions": sessions, "rows": m, "bayescal_s": t_many, "scipy_loop_s": time.perf_counter() - t}
+    return out
+
+
+def markdown(g: dict) -> str:
+    s, c, f, fl = g["samples"], g["cli"], g["fit"], g["fleet"]
+    rows = [
+        [f"`bayescal fit F --samples {s['samples']}` ({s['rows']}-row magnetometer file)", f"{s['seconds']:.2f} s",
+         f"{s['seconds'] / s['floor_s']:.2f}× `import jax, optimistix` ({s['floor_s']:.2f} s)", "≤ 5×"],
+        [f"`bayescal.fit` on {f['rows']:.0e} accelerometer rows".replace("e+0", "e"), f"{f['bayescal_s']:.3f} s",
+         f"{f['bayescal_s'] / f['scipy_s']:.2f}× one scipy `least_squares(method=\"lm\")` ({f['scipy_s']:.3f} s)",
+         "≤ 1×"],
+        [f"`bayescal.fit_many` of {fl['sessions']} sessions × {fl['rows']} rows", f"{fl['bayescal_s']:.2f} s",
+         f"{fl['bayescal_s'] / fl['scipy_loop_s']:.2f}× a scipy loop ({fl['scipy_loop_s']:.2f} s)", "≤ 1×"],
+        [f"`bayescal fit F` ({c['rows']}-row accelerometer file)", f"{c['seconds']:.2f} s",
+         f"{c['seconds'] / c['floor_s']:.2f}× `import jax, optimistix`", "≤ 1.5×"],
+    ]
+    from .common import table
+
+    return "\n".join([
+        "Issue 16's four ratios (warm: caches filled, after a first call; medians of command runs, best of "
+        "in-process repeats). scipy solves the radial residual from the data-mean start; bayescal does "
+        "everything `fit` does (cleaning, three starts, the MAP of the geometric residual, Laplace, PSIS, the "
+        "real-data checks, prior share, verdict, coverage).",
+        "",
+        table(["what", "time", "ratio", "goal"], rows),
+        "",
+        f"The 10⁵-row offsets agree with scipy's to {f['offset_diff']:.2g} raw units (different residuals: "
+        "geometric against radial).",
+    ])

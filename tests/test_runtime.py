@@ -1,0 +1,55 @@
+"""Traced programs kept between runs (``bayescal.runtime.traced_once``) give the same calibration as tracing.
+
+Each ``bayescal fit`` here is a fresh process with its own cache folder, as a user's runs are.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+import bayescal
+from bayescal.sim.sensor import simulate
+
+
+def _fit(path, cache) -> dict:
+    env = {**os.environ, "BAYESCAL_CACHE_DIR": str(cache)}
+    out = subprocess.run([sys.executable, "-m", "bayescal.cli.main", "fit", str(path), "--json"], env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout)
+
+
+def test_saved_programs_are_reused_and_agree_with_tracing(tmp_path):
+    s = simulate("accel", n=3000, noise=0.01, seed=4, noise_in="raw")
+    path = tmp_path / "a.csv"
+    np.savetxt(path, s.readings, delimiter=",", header="ax,ay,az", comments="", fmt="%.6f")
+    cache = tmp_path / "cache"
+    first = _fit(path, cache)
+    saved = sorted(p.name for p in (cache / "traced").iterdir())
+    assert {name.split("-")[0] for name in saved} >= {"solve_map", "vgh", "batch"}
+    stamps = {p.name: p.stat().st_mtime_ns for p in (cache / "traced").iterdir()}
+    second = _fit(path, cache)  # loads them: nothing is written again
+    assert {p.name: p.stat().st_mtime_ns for p in (cache / "traced").iterdir()} == stamps
+    plain = bayescal.fit(np.loadtxt(path, delimiter=",", skiprows=1), sensor="accel")  # no cache here: traced
+    for doc in (first, second):
+        np.testing.assert_array_equal(doc["offset"], plain.offset)
+        np.testing.assert_array_equal(doc["matrix"], plain.matrix)
+        np.testing.assert_array_equal(doc["uncertainty"]["offset"], plain.uncertainty["offset"])
+
+
+def test_a_damaged_saved_program_is_made_again(tmp_path):
+    s = simulate("mag", n=800, noise=0.01, seed=2, noise_in="raw")
+    path = tmp_path / "m.csv"
+    np.savetxt(path, s.readings, delimiter=",", header="mx,my,mz", comments="", fmt="%.6f")
+    cache = tmp_path / "cache"
+    first = _fit(path, cache)
+    for p in (cache / "traced").iterdir():
+        p.write_bytes(b"not a program")
+    again = _fit(path, cache)
+    np.testing.assert_array_equal(again["offset"], first["offset"])
+    assert all(p.read_bytes() != b"not a program" for p in (cache / "traced").iterdir())
