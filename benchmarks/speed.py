@@ -67,7 +67,8 @@ def residual_and_jacobian_np(theta, r):
     return rho - 1.0, jac
 
 
-def scipy_fit(th0, r, method: str = "trf"):
+def scipy_fit(th0, r, method: str = "trf", tol: float | None = SCIPY_TOL):
+    """scipy's least squares of the radial residual with the analytic Jacobian; ``tol`` None: scipy's defaults."""
     from scipy.optimize import least_squares
 
     cache = {}
@@ -79,8 +80,8 @@ def scipy_fit(th0, r, method: str = "trf"):
             cache[key] = residual_and_jacobian_np(x, r)
         return cache[key]
 
-    sol = least_squares(lambda x: both(x)[0], th0, jac=lambda x: both(x)[1], method=method,
-                        xtol=SCIPY_TOL, ftol=SCIPY_TOL, gtol=SCIPY_TOL)
+    tols = {} if tol is None else {"xtol": tol, "ftol": tol, "gtol": tol}
+    sol = least_squares(lambda x: both(x)[0], th0, jac=lambda x: both(x)[1], method=method, **tols)
     return sol.x, sol.nfev
 
 

@@ -19,26 +19,15 @@ from pathlib import Path
 import numpy as np
 
 from .common import Config, best_time
-from .speed import _cli, _time_cmd, residual_and_jacobian_np
+from .speed import _cli, _time_cmd, scipy_fit
 
 
 def scipy_one_start(r) -> np.ndarray:
     """The user's ten lines: triangular radial least squares by scipy's LM from the data-mean start."""
-    from scipy.optimize import least_squares
-
     mu = r.mean(axis=0)
     k = float(np.sqrt(np.mean(np.sum((r - mu) ** 2, axis=1))))
     th0 = np.concatenate([mu, [k, k, k], [0.0, 0.0, 0.0]])
-    cache = {}
-
-    def both(x):
-        key = x.tobytes()
-        if key not in cache:
-            cache.clear()
-            cache[key] = residual_and_jacobian_np(x, r)
-        return cache[key]
-
-    return least_squares(lambda x: both(x)[0], th0, jac=lambda x: both(x)[1], method="lm").x
+    return scipy_fit(th0, r, "lm", tol=None)[0]
 
 
 def run(config: Config) -> dict:

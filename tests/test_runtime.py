@@ -24,11 +24,16 @@ def _fit(path, cache) -> dict:
     return json.loads(out.stdout)
 
 
+def _session(tmp_path, sensor, n, seed):
+    s = simulate(sensor, n=n, noise=0.01, seed=seed, noise_in="raw")
+    path = tmp_path / f"{sensor}.csv"
+    header = "ax,ay,az" if sensor == "accel" else "mx,my,mz"
+    np.savetxt(path, s.readings, delimiter=",", header=header, comments="", fmt="%.6f")
+    return path, tmp_path / "cache"
+
+
 def test_saved_programs_are_reused_and_agree_with_tracing(tmp_path):
-    s = simulate("accel", n=3000, noise=0.01, seed=4, noise_in="raw")
-    path = tmp_path / "a.csv"
-    np.savetxt(path, s.readings, delimiter=",", header="ax,ay,az", comments="", fmt="%.6f")
-    cache = tmp_path / "cache"
+    path, cache = _session(tmp_path, "accel", 3000, 4)
     first = _fit(path, cache)
     saved = sorted(p.name for p in (cache / "traced").iterdir())
     assert {name.split("-")[0] for name in saved} >= {"solve_map", "vgh", "batch"}
@@ -43,10 +48,7 @@ def test_saved_programs_are_reused_and_agree_with_tracing(tmp_path):
 
 
 def test_a_damaged_saved_program_is_made_again(tmp_path):
-    s = simulate("mag", n=800, noise=0.01, seed=2, noise_in="raw")
-    path = tmp_path / "m.csv"
-    np.savetxt(path, s.readings, delimiter=",", header="mx,my,mz", comments="", fmt="%.6f")
-    cache = tmp_path / "cache"
+    path, cache = _session(tmp_path, "mag", 800, 2)
     first = _fit(path, cache)
     for p in (cache / "traced").iterdir():
         p.write_bytes(b"not a program")
