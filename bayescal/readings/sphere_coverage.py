@@ -222,6 +222,7 @@ class SessionCoverage:
         self._pending = []  # rows (y) since the last trusted boundary
         self._pending_n = 0
         self._centre = None  # last trusted centre, in y
+        self._queue = []  # directions to bin, binned together at the end of each add (one pass)
 
     def coverage(self) -> float:
         return float(np.count_nonzero(self.hit) / N_BINS)
@@ -237,6 +238,7 @@ class SessionCoverage:
         if self.center is not None:
             self._mark(x - self.center)
             self.n += len(x)
+            self._flush()
             return self
         if self._origin is None:
             self._origin = x[0].copy()
@@ -254,6 +256,7 @@ class SessionCoverage:
             self.n += len(seg)
             if self.n == nb:
                 self._close_segment()
+        self._flush()
         return self
 
     def _next_boundary(self) -> int:
@@ -263,8 +266,15 @@ class SessionCoverage:
         return (self.n // self.block + 1) * self.block
 
     def _mark(self, v):
-        norm = np.linalg.norm(v, axis=1)
-        v = v[norm > 0]
+        if len(v):
+            self._queue.append(v)
+
+    def _flush(self):
+        if not self._queue:
+            return
+        v = np.concatenate(self._queue)
+        self._queue = []
+        v = v[np.einsum("ij,ij->i", v, v) > 0]
         if len(v):
             self.hit[bin_index(v)] = True
 
