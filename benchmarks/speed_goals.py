@@ -30,6 +30,46 @@ def scipy_one_start(r) -> np.ndarray:
     return scipy_fit(th0, r, "lm", tol=None)[0]
 
 
+# where the time goes: (label, module path suffix, function name), cumulative seconds under cProfile
+FIT_PARTS = (
+    ("cleaning", "readings/clean.py", "clean"),
+    ("closed-form starts and their LM solves", "fitting/pointfit.py", "_solved_starts"),
+    ("LM rounds (all)", "fitting/pointfit.py", "_lm_rounds"),
+    ("Newton to the exact mode (Hessians)", "posterior/problem.py", "find_mode"),
+    ("PSIS check", "fitting/pointfit.py", "laplace_check"),
+    ("real-data checks", "posterior/problem.py", "check_dependence"),
+    ("prior share", "posterior/summary.py", "prior_share"),
+    ("quality report (coverage, residuals)", "fitting/quality.py", "report"),
+    ("verdict, heading bound, MotionCal figures", "fitting/sensor.py", "add_verdict"),
+)
+SAMPLE_PARTS = (
+    ("point fit", "fitting/sensor.py", "_fit_geometric"),
+    ("posterior sampling, all of it", "posterior/sample.py", "sample"),
+    ("emcee runs (both models)", "posterior/problem.py", "run_emcee"),
+    ("draws to an ArviZ DataTree (imports ArviZ)", "posterior/summary.py", "to_datatree"),
+    ("ArviZ summary", "posterior/summary.py", "summarise"),
+    ("diagonal model and PSIS-LOO", "posterior/significance.py", "compare_diagonal"),
+)
+
+
+def profile(fn, parts) -> dict:
+    """``{"total": s, label: cumulative s}`` of one call of ``fn`` under cProfile."""
+    import cProfile
+    import pstats
+
+    pr = cProfile.Profile()
+    t = time.perf_counter()
+    pr.enable()
+    fn()
+    pr.disable()
+    total = time.perf_counter() - t
+    stats = pstats.Stats(pr).stats
+    out = {"total": total}
+    for label, path, name in parts:
+        out[label] = sum(v[3] for (f, _, n), v in stats.items() if f.endswith(path) and n == name)
+    return out
+
+
 def run(config: Config) -> dict:
     import bayescal
     from bayescal.sim import sensor as simulate
@@ -54,7 +94,12 @@ def run(config: Config) -> dict:
     t_fit, cal = best_time(lambda: bayescal.fit(r, sensor="accel"), config.speed_repeats)
     t_sp, th = best_time(lambda: scipy_one_start(r), config.speed_repeats)
     out["fit"] = {"rows": config.goal_rows, "bayescal_s": t_fit, "scipy_s": t_sp,
-                  "offset_diff": float(np.max(np.abs(np.asarray(cal.offset) - th[:3])))}
+                  "offset_diff": float(np.max(np.abs(np.asarray(cal.offset) - th[:3]))),
+                  "profile": profile(lambda: bayescal.fit(r, sensor="accel"), FIT_PARTS)}
+    m = simulate.simulate("mag", n=config.goal_mag_rows, noise=0.01, seed=11).readings
+    bayescal.fit(m, sensor="mag", samples=config.goal_samples, progress=False)
+    out["samples"]["profile"] = profile(
+        lambda: bayescal.fit(m, sensor="mag", samples=config.goal_samples, progress=False), SAMPLE_PARTS)
     sessions, m = config.goal_fleet
     batch = [simulate.simulate("accel", n=m, noise=0.01, seed=1000 + i, noise_in="raw").readings
              for i in range(sessions)]
@@ -82,6 +127,9 @@ def markdown(g: dict) -> str:
     ]
     from .common import table
 
+    def prof(p):
+        return "; ".join(f"{k} {v:.2f} s" for k, v in p.items() if k != "total") + f" (total {p['total']:.2f} s)"
+
     return "\n".join([
         "Issue 16's four ratios (warm: caches filled, after a first call; medians of command runs, best of "
         "in-process repeats). scipy solves the radial residual from the data-mean start; bayescal does "
@@ -90,6 +138,12 @@ def markdown(g: dict) -> str:
         "",
         table(["what", "time", "ratio", "goal"], rows),
         "",
-        f"The 10⁵-row offsets agree with scipy's to {f['offset_diff']:.2g} raw units (different residuals: "
+        f"The {f['rows']}-row fit's offsets agree with scipy's to {f['offset_diff']:.2g} raw units (different residuals: "
         "geometric against radial).",
+        "",
+        "Where the time goes (cProfile, one warm call in this process; parts overlap where one calls another):",
+        "",
+        f"- `bayescal.fit` on {f['rows']} rows: " + (prof(f["profile"]) if "profile" in f else "not measured"),
+        f"- `bayescal.fit(..., samples={s['samples']})` on the {s['rows']}-row magnetometer session, in process "
+        "(no imports, no start-up): " + (prof(s["profile"]) if "profile" in s else "not measured"),
     ])
