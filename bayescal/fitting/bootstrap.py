@@ -25,6 +25,8 @@ Importing this module imports jax; import it lazily.
 
 from __future__ import annotations
 
+from functools import partial
+
 import numpy as np
 
 from bayescal import model
@@ -53,13 +55,17 @@ def replicates(th_n, sigma_n: float, rn, mask, shift, diag, prior_arr, gauge: st
     rng = np.random.default_rng([seed, 4099])
     sims = on_ellipsoid[None] + sigma_n * rng.normal(size=(count,) + on_ellipsoid.shape)
     batch = max(1, min(count, BATCH_ROWS // len(rn)))
-    th, ok = _solve_all(jnp.asarray(th_n), jnp.asarray(sims), mask, shift, diag, prior_arr, float(sigma_n), gauge,
-                        batch)
+    th, ok = _solve_all(jnp.asarray(th_n), jnp.asarray(sims), mask, shift, diag, prior_arr, jnp.asarray(float(sigma_n)),
+                        gauge=gauge, batch=batch)
     th, ok = np.asarray(th), np.asarray(ok) & np.all(np.isfinite(np.asarray(th)), axis=1)
     return th[ok], int(ok.sum())
 
 
+@partial(jax.jit, static_argnames=("gauge", "batch"))
 def _solve_all(th_n, sims, mask, shift, diag, prior_arr, sigma, gauge, batch):
+    """Every replicate solved in one compiled program per shape (an eager ``lax.map`` compiled anew on each
+    call: thousands of programs in a long benchmark run, until the JIT ran out of memory maps)."""
+
     def one(rr):
         value, ok, _, _ = geometric.solve_map(th_n, rr, mask, shift, diag, prior_arr, sigma, gauge)
         return value, ok
