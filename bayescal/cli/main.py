@@ -17,6 +17,7 @@ COMMAND_MODULES = [
     "bayescal.cli.device",
     "bayescal.cli.pair",
     "bayescal.cli.fleet",
+    "bayescal.cli.export",
 ]
 
 
