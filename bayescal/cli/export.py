@@ -13,7 +13,9 @@ FORMATS = ("c", "ardupilot", "px4", "magneto", "json")
 
 def register(sub) -> None:
     p = sub.add_parser("export", help="write a calibration for firmware: a C header, Magneto's layout, the file",
-                       description=__doc__.split("\n\n")[1])
+                       description="Write a calibration in the form its consumer loads: c (a C99/C++ header), "
+                                   "ardupilot and px4 (parameter files), magneto (Magneto's bias and correction "
+                                   "matrix) or json (the calibration file). docs/exports.md gives each convention.")
     p.add_argument("calibration", metavar="CAL.json", help="a calibration file written by bayescal fit")
     p.add_argument("--format", required=True, metavar="FORMAT", help=f"one of {', '.join(FORMATS)}")
     p.add_argument("--out", default=None, metavar="FILE", help="write here (default: stdout)")

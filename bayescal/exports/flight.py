@@ -42,6 +42,10 @@ def parameters(cal, target: str, raw_unit: str | None = None, instance: int | No
     if getattr(cal, "kind", "sensor") == "pair":
         raise InputError(f"--format {target} takes one sensor; this is a pair calibration",
                          hint="export each sensor from its own fit (bayescal fit FILE --sensor mag / accel)")
+    first, last = (1, 3) if target == "ardupilot" else (0, 3)
+    if instance is not None and not first <= instance <= last:
+        raise InputError(f"--instance {instance}: {target} numbers its sensors {first} to {last}",
+                         hint=f"e.g. --instance {first + 1}")
     sensor = cal.sensor
     table = TO_MILLIGAUSS if sensor == "mag" else TO_MS2
     known = cal.field_unit if cal.field_unit in table else None
