@@ -30,6 +30,7 @@ TO_MS2 = {"m/s2": 1.0, "m/s^2": 1.0, "m/s²": 1.0, "g": 9.80665}
 RAW_UNITS = ("uT", "mG", "G", "nT", "m/s2", "g")
 ARDUPILOT_LIMITS = {"diagonal": (0.2, 5.0), "off_diagonal": 1.0, "offset_mG": 1800.0}  # COMPASS_OFFS_MAX default
 PX4_SCALE = (0.1, 3.0)
+ACCEL_SANE = (0.5, 2.0)  # bayescal's own check: an accelerometer scale this far from 1 means a wrong --raw-unit
 SIGMAS_WARN = 3.0
 
 
@@ -148,6 +149,10 @@ def _check_limits(target, sensor, rows):
             if "_OFS" in name and not abs(value) < ARDUPILOT_LIMITS["offset_mG"]:
                 raise InputError(f"{name} = {value:.4g} mG is beyond COMPASS_OFFS_MAX (1800 mG by default)",
                                  hint="raise COMPASS_OFFS_MAX on the vehicle, or check --raw-unit")
+        if sensor == "accel" and "SCAL" in name and not ACCEL_SANE[0] <= value <= ACCEL_SANE[1]:
+            raise InputError(f"{name} = {value:.4g} is far from 1 ({ACCEL_SANE[0]:g} to {ACCEL_SANE[1]:g}): the raw "
+                             "readings are not in the unit assumed",
+                             hint="say what they were in with --raw-unit (g or m/s2); counts cannot be exported")
         if target == "px4" and "SCALE" in name and not PX4_SCALE[0] <= value <= PX4_SCALE[1]:
             raise InputError(f"{name} = {value:.4g} is outside PX4's scale range {PX4_SCALE[0]:g} to {PX4_SCALE[1]:g}",
                              hint="check --raw-unit and the field the calibration was fitted with")

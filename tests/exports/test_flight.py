@@ -133,5 +133,9 @@ def test_normalised_and_out_of_range_calibrations_are_refused(mag_ut, tmp_path, 
     assert code == 2 and out == "" and "ArduPilot" in err and ("COMPASS_DIA" in err or "COMPASS_OFS" in err)
     code, out, err = _export(path, capsys, "px4", "--field-unit", "uT", "--raw-unit", "nT")
     assert code == 2 and "PX4's scale range 0.1 to 3" in err
+    s = simulate("accel", n=800, noise=0.01, seed=1)  # raw counts, exported as if they were g
+    bayescal.fit(s.readings, sensor="accel").save(tmp_path / "counts.json")
+    code, out, err = _export(tmp_path / "counts.json", capsys, "ardupilot")
+    assert code == 2 and out == "" and "INS_ACCSCAL_X" in err and "--raw-unit" in err
     code, out, err = _export(path, capsys, "ardupilot", "--field-unit", "uT", "--instance", "4")
     assert code == 2 and "numbers its sensors 1 to 3" in err
