@@ -52,7 +52,8 @@ def traced_once(fn, name: str):
     for each set of argument shapes and static values saves the traced, lowered program
     (``jax.export``) under the cache folder; later processes load it and skip tracing, which costs
     more than computing on a file of 10⁴ readings. The key holds the shapes and dtypes, the static
-    values, jax's version and a hash of bayescal's own source, so an edit or an upgrade traces again.
+    values, jax's version and backend (a program saved on a CPU is not run on a GPU) and a hash of bayescal's own
+    source, so an edit or an upgrade traces again.
     Without the cache, or for a call under another transformation, ``fn`` runs as it is.
     """
     memo: dict = {}
@@ -80,7 +81,7 @@ def _dtype(x) -> str:
 
 def _exported(fn, static, args, folder, name, key):
     """The saved program for ``key``, loaded or made and saved; None where jax cannot export it."""
-    digest = hashlib.sha256(repr((key, jax.__version__, _source_hash())).encode()).hexdigest()[:24]
+    digest = hashlib.sha256(repr((key, jax.__version__, jax.default_backend(), _source_hash())).encode()).hexdigest()[:24]
     path = folder / f"{name}-{digest}.jaxexport"
     try:
         return jax.export.deserialize(bytearray(path.read_bytes()))
