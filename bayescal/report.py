@@ -81,7 +81,8 @@ def summary(cal) -> str:
     lc = q.get("laplace_check")
     if lc and np.isfinite(lc.get("pareto_k", np.nan)):
         esc = lc.get("escalated")
-        lines.append(f"  Laplace check: Pareto k {lc['pareto_k']:.2f}"
+        on = f" (on {lc['rows']} evenly spaced readings)" if lc.get("rows") and lc["rows"] < cal.n else ""
+        lines.append(f"  Laplace check: Pareto k {lc['pareto_k']:.2f}{on}"
                      + (f" > {lc['threshold']:g}: {_escalation(esc)}; use --samples N for a full posterior" if esc else
                         f" <= {lc['threshold']:g}: the Laplace standard errors hold"))
     if q.get("likelihood", {}).get("weight", 1.0) < 1:

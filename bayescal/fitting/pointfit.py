@@ -7,7 +7,8 @@
 2. **MAP by Levenberg–Marquardt.** From each start, optimistix LM on the geometric residual plus
    the prior's standardised coordinates at the noise σ of the start, then once more at the σ of
    that solution (:func:`bayescal.fitting.geometric.solve_map`). The start whose result has the highest
-   posterior density is kept.
+   posterior density is kept. Above :data:`START_ROWS` readings the starts race on an evenly spaced
+   subsample of that size, and only the winner is solved (one LM round) on every reading.
 3. **The exact mode.** Damped Newton steps on the log posterior of :mod:`bayescal.posterior.likelihood` (σ
    free, the prior's log-Jacobian included) from there: the same density ``fit --samples``
    samples, so the two agree by construction, and under partial coverage the prior holds the
@@ -19,7 +20,8 @@
    a hand-held recording) is right for the width, but moving the estimate towards the prior by it
    cost up to 2.8× in field error on real caps (8.2 % against 2.9 % on the ckexplorer z cap).
 5. **Laplace, checked.** The covariance is the inverse Hessian at the mode. Pareto-smoothed
-   importance sampling from a multivariate t (5 degrees of freedom) on it gives k̂; above
+   importance sampling from a multivariate t (5 degrees of freedom) on it gives k̂ (first on
+   :data:`PSIS_ROWS` evenly spaced readings when there are more: :func:`laplace_check`); above
    :data:`PARETO_K_MAX` the Laplace intervals are not reported as they are: a parametric bootstrap
    (:mod:`bayescal.fitting.bootstrap`, 100 refits of simulated sessions) widens them.
 6. **Prior share.** Each parameter's share of the posterior precision that comes from the prior;
