@@ -199,7 +199,7 @@ def _nan_none(x):
 
 
 def _escalation(esc: dict) -> str:
-    """What replaced the Laplace standard errors (a bootstrap now; a short emcee run in files before 0.2)."""
+    """What replaced the Laplace standard errors (a bootstrap now; a short emcee run in files written before the bootstrap)."""
     if esc.get("method") == "parametric bootstrap":
         if esc.get("used") is False:
             return (f"only {esc['converged']} of {esc['replicates']} bootstrap refits converged, so the Laplace "
