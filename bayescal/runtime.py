@@ -52,9 +52,9 @@ def traced_once(fn, name: str):
     for each set of argument shapes and static values saves the traced, lowered program
     (``jax.export``) under the cache folder; later processes load it and skip tracing, which costs
     more than computing on a file of 10⁴ readings. The key holds the shapes and dtypes, the static
-    values, jax's version and backend (a program saved on a CPU is not run on a GPU) and a hash of bayescal's own
-    source, so an edit or an upgrade traces again.
-    Without the cache, or for a call under another transformation, ``fn`` runs as it is.
+    values, jax's version and backend (a program saved on a CPU is not run on a GPU) and a hash of
+    bayescal's own source, so an edit or an upgrade traces again. Without the cache, or for a call
+    under another transformation, ``fn`` runs as it is.
     """
     memo: dict = {}
 

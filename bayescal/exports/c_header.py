@@ -119,7 +119,9 @@ def _heading_block(prefix: str, declination) -> str:
 
 
 def _f(v) -> str:
-    return f"{float(v):.9g}f" if "e" in f"{float(v):.9g}" or "." in f"{float(v):.9g}" else f"{float(v):.1f}f"
+    """A float literal: 9 significant digits, always with a point or an exponent."""
+    s = f"{float(v):.9g}"
+    return s + ("f" if "." in s or "e" in s else ".0f")
 
 
 def _vec(v) -> str:

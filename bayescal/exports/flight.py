@@ -89,7 +89,7 @@ def parameters(cal, target: str, raw_unit: str | None = None, instance: int | No
                 line = (f"misalignment {'xyz'[i]}{'xyz'[j]} {deg:.3f} deg dropped ({target} takes diagonal scales; "
                         f"its sd is {math.degrees(sd):.3f} deg)")
                 notes.append(line)
-                if sd > 0 and abs(mis[i, j]) > SIGMAS_WARN * sd or sd == 0:
+                if sd == 0 or abs(mis[i, j]) > SIGMAS_WARN * sd:  # no sd known: always said
                     warnings.append(line)
         rows = _ardupilot_accel(scale, offset, instance or 1) if target == "ardupilot" else \
             _px4_accel(scale, offset, instance or 0)

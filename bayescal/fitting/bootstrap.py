@@ -17,8 +17,9 @@ the directions where the bootstrap spread is wider (the Laplace one carries the 
 and the prior, which a replicate of i.i.d. noise does not, so it is never narrowed).
 
 On the strong-soft-iron magnetometer band at 1 % noise (24 sessions, n = 1000 and 5000), 90 %
-intervals hold 95.8 / 91.7 / 90.3 % of the offsets / scales / misalignments this way, against
-87.5 / 72.2 / 88.9 % with the short emcee run it replaces (docs/verdict.md).
+intervals hold 95.8 / 91.7 / 90.3 % of the offsets / scales / misalignments this way (the slow
+test of ``tests/fitting/test_bootstrap.py`` asserts 85–97 %), against 87.5 / 72.2 / 88.9 % measured
+with the short emcee run it replaces, before it was removed (docs/verdict.md).
 
 Importing this module imports jax; import it lazily.
 """

@@ -1,11 +1,12 @@
-"""k̂ of Pareto-smoothed importance sampling, in numpy.
+"""Pareto-smoothed importance sampling in numpy: k̂ for the point fit, PSIS-LOO for the model comparison.
 
 The same estimate as ArviZ's ``arviz_stats.base.array_stats.psislw`` (Vehtari, Simpson, Gelman, Yao
 and Gabry, "Pareto smoothed importance sampling", 2024): the generalized Pareto fit of Zhang and
 Stephens (2009) to the largest ``3√S`` importance ratios, with the weakly informative prior on k
-centred at ½. Only k̂ is computed (the point fit needs the diagnostic, not the smoothed weights), and
-importing ``arviz_stats`` costs about a second at start-up, which a point fit should not pay.
-``tests/posterior/test_psis.py`` checks it against ArviZ's to 1e-12.
+centred at ½. :func:`pareto_k` gives k̂ alone (the point fit needs the diagnostic, not the weights,
+and importing ``arviz_stats`` costs about a second at start-up, which a point fit should not pay);
+:func:`loo_pointwise` gives PSIS-LOO for every reading at once. ``tests/posterior/test_psis.py``
+checks both against ArviZ's (to 1e-12 and 1e-10).
 """
 
 from __future__ import annotations
@@ -18,42 +19,25 @@ PRIOR_BS = 3
 PRIOR_K = 10
 
 
+def tail_length(draws: int, r_eff: float = 1.0) -> int:
+    """How many of the largest ratios the generalized Pareto fit takes (ArviZ's rule)."""
+    tail = int(math.floor(3 * math.sqrt(draws / r_eff))) if draws * r_eff > 225 else draws // 5
+    if tail < 5:
+        raise ValueError("PSIS needs at least 25 draws")
+    return tail
+
+
 def pareto_k(log_ratios) -> float:
     """k̂ of the importance ratios ``exp(log_ratios)`` (one per draw; r_eff = 1)."""
     lr = np.asarray(log_ratios, dtype=float).ravel()
     n = len(lr)
-    tail = int(math.floor(3 * math.sqrt(n))) if n > 225 else n // 5
-    if tail < 5:
-        raise ValueError("PSIS needs at least 25 draws")
-    lr = lr - np.max(lr)
-    ordered = np.sort(lr)
+    tail = tail_length(n)
+    ordered = np.sort(lr - np.max(lr))
     draws_tail = ordered[n - tail:]
     if abs(draws_tail[-1] - draws_tail[0]) < np.finfo(float).tiny:
         raise ValueError("all tail values are the same")
-    cutoff = math.exp(ordered[n - tail - 1])
-    return _gpd_k(np.exp(draws_tail) - cutoff)
-
-
-def _gpd_k(x) -> float:
-    """The shape estimate of the generalized Pareto fit to sorted exceedances ``x``."""
-    n = len(x)
-    m_est = 30 + int(n ** 0.5)
-    xstar = x[int((n / 4 + 0.5) - 1)]  # first quartile
-    if xstar <= x[0]:
-        return math.nan
-    b = 1 - np.sqrt(m_est / (np.arange(1, m_est + 1, dtype=float) - 0.5))
-    b /= PRIOR_BS * xstar
-    b += 1 / x[-1]
-    k = np.mean(np.log1p(-b[:, None] * x), axis=1)
-    len_scale = n * (np.log(-b / k) - k - 1)
-    w = np.exp(len_scale - len_scale.max())
-    w /= w.sum()
-    keep = w >= 10 * np.finfo(float).eps  # negligible weights dropped, as ArviZ does
-    w, b = w[keep], b[keep]
-    w /= w.sum()
-    kappa = np.mean(np.log1p(-np.sum(b * w) * x))
-    kappa = (n * kappa + PRIOR_K * 0.5) / (n + PRIOR_K)
-    return math.inf if math.isnan(kappa) else float(kappa)
+    k, _ = _gpd_fit_columns((np.exp(draws_tail) - math.exp(ordered[n - tail - 1]))[:, None])
+    return float(k[0])
 
 
 def loo_pointwise(log_lik, r_eff: float = 1.0, chunk: int = 256) -> tuple[np.ndarray, np.ndarray]:
@@ -65,9 +49,7 @@ def loo_pointwise(log_lik, r_eff: float = 1.0, chunk: int = 256) -> tuple[np.nda
     """
     ll = np.asarray(log_lik, dtype=float)
     s, n = ll.shape
-    tail = int(math.floor(3 * math.sqrt(s / r_eff))) if s * r_eff > 225 else s // 5
-    if tail < 5:
-        raise ValueError("PSIS-LOO needs at least 25 draws")
+    tail = tail_length(s, r_eff)
     elpd, ks = np.empty(n), np.empty(n)
     for lo in range(0, n, chunk):
         elpd[lo:lo + chunk], ks[lo:lo + chunk] = _loo_block(ll[:, lo:lo + chunk], tail)
@@ -100,7 +82,8 @@ def _loo_block(ll, tail):
 
 
 def _gpd_fit_columns(x):
-    """``(k̂, σ̂)`` of :func:`_gpd_k`'s fit for each column of ``x`` (sorted ascending exceedances)."""
+    """``(k̂, σ̂)`` of the generalized Pareto fit (Zhang and Stephens, ArviZ's prior on k) for each column of
+    ``x`` (sorted ascending exceedances): NaN where the first quartile is the minimum, inf where the fit fails."""
     n, cols = x.shape
     m_est = 30 + int(n ** 0.5)
     xstar = x[int((n / 4 + 0.5) - 1)]

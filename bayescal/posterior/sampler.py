@@ -165,8 +165,7 @@ def _run_to_ess(sampler, z0, cap, walkers, ess, progress) -> int:
         if not np.all(np.isfinite(tau)) or done < ESS_MIN_TAUS * float(tau.max()):
             continue
         burn = min(int(math.ceil(2 * float(tau.max()))), done // 2)
-        chains = np.moveaxis(sampler.get_chain(discard=burn), 0, -1)  # (walkers, ndim, draws)
-        chains = np.moveaxis(chains, 1, 0)  # (ndim, walkers, draws)
+        chains = sampler.get_chain(discard=burn).transpose(2, 1, 0)  # (ndim, walkers as chains, draws)
         e = array_stats.ess(chains, chain_axis=-2, draw_axis=-1, method="bulk")
         rh = array_stats.rhat(chains, chain_axis=-2, draw_axis=-1)
         if np.all(np.isfinite(e)) and np.min(e) >= ESS_MARGIN * ess and np.max(rh) < RHAT_STOP:

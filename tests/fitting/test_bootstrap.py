@@ -22,30 +22,33 @@ def band_session(seed: int, n: int = 1000):
     return simulate("mag", n=n, noise=0.01, coverage="band", seed=seed, noise_in="raw", truth=truth)
 
 
-def z_scores(cal, truth) -> np.ndarray:
-    """(estimate − truth) / se of the 9 free parameters (symmetric gauge), the prior-held ones left out."""
+def z_scores(cal, truth) -> dict:
+    """(estimate − truth) / se per group of the 9 free parameters (symmetric gauge), the prior-held ones left out."""
     true = _model.derived(_model.theta_from(truth["offset"], truth["matrix"], "symmetric"), "symmetric", np)
     share = cal.quality["prior_share"]
-    out = []
+    out = {}
     for key in ("offset", "scale"):
         z = (np.asarray(getattr(cal, key)) - true[key]) / np.asarray(cal.uncertainty[key])
-        out += [v for v, s in zip(z, np.asarray(share[key])) if s <= pointfit.PRIOR_HELD]
-    for i, j in ((1, 0), (2, 0), (2, 1)):
-        if np.asarray(share["misalignment"])[i, j] <= pointfit.PRIOR_HELD:
-            out.append((cal.misalignment[i, j] - true["misalignment"][i, j]) / cal.uncertainty["misalignment"][i, j])
-    return np.asarray(out, dtype=float)
+        out[key] = [v for v, s in zip(z, np.asarray(share[key])) if s <= pointfit.PRIOR_HELD]
+    out["misalignment"] = [(cal.misalignment[i, j] - true["misalignment"][i, j]) / cal.uncertainty["misalignment"][i, j]
+                           for i, j in ((1, 0), (2, 0), (2, 1))
+                           if np.asarray(share["misalignment"])[i, j] <= pointfit.PRIOR_HELD]
+    return out
 
 
-def coverage(seeds, n=1000) -> tuple[float, list, list]:
+def coverage(seeds, n=1000, by_group=None) -> tuple[float, list, list]:
+    """Pooled 90 % coverage over ``seeds``; each group's z-scores are appended to ``by_group`` when given."""
     zs, escalations, cals = [], [], []
     for seed in seeds:
         s = band_session(seed, n)
         cal = bayescal.fit(s.readings, sensor="mag", field=1.0)
-        zs.append(z_scores(cal, s.truth))
+        groups = z_scores(cal, s.truth)
+        zs += [v for g in groups.values() for v in g]
+        for key, v in groups.items() if by_group is not None else ():
+            by_group.setdefault(key, []).extend(v)
         escalations.append(cal.quality["laplace_check"]["escalated"])
         cals.append(cal)
-    z = np.concatenate(zs)
-    return float(np.mean(np.abs(z) <= Z90)), escalations, cals
+    return float(np.mean(np.abs(np.asarray(zs)) <= Z90)), escalations, cals
 
 
 def test_widened_is_at_least_both_covariances_and_no_more():
@@ -80,8 +83,10 @@ def test_band_fits_that_fail_the_laplace_check_get_intervals_that_hold(monkeypat
 
 @pytest.mark.slow
 def test_band_interval_coverage_over_24_sessions():
-    """90 % intervals hold 85–95 % of the free parameters pooled over 24 sessions (n = 1000 and 5000)."""
-    c1 = coverage(range(12), 1000)[0]
-    c5 = coverage(range(12), 5000)[0]
-    pooled = (c1 + c5) / 2
-    assert 0.85 <= pooled <= 0.97, (c1, c5)
+    """90 % intervals hold 85–97 % of each group's free parameters over 24 sessions (n = 1000 and 5000).
+    Measured when written: offset 95.8 %, scale 91.7 %, misalignment 90.3 % (72 parameters each)."""
+    groups = {}
+    coverage(range(12), 1000, groups)
+    coverage(range(12), 5000, groups)
+    cover = {key: float(np.mean(np.abs(np.asarray(z)) <= Z90)) for key, z in groups.items()}
+    assert all(0.85 <= c <= 0.97 for c in cover.values()), cover
