@@ -8,7 +8,10 @@ a calibration it was sent.
 
 from __future__ import annotations
 
+import os
 import sys
+
+from bayescal.cli.view import add_view_options, start_view
 
 
 def register(sub) -> None:
@@ -19,8 +22,9 @@ def register(sub) -> None:
     p = sub.add_parser("record", help="capture sensor lines from a serial port to CSV",
                        description="Record a board's sensor lines (MotionCal Raw: lines, CSV with a header, or plain "
                                    "numeric columns) to CSV with a host timestamp column t_host. Every complete line "
-                                   "is written as it arrives; stop with Ctrl-C, or with --samples, --duration or "
-                                   "--until-covered.")
+                                   "is written as it arrives; stop with Ctrl-C, or with --samples, --duration, "
+                                   "--until-covered or --until-sd. --view serves a live page: the sphere filling, "
+                                   "the live fit with its standard errors and the next orientation to record.")
     p.add_argument("--port", required=True, help="serial port, e.g. /dev/ttyUSB0, /dev/ttyACM0 or COM3")
     p.add_argument("--baud", type=int, default=115200, help="baud rate (default 115200)")
     p.add_argument("--format", dest="fmt", choices=("auto", "raw", "csv"), default="auto",
@@ -32,8 +36,14 @@ def register(sub) -> None:
     p.add_argument("--samples", type=int, metavar="N", help="stop after N samples")
     p.add_argument("--until-covered", type=float, nargs="?", const=0.9, metavar="FRACTION",
                    help="stop when the sphere of directions is covered to FRACTION (default 0.9 = 90%% of 100 regions)")
+    p.add_argument("--until-sd", type=float, metavar="FRACTION",
+                   help="stop when every offset and scale standard error of the live fit is below FRACTION of the "
+                        "field (e.g. 0.01); runs the live fit")
     p.add_argument("--wait", type=float, default=5.0, metavar="S",
                    help="give up when no readable line arrives in S seconds (default 5)")
+    p.add_argument("--view", action="store_true",
+                   help="serve the live page at http://127.0.0.1:8765/ (see --view-port) while recording")
+    add_view_options(p)
     p.add_argument("--out", required=True, help="CSV file to write")
     p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--quiet", action="store_true", help="no live display")
@@ -53,6 +63,9 @@ def register(sub) -> None:
                    help="rms turning speed of the hand (default 90)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until stopped)")
     p.add_argument("--truth", metavar="FILE", help="write the emulated sensor's true calibration here as JSON")
+    p.add_argument("--follow", metavar="URL",
+                   help="turn the board towards the live view's suggestion, read from URL (e.g. "
+                        "http://127.0.0.1:8765/state of 'bayescal record --view')")
     p.set_defaults(func=run_emulate)
 
     p = sub.add_parser("send", help="write a calibration to a MotionCal-compatible sketch",
@@ -95,9 +108,12 @@ class _Live:
         self.stream, self.width = stream, 0
 
     def __call__(self, st: dict):
+        import shutil
+
         cov = "  ".join(f"{k} {100 * v:3.0f}%" for k, v in st["coverage"].items())
         text = (f"{st['samples']:8d} samples  {st['rate']:7.1f}/s  skipped {st['skipped']}"
-                + (f"  coverage {cov}" if cov else ""))
+                + (f"  coverage {cov}" if cov else "") + (f"  {st['live']}" if st.get("live") else ""))
+        text = text[:max(20, shutil.get_terminal_size((200, 24)).columns - 1)]  # one line, or \r cannot redraw it
         self.stream.write("\r" + text.ljust(self.width))
         self.stream.flush()
         self.width = len(text)
@@ -112,17 +128,33 @@ def run_record(args) -> int:
     from bayescal.device.capture import record
     from bayescal.errors import DeviceError
 
+    from bayescal.errors import InputError
+
     columns = [c.strip() for c in args.columns.split(",") if c.strip()] if args.columns else None
+    if args.until_sd is not None and not 0 < args.until_sd < 1:
+        raise InputError(f"--until-sd takes a fraction of the field between 0 and 1, not {args.until_sd!r}",
+                         hint="e.g. --until-sd 0.01 for 1 %")
     live = _Live(sys.stderr) if (not args.quiet and sys.stderr.isatty()) else None
+    session = server = None
+    if args.view or args.until_sd is not None:
+        from bayescal.live.session import LiveSession
+        from bayescal.runtime import enable_compilation_cache
+
+        enable_compilation_cache()
+        session = LiveSession(until_sd=args.until_sd)
+        if args.view:  # before the port opens: a busy view port is an error before anything is recorded
+            server = start_view(session, args, title=f"recording {args.port} → {os.path.basename(args.out)}")
 
     def on_open():
         print(f"bayescal record: recording from {args.port} at {args.baud} baud to {args.out}; stop with Ctrl-C",
               file=sys.stderr, flush=True)
+        if session is not None:
+            session.start()
 
     try:
         summary = record(args.port, args.out, baud=args.baud, fmt=args.fmt, sensor=args.sensor, columns=columns,
                          duration=args.duration, samples=args.samples, until_covered=args.until_covered,
-                         wait=args.wait, force=args.force, progress=live, on_open=on_open)
+                         wait=args.wait, force=args.force, progress=live, on_open=on_open, live=session)
     except DeviceError as e:
         if live:
             live.clear()
@@ -132,7 +164,13 @@ def run_record(args) -> int:
     finally:
         if live:
             live.clear()
+        if session is not None:
+            session.stop()
+        if server is not None:
+            server.stop()
     print(summary.text(), file=sys.stderr)
+    if session is not None and session.fits:
+        print(f"live fit at the end: {session.line()}", file=sys.stderr)
     return 0
 
 
@@ -151,8 +189,20 @@ def run_emulate(args) -> int:
               f"{args.rate:g} Hz on {path}; record with: bayescal record --port {path} --out session.csv; "
               "stop with Ctrl-C", file=sys.stderr, flush=True)
 
-    res = run(emu, truth_path=args.truth, duration=args.duration, announce=announce,
-              log=lambda m: print(f"bayescal emulate: {m}", file=sys.stderr, flush=True))
+    stop_following = None
+    if args.follow:
+        import threading
+
+        from bayescal.device.emulator import follow
+
+        stop_following = threading.Event()
+        follow(emu, args.follow, stop_following)
+    try:
+        res = run(emu, truth_path=args.truth, duration=args.duration, announce=announce,
+                  log=lambda m: print(f"bayescal emulate: {m}", file=sys.stderr, flush=True))
+    finally:
+        if stop_following is not None:
+            stop_following.set()
     print(f"bayescal emulate: sent {res['lines']} lines in {res['elapsed']:.1f} s"
           + (f", dropped {res['dropped']} while nobody was reading" if res["dropped"] else ""), file=sys.stderr)
     return 0

@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "bayescal.cli.pair",
     "bayescal.cli.fleet",
     "bayescal.cli.export",
+    "bayescal.cli.view",
 ]
 
 

@@ -323,7 +323,7 @@ class Summary:
     last_line_cut: bool = False
     examples: list = dc_field(default_factory=list)
     coverage: dict = dc_field(default_factory=dict)
-    stopped: str = ""  # samples | duration | covered | interrupted | disconnected
+    stopped: str = ""  # samples | duration | covered | sd | interrupted | disconnected
 
     @property
     def skipped(self) -> int:
@@ -335,6 +335,7 @@ class Summary:
 
     def text(self) -> str:
         reason = {"samples": "sample count reached", "duration": "duration reached", "covered": "coverage reached",
+                  "sd": "every offset and scale standard error below the --until-sd target",
                   "interrupted": "stopped by you", "disconnected": "the device disconnected"}.get(self.stopped, self.stopped)
         lines = [f"recorded {self.samples} samples in {self.elapsed:.1f} s ({self.rate:.1f}/s) to {self.out}"
                  + (f" [{self.format}: {','.join(self.columns)}]" if self.columns else "") + f"; {reason}"]
@@ -380,9 +381,11 @@ class _CoverageTracker:
         self._lo = {k: None for k in self.index}
         self._hi = {k: None for k in self.index}
 
-    def add(self, rows):
+    def add(self, rows) -> dict:
+        """Bins the new rows; returns each tracked sensor's finite rows among them, as (k, 3) arrays."""
         if not rows:
-            return
+            return {}
+        parsed = {}
         for k, idx in self.index.items():
             a = np.array([[float(f[i]) for i in idx] for _, f in rows], dtype=float).reshape(-1, 3)
             fin = a[np.all(np.isfinite(a), axis=1)]
@@ -392,6 +395,8 @@ class _CoverageTracker:
                 self._hi[k] = hi if self._hi[k] is None else np.maximum(self._hi[k], hi)
                 self._finite[k] += len(fin)
             self.sessions[k].add(fin)
+            parsed[k] = fin
+        return parsed
 
     def coverage(self) -> dict:
         out = {}
@@ -405,7 +410,7 @@ class _CoverageTracker:
 def record(port: str, out, *, baud: int = DEFAULT_BAUD, fmt: str = "auto", sensor: str | None = None,
            columns=None, duration: float | None = None, samples: int | None = None,
            until_covered: float | None = None, wait: float = DEFAULT_WAIT, force: bool = False,
-           progress=None, on_open=None, handle_signals: bool = True) -> Summary:
+           progress=None, on_open=None, handle_signals: bool = True, live=None) -> Summary:
     """Capture from ``port`` into the CSV file ``out`` until a limit, Ctrl-C, or the device goes away.
 
     Stops after ``samples`` rows, ``duration`` seconds, or when the coverage of
@@ -413,7 +418,12 @@ def record(port: str, out, *, baud: int = DEFAULT_BAUD, fmt: str = "auto", senso
     :data:`MIN_SAMPLES_COVERED` rows); without a limit it runs until Ctrl-C
     (SIGINT) or SIGTERM, which end it cleanly. ``on_open()`` is called once the
     port is open; ``progress(status)`` about 4 times a second with a dict
-    (samples, elapsed, rate, skipped, coverage).
+    (samples, elapsed, rate, skipped, coverage, and ``live``: the live fit's line of text).
+
+    ``live`` (a :class:`bayescal.live.session.LiveSession`) is handed every sensor's new rows as
+    they are written; its fit runs in its own thread. When it was made with ``until_sd``, the
+    capture stops once its :meth:`~bayescal.live.session.LiveSession.sd_reached` (``stopped`` is
+    ``"sd"``).
 
     Returns the :class:`Summary`. Raises :class:`~bayescal.errors.InputError`
     for a bad option, an existing ``out`` (unless ``force``), a missing or busy
@@ -480,7 +490,9 @@ def record(port: str, out, *, baud: int = DEFAULT_BAUD, fmt: str = "auto", senso
                             raise InputError(f"--until-covered needs accel or mag columns (found {','.join(parser.columns)})")
                         writer.start(parser.columns)
                     writer.write(rows)
-                    tracker.add(rows)
+                    parsed = tracker.add(rows)
+                    if live is not None:
+                        live.add(parsed, len(rows))
             if stop:
                 summary.stopped = stop[0]
                 break
@@ -503,9 +515,12 @@ def record(port: str, out, *, baud: int = DEFAULT_BAUD, fmt: str = "auto", senso
                         and min(summary.coverage.values()) >= until_covered):
                     summary.stopped = "covered"
                     break
+            if live is not None and live.until_sd is not None and live.sd_reached():
+                summary.stopped = "sd"
+                break
             if progress is not None and (last_progress is None or now - last_progress >= 0.25):
                 last_progress = now
-                progress(_status(summary, writer, parser, now - t_open))
+                progress(_status(summary, writer, parser, now - t_open, live))
     except _Gone as e:
         summary.stopped = "disconnected"
         _finish(summary, writer, parser, splitter, tracker, t_open, samples)
@@ -567,9 +582,10 @@ def _finish(summary, writer, parser, splitter, tracker, t_open, samples):
         summary.coverage = tracker.coverage()
 
 
-def _status(summary, writer, parser, elapsed) -> dict:
+def _status(summary, writer, parser, elapsed, live=None) -> dict:
     return {"samples": writer.rows, "elapsed": elapsed, "rate": writer.rate(), "skipped": parser.skipped,
-            "coverage": dict(summary.coverage), "columns": parser.columns}
+            "coverage": dict(summary.coverage), "columns": parser.columns,
+            "live": live.line() if live is not None else ""}
 
 
 class _RowWriter:

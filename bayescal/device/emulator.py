@@ -62,6 +62,8 @@ MAG_UT_PER_SIM_COUNT = 0.15  # simulate's magnetometer counts -> uT
 CAL_ECHO_PERIOD = 0.5  # s between Cal1:/Cal2: lines
 HEADER_PERIOD = 5.0  # s between repeated CSV headers
 MAX_BACKLOG = 4096  # bytes kept waiting while the terminal is full
+FOLLOW_NEAR = 10.0  # degrees: a followed suggestion this close is reached
+FOLLOW_POLL = 0.25  # s between reads of the live view's /state
 
 
 def rescale_truth(truth: dict, factor: float) -> dict:
@@ -90,11 +92,21 @@ class HandMotion:
         self.omega = rng.normal(0, self.sd, 3)
         self.steps = 0
 
-    def step(self, dt: float):
-        """Advance by ``dt``; returns (R, body rate in rad/s)."""
+    def step(self, dt: float, steer=None):
+        """Advance by ``dt``; returns (R, body rate in rad/s).
+
+        ``steer = (world vector w, body target t)`` turns the board so that ``w`` seen from the board
+        (``Rᵀ w``) moves towards ``t``: at the rms turning speed until within :data:`FOLLOW_NEAR`
+        degrees, then the hand wanders slowly about it."""
         a = np.exp(-dt / self.tau)
         self.omega = a * self.omega + np.sqrt(1 - a * a) * self.rng.normal(0, self.sd, 3)
-        self.R = self.R @ rotation_from_vector(self.omega * dt)
+        rate = self.omega
+        if steer is not None:
+            v = self.R.T @ steer[0]
+            cross = np.cross(v, steer[1])
+            far = np.degrees(np.arctan2(np.linalg.norm(cross), float(v @ steer[1]))) > FOLLOW_NEAR
+            rate = 0.3 * self.omega + (-cross / max(np.linalg.norm(cross), 1e-12) * self.sd * np.sqrt(3) if far else 0.0)
+        self.R = self.R @ rotation_from_vector(rate * dt)
         self.steps += 1
         if self.steps % 1000 == 0:  # keep R a rotation
             u, _, vt = np.linalg.svd(self.R)
@@ -124,6 +136,7 @@ class Emulator:
         self.rng = rng
         dip = np.deg2rad(DIP_DEG)
         self.field_world = np.array([np.cos(dip), 0.0, -np.sin(dip)])
+        self.target = None  # (sensor, body direction) to turn towards: the live view's suggestion
         self.stored = {"accel_offset": np.zeros(3), "gyro_offset": np.zeros(3), "mag_offset": np.zeros(3),
                        "field": 50.0, "softiron": np.eye(3)}
         self.lines = 0
@@ -138,8 +151,10 @@ class Emulator:
         dt = 1.0 / self.rate
         world = np.empty((n, 3, 3))
         gyro = np.empty((n, 3))
+        target = self.target
+        steer = None if target is None else ({"accel": GRAVITY, "mag": self.field_world}[target[0]], target[1])
         for i in range(n):
-            r, w = self.motion.step(dt)
+            r, w = self.motion.step(dt, steer)
             world[i], gyro[i] = r, np.rad2deg(w)
         out = {"gyro": gyro}
         for s, vec in (("accel", GRAVITY), ("mag", self.field_world)):
@@ -182,6 +197,28 @@ class Emulator:
             out[s] = {"model": t["model"], "field": 1.0, "unit": units[s],
                       **{k: np.asarray(v).tolist() for k, v in t.items() if k != "model"}}
         return out
+
+
+def follow(emu: Emulator, url: str, stop: threading.Event) -> threading.Thread:
+    """Poll the live view's ``/state`` at ``url`` and turn the emulated board towards its suggestion
+    (``emu.target``) until ``stop``; a view not (yet) answering leaves the hand wandering."""
+    import urllib.request
+
+    def poll():
+        while not stop.is_set():
+            try:
+                with urllib.request.urlopen(url, timeout=1.0) as r:
+                    sg = json.load(r).get("suggestion")
+                if sg and sg.get("sensor") in ("accel", "mag"):
+                    d = np.asarray(sg["direction"], dtype=float)
+                    emu.target = (sg["sensor"], d / np.linalg.norm(d))
+            except (OSError, ValueError, KeyError, TypeError):
+                pass
+            stop.wait(FOLLOW_POLL)
+
+    t = threading.Thread(target=poll, name="bayescal-emulate-follow", daemon=True)
+    t.start()
+    return t
 
 
 def open_pty():

@@ -1,0 +1,254 @@
+"""The live view end to end: bayescal emulate -> bayescal record --view (real processes, a real
+pseudo-terminal, real HTTP), the page in headless Chromium, and bayescal view FILE."""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import tty
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bayescal.device.emulator import Emulator
+
+from .browser import browser
+
+ROOT = Path(__file__).resolve().parents[2]
+ARTIFACTS = ROOT / "test-artifacts"  # screenshots, kept by CI, never committed
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("cache")  # one compilation cache for the module's processes
+    return {**os.environ, "PYTHONUNBUFFERED": "1", "BAYESCAL_CACHE_DIR": str(cache)}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def bayescal(args, env):
+    return subprocess.Popen([sys.executable, "-m", "bayescal.cli.main", *args], cwd=ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def state(port, timeout=2.0):
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/state", timeout=timeout) as r:
+            return json.load(r)
+    except OSError:
+        return None
+
+
+def stop(proc):
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        return proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.communicate()
+
+
+def not_blank(png: Path):
+    import matplotlib.image
+
+    img = matplotlib.image.imread(png)[..., :3]
+    colours = len(np.unique((img * 255).astype(np.uint8).reshape(-1, 3), axis=0))
+    return img.std() > 0.05 and colours > 200, (img.std(), colours)
+
+
+def test_record_view_serves_state_and_the_page_and_stops_at_the_target_sd(tmp_path, env):
+    view_port = free_port()
+    emu = bayescal(["emulate", "--seed", "3", "--duration", "150"], env)
+    rec = None
+    try:
+        port = emu.stdout.readline().strip()
+        out = tmp_path / "session.csv"
+        t0 = time.monotonic()
+        rec = bayescal(["record", "--port", port, "--out", str(out), "--view", "--view-port", str(view_port),
+                        "--until-sd", "0.01"], env)
+        seen, page = [], None
+        while rec.poll() is None and time.monotonic() - t0 < 100:
+            st = state(view_port)
+            if st is not None:
+                seen.append(st)
+                fitted = [f for f in st["sensors"].values() if f.get("fitted")]
+                if page is None and fitted and st["coverage"] > 0:
+                    page = _check_page(view_port)
+            time.sleep(0.5)
+        out_, err = rec.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        if rec is not None and rec.poll() is None:
+            stop(rec)
+        stop(emu)
+    assert rec.returncode == 0, err
+    assert "every offset and scale standard error below the --until-sd target" in err, err
+    assert took < 100, took
+    assert "live view at http://127.0.0.1:" in err
+    assert page is not None, "the page was never checked: no fitted state seen"
+    # /state: growing samples, falling offset sd, a suggestion
+    samples = [s["samples"] for s in seen]
+    assert samples == sorted(samples) and samples[-1] > samples[0] > 0
+    fitted = [s for s in seen if all(f.get("fitted") for f in s["sensors"].values()) and s["sensors"]]
+    assert len(fitted) >= 2
+    worst = [s["worst_sd_fraction"] for s in fitted if s["worst_sd_fraction"] is not None]
+    assert worst[-1] < worst[0], worst
+    first, last = fitted[0]["sensors"]["mag"], fitted[-1]["sensors"]["mag"]
+    sd = [max(np.inf if v is None else v for v in f["offset_sd"]) for f in (first, last)]
+    assert sd[1] < sd[0], sd
+    sg = fitted[-1]["suggestion"]
+    assert sg["text"] and abs(np.linalg.norm(sg["direction"]) - 1) < 1e-6
+    rows = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert len(rows) >= fitted[-1]["samples"]
+
+
+def _check_page(view_port):
+    d = browser()
+    try:
+        d.get(f"http://127.0.0.1:{view_port}/")
+        counts = []
+        for _ in range(3):
+            time.sleep(1.0)
+            counts.append(int(d.find_element("id", "samples").text))
+        coverage = d.find_element("id", "coverage").text
+        ARTIFACTS.mkdir(exist_ok=True)
+        shot = ARTIFACTS / "live-view.png"
+        d.save_screenshot(str(shot))
+        panels = d.find_element("id", "panels").text
+        suggestion = d.find_element("id", "suggestion-text").text
+    finally:
+        d.quit()
+    assert counts[0] < counts[1] < counts[2], counts  # the count grows live
+    assert coverage.endswith("%") and int(coverage[:-1]) > 0, coverage
+    assert "Accelerometer" in panels and "Magnetometer" in panels and "x-offset" in panels
+    assert suggestion.startswith("Next: "), suggestion
+    ok, why = not_blank(shot)
+    assert ok, why
+    return shot
+
+
+def test_no_line_is_lost_at_115200_baud_with_the_view_open(tmp_path, env):
+    """A writer that behaves like a UART with a 4 KiB FIFO (it drops lines when the host does not read)
+    sends 10 s of numbered lines at 115200 baud while the live fit compiles and runs and a client reads
+    /events; every line must be in the file."""
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    fcntl.fcntl(master, fcntl.F_SETFL, fcntl.fcntl(master, fcntl.F_GETFL) | os.O_NONBLOCK)
+    view_port = free_port()
+    out = tmp_path / "numbered.csv"
+    rec = bayescal(["record", "--port", os.ttyname(slave), "--out", str(out), "--view", "--view-port",
+                    str(view_port), "--sensor", "both"], env)
+    emu = Emulator("both", 190, "csv", seed=8)
+    d = emu.samples(1900)
+    lines = [f"{i},{','.join(f'{v:.6f}' for v in a)},{','.join(f'{v:.4f}' for v in m)}\r\n"
+             for i, (a, m) in enumerate(zip(d["accel"], d["mag"]))]
+    data = ("t,ax,ay,az,mx,my,mz\r\n" + "".join(lines)).encode()
+    events = None
+    try:
+        assert "live view at" in rec.stderr.readline()
+        time.sleep(1.0)  # the port is open
+        t0, sent, backlog, dropped = time.monotonic(), 0, bytearray(), 0
+        while sent < len(data) or backlog:
+            due = int((time.monotonic() - t0) * 11520) - sent  # bytes a 115200-baud line carries by now
+            if due > 0:
+                backlog += data[sent:sent + due]
+                sent += min(due, len(data) - sent)
+            try:
+                if backlog:
+                    del backlog[:os.write(master, backlog)]
+            except BlockingIOError:
+                pass
+            if len(backlog) > 4096:
+                dropped += 1
+                break
+            if events is None and time.monotonic() - t0 > 2:
+                events = urllib.request.urlopen(f"http://127.0.0.1:{view_port}/events", timeout=5)
+                events.read(100)
+            time.sleep(0.005)
+        time.sleep(1.0)
+    finally:
+        if events is not None:
+            events.close()
+        _, err = stop(rec)
+        os.close(master)
+        os.close(slave)
+    assert dropped == 0, "the recorder fell more than 4 KiB behind"
+    got = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert got[:, 1].astype(int).tolist() == list(range(len(lines))), err
+
+
+def test_view_replays_a_recorded_file_through_the_same_page(tmp_path, env):
+    emu = Emulator("both", 100, "csv", seed=5)
+    d = emu.samples(1200)
+    path = tmp_path / "recorded.csv"
+    t = 1.7e9 + np.arange(1200) / 100.0
+    np.savetxt(path, np.column_stack([t, d["accel"], d["mag"]]), delimiter=",", fmt="%.6f",
+               header="t_host,ax,ay,az,mx,my,mz", comments="")
+    view_port = free_port()
+    proc = bayescal(["view", str(path), "--speed", "0", "--view-port", str(view_port)], env)
+    try:
+        deadline, st = time.monotonic() + 60, None
+        while time.monotonic() < deadline:
+            st = state(view_port)
+            if st and st["sensors"] and all(f.get("fitted") for f in st["sensors"].values()):
+                break
+            time.sleep(0.3)
+        assert st is not None and st["samples"] == 1200, st
+        assert st["sensors"]["accel"]["fit_rows"] == 512 and st["suggestion"]
+        b = browser()
+        try:
+            b.get(f"http://127.0.0.1:{view_port}/")
+            time.sleep(1.0)
+            assert b.find_element("id", "samples").text == "1200"
+            assert b.find_element("id", "title").text == str(path)
+        finally:
+            b.quit()
+    finally:
+        _, err = stop(proc)
+    assert proc.returncode == 0, err
+    assert "replayed 1200 rows" in err
+
+
+def test_the_emulator_follows_the_suggestion_to_the_target_sd(tmp_path, env):
+    view_port = free_port()
+    emu = bayescal(["emulate", "--seed", "4", "--duration", "150", "--follow",
+                    f"http://127.0.0.1:{view_port}/state"], env)
+    try:
+        port = emu.stdout.readline().strip()
+        rec = subprocess.run([sys.executable, "-m", "bayescal.cli.main", "record", "--port", port, "--out",
+                              str(tmp_path / "followed.csv"), "--view", "--view-port", str(view_port),
+                              "--until-sd", "0.01"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    finally:
+        stop(emu)
+    assert rec.returncode == 0, rec.stderr
+    assert "below the --until-sd target" in rec.stderr
+
+
+def test_view_errors_are_one_line(tmp_path, env):
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    try:
+        path = tmp_path / "s.csv"
+        path.write_text("ax,ay,az\n0,0,1\n0,1,0\n1,0,0\n")
+        r = subprocess.run([sys.executable, "-m", "bayescal.cli.main", "view", str(path), "--view-port",
+                            str(busy.getsockname()[1])], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    finally:
+        busy.close()
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "in use" in r.stderr, r.stderr
+    r = subprocess.run([sys.executable, "-m", "bayescal.cli.main", "record", "--port", "/dev/null", "--out",
+                        str(tmp_path / "x.csv"), "--until-sd", "2"], cwd=ROOT, env=env, capture_output=True, text=True)
+    assert r.returncode == 2 and "--until-sd takes a fraction" in r.stderr and not (tmp_path / "x.csv").exists()
