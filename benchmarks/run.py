@@ -76,7 +76,8 @@ def run(config: Config, sections=SECTIONS, log=None, merge: bool = False) -> dic
     if merge and (out_dir / "results.json").exists():
         results = _merged(json.loads((out_dir / "results.json").read_text()), results, sections)
     figures = write_figures(results, out_dir) if config.figures else []
-    text = report(results, config, figures, kept_block(out_dir / "RESULTS.md"), kept_block(out_dir / "RESULTS.md", "fleet"))
+    text = report(results, config, figures, kept_block(out_dir / "RESULTS.md"), kept_block(out_dir / "RESULTS.md", "fleet"),
+                  kept_block(out_dir / "RESULTS.md", "guidance"))
     (out_dir / "RESULTS.md").write_text(text)
     (out_dir / "results.json").write_text(json.dumps(_jsonable(_without_runs(results)), indent=1) + "\n")
     return results
@@ -127,7 +128,9 @@ def realdata_figure(result: dict, path) -> None:
 
 POSTERIOR_BEGIN, POSTERIOR_END = "<!-- posterior -->", "<!-- /posterior -->"
 FLEET_BEGIN, FLEET_END = "<!-- fleet -->", "<!-- /fleet -->"
-BLOCKS = {"posterior": (POSTERIOR_BEGIN, POSTERIOR_END, "bench_posterior"), "fleet": (FLEET_BEGIN, FLEET_END, "bench_fleet")}
+GUIDANCE_BEGIN, GUIDANCE_END = "<!-- guidance -->", "<!-- /guidance -->"
+BLOCKS = {"posterior": (POSTERIOR_BEGIN, POSTERIOR_END, "bench_posterior"), "fleet": (FLEET_BEGIN, FLEET_END, "bench_fleet"),
+          "guidance": (GUIDANCE_BEGIN, GUIDANCE_END, "bench_guidance")}
 
 
 def kept_block(path: Path, name: str = "posterior") -> str:
@@ -141,7 +144,8 @@ def kept_block(path: Path, name: str = "posterior") -> str:
     return f"{begin}\n_Not run yet: `python -m benchmarks.{script} --write` fills this part._\n{end}"
 
 
-def report(results: dict, config: Config, figures: list[str], posterior_block: str = "", fleet_block: str = "") -> str:
+def report(results: dict, config: Config, figures: list[str], posterior_block: str = "", fleet_block: str = "",
+           guidance_block: str = "") -> str:
     from . import accuracy, coverage_intervals, crlb, realdata, speed
 
     env = results["environment"]
@@ -187,6 +191,8 @@ def report(results: dict, config: Config, figures: list[str], posterior_block: s
         lines += ["", "### Posterior sampler in detail (`benchmarks/bench_posterior.py --write`)", "", posterior_block]
     if fleet_block:
         lines += ["", "### Fleet calibration (`python -m benchmarks.bench_fleet --write`)", "", fleet_block]
+    if guidance_block:
+        lines += ["", "### The live view's suggestion (`python -m benchmarks.bench_guidance --write`)", "", guidance_block]
     if "realdata" in results:
         lines += ["", "## 5. Real recordings", "", realdata.markdown(results["realdata"])]
         if "realdata.png" in figures:

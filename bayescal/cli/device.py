@@ -126,9 +126,7 @@ class _Live:
 
 def run_record(args) -> int:
     from bayescal.device.capture import record
-    from bayescal.errors import DeviceError
-
-    from bayescal.errors import InputError
+    from bayescal.errors import DeviceError, InputError
 
     columns = [c.strip() for c in args.columns.split(",") if c.strip()] if args.columns else None
     if args.until_sd is not None and not 0 < args.until_sd < 1:

@@ -87,8 +87,8 @@ def _gpd_fit_columns(x):
     n, cols = x.shape
     m_est = 30 + int(n ** 0.5)
     xstar = x[int((n / 4 + 0.5) - 1)]
-    b = (1 - np.sqrt(m_est / (np.arange(1, m_est + 1, dtype=float) - 0.5)))[:, None] / (PRIOR_BS * xstar) + 1 / x[-1]
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):  # a column of zeros is marked bad below
+        b = (1 - np.sqrt(m_est / (np.arange(1, m_est + 1, dtype=float) - 0.5)))[:, None] / (PRIOR_BS * xstar) + 1 / x[-1]
         k = np.mean(np.log1p(-b[:, None, :] * x[None, :, :]), axis=1)  # (m_est, cols)
         len_scale = n * (np.log(-b / k) - k - 1)
         w = np.exp(len_scale - len_scale.max(axis=0))

@@ -6,7 +6,6 @@ import json
 import time
 
 import numpy as np
-import pytest
 
 from bayescal.device.emulator import Emulator
 from bayescal.live.replay import replay
