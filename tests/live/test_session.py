@@ -122,3 +122,13 @@ def test_replay_feeds_a_recorded_file_at_its_pace(tmp_path):
     assert replay(readings, s2, speed=0) == 300 and time.monotonic() - t0 < 0.3
     s2.update()
     assert s2.state()["sensors"]["mag"]["fitted"]
+
+
+def test_unnamed_xyz_columns_are_told_apart_by_their_radius():
+    emu = Emulator("both", 100, "raw", seed=7)
+    d = emu.samples(200)
+    for data, sensor in ((d["accel"], "accel"), (d["mag"], "mag")):
+        s = LiveSession()
+        s.add({"xyz": data}, len(data))
+        s.update()
+        assert list(s.state()["sensors"]) == [sensor]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import select
 import signal
 import socket
 import subprocess
@@ -208,6 +209,11 @@ def test_view_replays_a_recorded_file_through_the_same_page(tmp_path, env):
             time.sleep(0.3)
         assert st is not None and st["samples"] == 1200, st
         assert st["sensors"]["accel"]["fit_rows"] == 512 and st["suggestion"]
+        with urllib.request.urlopen(f"http://127.0.0.1:{view_port}/events", timeout=5) as ev:
+            t0, events = time.monotonic(), 0
+            while time.monotonic() - t0 < 2.0:
+                events += ev.readline().startswith(b"data: ")
+        assert events >= 8, events  # at least 4 updates a second
         b = browser()
         try:
             b.get(f"http://127.0.0.1:{view_port}/")
@@ -223,18 +229,40 @@ def test_view_replays_a_recorded_file_through_the_same_page(tmp_path, env):
 
 
 def test_the_emulator_follows_the_suggestion_to_the_target_sd(tmp_path, env):
+    """emulate --follow reads /state and turns towards the suggestion; record's terminal line (its stderr
+    is a terminal here) shows the live numbers and the suggestion as text."""
     view_port = free_port()
     emu = bayescal(["emulate", "--seed", "4", "--duration", "150", "--follow",
                     f"http://127.0.0.1:{view_port}/state"], env)
+    term, term_slave = os.openpty()
     try:
         port = emu.stdout.readline().strip()
-        rec = subprocess.run([sys.executable, "-m", "bayescal.cli.main", "record", "--port", port, "--out",
-                              str(tmp_path / "followed.csv"), "--view", "--view-port", str(view_port),
-                              "--until-sd", "0.01"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+        rec = subprocess.Popen([sys.executable, "-m", "bayescal.cli.main", "record", "--port", port, "--out",
+                                str(tmp_path / "followed.csv"), "--view", "--view-port", str(view_port),
+                                "--until-sd", "0.01"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=term_slave)
+        os.close(term_slave)
+        text = b""
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([term], [], [], 1.0)
+            if r:
+                try:
+                    chunk = os.read(term, 65536)
+                except OSError:  # the recorder closed the terminal
+                    break
+                if not chunk:
+                    break
+                text += chunk
+            elif rec.poll() is not None:
+                break
+        rec.wait(timeout=30)
     finally:
+        os.close(term)
         stop(emu)
-    assert rec.returncode == 0, rec.stderr
-    assert "below the --until-sd target" in rec.stderr
+    text = text.decode("utf-8", "replace")
+    assert rec.returncode == 0, text
+    assert "below the --until-sd target" in text
+    assert "next: " in text and "worst sd" in text, text[-2000:]  # the live line, and the one at the end
 
 
 def test_view_errors_are_one_line(tmp_path, env):
