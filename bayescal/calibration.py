@@ -15,7 +15,11 @@ the fitted one did for everything the file holds. The posterior's draws (``draws
   and World Magnetic Model values) and ``static`` (the static poses averaged);
 - ``kind = "pair"``: ``accel`` and ``mag`` (each a sensor section: the keys above without
   ``format``/``version``/``kind``), ``alignment``, ``reference``, ``static`` and the joint
-  ``posterior``.
+  ``posterior``;
+- ``kind = "imu"``: ``accel`` (a sensor section) and ``gyro``: ``unit`` (of the raw rates, e.g.
+  ``deg/s``), ``offset`` (in that unit), ``scale``, ``misalignment`` (unit diagonal, full),
+  ``matrix`` (``M diag(1/k)``), ``uncertainty`` with the same shapes, ``quality`` and ``fit``
+  (:mod:`bayescal.gyro`). A calibrated rate is ``matrix · (r − offset)``, in the raw unit.
 
 Version 1 files (bayescal 0.1.0) load as well: a version 1 pair file was the magnetometer's
 calibration at the top level with ``"sensors": "both"`` and the accelerometer under ``accel``.
@@ -44,7 +48,7 @@ from bayescal.vocabulary import FIELD_UNITS, PAIR, SENSORS
 FORMAT = "bayescal.calibration"
 VERSION = 2
 READS = (1, 2)
-KINDS = ("sensor", "pair")
+KINDS = ("sensor", "pair", "imu")
 SHAPES = {"offset": (3,), "scale": (3,), "misalignment": (3, 3), "matrix": (3, 3)}
 SECTIONS = ("objective", "posterior", "significance", "reference", "static")  # a sensor's optional sections
 _CORE = ("sensor", "model", "field", "uncertainty", "quality", "fit", *SHAPES)
@@ -333,13 +337,115 @@ class PairCalibration:
                 f"dip={al.dip_deg:.3f} deg)")
 
 
-def from_json(data: dict, path=None) -> "Calibration | PairCalibration":
-    """A calibration of either kind from a file's content (version 1 or 2)."""
+@dataclass(eq=False)
+class GyroCalibration:
+    """``ω = A (r − b)`` with ``A = M · diag(1/k)``, ``M`` unit-diagonal and full (:mod:`bayescal.gyro`);
+    ``unit`` is that of the raw rates, and of the calibrated ones."""
+
+    unit: str
+    offset: np.ndarray
+    scale: np.ndarray
+    misalignment: np.ndarray
+    matrix: np.ndarray
+    uncertainty: dict
+    quality: dict = dc_field(default_factory=dict)
+    converged: bool = True
+    steps: int = 0
+    undetermined: list = dc_field(default_factory=list)
+    theta: np.ndarray | None = None
+    cov: np.ndarray | None = None
+
+    sensor = "gyro"
+
+    def apply(self, readings) -> np.ndarray:
+        """Calibrated rates ``A (r − b)`` for an (n, 3) array, in :attr:`unit`."""
+        return _model.apply(np.asarray(readings, dtype=float), self.offset, self.matrix)
+
+    def section(self) -> dict:
+        return {"sensor": "gyro", "unit": self.unit, "offset": _lst(self.offset), "scale": _lst(self.scale),
+                "misalignment": _lst(self.misalignment), "matrix": _lst(self.matrix),
+                "uncertainty": {k: _lst(self.uncertainty[k]) for k in SHAPES if k in self.uncertainty},
+                "quality": _plain(self.quality),
+                "fit": {"converged": bool(self.converged), "steps": int(self.steps),
+                        "undetermined": list(self.undetermined), "parameters": GYRO_PARAMS,
+                        "theta": None if self.theta is None else _lst(self.theta),
+                        "covariance": None if self.cov is None else _lst(self.cov)}}
+
+    @classmethod
+    def from_section(cls, data: dict, where="<calibration>") -> "GyroCalibration":
+        if not isinstance(data, dict):
+            raise InputError("the gyro section must be an object", path=where, hint=_DAMAGED)
+        values = {key: _array(data, key, shape, where, prefix="gyro.") for key, shape in SHAPES.items()}
+        _check_consistent(values, where)
+        uncertainty = _section(data, "uncertainty", where)
+        unc = {key: _array(uncertainty, key, shape, where, prefix="gyro.uncertainty.", allow_inf=True)
+               for key, shape in SHAPES.items() if key in uncertainty}
+        unit = data.get("unit")
+        if not isinstance(unit, str) or not unit:
+            raise InputError("gyro.unit must name the unit of the rates (e.g. deg/s)", path=where, hint=_DAMAGED)
+        fit = _section(data, "fit", where)
+        return cls(unit=unit, uncertainty=unc, quality=_section(data, "quality", where),
+                   converged=bool(fit.get("converged", True)), steps=_count(fit, "steps", where),
+                   undetermined=list(fit.get("undetermined", [])),
+                   theta=_optional_array(fit, "theta", (len(GYRO_PARAMS),), where),
+                   cov=_optional_array(fit, "covariance", (len(GYRO_PARAMS),) * 2, where), **values)
+
+
+GYRO_PARAMS = ["k_x", "k_y", "k_z", "m_xy", "m_xz", "m_yx", "m_yz", "m_zx", "m_zy"]
+
+
+@dataclass(eq=False)
+class ImuCalibration:
+    """An accelerometer and a gyroscope of one board (``bayescal fit --sensor imu``): the accelerometer's
+    :class:`Calibration` and the :class:`GyroCalibration`, whose axes are given in the accelerometer's frame."""
+
+    accel: Calibration
+    gyro: GyroCalibration
+
+    kind = "imu"
+
+    @property
+    def converged(self) -> bool:
+        return self.accel.converged and self.gyro.converged
+
+    def apply(self, accel, gyro) -> tuple[np.ndarray, np.ndarray]:
+        return self.accel.apply(accel), self.gyro.apply(gyro)
+
+    def to_json(self) -> dict:
+        return {"format": FORMAT, "version": VERSION, "kind": self.kind, "bayescal_version": __version__,
+                "accel": self.accel.section(), "gyro": self.gyro.section()}
+
+    @classmethod
+    def from_json(cls, data: dict, path=None) -> "ImuCalibration":
+        where = path if path is not None else "<calibration>"
+        _, kind = _check_header(data, where)
+        if kind != "imu":
+            raise InputError(f"this is a {kind} calibration, not an accelerometer + gyroscope one", path=where,
+                             hint="load it with bayescal.load()")
+        return cls(accel=Calibration.from_section(data.get("accel"), where),
+                   gyro=GyroCalibration.from_section(data.get("gyro"), where))
+
+    def save(self, path) -> Path:
+        return _save(self.to_json(), path)
+
+    def summary(self) -> str:
+        from bayescal import report  # its posterior tables load jax; a calibration that is only applied need not
+
+        return report.summary(self.accel) + "\n\n" + report.gyro_summary(self.gyro)
+
+    def __eq__(self, other) -> bool:
+        return type(other) is type(self) and _comparable(self.to_json()) == _comparable(other.to_json())
+
+    __hash__ = None
+
+
+def from_json(data: dict, path=None) -> "Calibration | PairCalibration | ImuCalibration":
+    """A calibration of any kind from a file's content (version 1 or 2)."""
     where = path if path is not None else "<calibration>"
     _, kind = _check_header(data, where)
     if kind not in KINDS:
         raise InputError(f"unknown calibration kind {kind!r}", path=where, hint=f"expected one of {', '.join(KINDS)}")
-    return (PairCalibration if kind == "pair" else Calibration).from_json(data, path=path)
+    return {"pair": PairCalibration, "imu": ImuCalibration}.get(kind, Calibration).from_json(data, path=path)
 
 
 def load(path) -> "Calibration | PairCalibration":
@@ -486,7 +592,8 @@ def _check_consistent(values: dict, where) -> None:
 
 
 def _check_finite(data: dict, path) -> None:
-    for section in ([data["accel"], data["mag"]] if data.get("kind") == "pair" else [data]):
+    sections = {"pair": ("accel", "mag"), "imu": ("accel", "gyro")}.get(data.get("kind"))
+    for section in ([data[k] for k in sections] if sections else [data]):
         for key in SHAPES:
             if not np.all(np.isfinite(np.asarray(section[key], dtype=float))):
                 raise InputError(f"refusing to write a calibration whose {key} is not finite", path=path,

@@ -206,3 +206,41 @@ def _escalation(esc: dict) -> str:
                     "standard errors stay and may be too small")
         return f"standard errors widened by a parametric bootstrap ({esc['converged']} refits of simulated sessions)"
     return f"standard errors from a short emcee run ({esc.get('walkers')} walkers x {esc.get('steps')} steps)"
+
+
+def gyro_summary(g) -> str:
+    """The plain-text report of a :class:`~bayescal.calibration.GyroCalibration`."""
+    u, q = g.uncertainty, g.quality
+    lines = [f"bayescal calibration: gyro, rates in {g.unit}, axes in the accelerometer's frame",
+             "  w = A (r - b),  A = M · diag(1/k),  M unit-diagonal and full", "",
+             "  parameter        value ± standard error"]
+    for i, ax in enumerate(AXES):
+        lines.append(f"  bias   b_{ax}  {_pm(g.offset[i], u['offset'][i])}  {g.unit}")
+    for i, ax in enumerate(AXES):
+        lines.append(f"  scale  k_{ax}  {_pm(g.scale[i], u['scale'][i])}")
+    for i in range(3):
+        for j in range(3):
+            if i != j:
+                lines.append(f"  misalign M_{AXES[i]}{AXES[j]} {_pm(g.misalignment[i, j], u['misalignment'][i, j], 11)}")
+    miss = q.get("gravity_miss_deg", {})
+    lines += ["", f"  poses {q.get('poses')}, motions {q.get('motions')}, initial still {q.get('initial_still_s', 0):.1f} s",
+              f"  gravity carried from pose to pose, RMS miss: raw {miss.get('raw', float('nan')):.3f}°, bias removed "
+              f"{miss.get('bias_only', float('nan')):.3f}°  ->  calibrated {miss.get('calibrated', float('nan')):.4f}°"]
+    drift = q.get("bias", {}).get("drift")
+    if drift:
+        spread = ", ".join(f"{v:.3g}" for v in drift["spread"])
+        lines.append(f"  bias between the {q['bias']['intervals']} static intervals: spread ({spread}) {g.unit}; "
+                     f"chi-square p = {drift['p_value']:.3g}: "
+                     + ("it drifts (significant), its standard error is the spread's" if drift["significant"]
+                        else "no drift beyond the noise"))
+    turn = q.get("turn_deg")
+    if turn is not None:
+        lines.append("  turned about x, y, z in all: " + ", ".join(f"{v:.0f}°" for v in turn))
+    lines.append(f"  converged: {'yes' if g.converged else 'NO'} ({g.steps} steps)")
+    for reason in g.undetermined:
+        lines.append(f"  WARNING: {reason}")
+    held = q.get("held_by_prior") or []
+    if held:
+        lines.append(f"  WARNING: {', '.join(held)} held by the prior (prior share > 50 %): turn the board about "
+                     "every axis between poses")
+    return "\n".join(lines)

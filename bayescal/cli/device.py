@@ -53,7 +53,9 @@ def register(sub) -> None:
                        description="Open a pseudo-terminal, print its path, and stream a simulated sensor being "
                                    "turned by hand in real time until stopped (Ctrl-C). Try: bayescal emulate & "
                                    "bayescal record --port PATH --out s.csv --until-covered")
-    p.add_argument("--sensor", choices=("accel", "mag", "both"), default="both", help="sensors to emulate (default both)")
+    p.add_argument("--sensor", choices=("accel", "mag", "both", "imu"), default="both",
+                   help="sensors to emulate (default both); imu: an accelerometer and a gyroscope with a gyro truth, "
+                        "in imu_tk's session (50 s still, then 36 hand motions between pauses; bayescal fit --sensor imu)")
     p.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="lines per second (default 100)")
     p.add_argument("--format", dest="fmt", choices=("raw", "csv"), default="raw",
                    help="MotionCal Raw: lines (default) or CSV with a header")

@@ -47,6 +47,11 @@ def run_export(args) -> int:
     if args.out:
         check_output(args.out, inputs=[args.calibration])
     cal = load(args.calibration)
+    if cal.kind == "imu" and args.format not in ("c", "json"):
+        raise InputError(f"an accelerometer + gyroscope calibration exports to --format c or json, not {args.format}",
+                         path=args.calibration,
+                         hint="ArduPilot and PX4 measure gyro offsets at boot; export the accelerometer from a "
+                              "'bayescal fit --sensor accel' file")
     if args.format == "c":
         from bayescal.exports.c_header import header
 

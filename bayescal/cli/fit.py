@@ -12,7 +12,8 @@ def register(sub) -> None:
                        description="Fit offset, scale and misalignment (c = A (r - b)) to a file of raw readings.")
     p.add_argument("file", help="CSV with a header, headerless numeric columns, or MotionCal Raw: lines")
     p.add_argument("--sensor", default=None,
-                   help="accel, mag, or both (paired ax..az,mx..mz: the two calibrations and their alignment); "
+                   help="accel, mag, both (paired ax..az,mx..mz: the two calibrations and their alignment), or imu "
+                        "(accelerometer + gyroscope of a timed session with pauses: docs/gyro.md); "
                         "default: from the column names (both when the file has both; docs/columns.md), else from "
                         "the readings' size (1 g or 9.8 m/s^2: accel; 20-70 uT or 0.2-0.7 G: mag), said in a note")
     p.add_argument("--model", default=None,
@@ -25,6 +26,8 @@ def register(sub) -> None:
     p.add_argument("--residual", default="geometric", choices=("geometric", "radial"),
                    help="geometric (default): the posterior mode of each reading's distance to the ellipsoid, "
                         "honest on partial coverage; radial: least squares of |A(r-b)|-F, the paper's comparison")
+    p.add_argument("--gyro-unit", choices=("deg/s", "rad/s"), default=None,
+                   help="with --sensor imu: the unit of the raw rates (default: the file's, else from their size)")
     p.add_argument("--plot", default=None, metavar="PNG",
                    help="also write a summary figure (clouds before/after, residual histogram) as a PNG")
     from bayescal.cli.pair import add_fit_arguments
@@ -47,7 +50,11 @@ def register(sub) -> None:
     s = sub.add_parser("simulate", help="write a simulated session with known truth",
                        description="Simulate a session; the truth goes beside it as NAME.truth.json.")
     s.add_argument("--sensor", default="accel",
-                   help="accel, mag, or both (a board's paired ax..az,mx..mz; the magnetometer 3° off the accelerometer, dip 60°)")
+                   help="accel, mag, both (a board's paired ax..az,mx..mz; the magnetometer 3° off the accelerometer, "
+                        "dip 60°), or imu (t,ax..az,gx..gz: 50 s still, then --motions hand motions between pauses)")
+    s.add_argument("--motions", type=int, default=36, help="with --sensor imu: motions between static poses")
+    s.add_argument("--axes", default="xyz",
+                   help="with --sensor imu: the body axes the motions turn about, e.g. xy (z is then not excited)")
     s.add_argument("--pauses", type=int, default=None,
                    help="with --sensor both: a timed session (t column) of this many static pauses with motion between")
     s.add_argument("--n", type=int, default=2000, help="number of readings")
@@ -127,8 +134,12 @@ def run_fit(args) -> int:
     from bayescal.cli.posterior_options import options_from_args
 
     posterior_options = options_from_args(args)  # checks --prior and --chain before the fit
-    _check_choice(args.sensor, SENSORS + ("both",), "--sensor")
+    _check_choice(args.sensor, SENSORS + ("both", "imu"), "--sensor")
     _check_choice(args.model, _model.GAUGES, "--model")
+    if args.sensor == "imu":
+        from bayescal.cli.imu import run_fit_imu
+
+        return run_fit_imu(args, posterior_options)
     if args.sensor == "both":
         from bayescal.cli.pair import run_fit_both
 
@@ -215,6 +226,10 @@ def run_apply(args) -> int:
         from bayescal.cli.pair import run_apply_both
 
         return run_apply_both(args, cal)
+    if cal.kind == "imu":  # accelerometer + gyroscope
+        from bayescal.cli.imu import run_apply_imu
+
+        return run_apply_imu(args, cal)
     p = "a" if cal.sensor == "accel" else "m" if cal.sensor == "mag" else ""
     header = ",".join(p + ax for ax in "xyz")
 
@@ -238,7 +253,7 @@ def run_simulate(args) -> int:
     from bayescal.sim.sensor import COVERAGES, simulate
     from bayescal.vocabulary import SENSORS
 
-    _check_choice(args.sensor, SENSORS + ("both",), "--sensor")
+    _check_choice(args.sensor, SENSORS + ("both", "imu"), "--sensor")
     _check_choice(args.coverage, COVERAGES, "--coverage")
     _check_choice(args.model, _model.GAUGES, "--model")
     if args.pauses is not None and (args.sensor != "both" or args.pauses < 9):
@@ -250,6 +265,8 @@ def run_simulate(args) -> int:
     if args.seed < 0:
         raise InputError(f"--seed must be 0 or more, not {args.seed}", hint="e.g. --seed 1")
     check_output(args.out)
+    if args.sensor == "imu":
+        return _simulate_imu(args)
     if args.sensor == "both":
         from bayescal.sim.pair import simulate_pair
 
@@ -261,4 +278,20 @@ def run_simulate(args) -> int:
     session.to_csv(args.out)
     print(f"wrote {len(session.table() if args.sensor == 'both' else session.readings)} {args.sensor} readings to "
           f"{args.out} (truth in {Path(args.out).with_suffix('.truth.json')})")
+    return 0
+
+
+def _simulate_imu(args) -> int:
+    from bayescal.errors import InputError
+    from bayescal.sim.imu import simulate_imu
+
+    axes = tuple(args.axes)
+    if not 2 <= args.motions <= 1000 or not set(axes) <= set("xyz") or not axes:
+        raise InputError("--motions takes 2 to 1000 and --axes letters of xyz", hint="e.g. --motions 36 --axes xy")
+    if not Path(args.out).parent.is_dir():
+        raise InputError("the output folder does not exist", path=args.out)
+    session = simulate_imu(motions=args.motions, axes=axes, seed=args.seed)
+    session.to_csv(args.out)
+    print(f"wrote {len(session.t)} imu readings ({args.motions} motions) to {args.out} "
+          f"(truth in {Path(args.out).with_suffix('.truth.json')})")
     return 0

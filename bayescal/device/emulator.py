@@ -119,8 +119,8 @@ class Emulator:
 
     def __init__(self, sensor: str = "both", rate: float = 100.0, fmt: str = "raw", seed: int = 0,
                  noise: float = 0.01, turn_rate: float = 90.0):
-        if sensor not in ("accel", "mag", "both"):
-            raise ValueError("sensor must be accel, mag or both")
+        if sensor not in ("accel", "mag", "both", "imu"):
+            raise ValueError("sensor must be accel, mag, both or imu")
         if fmt not in ("raw", "csv"):
             raise ValueError("format must be raw or csv")
         if not rate > 0:
@@ -131,7 +131,14 @@ class Emulator:
         # both truths are always drawn, so --sensor does not change the other's numbers
         self.truth = {"accel": rescale_truth(random_truth("accel", rng), ACCEL_UNITS_PER_SIM_COUNT),
                       "mag": rescale_truth(random_truth("mag", rng), MAG_UT_PER_SIM_COUNT)}
-        self.sensors = ["accel", "mag"] if sensor == "both" else [sensor]
+        self.sensors = {"both": ["accel", "mag"], "imu": ["accel", "gyro"]}.get(sensor, [sensor])
+        self.imu = None
+        if sensor == "imu":  # imu_tk's session: 50 s still, then hand motions between pauses, with a gyro truth
+            from bayescal.sim.imu import simulate_imu
+
+            self.imu = simulate_imu(rate_hz=self.rate, seed=self.seed)
+            self.imu_row = 0
+            self.truth["accel"] = rescale_truth(self.imu.truth["accel"], ACCEL_UNITS_PER_SIM_COUNT)
         self.motion = HandMotion(rng, turn_rate)
         self.rng = rng
         dip = np.deg2rad(DIP_DEG)
@@ -142,12 +149,17 @@ class Emulator:
         self.lines = 0
 
     def header(self) -> str:
-        cols = {"accel": "ax,ay,az", "mag": "mx,my,mz"}
+        cols = {"accel": "ax,ay,az", "mag": "mx,my,mz", "gyro": "gx,gy,gz"}
         return ",".join(cols[s] for s in self.sensors)
 
     def samples(self, n: int) -> dict:
         """``n`` consecutive readings: dict of (n, 3) arrays accel (g), mag (uT), gyro (deg/s)."""
 
+        if self.imu is not None:
+            i = (self.imu_row + np.arange(n)) % len(self.imu.t)  # the session, again from the start when it ends
+            self.imu_row += n
+            return {"accel": self.imu.accel[i] * ACCEL_UNITS_PER_SIM_COUNT, "gyro": self.imu.gyro[i],
+                    "mag": np.zeros((n, 3))}
         dt = 1.0 / self.rate
         world = np.empty((n, 3, 3))
         gyro = np.empty((n, 3))
@@ -175,6 +187,8 @@ class Emulator:
             parts = []
             if "accel" in self.sensors:
                 parts.append([[f"{v:.6f}" for v in row] for row in d["accel"].tolist()])
+            if "gyro" in self.sensors:
+                parts.append([[f"{v:.4f}" for v in row] for row in d["gyro"].tolist()])
             if "mag" in self.sensors:
                 parts.append([[f"{v:.4f}" for v in row] for row in d["mag"].tolist()])
             text = "".join(",".join(sum((p[i] for p in parts), [])) + "\r\n" for i in range(n))
@@ -193,6 +207,10 @@ class Emulator:
                "line_format": self.fmt, "noise": self.noise, "turn_rate_dps": self.turn_rate,
                "dip_deg": DIP_DEG, "gyro_unit": "deg/s"}
         for s in self.sensors:
+            if s == "gyro":
+                g = self.imu.truth["gyro"]
+                out["gyro"] = {k: (v if k == "unit" else np.asarray(v).tolist()) for k, v in g.items()}
+                continue
             t = self.truth[s]
             out[s] = {"model": t["model"], "field": 1.0, "unit": units[s],
                       **{k: np.asarray(v).tolist() for k, v in t.items() if k != "model"}}

@@ -36,6 +36,11 @@ def header(cal, source: str, date: str, name: str | None = None) -> str:
                                note="matrix R · A_m: the result is in the accelerometer frame"),
                  _heading_block(prefix, cal.declination_deg)]
         title = "accelerometer + magnetometer pair"
+    elif getattr(cal, "kind", "sensor") == "imu":
+        prefix = f"{check_name(name)}_" if name else ""
+        guard = f"BAYESCAL_{prefix.upper()}IMU_H"
+        parts = [_sensor_block(cal.accel, f"{prefix}accel", cal.accel.matrix, source), _gyro_block(cal.gyro, f"{prefix}gyro")]
+        title = "accelerometer + gyroscope"
     else:
         name = check_name(name or cal.sensor or "sensor")
         guard = f"BAYESCAL_{name.upper()}_H"
@@ -71,6 +76,35 @@ def _sensor_block(cal, name: str, matrix, source: str, note: str = "") -> str:
     lines.append(" * out = MATRIX (raw - OFFSET), in the units of the field */")
     off = ", ".join(_f(v) for v in cal.offset)
     rows = ",\n    ".join("{" + ", ".join(_f(v) for v in row) + "}" for row in np.asarray(matrix))
+    lines += [f"static const float BAYESCAL_{up}_OFFSET[3] = {{{off}}};",
+              f"static const float BAYESCAL_{up}_MATRIX[3][3] = {{\n    {rows}}};", "",
+              f"static inline void bayescal_{name}_apply(const float raw[3], float out[3])",
+              "{",
+              f"    const float x = raw[0] - BAYESCAL_{up}_OFFSET[0];",
+              f"    const float y = raw[1] - BAYESCAL_{up}_OFFSET[1];",
+              f"    const float z = raw[2] - BAYESCAL_{up}_OFFSET[2];",
+              "    int i;",
+              "    for (i = 0; i < 3; ++i) {",
+              f"        out[i] = BAYESCAL_{up}_MATRIX[i][0] * x + BAYESCAL_{up}_MATRIX[i][1] * y"
+              f" + BAYESCAL_{up}_MATRIX[i][2] * z;",
+              "    }",
+              "}", ""]
+    return "\n".join(lines)
+
+
+def _gyro_block(g, name: str) -> str:
+    """``bayescal_<name>_apply``: ``out = MATRIX (raw − OFFSET)``, rates in the raw unit, accelerometer axes."""
+    up = name.upper()
+    q, unc = g.quality or {}, g.uncertainty or {}
+    miss = q.get("gravity_miss_deg", {})
+    lines = [f"/* {name}: rates in {g.unit}, axes in the accelerometer's frame (M full, unit diagonal)",
+             f" * poses {q.get('poses')}, motions {q.get('motions')}; gravity carried pose to pose, RMS miss "
+             f"{miss.get('raw', float('nan')):.3g} deg raw, {miss.get('calibrated', float('nan')):.3g} deg calibrated"]
+    lines += [f" * {k}: {_vec(getattr(g, k))} +- {_vec(unc[k])} (1 sd)" for k in ("offset", "scale") if k in unc]
+    lines += [f" * WARNING: {_comment(u)}" for u in g.undetermined]
+    lines.append(f" * out = MATRIX (raw - OFFSET), in {g.unit} */")
+    off = ", ".join(_f(v) for v in g.offset)
+    rows = ",\n    ".join("{" + ", ".join(_f(v) for v in row) + "}" for row in np.asarray(g.matrix))
     lines += [f"static const float BAYESCAL_{up}_OFFSET[3] = {{{off}}};",
               f"static const float BAYESCAL_{up}_MATRIX[3][3] = {{\n    {rows}}};", "",
               f"static inline void bayescal_{name}_apply(const float raw[3], float out[3])",

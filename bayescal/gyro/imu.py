@@ -1,0 +1,86 @@
+"""``fit_imu``: an accelerometer and a gyroscope from one timed, hand-turned session with pauses.
+
+1. The accelerometer is calibrated on its static poses (:func:`bayescal.fit` with ``static="time"``).
+2. The gyro bias comes from every static row, with its drift test (:mod:`bayescal.gyro.motions`).
+3. The gyro scale and misalignment come from the rotations between consecutive poses, matched to
+   the gravity the calibrated accelerometer measures (:mod:`bayescal.gyro.fit`).
+
+Host time stamps taken per read of a serial port (``t_host`` of ``bayescal record``) come in bursts: a
+line every microsecond, then a gap. When the median step is under half the mean one, the rows are taken
+as evenly spaced at the mean interval (a sensor streams at a steady rate), and ``quality.time`` says so.
+
+The raw rates' unit is ``deg/s`` or ``rad/s``. Without ``unit``, it is guessed from the motions: a
+99th percentile of the absolute rate above 20 means °/s, since a hand does not turn a board at
+20 rad/s.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bayescal.calibration import GyroCalibration, ImuCalibration
+from bayescal.errors import InputError
+from bayescal.fitting.sensor import fit
+from bayescal.gyro import fit as _fit
+from bayescal.gyro.motions import bias_and_drift, motions_between
+from bayescal.vocabulary import INT16_RAILS
+
+UNITS = tuple(_fit.UNIT_RAD)
+
+
+def guess_unit(gyro, intervals) -> str:
+    moving = np.ones(len(gyro), bool)
+    for a, b in intervals:
+        moving[a:b] = False
+    r = np.abs(np.asarray(gyro, dtype=float)[moving])
+    return "deg/s" if r.size and np.percentile(r, 99) > 20 else "rad/s"
+
+
+def fit_imu(accel, gyro, t, *, unit: str | None = None, accel_model: str | None = None, source=None, lines=None,
+            rails=INT16_RAILS, seed: int = 0) -> ImuCalibration:
+    """Calibrate both sensors of a timed session (see the module docstring); ``t`` in seconds."""
+    if t is None:
+        raise InputError("the gyroscope needs a time column (t, time, t_host, TimeUS ...)", path=source,
+                         hint="log a timestamp with every reading")
+    if unit is not None and unit not in UNITS:
+        raise InputError(f"unknown gyro unit {unit!r}", hint=f"choose one of {', '.join(UNITS)}")
+    accel = np.asarray(accel, dtype=float)
+    gyro = np.asarray(gyro, dtype=float)
+    t = np.asarray(t, dtype=float)
+    if not np.all(np.isfinite(gyro)):
+        i = int(np.flatnonzero(~np.all(np.isfinite(gyro), axis=1))[0])
+        raise InputError("a gyro reading is not a number", path=source,
+                         line=int(lines[i]) if lines is not None else None, hint="fix or drop that row")
+    timing = "the file's time stamps"
+    steps = np.diff(t)
+    if len(t) > 2 and t[-1] > t[0] and np.median(steps) < 0.5 * (t[-1] - t[0]) / (len(t) - 1):
+        mean = (t[-1] - t[0]) / (len(t) - 1)
+        t = t[0] + np.arange(len(t)) * mean
+        timing = f"host time stamps in bursts: rows taken as evenly spaced, {mean * 1e3:.4g} ms apart"
+    cal_a = fit(accel, sensor="accel", model=accel_model, t=t, static="time", source=source, lines=lines,
+                rails=rails, seed=seed)
+    intervals = [tuple(iv) for iv in cal_a.static["intervals"]]
+    unit = unit or guess_unit(gyro, intervals)
+    bias = bias_and_drift(gyro, intervals)
+    mo = motions_between(t, accel, gyro, intervals, lines=lines, source=source)
+    g0, g1 = cal_a.apply(mo.before), cal_a.apply(mo.after)
+    rot = _fit.fit_rotations(mo.rates, mo.dt, bias["offset"], _fit.UNIT_RAD[unit], g0, g1)
+    theta, cov = rot["theta"], rot["cov"]
+    m, a = _fit.matrix_of(theta)
+    unc = _fit.derived_uncertainty(theta, cov)
+    unc["offset"] = bias["offset_sd"]
+    undetermined = _fit.undetermined(rot["turn_deg"])
+    first = intervals[0]
+    quality = {
+        "gravity_miss_deg": rot["miss_deg"], "poses": len(intervals), "motions": len(mo.rows),
+        "initial_still_s": float(t[first[1] - 1] - t[first[0]]), "bias": {k: v for k, v in bias.items()
+                                                                          if k in ("intervals", "drift")},
+        "noise_sd": bias["noise_sd"], "sigma_rad": rot["sigma"], "turn_deg": rot["turn_deg"],
+        "prior_share": rot["prior_share"], "held_by_prior": rot["held"],
+        "time": timing,
+        "integration": "midpoint rate on each step, exact exponential of its rotation vector, at the data's time stamps",
+    }
+    cal_g = GyroCalibration(unit=unit, offset=bias["offset"], scale=theta[:3].copy(), misalignment=m, matrix=a,
+                            uncertainty=unc, quality=quality, converged=rot["converged"], steps=rot["steps"],
+                            undetermined=undetermined, theta=theta, cov=cov)
+    return ImuCalibration(accel=cal_a, gyro=cal_g)
