@@ -354,6 +354,7 @@ class GyroCalibration:
     undetermined: list = dc_field(default_factory=list)
     theta: np.ndarray | None = None
     cov: np.ndarray | None = None
+    posterior: dict | None = None
 
     sensor = "gyro"
 
@@ -369,7 +370,8 @@ class GyroCalibration:
                 "fit": {"converged": bool(self.converged), "steps": int(self.steps),
                         "undetermined": list(self.undetermined), "parameters": GYRO_PARAMS,
                         "theta": None if self.theta is None else _lst(self.theta),
-                        "covariance": None if self.cov is None else _lst(self.cov)}}
+                        "covariance": None if self.cov is None else _lst(self.cov)},
+                **({"posterior": _plain(self.posterior)} if self.posterior is not None else {})}
 
     @classmethod
     def from_section(cls, data: dict, where="<calibration>") -> "GyroCalibration":
@@ -388,7 +390,8 @@ class GyroCalibration:
                    converged=bool(fit.get("converged", True)), steps=_count(fit, "steps", where),
                    undetermined=list(fit.get("undetermined", [])),
                    theta=_optional_array(fit, "theta", (len(GYRO_PARAMS),), where),
-                   cov=_optional_array(fit, "covariance", (len(GYRO_PARAMS),) * 2, where), **values)
+                   cov=_optional_array(fit, "covariance", (len(GYRO_PARAMS),) * 2, where),
+                   posterior=_section(data, "posterior", where) or None if "posterior" in data else None, **values)
 
 
 GYRO_PARAMS = ["k_x", "k_y", "k_z", "m_xy", "m_xz", "m_yx", "m_yz", "m_zx", "m_zy"]

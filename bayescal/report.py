@@ -233,6 +233,9 @@ def gyro_summary(g) -> str:
                      f"chi-square p = {drift['p_value']:.3g}: "
                      + ("it drifts (significant), its standard error is the spread's" if drift["significant"]
                         else "no drift beyond the noise"))
+    for o in q.get("left_out", []):
+        lines.append(f"  left out: the motion of rows {o['rows'][0] + 1}-{o['rows'][1] + 1} (gravity missed by "
+                     f"{o['miss_deg']:.2f}° after a first fit: a knock, a slip or a gap the time stamps do not show)")
     turn = q.get("turn_deg")
     if turn is not None:
         lines.append("  turned about x, y, z in all: " + ", ".join(f"{v:.0f}°" for v in turn))
@@ -243,4 +246,15 @@ def gyro_summary(g) -> str:
     if held:
         lines.append(f"  WARNING: {', '.join(held)} held by the prior (prior share > 50 %): turn the board about "
                      "every axis between poses")
+    post = g.posterior
+    if post and post.get("sampled"):
+        lines += ["", f"  posterior (emcee, {post['walkers']} walkers x {post['steps']} steps, first {post['burn_in']} "
+                      f"burn-in; acceptance {post['acceptance']:.2f}; the bias is not sampled):",
+                  "  parameter            mean          sd     94% HDI                    ess_bulk  r_hat"]
+        entries = [(f"k_{ax}", "scale", (i,)) for i, ax in enumerate(AXES)]
+        entries += [(f"M_{AXES[i]}{AXES[j]}", "misalignment", (i, j)) for i in range(3) for j in range(3) if i != j]
+        for label, key, idx in entries:
+            e = {k: np.asarray(v)[idx] for k, v in post[key].items()}
+            lines.append(f"  {label:<10} {e['mean']:>14.6g} {e['sd']:>11.3g}  [{e['hdi_low']:>10.6g}, {e['hdi_high']:>10.6g}]"
+                         f"  {e['ess_bulk']:>8.0f}  {e['r_hat']:.3f}")
     return "\n".join(lines)

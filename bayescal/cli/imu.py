@@ -13,9 +13,10 @@ def run_fit_imu(args, posterior_options) -> int:
     from bayescal.gyro.imu import fit_imu
     from bayescal.readings.formats import read_readings
 
-    if posterior_options:
-        raise InputError("--samples is not available for --sensor imu yet: the gyroscope has Laplace standard errors",
-                         hint="drop --samples")
+    unsupported = [f"--{k}" for k in ("robust", "prior") if posterior_options.get(k)]
+    if unsupported:
+        raise InputError(f"{' and '.join(unsupported)} are not available with --sensor imu",
+                         hint="the gyroscope's posterior has its own weak prior and a Gaussian likelihood")
     readings = read_readings(args.file, columns=args.columns, skip_bad_rows=args.skip_bad_rows)
     missing = [s for s in ("accel", "gyro") if s not in readings.arrays]
     if missing:
@@ -24,7 +25,9 @@ def run_fit_imu(args, posterior_options) -> int:
     runtime.enable_compilation_cache()
     unit = getattr(args, "gyro_unit", None) or readings.units.get("gyro")
     cal = fit_imu(readings.arrays["accel"], readings.arrays["gyro"], readings.time, unit=unit,
-                  accel_model=args.model, source=args.file, lines=readings.lines, rails=readings.rails("accel"))
+                  accel_model=args.model, source=args.file, lines=readings.lines, rails=readings.rails("accel"),
+                  samples=posterior_options.get("samples"), walkers=posterior_options.get("walkers"),
+                  seed=posterior_options.get("seed", 0), chain=posterior_options.get("chain"))
     refused = not cal.converged or cal.accel.quality.get("verdict") == "redo"
     notes = [] if unit else [f"gyro rates taken as {cal.gyro.unit} (from their size); --gyro-unit sets it"]
     if not refused:
@@ -41,6 +44,9 @@ def run_fit_imu(args, posterior_options) -> int:
             print(f"calibration written to {args.out}")
     for reason in cal.gyro.undetermined:
         print(f"bayescal fit: warning: {args.file}: {reason}", file=sys.stderr)
+    for o in cal.gyro.quality.get("left_out", []):
+        print(f"bayescal fit: warning: {args.file}: the motion of rows {o['rows'][0] + 1}-{o['rows'][1] + 1} left "
+              f"out of the gyroscope fit (gravity missed by {o['miss_deg']:.2f}°)", file=sys.stderr)
     if refused:
         reasons = cal.accel.quality.get("reasons") or ["the gyroscope fit did not converge"]
         print(f"bayescal fit: error: {args.file}: no calibration ({'; '.join(reasons)})"

@@ -155,8 +155,10 @@ class Emulator:
     def samples(self, n: int) -> dict:
         """``n`` consecutive readings: dict of (n, 3) arrays accel (g), mag (uT), gyro (deg/s)."""
 
-        if self.imu is not None:
-            i = (self.imu_row + np.arange(n)) % len(self.imu.t)  # the session, again from the start when it ends
+        if self.imu is not None:  # the session, then its last pause held for as long as the stream runs
+            a, b = self.imu.truth["intervals"][-1]
+            i = self.imu_row + np.arange(n)
+            i = np.where(i < b, i, a + (i - a) % (b - a))
             self.imu_row += n
             return {"accel": self.imu.accel[i] * ACCEL_UNITS_PER_SIM_COUNT, "gyro": self.imu.gyro[i],
                     "mag": np.zeros((n, 3))}

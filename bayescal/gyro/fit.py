@@ -39,6 +39,7 @@ PRIOR_SCALE_SD = 0.2
 PRIOR_MIS_SD = 0.1
 HELD_SHARE = 0.5
 MIN_TURN_DEG = 90.0
+OUTLIER_FACTOR = 5.0
 OFF = [(0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1)]
 UNIT_RAD = {"deg/s": np.pi / 180, "rad/s": 1.0}
 LABELS = [f"{a}-scale" for a in AXES] + [f"misalignment {AXES[i]}{AXES[j]}" for i, j in OFF]
@@ -79,7 +80,8 @@ def integrate(theta, rates, dt, bias, unit):
     return out
 
 
-def _residuals(theta, args):
+def residuals(theta, args):
+    """The stacked residuals: ``args = (rates, dt, bias, unit, g_before, g_after, sigma)``."""
     rates, dt, bias, unit, g0, g1, sigma = args
     r = integrate(theta, rates, dt, bias, unit)
     pred = jnp.einsum("kji,kj->ki", r, g0)  # Rᵀ g_before
@@ -91,9 +93,9 @@ def _residuals(theta, args):
 def _solve(theta0, args):
     import optimistix as optx
 
-    sol = optx.least_squares(_residuals, optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12), theta0, args=args,
+    sol = optx.least_squares(residuals, optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12), theta0, args=args,
                              max_steps=200, throw=False)
-    jac = jax.jacfwd(_residuals)(sol.value, args)
+    jac = jax.jacfwd(residuals)(sol.value, args)
     return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"], jac
 
 
@@ -106,9 +108,34 @@ def gravity_miss_deg(theta, rates, dt, bias, unit, g0, g1) -> np.ndarray:
 
 
 def fit_rotations(rates, dt, bias, unit: float, g0, g1) -> dict:
-    """The gyro's ``θ``, its covariance, the noise and the quality (module docstring)."""
+    """The gyro's ``θ``, its covariance, the noise and the quality (module docstring).
+
+    A motion whose gravity miss after a first solve is over :data:`OUTLIER_FACTOR` times the median
+    miss (and over 1°) is left out and named in ``left_out``: a knock, a slip or a gap the time
+    stamps do not show would otherwise set the noise of every motion."""
     g0 = g0 / np.linalg.norm(g0, axis=1, keepdims=True)
     g1 = g1 / np.linalg.norm(g1, axis=1, keepdims=True)
+    first = _solve_once(rates, dt, bias, unit, g0, g1)
+    miss = gravity_miss_deg(first["theta"], rates, dt, bias, unit, g0, g1)
+    out = (miss > OUTLIER_FACTOR * np.median(miss)) & (miss > 1.0)
+    if out.any():
+        keep = ~out
+        fit = _solve_once(rates[keep], dt[keep], bias, unit, g0[keep], g1[keep])
+    else:
+        keep, fit = np.ones(len(g0), bool), first
+    fit["left_out"] = [{"motion": int(i), "miss_deg": float(miss[i])} for i in np.flatnonzero(out)]
+    fit["kept"] = keep
+    raw = gravity_miss_deg(np.concatenate([np.ones(3), np.zeros(6)]), rates[keep], dt[keep], np.zeros(3), unit,
+                           g0[keep], g1[keep])
+    bias_only = gravity_miss_deg(np.concatenate([np.ones(3), np.zeros(6)]), rates[keep], dt[keep], bias, unit,
+                                 g0[keep], g1[keep])
+    after = gravity_miss_deg(fit["theta"], rates[keep], dt[keep], bias, unit, g0[keep], g1[keep])
+    fit["miss_deg"] = {"raw": _rms(raw), "bias_only": _rms(bias_only), "calibrated": _rms(after)}
+    fit["turn_deg"] = excitation_deg(fit["theta"], rates[keep], dt[keep], bias, unit)
+    return fit
+
+
+def _solve_once(rates, dt, bias, unit, g0, g1) -> dict:
     base = (jnp.asarray(rates), jnp.asarray(dt), jnp.asarray(bias, dtype=float), float(unit),
             jnp.asarray(g0), jnp.asarray(g1))
     theta = np.concatenate([np.ones(3), np.zeros(6)])
@@ -118,7 +145,7 @@ def fit_rotations(rates, dt, bias, unit: float, g0, g1) -> dict:
     for _ in range(2):  # the second solve at the noise the first one found
         th, ok, n, jac = _solve(jnp.asarray(theta), (*base, jnp.asarray(sigma)))
         theta, steps = np.asarray(th), steps + int(n)
-        data = np.asarray(_residuals(th, (*base, 1.0)))[: 3 * k]
+        data = np.asarray(residuals(th, (*base, 1.0)))[: 3 * k]
         sigma = float(max(np.sqrt(np.sum(data ** 2) / max(2 * k - 9, 1)), 1e-7))
     jac = np.asarray(jac)
     info = jac.T @ jac
@@ -128,10 +155,46 @@ def fit_rotations(rates, dt, bias, unit: float, g0, g1) -> dict:
     before = gravity_miss_deg(np.concatenate([np.ones(3), np.zeros(6)]), rates, dt, np.zeros(3), unit, g0, g1)
     bias_only = gravity_miss_deg(np.concatenate([np.ones(3), np.zeros(6)]), rates, dt, bias, unit, g0, g1)
     after = gravity_miss_deg(theta, rates, dt, bias, unit, g0, g1)
-    return {"theta": theta, "cov": cov, "sigma": sigma, "converged": bool(ok), "steps": steps,
+    return {"theta": theta, "cov": cov, "sigma": sigma, "args": (*base, jnp.asarray(sigma)), "jac": jac, "converged": bool(ok), "steps": steps,
             "prior_share": share, "held": [LABELS[i] for i in range(9) if share[i] > HELD_SHARE],
             "miss_deg": {"raw": _rms(before), "bias_only": _rms(bias_only), "calibrated": _rms(after)},
             "turn_deg": excitation_deg(theta, rates, dt, bias, unit)}
+
+
+def with_accel_uncertainty(fit: dict, accel_cal, before_raw, after_raw) -> np.ndarray:
+    """The gyro covariance with the accelerometer calibration's own uncertainty carried in.
+
+    The gravity directions come from the accelerometer's fit, whose error is shared by every motion,
+    so the Laplace covariance of the second step alone is too narrow (the two-step estimator of
+    Murphy and Topel, 1985). With ``J_g = ∂res/∂θ_g`` and ``J_a = ∂res/∂θ_a`` (central differences over
+    the accelerometer's parameters), ``θ_g`` moves by ``S = −(J_gᵀJ_g)⁻¹ J_gᵀ J_a`` per unit of ``θ_a``,
+    and ``cov_g + S cov_a Sᵀ`` is the covariance of both steps."""
+    from bayescal import model as _model
+
+    args = fit["args"]
+    theta_a = np.asarray(accel_cal.theta, dtype=float)
+    cov_a = np.asarray(accel_cal.cov, dtype=float)
+    if not np.all(np.isfinite(cov_a)):
+        return fit["cov"]
+    th = jnp.asarray(fit["theta"])
+
+    def res(ta):
+        off, a = ta[:3], _model.matrix(ta, accel_cal.model, np)
+        g0, g1 = (np.asarray(before_raw) - off) @ a.T, (np.asarray(after_raw) - off) @ a.T
+        g0, g1 = (g / np.linalg.norm(g, axis=1, keepdims=True) for g in (g0, g1))
+        return np.asarray(residuals(th, (*args[:4], jnp.asarray(g0), jnp.asarray(g1), args[6])))
+
+    cols = []
+    for j in range(len(theta_a)):
+        h = 1e-6 * max(1.0, abs(theta_a[j]))
+        up, dn = theta_a.copy(), theta_a.copy()
+        up[j] += h
+        dn[j] -= h
+        cols.append((res(up) - res(dn)) / (2 * h))
+    ja = np.stack(cols, axis=1)
+    jg = np.asarray(fit["jac"])
+    s = -fit["cov"] @ jg.T @ ja
+    return fit["cov"] + s @ cov_a @ s.T
 
 
 def excitation_deg(theta, rates, dt, bias, unit) -> np.ndarray:

@@ -37,8 +37,12 @@ def guess_unit(gyro, intervals) -> str:
 
 
 def fit_imu(accel, gyro, t, *, unit: str | None = None, accel_model: str | None = None, source=None, lines=None,
-            rails=INT16_RAILS, seed: int = 0) -> ImuCalibration:
-    """Calibrate both sensors of a timed session (see the module docstring); ``t`` in seconds."""
+            rails=INT16_RAILS, seed: int = 0, samples: int | None = None, walkers: int | None = None,
+            chain=None) -> ImuCalibration:
+    """Calibrate both sensors of a timed session (see the module docstring); ``t`` in seconds.
+
+    ``samples=N`` also samples the gyroscope's posterior (:mod:`bayescal.gyro.posterior`) into
+    ``cal.gyro.posterior``; ``chain`` saves its draws as netCDF."""
     if t is None:
         raise InputError("the gyroscope needs a time column (t, time, t_host, TimeUS ...)", path=source,
                          hint="log a timestamp with every reading")
@@ -65,14 +69,17 @@ def fit_imu(accel, gyro, t, *, unit: str | None = None, accel_model: str | None 
     mo = motions_between(t, accel, gyro, intervals, lines=lines, source=source)
     g0, g1 = cal_a.apply(mo.before), cal_a.apply(mo.after)
     rot = _fit.fit_rotations(mo.rates, mo.dt, bias["offset"], _fit.UNIT_RAD[unit], g0, g1)
-    theta, cov = rot["theta"], rot["cov"]
+    theta = rot["theta"]
+    kept = rot["kept"]
+    cov = rot["cov"] = _fit.with_accel_uncertainty(rot, cal_a, mo.before[kept], mo.after[kept])
     m, a = _fit.matrix_of(theta)
     unc = _fit.derived_uncertainty(theta, cov)
     unc["offset"] = bias["offset_sd"]
     undetermined = _fit.undetermined(rot["turn_deg"])
     first = intervals[0]
     quality = {
-        "gravity_miss_deg": rot["miss_deg"], "poses": len(intervals), "motions": len(mo.rows),
+        "gravity_miss_deg": rot["miss_deg"], "poses": len(intervals), "motions": int(kept.sum()),
+        "left_out": [{**o, "rows": [int(v) for v in mo.rows[o["motion"]]]} for o in rot["left_out"]],
         "initial_still_s": float(t[first[1] - 1] - t[first[0]]), "bias": {k: v for k, v in bias.items()
                                                                           if k in ("intervals", "drift")},
         "noise_sd": bias["noise_sd"], "sigma_rad": rot["sigma"], "turn_deg": rot["turn_deg"],
@@ -83,4 +90,12 @@ def fit_imu(accel, gyro, t, *, unit: str | None = None, accel_model: str | None 
     cal_g = GyroCalibration(unit=unit, offset=bias["offset"], scale=theta[:3].copy(), misalignment=m, matrix=a,
                             uncertainty=unc, quality=quality, converged=rot["converged"], steps=rot["steps"],
                             undetermined=undetermined, theta=theta, cov=cov)
+    if samples:
+        from bayescal.gyro.posterior import sample_gyro
+
+        cal_g.posterior, idata = sample_gyro(rot["args"], theta, cov, samples, walkers=walkers, seed=seed)
+        if chain:
+            from bayescal.posterior.summary import save_chain
+
+            save_chain(idata, chain)
     return ImuCalibration(accel=cal_a, gyro=cal_g)

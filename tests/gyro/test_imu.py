@@ -72,6 +72,19 @@ def test_a_bias_that_drifts_between_pauses_is_reported():
     assert np.all(cal.gyro.uncertainty["offset"] > 5 * steady.gyro.uncertainty["offset"])  # the spread's, not sd/√N
 
 
+def test_a_knock_during_one_motion_is_left_out_and_named():
+    s = simulate_imu(seed=18)
+    a, b = s.truth["intervals"][5][1], s.truth["intervals"][6][0]  # the sixth motion
+    gyro = s.gyro.copy()
+    gyro[a + 20:a + 40] += np.array([40.0, -25.0, 10.0])  # 0.2 s of a knock the accelerometer's poses do not see
+    cal = fit_imu(s.accel, gyro, s.t)
+    q = cal.gyro.quality
+    assert [o["motion"] for o in q["left_out"]] == [5] and q["left_out"][0]["miss_deg"] > 3
+    first, last = q["left_out"][0]["rows"]
+    assert q["motions"] == 35 and a - 60 < first < a + 20 and a + 40 < last < b + 60  # the rows of that motion
+    assert all(np.all(np.abs(v) < 4) for v in _errors(cal, s.truth).values())
+
+
 def test_a_gap_inside_a_motion_is_an_error_naming_the_rows():
     s = simulate_imu(seed=15)
     keep = np.ones(len(s.t), bool)
