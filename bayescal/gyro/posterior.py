@@ -5,8 +5,9 @@ The log posterior is ``−½ |res(θ)|²`` with the residuals of :mod:`bayescal.
 gravity misses over the noise ``σ`` found by the point fit, and the weak prior). The bias is not
 sampled: it is the mean of the static rows, Gaussian with the standard error of
 :mod:`bayescal.gyro.motions`. The walkers (``2·9 + 4`` by default) start about the point fit, spread
-by its Laplace covariance, and move by differential evolution (80 %) and its snooker update
-(20 %), which suit a near-Gaussian posterior with correlated parameters; the first quarter of the ``N`` steps is burn-in. The summary holds, per
+by its Laplace covariance. They move by an independence Metropolis–Hastings proposal from that
+Gaussian widened by 1.2 (70 %: a near-Gaussian posterior mixes in a few steps) and by differential
+evolution (30 %: the tails the Gaussian misses); the first quarter of the ``N`` steps is burn-in. The summary holds, per
 entry of ``scale``, ``misalignment`` and ``matrix``, the mean, sd, 94 % HDI, ess_bulk and r_hat.
 """
 
@@ -17,6 +18,28 @@ import numpy as np
 from bayescal.gyro import fit as _fit
 from bayescal.posterior.summary import datatree_of, summary_stats
 from bayescal.runtime import jax, jnp
+
+
+WIDEN = 1.2
+
+
+def _independence(theta, cov):
+    """emcee's Metropolis–Hastings move with proposals drawn from N(θ̂, (1.2)² Σ), whatever the state."""
+    import emcee
+
+    mean = np.asarray(theta, dtype=float)
+    chol = WIDEN * np.linalg.cholesky(np.asarray(cov) + 1e-18 * np.eye(len(mean)))
+    inv = np.linalg.inv(chol)
+
+    def log_q(x):
+        z = (x - mean) @ inv.T
+        return -0.5 * np.sum(z * z, axis=-1)
+
+    def propose(x0, random):
+        x1 = mean + random.normal(size=x0.shape) @ chol.T
+        return x1, log_q(x0) - log_q(x1)
+
+    return emcee.moves.MHMove(propose)
 
 
 @jax.jit
@@ -38,7 +61,7 @@ def sample_gyro(args, theta, cov, samples: int, walkers: int | None = None, seed
     def log_prob(x):
         return np.asarray(_log_posterior(jnp.asarray(x), args))
 
-    moves = [(emcee.moves.DEMove(), 0.8), (emcee.moves.DESnookerMove(), 0.2)]  # for a near-Gaussian, correlated posterior
+    moves = [(_independence(theta, cov), 0.7), (emcee.moves.DEMove(), 0.3)]
     sampler = emcee.EnsembleSampler(w, p, log_prob, vectorize=True, moves=moves)
     sampler.random_state = np.random.RandomState(seed).get_state()
     sampler.run_mcmc(start, int(samples), progress=False)

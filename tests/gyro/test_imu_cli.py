@@ -110,3 +110,19 @@ def test_the_emulator_streams_an_imu_session_with_its_truth(tmp_path):
     g, t = cal.gyro, truth["gyro"]
     assert np.all(np.abs(g.scale - t["scale"]) < 4 * g.uncertainty["scale"] + 2e-4)  # + the 1/16 °/s quantisation
     assert np.max(np.abs(g.offset - t["offset"])) < 0.05
+
+
+def test_samples_give_the_gyro_posterior_beside_the_laplace_errors(fitted, tmp_path, capsys):
+    d, session, _ = fitted
+    out = tmp_path / "post.json"
+    assert main(["fit", str(session), "--sensor", "imu", "--samples", "600", "--out", str(out)]) == 0
+    assert "posterior (emcee" in capsys.readouterr().out
+    g = bayescal.load(out).gyro
+    post = g.posterior
+    assert post["sampled"] and post["steps"] == 600 and post["walkers"] == 22
+    ratio = np.asarray(post["scale"]["sd"]) / g.uncertainty["scale"]
+    assert np.all((0.75 < ratio) & (ratio < 1.33)), ratio  # a near-Gaussian posterior: Laplace holds
+    assert np.all(np.asarray(post["scale"]["ess_bulk"]) > 200) and np.all(np.asarray(post["scale"]["r_hat"]) < 1.05)
+    lo, hi = np.asarray(post["scale"]["hdi_low"]), np.asarray(post["scale"]["hdi_high"])
+    assert np.all((lo < g.scale) & (g.scale < hi))
+    assert main(["fit", str(session), "--sensor", "imu", "--samples", "600", "--robust"]) == 2
