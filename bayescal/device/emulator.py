@@ -52,6 +52,7 @@ from bayescal import model as _model
 from bayescal.device.motioncal_packet import PacketReceiver
 from bayescal.files import write_atomic
 from bayescal.pair.align import rotation_from_vector
+from bayescal.sim.imu import simulate_imu
 from bayescal.sim.sensor import distort, random_truth
 from bayescal.vocabulary import RAW_COUNTS
 
@@ -134,8 +135,6 @@ class Emulator:
         self.sensors = {"both": ["accel", "mag"], "imu": ["accel", "gyro"]}.get(sensor, [sensor])
         self.imu = None
         if sensor == "imu":  # imu_tk's session: 50 s still, then hand motions between pauses, with a gyro truth
-            from bayescal.sim.imu import simulate_imu
-
             self.imu = simulate_imu(rate_hz=self.rate, seed=self.seed)
             self.imu_row = 0
             self.truth["accel"] = rescale_truth(self.imu.truth["accel"], ACCEL_UNITS_PER_SIM_COUNT)

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from bayescal import model as _model
 from bayescal.runtime import jax, jnp
 from bayescal.vocabulary import AXES
 
@@ -169,8 +170,6 @@ def with_accel_uncertainty(fit: dict, accel_cal, before_raw, after_raw) -> np.nd
     Murphy and Topel, 1985). With ``J_g = ∂res/∂θ_g`` and ``J_a = ∂res/∂θ_a`` (central differences over
     the accelerometer's parameters), ``θ_g`` moves by ``S = −(J_gᵀJ_g)⁻¹ J_gᵀ J_a`` per unit of ``θ_a``,
     and ``cov_g + S cov_a Sᵀ`` is the covariance of both steps."""
-    from bayescal import model as _model
-
     args = fit["args"]
     theta_a = np.asarray(accel_cal.theta, dtype=float)
     cov_a = np.asarray(accel_cal.cov, dtype=float)

@@ -23,6 +23,8 @@ from bayescal.errors import InputError
 from bayescal.fitting.sensor import fit
 from bayescal.gyro import fit as _fit
 from bayescal.gyro.motions import bias_and_drift, motions_between
+from bayescal.gyro.posterior import sample_gyro
+from bayescal.posterior.summary import save_chain
 from bayescal.vocabulary import INT16_RAILS
 
 UNITS = tuple(_fit.UNIT_RAD)
@@ -91,11 +93,7 @@ def fit_imu(accel, gyro, t, *, unit: str | None = None, accel_model: str | None 
                             uncertainty=unc, quality=quality, converged=rot["converged"], steps=rot["steps"],
                             undetermined=undetermined, theta=theta, cov=cov)
     if samples:
-        from bayescal.gyro.posterior import sample_gyro
-
         cal_g.posterior, idata = sample_gyro(rot["args"], theta, cov, samples, walkers=walkers, seed=seed)
         if chain:
-            from bayescal.posterior.summary import save_chain
-
             save_chain(idata, chain)
     return ImuCalibration(accel=cal_a, gyro=cal_g)
