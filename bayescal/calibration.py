@@ -400,10 +400,13 @@ GYRO_PARAMS = ["k_x", "k_y", "k_z", "m_xy", "m_xz", "m_yx", "m_yz", "m_zx", "m_z
 @dataclass(eq=False)
 class ImuCalibration:
     """An accelerometer and a gyroscope of one board (``bayescal fit --sensor imu``): the accelerometer's
-    :class:`Calibration` and the :class:`GyroCalibration`, whose axes are given in the accelerometer's frame."""
+    :class:`Calibration` and the :class:`GyroCalibration`, whose axes are given in the accelerometer's frame.
+    With ``--sensor all``, ``pair`` is the accelerometer + magnetometer :class:`PairCalibration` of the same
+    session (the file's ``pair`` key holds its whole document)."""
 
     accel: Calibration
     gyro: GyroCalibration
+    pair: PairCalibration | None = None
 
     kind = "imu"
 
@@ -411,12 +414,21 @@ class ImuCalibration:
     def converged(self) -> bool:
         return self.accel.converged and self.gyro.converged
 
-    def apply(self, accel, gyro) -> tuple[np.ndarray, np.ndarray]:
-        return self.accel.apply(accel), self.gyro.apply(gyro)
+    def apply(self, accel, gyro, mag=None) -> tuple:
+        """Calibrated ``(accel, gyro)``, and the magnetometer in the accelerometer's frame when ``mag`` is given
+        (a ``--sensor all`` calibration)."""
+        if mag is None:
+            return self.accel.apply(accel), self.gyro.apply(gyro)
+        if self.pair is None:
+            raise InputError("this calibration has no magnetometer", hint="fit with --sensor all")
+        return self.accel.apply(accel), self.gyro.apply(gyro), self.pair.apply(accel, mag)[1]
 
     def to_json(self) -> dict:
-        return {"format": FORMAT, "version": VERSION, "kind": self.kind, "bayescal_version": __version__,
-                "accel": self.accel.section(), "gyro": self.gyro.section()}
+        out = {"format": FORMAT, "version": VERSION, "kind": self.kind, "bayescal_version": __version__,
+               "accel": self.accel.section(), "gyro": self.gyro.section()}
+        if self.pair is not None:
+            out["pair"] = self.pair.to_json()
+        return out
 
     @classmethod
     def from_json(cls, data: dict, path=None) -> "ImuCalibration":
@@ -425,8 +437,10 @@ class ImuCalibration:
         if kind != "imu":
             raise InputError(f"this is a {kind} calibration, not an accelerometer + gyroscope one", path=where,
                              hint="load it with bayescal.load()")
+        pair = data.get("pair")
         return cls(accel=Calibration.from_section(data.get("accel"), where),
-                   gyro=GyroCalibration.from_section(data.get("gyro"), where))
+                   gyro=GyroCalibration.from_section(data.get("gyro"), where),
+                   pair=None if pair is None else PairCalibration.from_json(pair, path=f"{where} (pair)"))
 
     def save(self, path) -> Path:
         return _save(self.to_json(), path)
@@ -434,7 +448,8 @@ class ImuCalibration:
     def summary(self) -> str:
         from bayescal import report  # its posterior tables load jax; a calibration that is only applied need not
 
-        return report.summary(self.accel) + "\n\n" + report.gyro_summary(self.gyro)
+        text = report.summary(self.accel) + "\n\n" + report.gyro_summary(self.gyro)
+        return text + ("\n\n" + report.pair_summary(self.pair) if self.pair is not None else "")
 
     def __eq__(self, other) -> bool:
         return type(other) is type(self) and _comparable(self.to_json()) == _comparable(other.to_json())
@@ -596,6 +611,8 @@ def _check_consistent(values: dict, where) -> None:
 
 def _check_finite(data: dict, path) -> None:
     sections = {"pair": ("accel", "mag"), "imu": ("accel", "gyro")}.get(data.get("kind"))
+    if data.get("kind") == "imu" and "pair" in data:
+        _check_finite(data["pair"], path)
     for section in ([data[k] for k in sections] if sections else [data]):
         for key in SHAPES:
             if not np.all(np.isfinite(np.asarray(section[key], dtype=float))):

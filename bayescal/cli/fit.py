@@ -13,7 +13,8 @@ def register(sub) -> None:
     p.add_argument("file", help="CSV with a header, headerless numeric columns, or MotionCal Raw: lines")
     p.add_argument("--sensor", default=None,
                    help="accel, mag, both (paired ax..az,mx..mz: the two calibrations and their alignment), or imu "
-                        "(accelerometer + gyroscope of a timed session with pauses: docs/gyro.md); "
+                        "(accelerometer + gyroscope of a timed session with pauses: docs/gyro.md), or all (imu, and the "
+                        "magnetometer through the pair fit); "
                         "default: from the column names (both when the file has both; docs/columns.md), else from "
                         "the readings' size (1 g or 9.8 m/s^2: accel; 20-70 uT or 0.2-0.7 G: mag), said in a note")
     p.add_argument("--model", default=None,
@@ -51,7 +52,8 @@ def register(sub) -> None:
                        description="Simulate a session; the truth goes beside it as NAME.truth.json.")
     s.add_argument("--sensor", default="accel",
                    help="accel, mag, both (a board's paired ax..az,mx..mz; the magnetometer 3° off the accelerometer, "
-                        "dip 60°), or imu (t,ax..az,gx..gz: 50 s still, then --motions hand motions between pauses)")
+                        "dip 60°), imu (t,ax..az,gx..gz: 50 s still, then --motions hand motions between pauses), or "
+                        "all (imu with mx..mz: the magnetometer 3° off the accelerometer, dip 60°)")
     s.add_argument("--motions", type=int, default=36, help="with --sensor imu: motions between static poses")
     s.add_argument("--axes", default="xyz",
                    help="with --sensor imu: the body axes the motions turn about, e.g. xy (z is then not excited)")
@@ -134,9 +136,9 @@ def run_fit(args) -> int:
     from bayescal.cli.posterior_options import options_from_args
 
     posterior_options = options_from_args(args)  # checks --prior and --chain before the fit
-    _check_choice(args.sensor, SENSORS + ("both", "imu"), "--sensor")
+    _check_choice(args.sensor, SENSORS + ("both", "imu", "all"), "--sensor")
     _check_choice(args.model, _model.GAUGES, "--model")
-    if args.sensor == "imu":
+    if args.sensor in ("imu", "all"):
         from bayescal.cli.imu import run_fit_imu
 
         return run_fit_imu(args, posterior_options)
@@ -253,7 +255,7 @@ def run_simulate(args) -> int:
     from bayescal.sim.sensor import COVERAGES, simulate
     from bayescal.vocabulary import SENSORS
 
-    _check_choice(args.sensor, SENSORS + ("both", "imu"), "--sensor")
+    _check_choice(args.sensor, SENSORS + ("both", "imu", "all"), "--sensor")
     _check_choice(args.coverage, COVERAGES, "--coverage")
     _check_choice(args.model, _model.GAUGES, "--model")
     if args.pauses is not None and (args.sensor != "both" or args.pauses < 9):
@@ -265,7 +267,7 @@ def run_simulate(args) -> int:
     if args.seed < 0:
         raise InputError(f"--seed must be 0 or more, not {args.seed}", hint="e.g. --seed 1")
     check_output(args.out)
-    if args.sensor == "imu":
+    if args.sensor in ("imu", "all"):
         return _simulate_imu(args)
     if args.sensor == "both":
         from bayescal.sim.pair import simulate_pair
@@ -290,7 +292,7 @@ def _simulate_imu(args) -> int:
         raise InputError("--motions takes 2 to 1000 and --axes letters of xyz", hint="e.g. --motions 36 --axes xy")
     if not Path(args.out).parent.is_dir():
         raise InputError("the output folder does not exist", path=args.out)
-    session = simulate_imu(motions=args.motions, axes=axes, seed=args.seed)
+    session = simulate_imu(motions=args.motions, axes=axes, seed=args.seed, magnetometer=args.sensor == "all")
     session.to_csv(args.out)
     print(f"wrote {len(session.t)} imu readings ({args.motions} motions) to {args.out} "
           f"(truth in {Path(args.out).with_suffix('.truth.json')})")

@@ -1,4 +1,5 @@
-"""``bayescal fit FILE --sensor imu``: the accelerometer and the gyroscope of one timed session (bayescal.gyro)."""
+"""``bayescal fit FILE --sensor imu``: the accelerometer and the gyroscope of one timed session (bayescal.gyro);
+``--sensor all``: the magnetometer as well, through the pair fit (bayescal.pair.joint)."""
 
 from __future__ import annotations
 
@@ -18,17 +19,26 @@ def run_fit_imu(args, posterior_options) -> int:
         raise InputError(f"{' and '.join(unsupported)} are not available with --sensor imu",
                          hint="the gyroscope's posterior has its own weak prior and a Gaussian likelihood")
     readings = read_readings(args.file, columns=args.columns, skip_bad_rows=args.skip_bad_rows)
-    missing = [s for s in ("accel", "gyro") if s not in readings.arrays]
+    want = ("accel", "gyro", "mag") if args.sensor == "all" else ("accel", "gyro")
+    missing = [s for s in want if s not in readings.arrays]
     if missing:
         raise InputError(f"no {' or '.join(missing)} columns (found {', '.join(readings.columns)})", path=args.file,
-                         hint="name them ax,ay,az and gx,gy,gz (or record Raw: lines), with a time column")
+                         hint="name them ax,ay,az, gx,gy,gz" + (", mx,my,mz" if args.sensor == "all" else "")
+                              + " (or record Raw: lines), with a time column")
     runtime.enable_compilation_cache()
     unit = getattr(args, "gyro_unit", None) or readings.units.get("gyro")
     cal = fit_imu(readings.arrays["accel"], readings.arrays["gyro"], readings.time, unit=unit,
                   accel_model=args.model, source=args.file, lines=readings.lines, rails=readings.rails("accel"),
                   samples=posterior_options.get("samples"), walkers=posterior_options.get("walkers"),
                   seed=posterior_options.get("seed", 0), chain=posterior_options.get("chain"))
-    refused = not cal.converged or cal.accel.quality.get("verdict") == "redo"
+    if args.sensor == "all":
+        from bayescal.pair.joint import fit_pair
+
+        cal.pair = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, static="time",
+                            accel_model=args.accel_model, mag_model=args.mag_model, source=args.file,
+                            rails={k: readings.rails(k) for k in ("accel", "mag")}, lines=readings.lines)
+    refused = not cal.converged or cal.accel.quality.get("verdict") == "redo" or (
+        cal.pair is not None and not cal.pair.converged)
     notes = [] if unit else [f"gyro rates taken as {cal.gyro.unit} (from their size); --gyro-unit sets it"]
     if not refused:
         print_notes(args, notes)
@@ -48,7 +58,9 @@ def run_fit_imu(args, posterior_options) -> int:
         print(f"bayescal fit: warning: {args.file}: the motion of rows {o['rows'][0] + 1}-{o['rows'][1] + 1} left "
               f"out of the gyroscope fit (gravity missed by {o['miss_deg']:.2f}°)", file=sys.stderr)
     if refused:
-        reasons = cal.accel.quality.get("reasons") or ["the gyroscope fit did not converge"]
+        reasons = cal.accel.quality.get("reasons") or [
+            "the magnetometer's pair fit did not converge" if cal.pair is not None and not cal.pair.converged
+            else "the gyroscope fit did not converge"]
         print(f"bayescal fit: error: {args.file}: no calibration ({'; '.join(reasons)})"
               + (f"; nothing written to {args.out}" if args.out else ""), file=sys.stderr)
         return 1
@@ -56,16 +68,22 @@ def run_fit_imu(args, posterior_options) -> int:
 
 
 def run_apply_imu(args, cal) -> int:
-    """``bayescal apply IMU.json FILE``: calibrated ``ax,ay,az,gx,gy,gz`` as CSV."""
+    """``bayescal apply IMU.json FILE``: calibrated ``ax,ay,az,gx,gy,gz`` (and ``mx,my,mz`` in the accelerometer's
+    frame for a ``--sensor all`` calibration) as CSV."""
+    import numpy as np
+
     from bayescal.files import write_output
     from bayescal.readings.formats import iter_readings
 
+    mag = cal.pair is not None
+
     def chunks():
-        yield "ax,ay,az,gx,gy,gz\n"
+        yield "ax,ay,az,gx,gy,gz" + (",mx,my,mz" if mag else "") + "\n"
         for part in iter_readings(args.file, columns=args.columns, skip_bad_rows=args.skip_bad_rows):
-            a, g = cal.apply(part.data("accel"), part.data("gyro"))
-            yield "".join("%.9g,%.9g,%.9g,%.9g,%.9g,%.9g\n" % row for row in map(tuple, (a.tolist() and
-                          [(*x, *y) for x, y in zip(a.tolist(), g.tolist())])))
+            out = cal.apply(part.data("accel"), part.data("gyro"), part.data("mag") if mag else None)
+            rows = np.hstack(out)
+            fmt = ",".join(["%.9g"] * rows.shape[1]) + "\n"
+            yield "".join(fmt % tuple(r) for r in rows.tolist())
 
     write_output(args.out, chunks())
     return 0

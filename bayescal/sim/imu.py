@@ -57,18 +57,25 @@ class ImuSession:
     gyro: np.ndarray
     truth: dict
     seed: int = 0
+    mag: np.ndarray | None = None  # raw magnetometer counts, with magnetometer=True
 
     def table(self) -> np.ndarray:
-        return np.column_stack([self.t, self.accel, self.gyro])
+        return np.column_stack([self.t, self.accel, self.gyro] + ([self.mag] if self.mag is not None else []))
 
     def to_csv(self, path) -> Path:
         path = Path(path)
-        np.savetxt(path, self.table(), delimiter=",", fmt="%.9g", header="t,ax,ay,az,gx,gy,gz", comments="")
+        header = "t,ax,ay,az,gx,gy,gz" + (",mx,my,mz" if self.mag is not None else "")
+        np.savetxt(path, self.table(), delimiter=",", fmt="%.9g", header=header, comments="")
         truth = {"format": "bayescal.sim.imu.truth", "version": 1, "seed": self.seed,
                  "accel": {k: np.asarray(v).tolist() for k, v in self.truth["accel"].items() if k != "model"}
                  | {"model": self.truth["accel"]["model"]},
                  "gyro": {k: (np.asarray(v).tolist() if k != "unit" else v) for k, v in self.truth["gyro"].items()},
                  "intervals": [list(map(int, iv)) for iv in self.truth["intervals"]]}
+        if self.mag is not None:
+            m = self.truth["mag"]
+            truth["mag"] = {k: np.asarray(v).tolist() for k, v in m.items() if k != "model"} | {"model": m["model"]}
+            truth["rotation"] = np.asarray(self.truth["rotation"]).tolist()
+            truth["dip_deg"] = self.truth["dip_deg"]
         path.with_suffix(".truth.json").write_text(json.dumps(truth, indent=2) + "\n")
         return path
 
@@ -77,13 +84,15 @@ def simulate_imu(motions: int = 36, rate_hz: float = 100.0, still_s: float = 50.
                  move_s=(1.0, 2.0), angle_deg=(60.0, 150.0), gyro_noise_dps: float = GYRO_NOISE_DPS,
                  accel_noise_g: float = ACCEL_NOISE_G, axes=("x", "y", "z"), bump_g: float = 0.1,
                  drop: float = 0.0, bias_drift_dps: float = 0.0, seed: int = 0,
-                 gyro_truth: dict | None = None) -> ImuSession:
+                 gyro_truth: dict | None = None, magnetometer: bool = False) -> ImuSession:
     """A session of ``motions`` hand motions between ``motions + 1`` static poses (see the module docstring).
 
     ``drop`` leaves out that fraction of the rows at random, keeping their true time stamps (uneven
     sampling; a lost row doubles one step);
     ``bias_drift_dps`` makes the bias walk linearly by that much on each axis over the session (the
-    truth's ``offset`` is then the mean bias of the static rows)."""
+    truth's ``offset`` is then the mean bias of the static rows); ``magnetometer`` adds a magnetometer
+    (dip 60°, its axes turned 3° off the accelerometer's, 1 % noise) with its truth under ``mag`` and
+    ``rotation`` (magnetometer → accelerometer frame)."""
     rng = np.random.default_rng(seed)
     accel_truth = random_truth("accel", rng)
     gyro = gyro_truth or random_gyro_truth(rng)
@@ -129,6 +138,15 @@ def simulate_imu(motions: int = 36, rate_hz: float = 100.0, still_s: float = 50.
     drift = bias_drift_dps * (np.arange(n) / max(n - 1, 1) - 0.5)[:, None] * np.ones(3)
     r = gyro["offset"] + drift + (omega / DEG) @ np.linalg.inv(gyro["matrix"]).T
     r = r + rng.normal(0, gyro_noise_dps, omega.shape)
+    mag = None
+    if magnetometer:
+        mag_truth = random_truth("mag", rng)
+        axis = rng.normal(size=3)
+        rot = rotation_from_vector(axis / np.linalg.norm(axis) * 3.0 * DEG)
+        dip = 60.0 * DEG
+        field = np.array([np.cos(dip), 0.0, -np.sin(dip)])
+        body = np.einsum("nji,j->ni", B, field)  # the field in the accelerometer frame
+        mag = distort(body @ rot + rng.normal(0, 0.01, body.shape), mag_truth)  # rot.T @ v for each row
     if drop:
         keep = rng.uniform(size=n) >= drop
         keep[0] = keep[-1] = True
@@ -136,7 +154,10 @@ def simulate_imu(motions: int = 36, rate_hz: float = 100.0, still_s: float = 50.
         new = np.cumsum(keep) - 1
         intervals = [(int(new[a]), int(new[b - 1]) + 1) for a, b in intervals]
         t, accel, r, B, omega = t[rows], accel[rows], r[rows], B[rows], omega[rows]
+        mag = None if mag is None else mag[rows]
     truth = {"accel": accel_truth, "gyro": gyro, "orientation": B, "rate": omega, "intervals": intervals}
-    return ImuSession(t=t, accel=accel, gyro=r, truth=truth, seed=seed)
+    if mag is not None:
+        truth.update({"mag": mag_truth, "rotation": rot, "dip_deg": 60.0})
+    return ImuSession(t=t, accel=accel, gyro=r, truth=truth, seed=seed, mag=mag)
 
 

@@ -126,3 +126,33 @@ def test_samples_give_the_gyro_posterior_beside_the_laplace_errors(fitted, tmp_p
     lo, hi = np.asarray(post["scale"]["hdi_low"]), np.asarray(post["scale"]["hdi_high"])
     assert np.all((lo < g.scale) & (g.scale < hi))
     assert main(["fit", str(session), "--sensor", "imu", "--samples", "600", "--robust"]) == 2
+
+
+def test_sensor_all_adds_the_magnetometer_through_the_pair_fit(tmp_path, capsys):
+    session, path = tmp_path / "all.csv", tmp_path / "all.json"
+    assert main(["simulate", "--sensor", "all", "--seed", "5", "--out", str(session)]) == 0
+    assert main(["fit", str(session), "--sensor", "all", "--out", str(path)]) == 0
+    assert "alignment magnetometer -> accelerometer" in capsys.readouterr().out
+    cal = bayescal.load(path)
+    truth = json.loads(session.with_suffix(".truth.json").read_text())
+    assert cal.kind == "imu" and cal.pair is not None and cal == bayescal.load(path)
+    assert abs(cal.pair.alignment.angle_deg - 3.0) < 0.1 and abs(cal.pair.alignment.dip_deg - 60.0) < 0.1
+    assert np.all(np.abs(cal.gyro.scale - truth["gyro"]["scale"]) < 4 * cal.gyro.uncertainty["scale"])
+    out = tmp_path / "calibrated.csv"
+    assert main(["apply", str(path), str(session), "--out", str(out)]) == 0
+    assert out.read_text().splitlines()[0] == "ax,ay,az,gx,gy,gz,mx,my,mz"
+    got = np.loadtxt(out, delimiter=",", skiprows=1)
+    static = slice(*truth["intervals"][0])
+    a, m = got[static, :3].mean(axis=0), got[static, 6:].mean(axis=0)
+    dip = np.degrees(np.arcsin(-(a @ m) / (np.linalg.norm(a) * np.linalg.norm(m))))
+    assert abs(dip - 60.0) < 0.5  # the magnetometer in the accelerometer frame: the dip is right
+    header = tmp_path / "all.h"
+    assert main(["export", str(path), "--format", "c", "--out", str(header)]) == 0
+    text = header.read_text()
+    assert all(f"bayescal_{s}_apply" in text for s in ("accel", "gyro", "mag")) and "bayescal_heading_deg" in text
+    if shutil.which("gcc"):
+        src = tmp_path / "use.c"
+        src.write_text('#include "all.h"\nint main(void){float r[3]={0,0,1},o[3];bayescal_gyro_apply(r,o);'
+                       'return bayescal_heading_deg(r,r) > 0.0f ? 0 : 0;}\n')
+        subprocess.run(["gcc", "-std=c99", "-Wall", "-Wextra", "-Werror", "-fsyntax-only", str(src)], check=True,
+                       cwd=tmp_path)
