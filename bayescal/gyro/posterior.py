@@ -19,7 +19,6 @@ from bayescal.gyro import fit as _fit
 from bayescal.posterior.summary import datatree_of, summary_stats
 from bayescal.runtime import jax, jnp
 
-
 WIDEN = 1.2
 
 
