@@ -12,7 +12,8 @@ the fitted one did for everything the file holds. The posterior's draws (``draws
 - ``kind = "sensor"``: ``sensor``, ``model``, ``field``, ``offset``, ``scale``, ``misalignment``,
   ``matrix``, ``uncertainty``, ``quality``, ``fit`` at the top level, as version 1 had them, and
   the optional sections ``objective``, ``posterior``, ``significance``, ``reference`` (location
-  and World Magnetic Model values) and ``static`` (the static poses averaged);
+  and World Magnetic Model values), ``static`` (the static poses averaged) and ``temperature``
+  (offset slopes: :mod:`bayescal.fitting.temperature`);
 - ``kind = "pair"``: ``accel`` and ``mag`` (each a sensor section: the keys above without
   ``format``/``version``/``kind``), ``alignment``, ``reference``, ``static`` and the joint
   ``posterior``;
@@ -50,7 +51,7 @@ VERSION = 2
 READS = (1, 2)
 KINDS = ("sensor", "pair", "imu")
 SHAPES = {"offset": (3,), "scale": (3,), "misalignment": (3, 3), "matrix": (3, 3)}
-SECTIONS = ("objective", "posterior", "significance", "reference", "static")  # a sensor's optional sections
+SECTIONS = ("objective", "posterior", "significance", "reference", "static", "temperature")  # optional sections
 _CORE = ("sensor", "model", "field", "uncertainty", "quality", "fit", *SHAPES)
 
 
@@ -87,14 +88,20 @@ class Calibration:
     significance: dict | None = None
     reference: dict | None = None
     static: dict | None = None
+    temperature: dict | None = None
     draws: Any = dc_field(default=None, repr=False)
 
     kind = "sensor"
 
     # -- use -----------------------------------------------------------------
-    def apply(self, readings) -> np.ndarray:
-        """Calibrated readings ``A (r − b)`` for an (n, 3) array (or one 3-vector)."""
+    def apply(self, readings, temperature=None) -> np.ndarray:
+        """Calibrated readings ``A (r − b)`` for an (n, 3) array (or one 3-vector); with offset slopes
+        (``temperature.applied``), ``A (r − b₀ − s (T − T₀))`` at the rows' ``temperature`` (°C; without
+        it, at the reference temperature)."""
         r = np.asarray(readings, dtype=float)
+        t = self.temperature
+        if temperature is not None and t and t.get("applied"):
+            r = _model.at_reference_temperature(np.atleast_2d(r), np.atleast_1d(temperature), t).reshape(r.shape)
         return _model.apply(r, self.offset, self.matrix)
 
     @property

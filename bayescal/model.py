@@ -164,6 +164,16 @@ def apply(readings, offset, a) -> np.ndarray:
     return (np.asarray(readings, dtype=float) - np.asarray(offset, dtype=float)) @ np.asarray(a, dtype=float).T
 
 
+def at_reference_temperature(readings, temperature, t: dict) -> np.ndarray:
+    """Readings moved to the reference temperature ``T₀`` by the offset slopes of a calibration's
+    ``temperature`` section ``t``: ``r − s (T − T₀) [− q (T − T₀)²]`` (:mod:`bayescal.fitting.temperature`)."""
+    d = np.asarray(temperature, dtype=float) - t["reference_c"]
+    out = np.asarray(readings, dtype=float) - d[:, None] * np.asarray(t["offset_slope"])[None, :]
+    if t.get("offset_curvature") is not None:
+        out = out - (d * d)[:, None] * np.asarray(t["offset_curvature"])[None, :]
+    return out
+
+
 def _xp(x):
     if isinstance(x, np.ndarray) or np.isscalar(x):
         return np

@@ -99,6 +99,7 @@ def summary(cal) -> str:
         lines.append(f"  static poses: {st['poses']} detected ({st['mode']})")
         if st.get("saturated_rows_dropped"):
             lines.append(f"  {st['saturated_rows_dropped']} readings at the ADC rails dropped before averaging the poses")
+    lines += temperature_lines(cal.temperature)
     post = cal.posterior
     if post and post.get("sampled") is False:
         lines += ["", f"  posterior: not sampled ({post.get('reason', 'no point fit to start from')})"]
@@ -258,3 +259,20 @@ def gyro_summary(g) -> str:
             lines.append(f"  {label:<10} {e['mean']:>14.6g} {e['sd']:>11.3g}  [{e['hdi_low']:>10.6g}, {e['hdi_high']:>10.6g}]"
                          f"  {e['ess_bulk']:>8.0f}  {e['r_hat']:.3f}")
     return "\n".join(lines)
+
+
+def temperature_lines(t) -> list[str]:
+    """The offset slopes of a ``temperature`` section, and what the test said."""
+    if not t:
+        return []
+    lo, hi = t["range_c"]
+    head = f"  temperature {lo:.1f} to {hi:.1f} °C, reference T0 = {t['reference_c']:.2f} °C ({t['model']})"
+    if t.get("offset_slope") is None:
+        return [head] + [f"  WARNING: {u}" for u in t.get("undetermined", [])]
+    s, sd = t["offset_slope"], t["uncertainty"]["offset_slope"]
+    test = t.get("test", {})
+    lines = [head, "  offset slope per °C: " + ", ".join(f"{v:.4g} ± {e:.2g}" for v, e in zip(s, sd)),
+             f"  likelihood-ratio test against no slopes: p = {test.get('p_value', float('nan')):.3g}: "
+             + ("the drift is significant; the offsets are those at T0, and apply uses the temperature column"
+                if t.get("applied") else "no significant drift; the slopes are recorded, not applied")]
+    return lines + [f"  WARNING: {u}" for u in t.get("undetermined", [])]

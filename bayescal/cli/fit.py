@@ -27,6 +27,10 @@ def register(sub) -> None:
     p.add_argument("--residual", default="geometric", choices=("geometric", "radial"),
                    help="geometric (default): the posterior mode of each reading's distance to the ellipsoid, "
                         "honest on partial coverage; radial: least squares of |A(r-b)|-F, the paper's comparison")
+    p.add_argument("--temperature", choices=("linear", "quadratic"), default="linear",
+                   help="with a temperature column (temp, temp_c, T, die_temp...): offsets b0 + s (T - T0), or with "
+                        "a second-order term; the file says whether the drift is significant (docs/temperature.md)")
+    p.add_argument("--no-temperature", action="store_true", help="ignore the file's temperature column")
     p.add_argument("--gyro-unit", choices=("deg/s", "rad/s"), default=None,
                    help="with --sensor imu: the unit of the raw rates (default: the file's, else from their size)")
     p.add_argument("--plot", default=None, metavar="PNG",
@@ -54,6 +58,11 @@ def register(sub) -> None:
                    help="accel, mag, both (a board's paired ax..az,mx..mz; the magnetometer 3° off the accelerometer, "
                         "dip 60°), imu (t,ax..az,gx..gz: 50 s still, then --motions hand motions between pauses), or "
                         "all (imu with mx..mz: the magnetometer 3° off the accelerometer, dip 60°)")
+    s.add_argument("--warm-up", default=None, metavar="FROM:TO",
+                   help="with --sensor accel or mag: a temperature column rising from FROM to TO °C, the offsets "
+                        "following it by --temp-slope")
+    s.add_argument("--temp-slope", type=float, default=0.002,
+                   help="with --warm-up: offset drift per °C as a fraction of the field (0 for a drift-free twin)")
     s.add_argument("--motions", type=int, default=36, help="with --sensor imu: motions between static poses")
     s.add_argument("--axes", default="xyz",
                    help="with --sensor imu: the body axes the motions turn about, e.g. xy (z is then not excited)")
@@ -165,9 +174,19 @@ def run_fit(args) -> int:
 
         raise InputError("--samples samples the geometric likelihood; --residual radial is the point fit only",
                          hint="drop --residual radial, or drop --samples")
-    cal = fit(data, sensor=sensor, model=args.model, field=args.field, source=args.file, lines=readings.lines,
-              rails=readings.rails(sensor), residual=args.residual, t=readings.time,
-              static=getattr(args, "static", None) or "auto", location=location, **posterior_options)
+    options = dict(sensor=sensor, model=args.model, field=args.field, source=args.file, lines=readings.lines,
+                   residual=args.residual, t=readings.time, static=getattr(args, "static", None) or "auto",
+                   location=location, **posterior_options)
+    if readings.temperature is not None and not args.no_temperature:  # offset slopes, and whether they are real
+        from bayescal.fitting.temperature import fit_with_temperature
+
+        cal = fit_with_temperature(data, readings.temperature, temperature_model=args.temperature,
+                                   rails=readings.rails(sensor),
+                                   **options)
+        for reason in cal.temperature["undetermined"]:
+            assumed.append(reason)
+    else:
+        cal = fit(data, rails=readings.rails(sensor), **options)
     if readings.skipped:
         cal.quality["skipped_rows"] = readings.skipped
     refused = cal.quality.get("verdict") == "redo" or not cal.converged
@@ -218,6 +237,8 @@ def run_fit(args) -> int:
 
 
 def run_apply(args) -> int:
+    import numpy as np
+
     from bayescal.calibration import load
     from bayescal.files import check_output, write_output
 
@@ -234,13 +255,31 @@ def run_apply(args) -> int:
         return run_apply_imu(args, cal)
     p = "a" if cal.sensor == "accel" else "m" if cal.sensor == "mag" else ""
     header = ",".join(p + ax for ax in "xyz")
+    slopes = cal.temperature if cal.temperature and cal.temperature.get("applied") else None
+    said = set()
+
+    def warn(key, text):
+        if key not in said:
+            said.add(key)
+            print(f"bayescal apply: warning: {args.file}: {text}", file=sys.stderr)
 
     def chunks():  # block by block: memory stays bounded whatever the length of the file
-        from bayescal.readings.formats import iter_readings
+        from bayescal.readings.formats import celsius, iter_readings
 
         yield header + "\n"
         for part in iter_readings(args.file, columns=args.columns, skip_bad_rows=args.skip_bad_rows):
-            out = cal.apply(part.data(cal.sensor or part.guess_sensor() or "accel"))
+            temp = None
+            if slopes is not None:
+                if part.temperature is None:
+                    warn("none", f"the calibration has offset slopes (per °C) and the file no temperature column: "
+                                 f"applied at its reference, {slopes['reference_c']:.1f} °C")
+                else:
+                    temp = celsius(part.temperature, dict(part.units))
+                    lo, hi = slopes["range_c"]
+                    if np.nanmin(temp) < lo - 1 or np.nanmax(temp) > hi + 1:
+                        warn("range", f"temperatures {np.nanmin(temp):.1f} to {np.nanmax(temp):.1f} °C reach outside "
+                                      f"the fitted {lo:.1f} to {hi:.1f} °C: the slopes are extrapolated")
+            out = cal.apply(part.data(cal.sensor or part.guess_sensor() or "accel"), temperature=temp)
             yield "".join(["%.9g,%.9g,%.9g\n" % row for row in map(tuple, out.tolist())])
 
     write_output(args.out, chunks())  # to --out: a temporary file, renamed when complete
@@ -275,10 +314,21 @@ def run_simulate(args) -> int:
         session = simulate_pair(n=args.n, seed=args.seed, pauses=args.pauses)
     else:
         session = simulate(args.sensor, n=args.n, noise=args.noise, coverage=args.coverage, model=args.model, seed=args.seed)
+        if args.warm_up is not None:
+            from bayescal.sim.temperature import warm
+
+            if args.sensor not in ("accel", "mag"):
+                raise InputError("--warm-up simulates one sensor", hint="use it with --sensor accel or --sensor mag")
+            try:
+                lo, hi = (float(v) for v in args.warm_up.split(":"))
+            except ValueError:
+                raise InputError(f"--warm-up FROM:TO in °C, not {args.warm_up!r}", hint="e.g. --warm-up 20:45") from None
+            session = warm(session, lo, hi, args.temp_slope, seed=args.seed)
     if not Path(args.out).parent.is_dir():
         raise InputError("the output folder does not exist", path=args.out)
     session.to_csv(args.out)
-    print(f"wrote {len(session.table() if args.sensor == 'both' else session.readings)} {args.sensor} readings to "
+    print(f"wrote {len(session.table() if args.sensor == 'both' else session.readings)} {args.sensor} readings"
+          + (f" warming {args.warm_up} °C" if args.warm_up else "") + " to "
           f"{args.out} (truth in {Path(args.out).with_suffix('.truth.json')})")
     return 0
 

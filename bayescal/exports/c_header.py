@@ -78,17 +78,31 @@ def _sensor_block(cal, name: str, matrix, source: str, note: str = "") -> str:
             f"{mis[i, j]:.6g} +- {se[i, j]:.2g}" for i, j in ((1, 0), (2, 0), (2, 1))))
     if note:
         lines.append(f" * {note}")
+    t = cal.temperature if cal.temperature and cal.temperature.get("applied") else None
+    if t is not None:
+        lines.append(f" * offsets drift with temperature: OFFSET + SLOPE (temp_c - {t['reference_c']:.4g} C)"
+                     + (" + CURVE (temp_c - T0)^2" if t.get("offset_curvature") is not None else "")
+                     + f", fitted over {t['range_c'][0]:.1f} to {t['range_c'][1]:.1f} C")
     lines.append(" * out = MATRIX (raw - OFFSET), in the units of the field */")
     off = ", ".join(_f(v) for v in cal.offset)
     rows = ",\n    ".join("{" + ", ".join(_f(v) for v in row) + "}" for row in np.asarray(matrix))
     lines += [f"static const float BAYESCAL_{up}_OFFSET[3] = {{{off}}};",
-              f"static const float BAYESCAL_{up}_MATRIX[3][3] = {{\n    {rows}}};", "",
-              f"static inline void bayescal_{name}_apply(const float raw[3], float out[3])",
-              "{",
-              f"    const float x = raw[0] - BAYESCAL_{up}_OFFSET[0];",
-              f"    const float y = raw[1] - BAYESCAL_{up}_OFFSET[1];",
-              f"    const float z = raw[2] - BAYESCAL_{up}_OFFSET[2];",
-              "    int i;",
+              f"static const float BAYESCAL_{up}_MATRIX[3][3] = {{\n    {rows}}};", ""]
+    if t is None:
+        lines += [f"static inline void bayescal_{name}_apply(const float raw[3], float out[3])", "{",
+                  f"    const float x = raw[0] - BAYESCAL_{up}_OFFSET[0];",
+                  f"    const float y = raw[1] - BAYESCAL_{up}_OFFSET[1];",
+                  f"    const float z = raw[2] - BAYESCAL_{up}_OFFSET[2];"]
+    else:
+        curve = t.get("offset_curvature") or [0.0, 0.0, 0.0]
+        lines += [f"static const float BAYESCAL_{up}_REFERENCE_C = {_f(t['reference_c'])};",
+                  f"static const float BAYESCAL_{up}_SLOPE[3] = {{{', '.join(_f(v) for v in t['offset_slope'])}}};",
+                  f"static const float BAYESCAL_{up}_CURVE[3] = {{{', '.join(_f(v) for v in curve)}}};", "",
+                  f"static inline void bayescal_{name}_apply(const float raw[3], float temp_c, float out[3])", "{",
+                  f"    const float d = temp_c - BAYESCAL_{up}_REFERENCE_C;"]
+        lines += [f"    const float {a} = raw[{i}] - (BAYESCAL_{up}_OFFSET[{i}] + BAYESCAL_{up}_SLOPE[{i}] * d"
+                  f" + BAYESCAL_{up}_CURVE[{i}] * d * d);" for i, a in enumerate("xyz")]
+    lines += ["    int i;",
               "    for (i = 0; i < 3; ++i) {",
               f"        out[i] = BAYESCAL_{up}_MATRIX[i][0] * x + BAYESCAL_{up}_MATRIX[i][1] * y"
               f" + BAYESCAL_{up}_MATRIX[i][2] * z;",

@@ -30,6 +30,7 @@ import numpy as np
 
 from bayescal.errors import InputError
 from bayescal.readings.columns import (
+    TEMPERATURE,
     TIME,
     TRIPLES,
     canonical_name,
@@ -63,6 +64,7 @@ class Readings:
     units: dict = dc_field(default_factory=dict)  # sensor (or "t") -> the unit the file names for it ("uT", "us")
     ignored: int = 0  # lines that are not readings and were passed over (Uni:/Cal1:/Cal2: lines of a Raw: log)
     names: dict = dc_field(default_factory=dict)  # sensor -> the file's own names of its three columns
+    temperature: np.ndarray | None = None  # °C, one a row, when the file has a temperature column (K converted)
 
     @property
     def n(self) -> int:
@@ -215,6 +217,7 @@ class _Store:
         self.first, self.n, self.cap = part, 0, capacity
         self.arrays = {k: np.empty((capacity, 3)) for k in part.arrays}
         self.time = np.empty(capacity) if part.time is not None else None
+        self.temperature = np.empty(capacity) if part.temperature is not None else None
         self.lines = np.empty(capacity, dtype=np.int64)
         self.ignored = 0
 
@@ -228,6 +231,7 @@ class _Store:
 
         self.arrays = {k: grown(a) for k, a in self.arrays.items()}
         self.time = None if self.time is None else grown(self.time)
+        self.temperature = None if self.temperature is None else grown(self.temperature)
         self.lines, self.cap = grown(self.lines), cap
 
     def add(self, part: "Readings") -> None:
@@ -239,16 +243,31 @@ class _Store:
             a[sl] = part.arrays[k]
         if self.time is not None:
             self.time[sl] = part.time
+        if self.temperature is not None:
+            self.temperature[sl] = part.temperature
         self.lines[sl] = part.lines
         self.n += m
         self.ignored += part.ignored
 
     def readings(self, skipped_lines: list) -> "Readings":
         f, n = self.first, self.n
+        units = dict(f.units)
+        temperature = None if self.temperature is None else celsius(self.temperature[:n], units)
         return Readings(f.path, {k: a[:n] for k, a in self.arrays.items()},
                         None if self.time is None else self.time[:n], f.columns, f.format, len(skipped_lines),
-                        skipped_lines, f.preamble, self.lines[:n], dict(f.unit_scale), units=dict(f.units),
-                        ignored=self.ignored, names=dict(f.names))
+                        skipped_lines, f.preamble, self.lines[:n], dict(f.unit_scale), units=units,
+                        ignored=self.ignored, names=dict(f.names), temperature=temperature)
+
+
+def celsius(temp, units: dict) -> np.ndarray:
+    """A temperature column in °C: kelvin when its unit says K or when its median is above 200 (no board runs
+    at 200 °C); ``units["temp"]`` then says ``"K"``."""
+    temp = np.asarray(temp, dtype=float)
+    finite = temp[np.isfinite(temp)]
+    if units.get("temp") == "K" or (finite.size and np.median(finite) > 200):
+        units["temp"] = "K"
+        return temp - 273.15
+    return temp
 
 
 class _Source:
@@ -435,7 +454,7 @@ class _TableParser:
         names = [c.name for c in parsed] if parsed is not None else None
         self.path, self.names, self.delim, self.width = path, names, delim, width
         self.skip_bad_rows, self.preamble, self.decimal_comma = skip_bad_rows, preamble, decimal_comma
-        self.select, self.spec, self.time_idx = _choose_columns(names, width, cols, path, line,
+        self.select, self.spec, self.time_idx, self.temp_idx = _choose_columns(names, width, cols, path, line,
                                                                 originals=header)
         self.columns = names or [str(i) for i in range(width)]
         units = [c.unit for c in parsed] if parsed is not None else [None] * width
@@ -449,6 +468,8 @@ class _TableParser:
                 self.units[key] = found.pop()
             if header is not None:
                 self.names_of[key] = [header[i].strip().strip('"') for i in idx]
+        if self.temp_idx is not None and units[self.select[self.temp_idx]]:
+            self.units["temp"] = units[self.select[self.temp_idx]]
         self.time_scale = 1.0
         if self.time_idx is not None:
             tu = units[self.select[self.time_idx]]
@@ -521,8 +542,9 @@ class _TableParser:
             data, where, skipped = self._slow(lines, no)
         arrays = {key: data[:, idx] for key, idx in self.spec.items()}
         time = data[:, self.time_idx] * self.time_scale if self.time_idx is not None else None
+        temperature = data[:, self.temp_idx] if self.temp_idx is not None else None
         return Readings(self.path, arrays, time, self.columns, "csv", len(skipped), skipped, self.preamble, where,
-                        units=dict(self.units), names=dict(self.names_of))
+                        units=dict(self.units), names=dict(self.names_of), temperature=temperature)
 
     def finish(self) -> None:
         pass
@@ -587,7 +609,8 @@ class _TableParser:
 
 
 def _choose_columns(names, width, cols, path, line, originals=None):
-    """Which fields to parse: returns (selected field indices, {sensor: positions in selection}, time position)."""
+    """Which fields to parse: returns (selected field indices, {sensor: positions in selection}, time position,
+    temperature position)."""
     select: list[int] = []
 
     def pos(i):
@@ -595,9 +618,11 @@ def _choose_columns(names, width, cols, path, line, originals=None):
             select.append(i)
         return select.index(i)
 
-    time_pos = None
+    time_pos = temp_pos = None
     if names is not None and TIME in names:
         time_pos = pos(names.index(TIME))
+    if names is not None and TEMPERATURE in names:
+        temp_pos = pos(names.index(TEMPERATURE))
     if cols is not None:
         if all(isinstance(c, int) for c in cols):
             bad = [c for c in cols if c >= width]
@@ -615,7 +640,7 @@ def _choose_columns(names, width, cols, path, line, originals=None):
         if names is not None:
             picked = [names[i] for i in idx]
             key = next((k for k, t in TRIPLES.items() if list(t) == picked), "xyz")
-        return select, {key: [pos(i) for i in idx]}, time_pos
+        return select, {key: [pos(i) for i in idx]}, time_pos, temp_pos
     if names is not None:
         spec = {}
         for key, triple in TRIPLES.items():
@@ -626,13 +651,13 @@ def _choose_columns(names, width, cols, path, line, originals=None):
             raise InputError(f"no x,y,z columns in the header ({', '.join(seen)})", path=path, line=line - 1,
                              hint="name them ax,ay,az / mx,my,mz / x,y,z (or MagX, acc_x, …: docs/columns.md), "
                                   "or pick them with --columns I,J,K")
-        return select, spec, time_pos
+        return select, spec, time_pos, temp_pos
     # headerless
     if width == 3:
-        return select, {"xyz": [pos(0), pos(1), pos(2)]}, None
+        return select, {"xyz": [pos(0), pos(1), pos(2)]}, None, None
     if width == 4:
-        return select, {"xyz": [pos(1), pos(2), pos(3)]}, pos(0)
+        return select, {"xyz": [pos(1), pos(2), pos(3)]}, pos(0), None
     if width == 6:
-        return select, {"accel": [pos(i) for i in range(3)], "mag": [pos(i) for i in range(3, 6)]}, None
+        return select, {"accel": [pos(i) for i in range(3)], "mag": [pos(i) for i in range(3, 6)]}, None, None
     raise InputError(f"{width} numeric columns and no header", path=path, line=line,
                      hint="choose three with --columns I,J,K (counting from 0)")
