@@ -20,9 +20,21 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-__all__ = ["jax", "jnp", "enable_compilation_cache", "cache_folder", "traced_once"]
+__all__ = ["jax", "jnp", "enable_compilation_cache", "cache_folder", "traced_once", "to_device"]
 
 _EXPORTS: dict = {"folder": None}  # where traced functions are kept (set with the compilation cache)
+
+
+def to_device(x, dtype=None):
+    """Host data (a numpy array, a number, a list) as a jax array: ``jnp.asarray(x, dtype)`` without its cost.
+
+    ``jnp.asarray`` of a numpy array compiles a small copy program for every new shape and dtype (a few
+    milliseconds each, some twenty of them in one ``bayescal fit``); ``jax.device_put`` copies without
+    compiling. The result is the same: same values, dtype and weak type, not committed to a device.
+    """
+    if dtype is not None or isinstance(x, (list, tuple)):
+        x = np.asarray(x, dtype=dtype)
+    return jax.device_put(x)
 
 
 def cache_folder() -> str:
@@ -63,15 +75,29 @@ def traced_once(fn, name: str):
         leaves, tree = jax.tree_util.tree_flatten(args)
         if folder is None or any(isinstance(x, jax.core.Tracer) for x in leaves):
             return fn(*args, **static)
-        key = (name, tuple(sorted(static.items())), str(tree),
-               tuple((np.shape(x), _dtype(x)) for x in leaves))
-        if key not in memo:
+        settings = tuple(sorted(static.items()))
+        shapes = tuple(_signature(x) for x in leaves)
+        run = memo.get((settings, tree, shapes), _MISSING)  # per call: no str(tree), which costs more
+        if run is _MISSING:
+            key = (name, settings, str(tree), shapes)
             exported = _exported(fn, static, args, folder, name, key)
-            memo[key] = None if exported is None else jax.jit(exported.call)  # jit: the fast dispatch per call
-        run = memo[key]
+            # jit: the fast dispatch per call
+            run = memo[(settings, tree, shapes)] = None if exported is None else jax.jit(exported.call)
         return fn(*args, **static) if run is None else run(*args)
 
+    call.__wrapped__ = fn  # the jitted function itself (its jit cache, for tests)
     return call
+
+
+_MISSING = object()
+
+
+def _signature(x) -> tuple:
+    """``(shape, dtype string)`` of an argument: numpy and jax arrays alike, so the two share a program."""
+    dtype = getattr(x, "dtype", None)
+    if dtype is not None and isinstance(dtype, np.dtype):
+        return tuple(x.shape), dtype.str
+    return np.shape(x), _dtype(x)
 
 
 def _dtype(x) -> str:

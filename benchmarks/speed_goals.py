@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -70,6 +71,14 @@ def profile(fn, parts) -> dict:
     return out
 
 
+def _paired(cmd, env, reps) -> tuple[float, float]:
+    """Medians of ``cmd`` and of the floor (``python -c "import jax, optimistix"``), timed in turns: a change in
+    the shared machine's load during the run reaches both sides of the ratio."""
+    floor_cmd = [sys.executable, "-c", "import jax, optimistix"]
+    pairs = [(_time_cmd(floor_cmd, env, 1)[0], _time_cmd(cmd, env, 1)[0]) for _ in range(reps)]
+    return statistics.median(c for _, c in pairs), statistics.median(f for f, _ in pairs)
+
+
 def run(config: Config) -> dict:
     import bayescal
     from bayescal.sim import sensor as simulate
@@ -79,16 +88,17 @@ def run(config: Config) -> dict:
     with tempfile.TemporaryDirectory(prefix="bayescal-goals-") as tmp:
         tmp = Path(tmp)
         env = {**os.environ, "BAYESCAL_CACHE_DIR": str(tmp / "cache")}
-        floor = _time_cmd([sys.executable, "-c", "import jax, optimistix"], env, reps)[0]
         mag = simulate.simulate("mag", n=config.goal_mag_rows, noise=0.01, seed=11).to_csv(tmp / "mag.csv")
         cmd = _cli() + ["fit", str(mag), "--samples", str(config.goal_samples), "--out", str(tmp / "m.json")]
         _time_cmd(cmd, env, 1)  # fills the caches
-        out["samples"] = {"rows": config.goal_mag_rows, "samples": config.goal_samples,
-                          "seconds": _time_cmd(cmd, env, reps)[0], "floor_s": floor}
+        seconds, floor = _paired(cmd, env, reps)
+        out["samples"] = {"rows": config.goal_mag_rows, "samples": config.goal_samples, "seconds": seconds,
+                          "floor_s": floor}
         acc = simulate.simulate("accel", n=config.cli_rows, noise=0.01, seed=5).to_csv(tmp / "acc.csv")
         cmd = _cli() + ["fit", str(acc), "--out", str(tmp / "a.json")]
         _time_cmd(cmd, env, 1)
-        out["cli"] = {"rows": config.cli_rows, "seconds": _time_cmd(cmd, env, reps)[0], "floor_s": floor}
+        seconds, floor = _paired(cmd, env, reps)
+        out["cli"] = {"rows": config.cli_rows, "seconds": seconds, "floor_s": floor}
     r = simulate.simulate("accel", n=config.goal_rows, noise=0.01, seed=3, noise_in="raw").readings
     bayescal.fit(r, sensor="accel")  # compiled for this shape
     t_fit, cal = best_time(lambda: bayescal.fit(r, sensor="accel"), config.speed_repeats)
@@ -123,7 +133,7 @@ def markdown(g: dict) -> str:
         [f"`bayescal.fit_many` of {fl['sessions']} sessions × {fl['rows']} rows", f"{fl['bayescal_s']:.2f} s",
          f"{fl['bayescal_s'] / fl['scipy_loop_s']:.2f}× a scipy loop ({fl['scipy_loop_s']:.2f} s)", "≤ 1×"],
         [f"`bayescal fit F` ({c['rows']}-row accelerometer file)", f"{c['seconds']:.2f} s",
-         f"{c['seconds'] / c['floor_s']:.2f}× `import jax, optimistix`", "≤ 1.5×"],
+         f"{c['seconds'] / c['floor_s']:.2f}× `import jax, optimistix` ({c['floor_s']:.2f} s)", "≤ 1.5×"],
     ]
     from .common import table
 
@@ -131,8 +141,9 @@ def markdown(g: dict) -> str:
         return "; ".join(f"{k} {v:.2f} s" for k, v in p.items() if k != "total") + f" (total {p['total']:.2f} s)"
 
     return "\n".join([
-        "Issue 16's four ratios (warm: caches filled, after a first call; medians of command runs, best of "
-        "in-process repeats). scipy solves the radial residual from the data-mean start; bayescal does "
+        "Issue 16's four ratios (warm: caches filled, after a first call; medians of command runs, each timed in "
+        "turns with the `import jax, optimistix` floor it is divided by; best of in-process repeats). scipy solves "
+        "the radial residual from the data-mean start; bayescal does "
         "everything `fit` does (cleaning, three starts, the MAP of the geometric residual, Laplace, PSIS, the "
         "real-data checks, prior share, verdict, coverage).",
         "",

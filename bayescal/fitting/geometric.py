@@ -28,7 +28,7 @@ import optimistix as optx
 from bayescal import model
 from bayescal.fitting.nlls import ATOL, MAX_STEPS, RTOL
 from bayescal.posterior import priors as _priors
-from bayescal.runtime import jax, jnp
+from bayescal.runtime import jax, jnp, to_device
 
 
 def distances_and_jacobian(theta, readings, gauge: str):
@@ -116,6 +116,6 @@ def solve_map(theta0, readings, mask, shift, diag, prior, sigma, gauge: str, max
 
 def prior_arrays(prior_params: dict) -> dict:
     """:func:`bayescal.posterior.priors.params` with the Cholesky factor of the log-scale precision added."""
-    out = {k: jnp.asarray(v) for k, v in prior_params.items()}
-    out["log_k_chol"] = jnp.asarray(np.linalg.cholesky(np.asarray(prior_params["log_k_prec"])).T)
+    out = {k: to_device(v) for k, v in prior_params.items()}
+    out["log_k_chol"] = to_device(np.linalg.cholesky(np.asarray(prior_params["log_k_prec"])).T)
     return out

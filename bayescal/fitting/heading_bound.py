@@ -30,8 +30,8 @@ enter a level heading).
 95th percentile over draws of ``|heading error|`` at the worst heading (for a
 Gaussian posterior the 95th percentile of ``|error|`` is ``1.96 σ``).
 
-Importing this module is cheap; jax loads (float64 on) on the first call, and
-the jitted kernels compile once per gauge and shape.
+The jitted kernels compile once per gauge and shape (and, with the persistent cache on, are
+traced once per machine: :func:`bayescal.runtime.traced_once`).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from __future__ import annotations
 import numpy as np
 
 from bayescal import model as _model
-from bayescal.runtime import jax, jnp
+from bayescal.runtime import jax, jnp, traced_once
 
 _KERNELS: dict = {}
 
@@ -73,8 +73,9 @@ def _kernels():
         err = jax.vmap(lambda t: heading_of(t, r, gauge))(thetas) - psi_hat[None, :]
         return jnp.mod(err + jnp.pi, 2 * jnp.pi) - jnp.pi  # S × H, wrapped to [−π, π)
 
-    _KERNELS["jacobian"] = jax.jit(jacobian, static_argnames="gauge")
-    _KERNELS["draw_errors"] = jax.jit(draw_errors, static_argnames="gauge")
+    # traced once per machine where the persistent cache is on (the CLI), as the fit's own programs
+    _KERNELS["jacobian"] = traced_once(jax.jit(jacobian, static_argnames="gauge"), "heading_jacobian")
+    _KERNELS["draw_errors"] = traced_once(jax.jit(draw_errors, static_argnames="gauge"), "heading_draw_errors")
     return _KERNELS
 
 

@@ -44,7 +44,7 @@ from bayescal.linalg import positive_definite_inverse
 from bayescal.model import derived_labels
 from bayescal.posterior import likelihood, problem, psis, summary
 from bayescal.posterior import priors as _priors
-from bayescal.runtime import jnp, traced_once
+from bayescal.runtime import to_device, traced_once
 
 _solve_map = traced_once(geometric.solve_map, "solve_map")
 PARETO_K_MAX = 0.7  # PSIS: above this the importance weights (and the Laplace approximation) are not reliable
@@ -94,7 +94,7 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
         if not cands:
             raise NotConverged("no start could be computed from the readings; check the columns and units")
         phi_s, name, steps, _ = cands[_best(prob_s, cands, tried)]
-        th_n, ok, k = _lm_rounds(prob, jnp.asarray(prob.to_phi(prob_s.theta_of(phi_s), prob_s.sigma_of(phi_s))[:prob.p]),
+        th_n, ok, k = _lm_rounds(prob, to_device(prob.to_phi(prob_s.theta_of(phi_s), prob_s.sigma_of(phi_s))[:prob.p]),
                                  prior_arr, rounds=1)
         candidates = [(_with_sigma(prob, th_n), name, steps + k, ok)] if np.all(np.isfinite(th_n)) else []
     candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
@@ -153,8 +153,9 @@ def _lm_rounds(prob, th_n, prior_arr, rounds: int = 2):
         sigma = float(np.sqrt(np.sum(d * d) / max(prob.n, 1)))
         if not math.isfinite(sigma) or sigma <= 0:
             break
-        th_n, ok, k, _ = _solve_map(jnp.asarray(th_n), a["r"], a["mask"], a["shift"], a["diag"], prior_arr,
-                                    jnp.asarray(sigma), gauge=prob.gauge)
+        # from the host: the last round's answer is committed to the device, which jit keys apart (compiled twice)
+        th_n, ok, k, _ = _solve_map(to_device(np.asarray(th_n)), a["r"], a["mask"], a["shift"], a["diag"], prior_arr,
+                                    to_device(sigma), gauge=prob.gauge)
         steps += int(k)
     return np.asarray(th_n), bool(ok), steps
 
@@ -169,7 +170,7 @@ def _solved_starts(prob, prior_arr):
     """Each closed-form start solved by :func:`_lm_rounds` on ``prob``: ``(candidates, tried)``."""
     tried, candidates = {}, []
     for name, theta0 in ols.closed_form_starts(prob.r, prob.field, prob.gauge):
-        th, ok, steps = _lm_rounds(prob, jnp.asarray(prob.norm.to_normalised(theta0, prob.gauge)), prior_arr)
+        th, ok, steps = _lm_rounds(prob, to_device(prob.norm.to_normalised(theta0, prob.gauge)), prior_arr)
         if not np.all(np.isfinite(th)):
             tried[name] = {"converged": False, "cost": None, "steps": steps}
             continue

@@ -25,7 +25,7 @@ from bayescal.readings.static import (
     pose_means,
     select_static,
 )
-from bayescal.runtime import jnp
+from bayescal.runtime import to_device
 from bayescal.vocabulary import DEFAULT_MODEL, FIELD_UNITS, INT16_RAILS, SENSORS, STATIC_MODES
 
 RESIDUALS = ("geometric", "radial")
@@ -293,7 +293,7 @@ def derived_uncertainty(theta, cov, gauge: str) -> dict:
     infinite variance get inf.
     """
 
-    g = np.asarray(derived_jacobian(jnp.asarray(theta, dtype=float), gauge))
+    g = np.asarray(derived_jacobian(to_device(theta, dtype=float), gauge))
     return uncertainty_from_jacobian(g, cov, gauge)
 
 

@@ -98,10 +98,32 @@ def discrepancy_ml(e, basis) -> tuple[float, float]:
     return float(grid[i]), float(max(0.0, 2 * (lls[i] - ll0)))
 
 
-def ljung_box(e, lags: int) -> tuple[float, float]:
-    """Ljung–Box statistic of ``e`` (in row order) over ``lags`` lags and its p-value."""
-    from scipy.special import chdtrc  # χ² survival function, without importing scipy.stats
+def chi2_sf(q: float, k: int) -> float:
+    """``P(χ²_k > q)`` for a whole number ``k`` of degrees of freedom, in closed form.
 
+    The regularised upper incomplete gamma function ``Q(k/2, q/2)``: for even ``k``
+    ``e^{−x} Σ_{i<k/2} x^i / i!`` (``x = q/2``); for odd ``k`` ``erfc(√x)`` plus
+    ``Σ_{j=1}^{(k−1)/2} x^{j−1/2} e^{−x} / Γ(j + 1/2)``. Every term is positive, so there is no cancellation;
+    they are summed from their logarithms, so none overflows. The same numbers as
+    ``scipy.special.chdtrc`` (to about 1e-14, relative: tests/posterior/test_checks.py), without importing
+    scipy.special (some 0.04 s of every point fit's start-up).
+    """
+    if math.isnan(q):
+        return math.nan
+    if q <= 0:
+        return 1.0
+    if math.isinf(q):
+        return 0.0
+    x = 0.5 * q
+    log_x = math.log(x)
+    if k % 2 == 0:
+        return math.fsum(math.exp(i * log_x - math.lgamma(i + 1) - x) for i in range(k // 2))
+    return math.erfc(math.sqrt(x)) + math.fsum(math.exp((j - 0.5) * log_x - math.lgamma(j + 0.5) - x)
+                                               for j in range(1, (k + 1) // 2))
+
+
+def ljung_box(e, lags: int) -> tuple[float, float]:
+    """Ljung–Box statistic of ``e`` (in row order) over ``lags`` lags and its p-value (:func:`chi2_sf`)."""
     e = np.asarray(e, dtype=float) - np.mean(e)
     n = len(e)
     lags = max(1, min(lags, n // 4))
@@ -110,7 +132,7 @@ def ljung_box(e, lags: int) -> tuple[float, float]:
         return 0.0, 1.0
     rho = np.array([float(e[:-k] @ e[k:]) / denom for k in range(1, lags + 1)])
     q = float(n * (n + 2) * np.sum(rho ** 2 / (n - np.arange(1, lags + 1))))
-    return q, float(chdtrc(lags, q))
+    return q, chi2_sf(q, lags)
 
 
 def batch_means_ratio(scores, h_lik, h_prior, blocks: int) -> np.ndarray:

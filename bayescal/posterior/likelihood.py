@@ -158,7 +158,8 @@ class FunctionCache:
 
 def _build():
     """The single-sensor functions: ``batch`` and ``vgh`` (:func:`density_functions` of :func:`log_posterior`,
-    settings ``(gauge, kind)``), ``pointwise``, ``scores`` and ``prior_hess``."""
+    settings ``(gauge, kind)``), ``pointwise``, ``scores`` and ``prior_hess``, each traced once per machine
+    (:func:`~bayescal.runtime.traced_once`: static arguments by keyword)."""
     batch, value_grad_hess = density_functions(log_posterior)
 
     @partial(jax.jit, static_argnames=("gauge", "kind"))
@@ -178,8 +179,9 @@ def _build():
     def prior_hess(th_n, shift, diag, prior, gauge):
         return -jax.hessian(lambda t: _priors.log_density(shift + diag * t, gauge, prior))(th_n)
 
-    return {"batch": traced_once(batch, "batch"), "vgh": traced_once(value_grad_hess, "vgh"), "pointwise": pointwise,
-            "scores": scores, "prior_hess": traced_once(prior_hess, "prior_hess")}
+    return {"batch": traced_once(batch, "batch"), "vgh": traced_once(value_grad_hess, "vgh"),
+            "pointwise": traced_once(pointwise, "pointwise"), "scores": traced_once(scores, "scores"),
+            "prior_hess": traced_once(prior_hess, "prior_hess")}
 
 
 compiled = FunctionCache(_build)  # compiled(name): the single-sensor functions of _build

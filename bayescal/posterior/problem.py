@@ -32,7 +32,7 @@ from bayescal.posterior.checks import (
 from bayescal.posterior.likelihood import compiled, distances
 from bayescal.posterior.sampler import Run, laplace_covariance, newton, padded_size, run_ensemble
 from bayescal.readings.sphere_coverage import sphere_fit
-from bayescal.runtime import jnp
+from bayescal.runtime import to_device
 
 
 @dataclass
@@ -61,14 +61,14 @@ class Problem:
         p = _model.n_params(gauge)
         size = padded_size(n)
         a = {
-            "r": jnp.asarray(np.concatenate([rn, np.repeat(rn[:1], size - n, axis=0)])),
-            "mask": jnp.asarray(np.concatenate([np.ones(n), np.zeros(size - n)])),
-            "n": jnp.asarray(float(n)),
-            "shift": jnp.asarray(norm.shift(gauge)),
-            "diag": jnp.asarray(norm.diag(gauge)),
-            "prior": {k: jnp.asarray(v) for k, v in _priors.params(prior).items()},
-            "w": jnp.asarray(float(w)),
-            "nu": jnp.asarray(float(prior.nu)),
+            "r": to_device(np.concatenate([rn, np.repeat(rn[:1], size - n, axis=0)])),
+            "mask": to_device(np.concatenate([np.ones(n), np.zeros(size - n)])),
+            "n": to_device(float(n)),
+            "shift": to_device(norm.shift(gauge)),
+            "diag": to_device(norm.diag(gauge)),
+            "prior": {k: to_device(v) for k, v in _priors.params(prior).items()},
+            "w": to_device(float(w)),
+            "nu": to_device(float(prior.nu)),
         }
         prob = cls(np.asarray(readings, dtype=float), float(field), gauge, prior, kind, norm, a, n, p)
         prob.set_discrepancy(basis, s2d)
@@ -80,9 +80,9 @@ class Problem:
             basis, s2d = np.zeros((self.n, 1)), 0.0
         g, v = np.linalg.eigh(basis.T @ basis)
         size = int(self.args["mask"].shape[0])
-        self.args["phi_v"] = jnp.asarray(np.concatenate([basis @ v, np.zeros((size - self.n, basis.shape[1]))]))  # Φ V: columns orthogonal, squared norms g
-        self.args["g_eig"] = jnp.asarray(np.clip(g, 0, None))
-        self.args["s2d"] = jnp.asarray(float(s2d))
+        self.args["phi_v"] = to_device(np.concatenate([basis @ v, np.zeros((size - self.n, basis.shape[1]))]))  # Φ V: columns orthogonal, squared norms g
+        self.args["g_eig"] = to_device(np.clip(g, 0, None))
+        self.args["s2d"] = to_device(float(s2d))
 
     @cached_property
     def rn(self) -> np.ndarray:
@@ -134,7 +134,7 @@ class Problem:
 
     def log_post_whitened(self, z, mean, chol) -> np.ndarray:
         """The log posterior at ``phi = mean + chol z`` for each row of ``z`` (one compiled call per shape)."""
-        return np.asarray(compiled("batch")(jnp.asarray(z), jnp.asarray(mean), jnp.asarray(chol), self.args,
+        return np.asarray(compiled("batch")(to_device(z), to_device(mean), to_device(chol), self.args,
                                             settings=(self.gauge, self.kind)))
 
     def neg_log_post(self, phi):
@@ -143,7 +143,7 @@ class Problem:
         key = (np.asarray(phi, dtype=float).tobytes(), float(self.args["w"]), float(self.args["s2d"]),
                id(self.args["phi_v"]))
         if self._last is None or self._last[0] != key:
-            f, g, h = compiled("vgh")(jnp.asarray(phi, dtype=float), self.args, settings=(self.gauge, self.kind))
+            f, g, h = compiled("vgh")(to_device(phi, dtype=float), self.args, settings=(self.gauge, self.kind))
             self._last = (key, (float(f), np.asarray(g), np.asarray(h)))
         return self._last[1]
 
@@ -193,9 +193,10 @@ class Problem:
         q, pval = ljung_box(e_rest, LJUNG_BOX_LAGS)
         out["ljung_box_q"], out["ljung_box_p"] = q, pval
         if pval < ALPHA:
-            g = np.asarray(compiled("scores")(jnp.asarray(th_n), jnp.asarray(log_s), self.args, self.gauge, self.kind))
+            g = np.asarray(compiled("scores")(to_device(th_n), to_device(log_s), self.args,
+                                              gauge=self.gauge, kind=self.kind))
             a = self.args
-            h_pri = np.asarray(compiled("prior_hess")(jnp.asarray(th_n), a["shift"], a["diag"], a["prior"], gauge=self.gauge))
+            h_pri = np.asarray(compiled("prior_hess")(to_device(th_n), a["shift"], a["diag"], a["prior"], gauge=self.gauge))
             h_lik = self.neg_log_post(phi)[2][:self.p, :self.p] - h_pri  # the weight is still 1 here
             ratio = batch_means_ratio(g[:self.n], h_lik, h_pri, BLOCKS)
             out["variance_ratio"] = ratio.tolist()
@@ -203,7 +204,7 @@ class Problem:
             if r_max > 1:
                 out["weight"] = 1.0 / r_max
                 out["applied"] = True
-                self.args["w"] = jnp.asarray(out["weight"])
+                self.args["w"] = to_device(out["weight"])
         out["n_eff"] = out["weight"] * self.n
         self.checks = out
         return out
@@ -226,6 +227,6 @@ class Problem:
         for start in range(0, len(phis), chunk):
             part = phis[start:start + chunk]
             padded = np.concatenate([part, np.repeat(part[:1], chunk - len(part), axis=0)])
-            ll = np.asarray(compiled("pointwise")(jnp.asarray(padded), self.args, self.gauge, self.kind))
+            ll = np.asarray(compiled("pointwise")(to_device(padded), self.args, gauge=self.gauge, kind=self.kind))
             out.append(ll[:len(part), :self.n])
         return np.concatenate(out)

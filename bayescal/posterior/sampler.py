@@ -45,7 +45,7 @@ import numpy as np
 
 from bayescal.errors import InputError
 from bayescal.linalg import floored_inverse
-from bayescal.runtime import jnp
+from bayescal.runtime import to_device
 
 TAU_FACTOR = 50  # emcee: trust the autocorrelation time only for chains longer than 50 τ
 
@@ -98,11 +98,12 @@ def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress, ess: f
     positions = mean + rng.normal(size=(walkers, ndim)) @ chol.T
     accepted = 0.0
     for stage, length in (("adapt", adapt), ("main", main)):
-        mean_j, chol_j = jnp.asarray(mean), jnp.asarray(chol)
+        mean_j, chol_j = to_device(mean), to_device(chol)
 
         def log_prob(z, mean_j=mean_j, chol_j=chol_j):
-            # always half the ensemble per call (what emcee's red-blue moves pass): one compiled shape
-            out = [np.asarray(log_prob_half(jnp.asarray(z[i:i + half]), mean_j, chol_j))
+            # always half the ensemble per call (what emcee's red-blue moves pass): one compiled shape; the numpy
+            # array itself, which jit takes faster than a device array made for it
+            out = [np.asarray(log_prob_half(z[i:i + half], mean_j, chol_j))
                    for i in range(0, len(z), half)]
             return np.concatenate(out)
 

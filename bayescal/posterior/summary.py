@@ -22,7 +22,7 @@ from bayescal.linalg import pinv_psd
 from bayescal.posterior import priors as _priors
 from bayescal.posterior.likelihood import compiled
 from bayescal.posterior.sampler import TAU_FACTOR, steps_needed
-from bayescal.runtime import jax, jnp
+from bayescal.runtime import jax, jnp, to_device, traced_once
 from bayescal.vocabulary import AXES
 
 CI_PROB = 0.94
@@ -70,21 +70,20 @@ def to_datatree(prob, run):
 def datatree_of(draws, lp, dims):
     """An ArviZ ``xarray.DataTree`` of ``draws`` (``{name: (walkers, draws, ...)}``) and their log posterior ``lp``:
     walkers are the chains, ``dims`` name the trailing dimensions, ``axis`` and ``column`` are x, y, z."""
-    import arviz as az  # heavy: imported when there are draws
+    from arviz_base import from_dict  # heavy: imported when there are draws (not `arviz`, which loads matplotlib)
 
     coords = {"axis": list(AXES), "column": list(AXES)}
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Found chain dimension")  # walkers are the chains
-        return az.from_dict({"posterior": draws, "sample_stats": {"lp": lp}}, dims=dims, coords=coords)
+        return from_dict({"posterior": draws, "sample_stats": {"lp": lp}}, dims=dims, coords=coords)
 
 
 def _az_summary(idata):
-    import arviz as az  # heavy
+    from arviz_stats import summary  # heavy (arviz_stats itself: `arviz` would load arviz_plots and matplotlib too)
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # constant entries (fixed by the gauge) give NaN r_hat
-        return az.summary(idata, ci_kind="hdi", ci_prob=CI_PROB, fmt="xarray", round_to="none",
-                          kind="all")
+        return summary(idata, ci_kind="hdi", ci_prob=CI_PROB, fmt="xarray", round_to="none", kind="all")
 
 
 STATS = {"mean": "mean", "sd": "sd", "hdi_low": None, "hdi_high": None, "ess_bulk": "ess_bulk", "r_hat": "r_hat"}
@@ -169,10 +168,18 @@ def prior_sd(prior, gauge) -> dict:
 
 
 @partial(jax.jit, static_argnames=("gauge",))
-def derived_jacobian(theta, gauge: str):
-    """``∂ derived_flat / ∂ theta`` (24 × p) at ``theta``: jitted once per gauge and process (tracing jax's
-    ``jacfwd`` eagerly compiled some twenty small programs on every call, more than a point fit costs)."""
+def _derived_jacobian(theta, gauge: str):
     return jax.jacfwd(lambda t: _model.derived_flat(t, gauge, jnp))(theta)
+
+
+_derived_jacobian_once = traced_once(_derived_jacobian, "derived_jacobian")
+
+
+def derived_jacobian(theta, gauge: str):
+    """``∂ derived_flat / ∂ theta`` (24 × p) at ``theta``: jitted once per gauge and process, and traced once per
+    machine (:func:`~bayescal.runtime.traced_once`; tracing jax's ``jacfwd`` eagerly compiled some twenty small
+    programs on every call, more than a point fit costs)."""
+    return _derived_jacobian_once(theta, gauge=gauge)
 
 
 def prior_share(prob, phi) -> dict:
@@ -185,11 +192,11 @@ def prior_share(prob, phi) -> dict:
     th_n = np.asarray(phi[:p])
     a = prob.args
     h_post = prob.neg_log_post(phi)[2]
-    h_pri = np.asarray(compiled("prior_hess")(jnp.asarray(th_n), a["shift"], a["diag"], a["prior"], gauge=prob.gauge))
+    h_pri = np.asarray(compiled("prior_hess")(to_device(th_n), a["shift"], a["diag"], a["prior"], gauge=prob.gauge))
     h_post_t = h_post[:p, :p] - np.outer(h_post[:p, p], h_post[p, :p]) / h_post[p, p]  # σ profiled out
     h_lik_t = h_post_t - h_pri
     shift, diag = np.asarray(a["shift"]), np.asarray(a["diag"])
-    g = np.asarray(derived_jacobian(jnp.asarray(shift + diag * th_n), prob.gauge)) * diag[None, :]
+    g = np.asarray(derived_jacobian(to_device(shift + diag * th_n), prob.gauge)) * diag[None, :]
     var_post = np.einsum("ja,ab,jb->j", g, pinv_psd(h_post_t), g)
     w, v = np.linalg.eigh(0.5 * (h_lik_t + h_lik_t.T))
     tiny = max(float(np.max(np.abs(w))), 1e-300) * 1e-10

@@ -76,12 +76,43 @@ def clean(readings, source=None, lines=None, rails=INT16_RAILS, max_rows: int | 
 
 def distinct_rows(r: np.ndarray) -> int:
     """How many different rows ``r`` (n, 3 finite floats) holds, as ``len(np.unique(r, axis=0))``
-    counts them (−0.0 equals 0.0), by a lexicographic sort of the rows' bit patterns: 10× faster."""
+    counts them (−0.0 equals 0.0): one 64-bit hash of each row's bit patterns (:func:`row_hash`), one
+    sort of the hashes, and the rows compared where two hashes tie (a repeated row, or a collision). Should
+    two different rows share a hash, the rows are sorted lexicographically instead: the count is exact
+    either way. About 8× faster than the lexicographic sort at 10⁵ rows, which is 10× faster than
+    ``np.unique``."""
     if len(r) == 0:
         return 0
-    bits = np.ascontiguousarray(r + 0.0).view(np.int64)  # + 0.0 turns −0.0 into 0.0
-    order = np.lexsort(bits.T[::-1])
-    s = bits[order]
+    bits = np.ascontiguousarray(np.asarray(r, dtype=float) + 0.0).view(np.uint64)  # + 0.0 turns −0.0 into 0.0
+    h = row_hash(bits)
+    order = np.argsort(h)
+    hs = h[order]
+    ties = np.flatnonzero(hs[1:] == hs[:-1])
+    if len(ties) and np.any(bits[order[ties]] != bits[order[ties + 1]]):
+        return _distinct_sorted(bits)  # two different rows with one hash
+    return len(r) - len(ties)
+
+
+def row_hash(bits: np.ndarray) -> np.ndarray:
+    """A 64-bit hash of each row of ``bits`` (n, k, uint64): MurmurHash3's finaliser chained over the columns."""
+    with np.errstate(over="ignore"):
+        h = _fmix64(bits[:, 0])
+        for j in range(1, bits.shape[1]):
+            h = _fmix64(h ^ bits[:, j])
+    return h
+
+
+def _fmix64(h):
+    h = h ^ (h >> np.uint64(33))
+    h = h * np.uint64(0xFF51AFD7ED558CCD)
+    h = h ^ (h >> np.uint64(33))
+    h = h * np.uint64(0xC4CEB9FE1A85EC53)
+    return h ^ (h >> np.uint64(33))
+
+
+def _distinct_sorted(bits) -> int:
+    """The distinct rows of ``bits`` by a lexicographic sort (exact whatever the hashes)."""
+    s = bits[np.lexsort(bits.T[::-1])]
     return 1 + int(np.count_nonzero(np.any(s[1:] != s[:-1], axis=1)))
 
 

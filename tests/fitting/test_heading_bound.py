@@ -135,6 +135,7 @@ def test_compiles_once_per_gauge_and_shape(one_fit):
     from bayescal.fitting.heading_bound import _kernels
 
     jac = _kernels()["jacobian"]
+    jac = getattr(jac, "__wrapped__", jac)  # traced_once's wrapper: the jitted kernel inside
     if not hasattr(jac, "_cache_size"):
         pytest.skip("this jax has no jit cache size")
     heading_error_deg(one_fit.theta, one_fit.cov, "symmetric")
