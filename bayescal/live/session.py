@@ -124,11 +124,12 @@ class LiveSession:
         self._thread.start()
         return self
 
-    def stop(self):
+    def stop(self, wait: float = 5.0):
+        """Stop fitting; a fit still compiling is left to finish in its daemon thread after ``wait`` s."""
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
-            self._thread.join(timeout=30)
+            self._thread.join(timeout=wait)
 
     def _loop(self):
         while not self._stop.is_set():

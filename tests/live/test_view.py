@@ -79,7 +79,7 @@ def test_record_view_serves_state_and_the_page_and_stops_at_the_target_sd(tmp_pa
         out = tmp_path / "session.csv"
         t0 = time.monotonic()
         rec = bayescal(["record", "--port", port, "--out", str(out), "--view", "--view-port", str(view_port),
-                        "--until-sd", "0.01"], env)
+                        "--until-sd", "0.003"], env)  # a strict target: many live fits before it stops
         seen, page = [], None
         while rec.poll() is None and time.monotonic() - t0 < 100:
             st = state(view_port)
@@ -88,7 +88,7 @@ def test_record_view_serves_state_and_the_page_and_stops_at_the_target_sd(tmp_pa
                 fitted = [f for f in st["sensors"].values() if f.get("fitted")]
                 if page is None and fitted and st["coverage"] > 0:
                     page = _check_page(view_port)
-            time.sleep(0.5)
+            time.sleep(0.3)
         out_, err = rec.communicate(timeout=30)
         took = time.monotonic() - t0
     finally:
@@ -105,8 +105,8 @@ def test_record_view_serves_state_and_the_page_and_stops_at_the_target_sd(tmp_pa
     assert samples == sorted(samples) and samples[-1] > samples[0] > 0
     fitted = [s for s in seen if all(f.get("fitted") for f in s["sensors"].values()) and s["sensors"]]
     assert len(fitted) >= 2
-    worst = [s["worst_sd_fraction"] for s in fitted if s["worst_sd_fraction"] is not None]
-    assert worst[-1] < worst[0], worst
+    worst = [np.inf if s["worst_sd_fraction"] is None else s["worst_sd_fraction"] for s in fitted]
+    assert worst[-1] < worst[0] and np.isfinite(worst[-1]), worst  # None: an sd still undetermined
     first, last = fitted[0]["sensors"]["mag"], fitted[-1]["sensors"]["mag"]
     sd = [max(np.inf if v is None else v for v in f["offset_sd"]) for f in (first, last)]
     assert sd[1] < sd[0], sd
@@ -235,6 +235,7 @@ def test_the_emulator_follows_the_suggestion_to_the_target_sd(tmp_path, env):
     emu = bayescal(["emulate", "--seed", "4", "--duration", "150", "--follow",
                     f"http://127.0.0.1:{view_port}/state"], env)
     term, term_slave = os.openpty()
+    t0 = time.monotonic()
     try:
         port = emu.stdout.readline().strip()
         rec = subprocess.Popen([sys.executable, "-m", "bayescal.cli.main", "record", "--port", port, "--out",
@@ -261,7 +262,7 @@ def test_the_emulator_follows_the_suggestion_to_the_target_sd(tmp_path, env):
         stop(emu)
     text = text.decode("utf-8", "replace")
     assert rec.returncode == 0, text
-    assert "below the --until-sd target" in text
+    assert "below the --until-sd target" in text and time.monotonic() - t0 < 100  # stops by itself within 100 s
     assert "next: " in text and "worst sd" in text, text[-2000:]  # the live line, and the one at the end
 
 
