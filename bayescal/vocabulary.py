@@ -28,3 +28,7 @@ MAX_ABS = 1e12  # no sensor reads more: a larger value is a wrong column or a co
 INT16_RAILS = (-32768.0, -32767.0, 32767.0)  # a 16-bit sensor's saturated values
 
 ESS_DEFAULT = 400.0  # effective samples of every parameter at which --samples N stops (at most N steps)
+
+# the live page of ``record --view`` and ``bayescal view`` (bayescal.live.server): this machine only by default
+VIEW_PORT = 8765
+VIEW_HOST = "127.0.0.1"

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import sys
 
-# bayescal.live.server's defaults, written here so that building the parser (every command, ``bayescal fit``
-# too) does not import the server and http.server (tests/cli/test_view_defaults.py holds them equal)
-DEFAULT_PORT = 8765
-DEFAULT_HOST = "127.0.0.1"
+from bayescal.vocabulary import VIEW_HOST as DEFAULT_HOST  # not the server: building the parser stays light
+from bayescal.vocabulary import VIEW_PORT as DEFAULT_PORT
 
 
-def add_view_options(p, default_on: bool = False) -> None:
+def add_view_options(p) -> None:
     """``--view-port``, ``--view-host`` and ``--open`` (``record`` adds ``--view`` itself)."""
     p.add_argument("--view-port", type=int, default=DEFAULT_PORT, metavar="P",
                    help="port of the live page (0 picks a free one)")

@@ -22,9 +22,9 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 
 from bayescal.errors import InputError
+from bayescal.vocabulary import VIEW_HOST, VIEW_PORT
 
-DEFAULT_PORT = 8765
-DEFAULT_HOST = "127.0.0.1"
+DEFAULT_PORT, DEFAULT_HOST = VIEW_PORT, VIEW_HOST
 PERIOD = 0.2  # s between events
 
 
