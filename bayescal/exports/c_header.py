@@ -61,7 +61,6 @@ def header(cal, source: str, date: str, name: str | None = None) -> str:
 
 
 def _sensor_block(cal, name: str, matrix, source: str, note: str = "") -> str:
-    up = name.upper()
     q = cal.quality or {}
     unc = cal.uncertainty or {}
     lines = [f"/* {name}: model {cal.model}, field {cal.field:g} {cal.field_unit or ''}".rstrip(),
@@ -84,15 +83,20 @@ def _sensor_block(cal, name: str, matrix, source: str, note: str = "") -> str:
                      + (" + CURVE (temp_c - T0)^2" if t.get("offset_curvature") is not None else "")
                      + f", fitted over {t['range_c'][0]:.1f} to {t['range_c'][1]:.1f} C")
     lines.append(" * out = MATRIX (raw - OFFSET), in the units of the field */")
-    off = ", ".join(_f(v) for v in cal.offset)
+    return "\n".join(lines + _apply_function(name, cal.offset, matrix, t))
+
+
+def _apply_function(name: str, offset, matrix, t: dict | None = None) -> list[str]:
+    """``OFFSET``, ``MATRIX`` and ``bayescal_<name>_apply``: ``out = MATRIX (raw − OFFSET)``; with applied offset
+    slopes ``t``, the offset is ``OFFSET + SLOPE d + CURVE d²`` at ``d = temp_c − T₀`` (an extra argument)."""
+    up = name.upper()
+    off = ", ".join(_f(v) for v in offset)
     rows = ",\n    ".join("{" + ", ".join(_f(v) for v in row) + "}" for row in np.asarray(matrix))
-    lines += [f"static const float BAYESCAL_{up}_OFFSET[3] = {{{off}}};",
-              f"static const float BAYESCAL_{up}_MATRIX[3][3] = {{\n    {rows}}};", ""]
+    lines = [f"static const float BAYESCAL_{up}_OFFSET[3] = {{{off}}};",
+             f"static const float BAYESCAL_{up}_MATRIX[3][3] = {{\n    {rows}}};", ""]
     if t is None:
-        lines += [f"static inline void bayescal_{name}_apply(const float raw[3], float out[3])", "{",
-                  f"    const float x = raw[0] - BAYESCAL_{up}_OFFSET[0];",
-                  f"    const float y = raw[1] - BAYESCAL_{up}_OFFSET[1];",
-                  f"    const float z = raw[2] - BAYESCAL_{up}_OFFSET[2];"]
+        lines += [f"static inline void bayescal_{name}_apply(const float raw[3], float out[3])", "{"]
+        lines += [f"    const float {a} = raw[{i}] - BAYESCAL_{up}_OFFSET[{i}];" for i, a in enumerate("xyz")]
     else:
         curve = t.get("offset_curvature") or [0.0, 0.0, 0.0]
         lines += [f"static const float BAYESCAL_{up}_REFERENCE_C = {_f(t['reference_c'])};",
@@ -102,18 +106,16 @@ def _sensor_block(cal, name: str, matrix, source: str, note: str = "") -> str:
                   f"    const float d = temp_c - BAYESCAL_{up}_REFERENCE_C;"]
         lines += [f"    const float {a} = raw[{i}] - (BAYESCAL_{up}_OFFSET[{i}] + BAYESCAL_{up}_SLOPE[{i}] * d"
                   f" + BAYESCAL_{up}_CURVE[{i}] * d * d);" for i, a in enumerate("xyz")]
-    lines += ["    int i;",
-              "    for (i = 0; i < 3; ++i) {",
-              f"        out[i] = BAYESCAL_{up}_MATRIX[i][0] * x + BAYESCAL_{up}_MATRIX[i][1] * y"
-              f" + BAYESCAL_{up}_MATRIX[i][2] * z;",
-              "    }",
-              "}", ""]
-    return "\n".join(lines)
+    return lines + ["    int i;",
+                    "    for (i = 0; i < 3; ++i) {",
+                    f"        out[i] = BAYESCAL_{up}_MATRIX[i][0] * x + BAYESCAL_{up}_MATRIX[i][1] * y"
+                    f" + BAYESCAL_{up}_MATRIX[i][2] * z;",
+                    "    }",
+                    "}", ""]
 
 
 def _gyro_block(g, name: str) -> str:
     """``bayescal_<name>_apply``: ``out = MATRIX (raw − OFFSET)``, rates in the raw unit, accelerometer axes."""
-    up = name.upper()
     q, unc = g.quality or {}, g.uncertainty or {}
     miss = q.get("gravity_miss_deg", {})
     lines = [f"/* {name}: rates in {g.unit}, axes in the accelerometer's frame (M full, unit diagonal)",
@@ -122,22 +124,7 @@ def _gyro_block(g, name: str) -> str:
     lines += [f" * {k}: {_vec(getattr(g, k))} +- {_vec(unc[k])} (1 sd)" for k in ("offset", "scale") if k in unc]
     lines += [f" * WARNING: {_comment(u)}" for u in g.undetermined]
     lines.append(f" * out = MATRIX (raw - OFFSET), in {g.unit} */")
-    off = ", ".join(_f(v) for v in g.offset)
-    rows = ",\n    ".join("{" + ", ".join(_f(v) for v in row) + "}" for row in np.asarray(g.matrix))
-    lines += [f"static const float BAYESCAL_{up}_OFFSET[3] = {{{off}}};",
-              f"static const float BAYESCAL_{up}_MATRIX[3][3] = {{\n    {rows}}};", "",
-              f"static inline void bayescal_{name}_apply(const float raw[3], float out[3])",
-              "{",
-              f"    const float x = raw[0] - BAYESCAL_{up}_OFFSET[0];",
-              f"    const float y = raw[1] - BAYESCAL_{up}_OFFSET[1];",
-              f"    const float z = raw[2] - BAYESCAL_{up}_OFFSET[2];",
-              "    int i;",
-              "    for (i = 0; i < 3; ++i) {",
-              f"        out[i] = BAYESCAL_{up}_MATRIX[i][0] * x + BAYESCAL_{up}_MATRIX[i][1] * y"
-              f" + BAYESCAL_{up}_MATRIX[i][2] * z;",
-              "    }",
-              "}", ""]
-    return "\n".join(lines)
+    return "\n".join(lines + _apply_function(name, g.offset, g.matrix))
 
 
 def _heading_block(prefix: str, declination) -> str:
