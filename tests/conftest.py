@@ -1,4 +1,11 @@
+import signal
+
 import jax
+
+# A test run started as a shell's background job (`make test &`, nohup) inherits SIGINT ignored, and so would
+# every `bayescal record/emulate/view` the tests start and stop with SIGINT, as a user does with Ctrl-C.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
