@@ -65,6 +65,11 @@ def register(sub) -> None:
                    help="rms turning speed of the hand (default 90)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds (default: run until stopped)")
     p.add_argument("--truth", metavar="FILE", help="write the emulated sensor's true calibration here as JSON")
+    p.add_argument("--warm-up", metavar="FROM:TO",
+                   help="a board warming from FROM to TO °C (time constant 60 s), its offsets following by "
+                        "--temp-slope; CSV lines gain temp_c (needs --format csv); the truth holds the slopes")
+    p.add_argument("--temp-slope", type=float, default=0.002,
+                   help="with --warm-up: offset drift per °C as a fraction of the field")
     p.add_argument("--follow", metavar="URL",
                    help="turn the board towards the live view's suggestion, read from URL (e.g. "
                         "http://127.0.0.1:8765/state of 'bayescal record --view')")
@@ -178,8 +183,16 @@ def run_emulate(args) -> int:
     from bayescal.device.emulator import Emulator, run
     from bayescal.errors import InputError
 
+    warm_up = None
+    if args.warm_up is not None:
+        try:
+            warm_up = tuple(float(v) for v in args.warm_up.split(":"))
+            assert len(warm_up) == 2
+        except (ValueError, AssertionError):
+            raise InputError(f"--warm-up FROM:TO in °C, not {args.warm_up!r}", hint="e.g. --warm-up 20:45") from None
     try:
-        emu = Emulator(args.sensor, args.rate, args.fmt, args.seed, args.noise, args.turn_rate)
+        emu = Emulator(args.sensor, args.rate, args.fmt, args.seed, args.noise, args.turn_rate, warm_up=warm_up,
+                       temp_slope=args.temp_slope)
     except ValueError as e:
         raise InputError(str(e)) from None
 

@@ -63,6 +63,7 @@ MAG_UT_PER_SIM_COUNT = 0.15  # simulate's magnetometer counts -> uT
 CAL_ECHO_PERIOD = 0.5  # s between Cal1:/Cal2: lines
 HEADER_PERIOD = 5.0  # s between repeated CSV headers
 MAX_BACKLOG = 4096  # bytes kept waiting while the terminal is full
+WARM_TAU_S = 60.0  # time constant of a warming board (emulate --warm-up)
 FOLLOW_NEAR = 10.0  # degrees: a followed suggestion this close is reached
 FOLLOW_POLL = 0.25  # s between reads of the live view's /state
 
@@ -119,7 +120,7 @@ class Emulator:
     """Generates the lines; :func:`run` puts them on a pseudo-terminal in real time."""
 
     def __init__(self, sensor: str = "both", rate: float = 100.0, fmt: str = "raw", seed: int = 0,
-                 noise: float = 0.01, turn_rate: float = 90.0):
+                 noise: float = 0.01, turn_rate: float = 90.0, warm_up: tuple | None = None, temp_slope: float = 0.002):
         if sensor not in ("accel", "mag", "both", "imu"):
             raise ValueError("sensor must be accel, mag, both or imu")
         if fmt not in ("raw", "csv"):
@@ -143,13 +144,22 @@ class Emulator:
         dip = np.deg2rad(DIP_DEG)
         self.field_world = np.array([np.cos(dip), 0.0, -np.sin(dip)])
         self.target = None  # (sensor, body direction) to turn towards: the live view's suggestion
+        self.warm_up = None
+        if warm_up is not None:  # a board warming after switch-on; the offsets follow by temp_slope of the field per °C
+            if fmt != "csv":
+                raise ValueError("--warm-up needs --format csv (Raw: lines have no temperature)")
+            lo, hi = (float(v) for v in warm_up)
+            signs = rng.choice([-1.0, 1.0], (2, 3)) * rng.uniform(0.5, 1.0, (2, 3))
+            self.warm_up = {"from_c": lo, "to_c": hi, "tau_s": WARM_TAU_S, "reference_c": (lo + hi) / 2,
+                            "offset_slope": {s: (temp_slope * signs[i] * np.mean(np.abs(self.truth[s]["scale"])))
+                                             for i, s in enumerate(("accel", "mag"))}}
         self.stored = {"accel_offset": np.zeros(3), "gyro_offset": np.zeros(3), "mag_offset": np.zeros(3),
                        "field": 50.0, "softiron": np.eye(3)}
         self.lines = 0
 
     def header(self) -> str:
         cols = {"accel": "ax,ay,az", "mag": "mx,my,mz", "gyro": "gx,gy,gz"}
-        return ",".join(cols[s] for s in self.sensors)
+        return ",".join(cols[s] for s in self.sensors) + (",temp_c" if self.warm_up is not None else "")
 
     def samples(self, n: int) -> dict:
         """``n`` consecutive readings: dict of (n, 3) arrays accel (g), mag (uT), gyro (deg/s)."""
@@ -176,8 +186,18 @@ class Emulator:
             out[s] = distort(c, self.truth[s])
         return out
 
+    def temperature(self, n: int) -> np.ndarray:
+        """The board's temperature (°C) for the next ``n`` lines of a warming board (``from − to`` over τ)."""
+        w = self.warm_up
+        t = (self.lines + np.arange(n)) / self.rate
+        return w["to_c"] - (w["to_c"] - w["from_c"]) * np.exp(-t / w["tau_s"]) + self.rng.normal(0, 0.05, n)
+
     def format_lines(self, n: int) -> str:
         d = self.samples(n)
+        if self.warm_up is not None:
+            temp = self.temperature(n)
+            for s in ("accel", "mag"):
+                d[s] = d[s] + (temp - self.warm_up["reference_c"])[:, None] * self.warm_up["offset_slope"][s][None, :]
         if self.fmt == "raw":
             a = np.rint(d["accel"] * RAW_COUNTS["accel"]).astype(np.int64) if "accel" in self.sensors else np.zeros((n, 3), np.int64)
             g = np.rint(d["gyro"] * 16).astype(np.int64)
@@ -192,6 +212,8 @@ class Emulator:
                 parts.append([[f"{v:.4f}" for v in row] for row in d["gyro"].tolist()])
             if "mag" in self.sensors:
                 parts.append([[f"{v:.4f}" for v in row] for row in d["mag"].tolist()])
+            if self.warm_up is not None:
+                parts.append([[f"{v:.3f}"] for v in temp.tolist()])
             text = "".join(",".join(sum((p[i] for p in parts), [])) + "\r\n" for i in range(n))
         self.lines += n
         return text
@@ -207,7 +229,11 @@ class Emulator:
         out = {"format": "bayescal.device.emulator.truth", "version": 1, "seed": self.seed, "rate": self.rate,
                "line_format": self.fmt, "noise": self.noise, "turn_rate_dps": self.turn_rate,
                "dip_deg": DIP_DEG, "gyro_unit": "deg/s"}
+        if self.warm_up is not None:
+            out["warm_up"] = {k: v for k, v in self.warm_up.items() if k != "offset_slope"}
         for s in self.sensors:
+            if self.warm_up is not None and s in self.warm_up["offset_slope"]:
+                out.setdefault("offset_slope", {})[s] = self.warm_up["offset_slope"][s].tolist()
             if s == "gyro":
                 g = self.imu.truth["gyro"]
                 out["gyro"] = {k: (v if k == "unit" else np.asarray(v).tolist()) for k, v in g.items()}

@@ -98,3 +98,21 @@ def test_the_cli_reads_the_column_writes_the_section_and_applies_and_exports_it(
                              text=True, capture_output=True, check=True)
         c = np.array([[float(v) for v in line.split()] for line in run.stdout.splitlines()])
         assert np.max(np.abs(c - got[::100])) < 1e-5
+
+
+def test_the_emulator_streams_a_warming_board_with_its_slopes(tmp_path):
+    from bayescal.device.emulator import Emulator
+
+    emu = Emulator("mag", 100, "csv", seed=3, warm_up=(20.0, 45.0))
+    assert emu.header() == "mx,my,mz,temp_c"
+    path = tmp_path / "warm.csv"
+    path.write_text(emu.header() + "\n" + emu.format_lines(6000).replace("\r", ""))  # a minute at 100 Hz
+    r = bayescal.read_readings(path)
+    assert r.temperature is not None and r.temperature[0] < 21 and r.temperature[-1] > 34
+    cal = fit_with_temperature(r.data("mag"), r.temperature, sensor="mag")
+    t, truth = cal.temperature, emu.truth_json()
+    assert t["significant"] and truth["warm_up"]["from_c"] == 20.0
+    z = (np.array(t["offset_slope"]) - truth["offset_slope"]["mag"]) / np.array(t["uncertainty"]["offset_slope"])
+    assert np.all(np.abs(z) < 4), z
+    with pytest.raises(ValueError, match="needs --format csv"):
+        Emulator("mag", 100, "raw", seed=3, warm_up=(20.0, 45.0))
