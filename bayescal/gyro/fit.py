@@ -153,13 +153,9 @@ def _solve_once(rates, dt, bias, unit, g0, g1) -> dict:
     cov = np.linalg.pinv(info)
     prior_var = np.concatenate([np.full(3, PRIOR_SCALE_SD ** 2), np.full(6, PRIOR_MIS_SD ** 2)])
     share = np.diag(cov) / prior_var
-    before = gravity_miss_deg(np.concatenate([np.ones(3), np.zeros(6)]), rates, dt, np.zeros(3), unit, g0, g1)
-    bias_only = gravity_miss_deg(np.concatenate([np.ones(3), np.zeros(6)]), rates, dt, bias, unit, g0, g1)
-    after = gravity_miss_deg(theta, rates, dt, bias, unit, g0, g1)
-    return {"theta": theta, "cov": cov, "sigma": sigma, "args": (*base, jnp.asarray(sigma)), "jac": jac, "converged": bool(ok), "steps": steps,
-            "prior_share": share, "held": [LABELS[i] for i in range(9) if share[i] > HELD_SHARE],
-            "miss_deg": {"raw": _rms(before), "bias_only": _rms(bias_only), "calibrated": _rms(after)},
-            "turn_deg": excitation_deg(theta, rates, dt, bias, unit)}
+    return {"theta": theta, "cov": cov, "sigma": sigma, "args": (*base, jnp.asarray(sigma)), "jac": jac,
+            "converged": bool(ok), "steps": steps, "prior_share": share,
+            "held": [LABELS[i] for i in range(9) if share[i] > HELD_SHARE]}
 
 
 def with_accel_uncertainty(fit: dict, accel_cal, before_raw, after_raw) -> np.ndarray:
