@@ -124,8 +124,9 @@ class LiveSession:
         self._thread.start()
         return self
 
-    def stop(self, wait: float = 5.0):
-        """Stop fitting; a fit still compiling is left to finish in its daemon thread after ``wait`` s."""
+    def stop(self, wait: float | None = None):
+        """Stop fitting, after the fit in flight (at most ``wait`` s when given). Waiting matters: a jax
+        program still running in a daemon thread when the interpreter exits can crash the process."""
         self._stop.set()
         self._wake.set()
         if self._thread is not None:

@@ -56,7 +56,7 @@ def stop(proc):
     if proc.poll() is None:
         proc.send_signal(signal.SIGINT)
     try:
-        return proc.communicate(timeout=30)
+        return proc.communicate(timeout=60)  # it waits for the live fit in flight
     except subprocess.TimeoutExpired:
         proc.kill()
         return proc.communicate()
