@@ -32,6 +32,7 @@ import numpy as np
 
 from bayescal import model as _model
 from bayescal.fitting.sensor import fit
+from bayescal.posterior.checks import chi2_sf
 from bayescal.readings.clean import saturated
 from bayescal.readings.static import pose_means
 from bayescal.runtime import jax, jnp
@@ -111,7 +112,7 @@ def fit_slopes(r, temperature, cal, model: str = "linear") -> dict:
     weight = float(((cal.quality or {}).get("likelihood") or {}).get("weight", 1.0))
     stat = max(0.0, weight * n * np.log(ssr0 / ssr1)) if ssr1 > 0 else np.inf
     dof = 3 * k
-    pval = _chi2_sf(stat, dof)
+    pval = chi2_sf(stat, dof)
     out.update({"offset_slope": slopes[0].tolist(), "uncertainty": {"offset_slope": slope_sd[0].tolist()},
                 "test": {"kind": "likelihood ratio against the model without slopes", "statistic": float(stat),
                          "dof": dof, "p_value": pval, "weight": weight, "rows": n},
@@ -125,12 +126,6 @@ def fit_slopes(r, temperature, cal, model: str = "linear") -> dict:
                                    f"% of the field, above {100 * COLLINEAR:g} %)")
         out["significant"] = False
     return out
-
-
-def _chi2_sf(x: float, dof: int) -> float:
-    from scipy.special import gammaincc
-
-    return float(gammaincc(dof / 2.0, x / 2.0)) if np.isfinite(x) else 0.0
 
 
 def fit_with_temperature(readings, temperature, temperature_model: str = "linear", rails=None, **fit_options):

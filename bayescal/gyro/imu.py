@@ -25,6 +25,7 @@ from bayescal.gyro import fit as _fit
 from bayescal.gyro.motions import bias_and_drift, motions_between
 from bayescal.gyro.posterior import sample_gyro
 from bayescal.posterior.summary import save_chain
+from bayescal.readings.static import bursty
 from bayescal.vocabulary import INT16_RAILS
 
 UNITS = tuple(_fit.UNIT_RAD)
@@ -58,9 +59,8 @@ def fit_imu(accel, gyro, t, *, unit: str | None = None, accel_model: str | None 
         raise InputError("a gyro reading is not a number", path=source,
                          line=int(lines[i]) if lines is not None else None, hint="fix or drop that row")
     timing = "the file's time stamps"
-    steps = np.diff(t)
-    if len(t) > 2 and t[-1] > t[0] and np.median(steps) < 0.5 * (t[-1] - t[0]) / (len(t) - 1):
-        mean = (t[-1] - t[0]) / (len(t) - 1)
+    mean = (t[-1] - t[0]) / max(len(t) - 1, 1)
+    if len(t) > 2 and t[-1] > t[0] and bursty(float(np.median(np.diff(t))), mean):
         t = t[0] + np.arange(len(t)) * mean
         timing = f"host time stamps in bursts: rows taken as evenly spaced, {mean * 1e3:.4g} ms apart"
     cal_a = fit(accel, sensor="accel", model=accel_model, t=t, static="time", source=source, lines=lines,

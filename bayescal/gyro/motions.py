@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bayescal.errors import InputError
+from bayescal.posterior.checks import chi2_sf
 
 GAP_FACTOR = 10.0
 MIN_MOTIONS = 12  # 9 parameters, two degrees of freedom a motion, and every axis turned more than once
@@ -86,14 +87,8 @@ def bias_and_drift(gyro, intervals) -> dict:
     spread = means.std(axis=0, ddof=1) if len(segs) > 1 else np.zeros(3)
     chi2 = float(np.sum(n[:, None] * (means - b) ** 2 / sigma2))
     dof = 3 * (len(segs) - 1)
-    p = _chi2_sf(chi2, dof) if dof > 0 else 1.0
+    p = chi2_sf(chi2, dof) if dof > 0 else 1.0
     sd = np.maximum(white, spread / np.sqrt(len(segs))) if p < DRIFT_P else white
     return {"offset": b, "offset_sd": sd, "noise_sd": np.sqrt(sigma2), "intervals": len(segs),
             "drift": {"spread": spread.tolist(), "chi2": chi2, "dof": dof, "p_value": p,
                       "significant": bool(p < DRIFT_P), "test": "chi-square of the interval means against one bias"}}
-
-
-def _chi2_sf(x: float, dof: int) -> float:
-    from scipy.special import gammaincc
-
-    return float(gammaincc(dof / 2.0, x / 2.0))

@@ -198,7 +198,13 @@ def sample_interval(t, path=None) -> float:
     if not d.size:
         raise InputError("every row has the same time", path=path, hint="is the time column right?")
     median, mean = float(np.median(d)), float(t[-1] - t[0]) / (len(t) - 1)
-    return mean if median < 0.5 * mean else median
+    return mean if bursty(median, mean) else median
+
+
+def bursty(median_step: float, mean_step: float) -> bool:
+    """Host time stamps taken per read of a port: a median step under half the mean one (lines microseconds
+    apart, then a gap); the sampling interval is then the mean."""
+    return median_step < 0.5 * mean_step
 
 
 def detect_static(t, accel, window_s: float = 1.0, threshold: float = 6.0, min_duration_s: float = 0.5,
