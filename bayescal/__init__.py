@@ -14,7 +14,7 @@ __version__ = "0.1.0"
 
 # public name -> (module, attribute); attribute None: the module itself
 _PUBLIC = {
-    "fit": ("bayescal.fitting.sensor", "fit"),
+    "fit": ("bayescal.fitting.entry", "fit"),
     "fit_pair": ("bayescal.pair.joint", "fit_pair"),
     "fit_many": ("bayescal.fleet.tray", "fit_many"),
     "Calibration": ("bayescal.calibration", "Calibration"),

@@ -271,8 +271,18 @@ def temperature_lines(t) -> list[str]:
         return [head] + [f"  WARNING: {u}" for u in t.get("undetermined", [])]
     s, sd = t["offset_slope"], t["uncertainty"]["offset_slope"]
     test = t.get("test", {})
+    verdict = ("the drift is significant; the offsets are those at T0, and apply uses the temperature column"
+               if t.get("applied") else "no significant drift; the slopes are recorded, not applied")
+    post = t.get("posterior") or {}
     lines = [head, "  offset slope per °C: " + ", ".join(f"{v:.4g} ± {e:.2g}" for v, e in zip(s, sd)),
-             f"  likelihood-ratio test against no slopes: p = {test.get('p_value', float('nan')):.3g}: "
-             + ("the drift is significant; the offsets are those at T0, and apply uses the temperature column"
-                if t.get("applied") else "no significant drift; the slopes are recorded, not applied")]
+             f"  likelihood-ratio test against no slopes: p = {test.get('p_value', float('nan')):.3g}"
+             + ("" if t.get("decided_by") == "posterior" else f": {verdict}")]
+    if post.get("sampled") is False:
+        lines.append(f"  slopes' posterior: not sampled ({post.get('reason', '')})")
+    elif "offset_slope" in post:
+        e = post["offset_slope"]
+        lines.append("  slopes' posterior (94 % HDI): " + ", ".join(
+            f"{m:.4g} ± {d:.2g} [{lo:.4g}, {hi:.4g}]" for m, d, lo, hi in zip(e["mean"], e["sd"], e["hdi_low"], e["hdi_high"])))
+        lines.append(f"  posterior test (joint region of the slopes reaching 0): p = {post['test']['p_value']:.3g}: "
+                     + verdict)
     return lines + [f"  WARNING: {u}" for u in t.get("undetermined", [])]

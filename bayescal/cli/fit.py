@@ -178,7 +178,7 @@ def run_fit(args) -> int:
                    residual=args.residual, t=readings.time, static=getattr(args, "static", None) or "auto",
                    location=location, **posterior_options)
     if readings.temperature is not None and not args.no_temperature:  # offset slopes, and whether they are real
-        from bayescal.fitting.temperature import fit_with_temperature
+        from bayescal.fitting.entry import fit_with_temperature
 
         cal = fit_with_temperature(data, readings.temperature, temperature_model=args.temperature,
                                    rails=readings.rails(sensor),

@@ -10,7 +10,8 @@ whether they do.
    :data:`MAX_ROWS`, evenly spaced): without slopes (the null) and with them. Both are solved by
    optimistix's Levenberg–Marquardt in parameters scaled by the point fit's standard errors, starting
    from the point fit.
-3. **The slopes' covariance** is the Laplace one of the second fit, ``σ² (JᵀJ)⁻¹``.
+3. **The slopes' covariance** is the Laplace one of the second fit, ``σ² (JᵀJ)⁻¹ / w``, ``w`` the point fit's
+   likelihood weight (below), as the point fit's own covariance is tempered by it.
 4. **Significance** is a likelihood-ratio test:
    - the statistic is ``w · n · log(SSR₀ / SSR₁)``, on 3 degrees of freedom (6 with the quadratic term);
    - ``w`` is the point fit's likelihood weight (``quality.likelihood.weight``: below 1 when the residuals are correlated in time), so a correlated session is not over-trusted;
@@ -19,22 +20,21 @@ whether they do.
    :data:`COLLINEAR` of the field, they are *undetermined*: the temperature followed the orientation
    sequence, and slopes and offsets trade off.
 
-When the slopes are significant, the caller refits the sensor on ``r − s (T − T₀) [− q (T − T₀)²]``
+With ``--samples`` the slopes also get a posterior (:mod:`bayescal.fitting.temperature_posterior`).
+:func:`bayescal.fitting.entry.fit_with_temperature` runs the steps: when the slopes are significant, it refits the sensor on ``r − s (T − T₀) [− q (T − T₀)²]``
 (:func:`corrected`), so the calibration's offset is ``b₀``; otherwise the slopes are recorded with
 ``applied: false`` and the readings are used as they are.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
 
 from bayescal import model as _model
-from bayescal.fitting.sensor import fit
 from bayescal.posterior.checks import chi2_sf
-from bayescal.readings.clean import saturated
-from bayescal.readings.static import pose_means
 from bayescal.runtime import jax, jnp
 
 MIN_RANGE_C = 3.0
@@ -47,7 +47,24 @@ MODELS = ("linear", "quadratic")
 corrected = _model.at_reference_temperature
 
 
-def _residuals(phi, arrays, k: int, gauge: str):
+@dataclass
+class SlopeFit:
+    """What the fit with slopes left for the posterior (:mod:`bayescal.fitting.temperature_posterior`): the
+    solution ``phi`` in scaled coordinates (θ then the slopes), its Laplace covariance ``cov_phi``, the
+    arrays :func:`residuals` takes, the number ``k`` of slope terms, the gauge and the likelihood weight."""
+
+    phi: np.ndarray
+    cov_phi: np.ndarray
+    arrays: tuple
+    k: int
+    gauge: str
+    weight: float
+    n: int
+
+
+def residuals(phi, arrays, k: int, gauge: str):
+    """Radial residuals ``|A (r − b(T))| − F`` at the scaled coordinates ``phi`` (θ = θ₀ + φ·scale, then ``k``
+    slope terms); ``arrays`` is ``(r, T − T₀, F, θ₀, scale)``."""
     r, dT, field, theta0, scale = arrays
     p = theta0.shape[0]
     theta = theta0 + phi[:p] * scale[:p]
@@ -60,7 +77,7 @@ def _residuals(phi, arrays, k: int, gauge: str):
 def _solve(phi0, arrays, k: int, gauge: str):
     import optimistix as optx
 
-    fn = lambda phi, a: _residuals(phi, a, k, gauge)  # noqa: E731
+    fn = lambda phi, a: residuals(phi, a, k, gauge)  # noqa: E731
     sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12), phi0, args=arrays,
                              max_steps=200, throw=False)
     res = fn(sol.value, arrays)
@@ -70,6 +87,12 @@ def _solve(phi0, arrays, k: int, gauge: str):
 def fit_slopes(r, temperature, cal, model: str = "linear") -> dict:
     """The ``temperature`` section for the calibration file (see the module docstring); ``cal`` is the
     point fit of ``r`` without slopes (its ``theta``, ``cov``, ``field``, ``model``)."""
+    return solve_slopes(r, temperature, cal, model)[0]
+
+
+def solve_slopes(r, temperature, cal, model: str = "linear") -> tuple[dict, SlopeFit | None]:
+    """``(section, fit)``: :func:`fit_slopes`'s section and the :class:`SlopeFit` behind it (None where the
+    range was too small to fit the slopes)."""
     if model not in MODELS:
         raise ValueError(f"unknown temperature model {model!r}")
     r = np.asarray(r, dtype=float)
@@ -84,7 +107,7 @@ def fit_slopes(r, temperature, cal, model: str = "linear") -> dict:
     if hi - lo < MIN_RANGE_C:
         out["undetermined"].append(f"the temperature ranged over only {hi - lo:.1f} °C (2nd to 98th percentile): "
                                    f"the offset slopes are undetermined (they need {MIN_RANGE_C:g} °C or more)")
-        return out
+        return out, None
     if len(r) > MAX_ROWS:
         idx = np.linspace(0, len(r) - 1, MAX_ROWS).round().astype(int)
         r, temp = r[idx], temp[idx]
@@ -103,20 +126,20 @@ def fit_slopes(r, temperature, cal, model: str = "linear") -> dict:
     phi1, res1, jac = _solve(jnp.concatenate([phi0, jnp.zeros(3 * k)]), (*base, jnp.asarray(scale)), k, cal.model)
     ssr1 = float(np.sum(np.asarray(res1) ** 2))
     n = len(r)
+    weight = float(((cal.quality or {}).get("likelihood") or {}).get("weight", 1.0))
     sigma2 = ssr1 / max(n - p - 3 * k, 1)
     jac = np.asarray(jac)
-    cov_phi = sigma2 * np.linalg.pinv(jac.T @ jac)
+    cov_phi = sigma2 * np.linalg.pinv(jac.T @ jac) / max(weight, 1e-12)  # tempered, as the point fit's covariance is
     cov = cov_phi * np.outer(scale, scale)
     slopes = (np.asarray(phi1)[p:] * scale[p:]).reshape(k, 3)
     slope_sd = np.sqrt(np.clip(np.diag(cov)[p:], 0, None)).reshape(k, 3)
-    weight = float(((cal.quality or {}).get("likelihood") or {}).get("weight", 1.0))
     stat = max(0.0, weight * n * np.log(ssr0 / ssr1)) if ssr1 > 0 else np.inf
     dof = 3 * k
     pval = chi2_sf(stat, dof)
     out.update({"offset_slope": slopes[0].tolist(), "uncertainty": {"offset_slope": slope_sd[0].tolist()},
                 "test": {"kind": "likelihood ratio against the model without slopes", "statistic": float(stat),
                          "dof": dof, "p_value": pval, "weight": weight, "rows": n},
-                "significant": bool(pval < SIGNIFICANCE_P)})
+                "significant": bool(pval < SIGNIFICANCE_P), "decided_by": "likelihood ratio"})
     if k == 2:
         out["offset_curvature"] = slopes[1].tolist()
         out["uncertainty"]["offset_curvature"] = slope_sd[1].tolist()
@@ -125,26 +148,5 @@ def fit_slopes(r, temperature, cal, model: str = "linear") -> dict:
                                    f"undetermined (their sd over the range is {100 * np.max(slope_sd[0]) * span / radius:.1f} "
                                    f"% of the field, above {100 * COLLINEAR:g} %)")
         out["significant"] = False
-    return out
-
-
-def fit_with_temperature(readings, temperature, temperature_model: str = "linear", rails=None, **fit_options):
-    """:func:`bayescal.fit` with offset slopes: the point fit, the slopes (:func:`fit_slopes`) on the same
-    rows (the static pose means of a timed accelerometer, with their mean temperatures), and, when they
-    are significant, the fit again on the readings moved to ``T₀``. ``cal.temperature`` holds the section."""
-    r = np.asarray(readings, dtype=float)
-    temp = np.asarray(temperature, dtype=float)
-    cal = fit(r, rails=rails, **fit_options)
-    keep = ~saturated(r, rails) if rails else np.ones(len(r), bool)
-    rows, temps = r[keep], temp[keep]
-    intervals = (cal.static or {}).get("intervals")
-    if intervals:  # poses in the file's rows: their means, and the mean temperature of each
-        rows = pose_means(r, intervals)
-        temps = np.array([np.nanmean(temp[a:b]) for a, b in intervals])
-    section = fit_slopes(rows, temps, cal, temperature_model)
-    if section["significant"] and not section["undetermined"]:
-        moved = corrected(r, np.where(np.isfinite(temp), temp, section["reference_c"]), section)
-        cal = fit(moved, rails=rails, **fit_options)
-        section["applied"] = True
-    cal.temperature = section
-    return cal
+    arrays = (*base, jnp.asarray(scale))
+    return out, SlopeFit(np.asarray(phi1), cov_phi, arrays, k, cal.model, weight, n)

@@ -11,7 +11,7 @@ import pytest
 
 import bayescal
 from bayescal.cli.main import main
-from bayescal.fitting.temperature import fit_with_temperature
+from bayescal.fitting.entry import fit_with_temperature
 from bayescal.sim.sensor import simulate
 from bayescal.sim.temperature import warm
 
