@@ -276,14 +276,16 @@ class PairCalibration:
         """``R · A_m``: the magnetometer's matrix taking raw readings into the accelerometer frame."""
         return self.alignment.rotation @ self.mag.matrix
 
-    def apply(self, accel, mag) -> tuple[np.ndarray, np.ndarray]:
-        """Calibrated ``(a, m)`` of raw paired readings, both in the accelerometer frame (``m`` turned by ``R``)."""
-        return self.accel.apply(accel), self.mag.apply(mag) @ self.alignment.rotation.T
+    def apply(self, accel, mag, temperature=None) -> tuple[np.ndarray, np.ndarray]:
+        """Calibrated ``(a, m)`` of raw paired readings, both in the accelerometer frame (``m`` turned by ``R``);
+        ``temperature`` (°C, one a row) moves each sensor's offsets by its applied slopes (:meth:`Calibration.apply`)."""
+        return self.accel.apply(accel, temperature), self.mag.apply(mag, temperature) @ self.alignment.rotation.T
 
-    def heading(self, accel, mag, declination_deg: float | None = None) -> np.ndarray:
+    def heading(self, accel, mag, declination_deg: float | None = None, temperature=None) -> np.ndarray:
         """Tilt-compensated heading (degrees, [0, 360)) of raw paired readings: true north when a
-        declination is known (given, or from the fit's location), magnetic otherwise."""
-        a, m = self.apply(np.asarray(accel, dtype=float), np.asarray(mag, dtype=float))
+        declination is known (given, or from the fit's location), magnetic otherwise; ``temperature`` as
+        for :meth:`apply`."""
+        a, m = self.apply(np.asarray(accel, dtype=float), np.asarray(mag, dtype=float), temperature)
         dec = self.declination_deg if declination_deg is None else declination_deg
         return _tilt_heading(a, m, 0.0 if dec is None else float(dec))
 
@@ -362,12 +364,18 @@ class GyroCalibration:
     theta: np.ndarray | None = None
     cov: np.ndarray | None = None
     posterior: dict | None = None
+    temperature: dict | None = None  # bias slopes (bayescal.gyro.temperature)
 
     sensor = "gyro"
 
-    def apply(self, readings) -> np.ndarray:
-        """Calibrated rates ``A (r − b)`` for an (n, 3) array, in :attr:`unit`."""
-        return _model.apply(np.asarray(readings, dtype=float), self.offset, self.matrix)
+    def apply(self, readings, temperature=None) -> np.ndarray:
+        """Calibrated rates ``A (r − b)`` for an (n, 3) array, in :attr:`unit`; with applied bias slopes,
+        ``A (r − b₀ − s (T − T₀))`` at the rows' ``temperature`` (°C)."""
+        r = np.asarray(readings, dtype=float)
+        t = self.temperature
+        if temperature is not None and t and t.get("applied"):
+            r = _model.at_reference_temperature(np.atleast_2d(r), np.atleast_1d(temperature), t).reshape(r.shape)
+        return _model.apply(r, self.offset, self.matrix)
 
     def section(self) -> dict:
         return {"sensor": "gyro", "unit": self.unit, "offset": _lst(self.offset), "scale": _lst(self.scale),
@@ -378,7 +386,8 @@ class GyroCalibration:
                         "undetermined": list(self.undetermined), "parameters": GYRO_PARAMS,
                         "theta": None if self.theta is None else _lst(self.theta),
                         "covariance": None if self.cov is None else _lst(self.cov)},
-                **({"posterior": _plain(self.posterior)} if self.posterior is not None else {})}
+                **({"posterior": _plain(self.posterior)} if self.posterior is not None else {}),
+                **({"temperature": _plain(self.temperature)} if self.temperature is not None else {})}
 
     @classmethod
     def from_section(cls, data: dict, where="<calibration>") -> "GyroCalibration":
@@ -398,7 +407,9 @@ class GyroCalibration:
                    undetermined=list(fit.get("undetermined", [])),
                    theta=_optional_array(fit, "theta", (len(GYRO_PARAMS),), where),
                    cov=_optional_array(fit, "covariance", (len(GYRO_PARAMS),) * 2, where),
-                   posterior=_section(data, "posterior", where) or None if "posterior" in data else None, **values)
+                   posterior=_section(data, "posterior", where) or None if "posterior" in data else None,
+                   temperature=_section(data, "temperature", where) or None if "temperature" in data else None,
+                   **values)
 
 
 GYRO_PARAMS = ["k_x", "k_y", "k_z", "m_xy", "m_xz", "m_yx", "m_yz", "m_zx", "m_zy"]
@@ -421,14 +432,15 @@ class ImuCalibration:
     def converged(self) -> bool:
         return self.accel.converged and self.gyro.converged
 
-    def apply(self, accel, gyro, mag=None) -> tuple:
+    def apply(self, accel, gyro, mag=None, temperature=None) -> tuple:
         """Calibrated ``(accel, gyro)``, and the magnetometer in the accelerometer's frame when ``mag`` is given
-        (a ``--sensor all`` calibration)."""
+        (a ``--sensor all`` calibration); ``temperature`` (°C, one a row) applies each sensor's offset slopes."""
+        a, g = self.accel.apply(accel, temperature), self.gyro.apply(gyro, temperature)
         if mag is None:
-            return self.accel.apply(accel), self.gyro.apply(gyro)
+            return a, g
         if self.pair is None:
             raise InputError("this calibration has no magnetometer", hint="fit with --sensor all")
-        return self.accel.apply(accel), self.gyro.apply(gyro), self.pair.apply(accel, mag)[1]
+        return a, g, self.pair.apply(accel, mag, temperature)[1]
 
     def to_json(self) -> dict:
         out = {"format": FORMAT, "version": VERSION, "kind": self.kind, "bayescal_version": __version__,

@@ -234,6 +234,7 @@ def gyro_summary(g) -> str:
                      f"chi-square p = {drift['p_value']:.3g}: "
                      + ("it drifts (significant), its standard error is the spread's" if drift["significant"]
                         else "no drift beyond the noise"))
+    lines += temperature_lines(g.temperature)  # the bias slopes (bayescal.gyro.temperature)
     for o in q.get("left_out", []):
         lines.append(f"  left out: the motion of rows {o['rows'][0] + 1}-{o['rows'][1] + 1} (gravity missed by "
                      f"{o['miss_deg']:.2f}° after a first fit: a knock, a slip or a gap the time stamps do not show)")

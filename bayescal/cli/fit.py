@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -59,10 +60,13 @@ def register(sub) -> None:
                         "dip 60°), imu (t,ax..az,gx..gz: 50 s still, then --motions hand motions between pauses), or "
                         "all (imu with mx..mz: the magnetometer 3° off the accelerometer, dip 60°)")
     s.add_argument("--warm-up", default=None, metavar="FROM:TO",
-                   help="with --sensor accel or mag: a temperature column rising from FROM to TO °C, the offsets "
-                        "following it by --temp-slope")
+                   help="with --sensor accel, mag, both, imu or all: a temperature column (temp_c) rising from FROM "
+                        "to TO °C, the offsets following it by --temp-slope (and the gyro bias by --gyro-temp-slope)")
     s.add_argument("--temp-slope", type=float, default=0.002,
                    help="with --warm-up: offset drift per °C as a fraction of the field (0 for a drift-free twin)")
+    s.add_argument("--gyro-temp-slope", type=float, default=None, metavar="DPS",
+                   help="with --warm-up and --sensor imu or all: gyro bias drift in °/s per °C (default 0.02; 0 for "
+                        "a drift-free twin)")
     s.add_argument("--motions", type=int, default=36, help="with --sensor imu: motions between static poses")
     s.add_argument("--axes", default="xyz",
                    help="with --sensor imu: the body axes the motions turn about, e.g. xy (z is then not excited)")
@@ -237,8 +241,6 @@ def run_fit(args) -> int:
 
 
 def run_apply(args) -> int:
-    import numpy as np
-
     from bayescal.calibration import load
     from bayescal.files import check_output, write_output
 
@@ -255,30 +257,16 @@ def run_apply(args) -> int:
         return run_apply_imu(args, cal)
     p = "a" if cal.sensor == "accel" else "m" if cal.sensor == "mag" else ""
     header = ",".join(p + ax for ax in "xyz")
-    slopes = cal.temperature if cal.temperature and cal.temperature.get("applied") else None
-    said = set()
+    from bayescal.cli.temperature import TemperatureColumn
 
-    def warn(key, text):
-        if key not in said:
-            said.add(key)
-            print(f"bayescal apply: warning: {args.file}: {text}", file=sys.stderr)
+    temperature_of = TemperatureColumn(cal, "apply", args.file)
 
     def chunks():  # block by block: memory stays bounded whatever the length of the file
-        from bayescal.readings.formats import celsius, iter_readings
+        from bayescal.readings.formats import iter_readings
 
         yield header + "\n"
         for part in iter_readings(args.file, columns=args.columns, skip_bad_rows=args.skip_bad_rows):
-            temp = None
-            if slopes is not None:
-                if part.temperature is None:
-                    warn("none", f"the calibration has offset slopes (per °C) and the file no temperature column: "
-                                 f"applied at its reference, {slopes['reference_c']:.1f} °C")
-                else:
-                    temp = celsius(part.temperature, dict(part.units))
-                    lo, hi = slopes["range_c"]
-                    if np.nanmin(temp) < lo - 1 or np.nanmax(temp) > hi + 1:
-                        warn("range", f"temperatures {np.nanmin(temp):.1f} to {np.nanmax(temp):.1f} °C reach outside "
-                                      f"the fitted {lo:.1f} to {hi:.1f} °C: the slopes are extrapolated")
+            temp = temperature_of(part.temperature, part.units)
             out = cal.apply(part.data(cal.sensor or part.guess_sensor() or "accel"), temperature=temp)
             yield "".join(["%.9g,%.9g,%.9g\n" % row for row in map(tuple, out.tolist())])
 
@@ -306,34 +294,53 @@ def run_simulate(args) -> int:
     if args.seed < 0:
         raise InputError(f"--seed must be 0 or more, not {args.seed}", hint="e.g. --seed 1")
     check_output(args.out)
+    warm_up = _warm_up(args)
     if args.sensor in ("imu", "all"):
-        return _simulate_imu(args)
+        return _simulate_imu(args, warm_up)
     if args.sensor == "both":
         from bayescal.sim.pair import simulate_pair
 
         session = simulate_pair(n=args.n, seed=args.seed, pauses=args.pauses)
+        if warm_up is not None:
+            from bayescal.sim.temperature import warm_pair
+
+            session = warm_pair(session, *warm_up, args.temp_slope, seed=args.seed)
     else:
         session = simulate(args.sensor, n=args.n, noise=args.noise, coverage=args.coverage, model=args.model, seed=args.seed)
-        if args.warm_up is not None:
+        if warm_up is not None:
             from bayescal.sim.temperature import warm
 
-            if args.sensor not in ("accel", "mag"):
-                raise InputError("--warm-up simulates one sensor", hint="use it with --sensor accel or --sensor mag")
-            try:
-                lo, hi = (float(v) for v in args.warm_up.split(":"))
-            except ValueError:
-                raise InputError(f"--warm-up FROM:TO in °C, not {args.warm_up!r}", hint="e.g. --warm-up 20:45") from None
-            session = warm(session, lo, hi, args.temp_slope, seed=args.seed)
+            session = warm(session, *warm_up, args.temp_slope, seed=args.seed)
     if not Path(args.out).parent.is_dir():
         raise InputError("the output folder does not exist", path=args.out)
     session.to_csv(args.out)
-    print(f"wrote {len(session.table() if args.sensor == 'both' else session.readings)} {args.sensor} readings"
+    n = len(session.temperature) if warm_up else len(session.table() if args.sensor == "both" else session.readings)
+    print(f"wrote {n} {args.sensor} readings"
           + (f" warming {args.warm_up} °C" if args.warm_up else "") + " to "
           f"{args.out} (truth in {Path(args.out).with_suffix('.truth.json')})")
     return 0
 
 
-def _simulate_imu(args) -> int:
+def _warm_up(args):
+    """``(from_c, to_c)`` of ``--warm-up FROM:TO``, or None; refuses what it cannot simulate."""
+    from bayescal.errors import InputError
+
+    if args.warm_up is None:
+        if args.gyro_temp_slope is not None:
+            raise InputError("--gyro-temp-slope needs --warm-up FROM:TO", hint="e.g. --warm-up 20:45")
+        return None
+    if args.gyro_temp_slope is not None and args.sensor not in ("imu", "all"):
+        raise InputError("--gyro-temp-slope needs --sensor imu or all", hint="drop it, or pass --sensor imu")
+    try:
+        lo, hi = (float(v) for v in args.warm_up.split(":"))
+    except ValueError:
+        raise InputError(f"--warm-up FROM:TO in °C, not {args.warm_up!r}", hint="e.g. --warm-up 20:45") from None
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise InputError(f"--warm-up FROM:TO takes two numbers of °C, not {args.warm_up!r}", hint="e.g. --warm-up 20:45")
+    return lo, hi
+
+
+def _simulate_imu(args, warm_up=None) -> int:
     from bayescal.errors import InputError
     from bayescal.sim.imu import simulate_imu
 
@@ -343,7 +350,14 @@ def _simulate_imu(args) -> int:
     if not Path(args.out).parent.is_dir():
         raise InputError("the output folder does not exist", path=args.out)
     session = simulate_imu(motions=args.motions, axes=axes, seed=args.seed, magnetometer=args.sensor == "all")
+    n = len(session.t)
+    if warm_up is not None:
+        from bayescal.sim.temperature import GYRO_SLOPE_DPS, warm_imu
+
+        gyro_slope = GYRO_SLOPE_DPS if args.gyro_temp_slope is None else args.gyro_temp_slope
+        session = warm_imu(session, *warm_up, args.temp_slope, gyro_slope, seed=args.seed)
     session.to_csv(args.out)
-    print(f"wrote {len(session.t)} imu readings ({args.motions} motions) to {args.out} "
+    print(f"wrote {n} imu readings ({args.motions} motions)" + (f" warming {args.warm_up} °C" if warm_up else "")
+          + f" to {args.out} "
           f"(truth in {Path(args.out).with_suffix('.truth.json')})")
     return 0

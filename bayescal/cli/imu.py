@@ -27,19 +27,30 @@ def run_fit_imu(args, posterior_options) -> int:
                               + " (or record Raw: lines), with a time column")
     runtime.enable_compilation_cache()
     unit = getattr(args, "gyro_unit", None) or readings.units.get("gyro")
+    temperature = None if getattr(args, "no_temperature", False) else readings.temperature
     cal = fit_imu(readings.arrays["accel"], readings.arrays["gyro"], readings.time, unit=unit,
                   accel_model=args.model, source=args.file, lines=readings.lines, rails=readings.rails("accel"),
                   samples=posterior_options.get("samples"), walkers=posterior_options.get("walkers"),
-                  seed=posterior_options.get("seed", 0), chain=posterior_options.get("chain"))
+                  seed=posterior_options.get("seed", 0), chain=posterior_options.get("chain"),
+                  temperature=temperature, temperature_model=getattr(args, "temperature", None) or "linear")
     if args.sensor == "all":
-        from bayescal.pair.joint import fit_pair
+        options = dict(static="time", accel_model=args.accel_model, mag_model=args.mag_model, source=args.file,
+                       rails={k: readings.rails(k) for k in ("accel", "mag")}, lines=readings.lines)
+        if temperature is not None:
+            from bayescal.pair.temperature import fit_pair_with_temperature
 
-        cal.pair = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, static="time",
-                            accel_model=args.accel_model, mag_model=args.mag_model, source=args.file,
-                            rails={k: readings.rails(k) for k in ("accel", "mag")}, lines=readings.lines)
+            cal.pair = fit_pair_with_temperature(readings.arrays["accel"], readings.arrays["mag"], temperature,
+                                                 readings.time, temperature_model=getattr(args, "temperature", None)
+                                                 or "linear", **options)
+        else:
+            from bayescal.pair.joint import fit_pair
+
+            cal.pair = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, **options)
     refused = not cal.converged or cal.accel.quality.get("verdict") == "redo" or (
         cal.pair is not None and not cal.pair.converged)
     notes = [] if unit else [f"gyro rates taken as {cal.gyro.unit} (from their size); --gyro-unit sets it"]
+    for section in (cal.accel.temperature, cal.gyro.temperature):
+        notes += list((section or {}).get("undetermined", []))
     if not refused:
         print_notes(args, notes)
     written = bool(args.out) and not refused
@@ -72,15 +83,18 @@ def run_apply_imu(args, cal) -> int:
     frame for a ``--sensor all`` calibration) as CSV."""
     import numpy as np
 
+    from bayescal.cli.temperature import TemperatureColumn
     from bayescal.files import write_output
     from bayescal.readings.formats import iter_readings
 
     mag = cal.pair is not None
+    temperature_of = TemperatureColumn(cal, "apply", args.file)
 
     def chunks():
         yield "ax,ay,az,gx,gy,gz" + (",mx,my,mz" if mag else "") + "\n"
         for part in iter_readings(args.file, columns=args.columns, skip_bad_rows=args.skip_bad_rows):
-            out = cal.apply(part.data("accel"), part.data("gyro"), part.data("mag") if mag else None)
+            out = cal.apply(part.data("accel"), part.data("gyro"), part.data("mag") if mag else None,
+                            temperature=temperature_of(part.temperature, part.units))
             rows = np.hstack(out)
             fmt = ",".join(["%.9g"] * rows.shape[1]) + "\n"
             yield "".join(fmt % tuple(r) for r in rows.tolist())

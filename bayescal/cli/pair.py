@@ -89,11 +89,20 @@ def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int
         raise InputError(f"--sensor both needs accelerometer and magnetometer columns (found {', '.join(readings.columns)})",
                          path=args.file, hint="a CSV header ax,ay,az,mx,my,mz (optionally t), or MotionCal Raw: lines")
     enable_compilation_cache()
-    from bayescal.pair.joint import fit_pair
-
-    cal = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, static=mode,
-                   accel_model=args.accel_model, mag_model=args.mag_model, location=location_of(args),
+    options = dict(static=mode, accel_model=args.accel_model, mag_model=args.mag_model, location=location_of(args),
                    source=args.file, rails={k: readings.rails(k) for k in ("accel", "mag")}, lines=readings.lines)
+    if readings.temperature is not None and not getattr(args, "no_temperature", False):
+        from bayescal.pair.temperature import fit_pair_with_temperature
+
+        cal = fit_pair_with_temperature(readings.arrays["accel"], readings.arrays["mag"], readings.temperature,
+                                        readings.time, temperature_model=getattr(args, "temperature", None) or "linear",
+                                        **options)
+        assumed = list(assumed) + [f"{name}: {u}" for name, c in (("accel", cal.accel), ("mag", cal.mag))
+                                   for u in c.temperature["undetermined"]]
+    else:
+        from bayescal.pair.joint import fit_pair
+
+        cal = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, **options)
     from bayescal.readings.clean import notes
 
     acc, mag = cal.accel, cal.mag
@@ -203,6 +212,9 @@ def run_heading(args) -> int:
             print(f"bayescal heading: warning: {args.calibration}: alignment: {u}; headings may be off by it",
                   file=sys.stderr)
     readings = _paired(args.file, args.skip_bad_rows)
+    from bayescal.cli.temperature import TemperatureColumn
+
+    temp = TemperatureColumn(cal, "heading", args.file)(readings.temperature, {})  # read in °C already
     if args.magnetic:
         dec, north = 0.0, "magnetic"
     elif args.declination is not None:
@@ -210,7 +222,7 @@ def run_heading(args) -> int:
     else:
         dec = getattr(cal, "declination_deg", None)
         north = "magnetic" if dec is None else "true"
-    h = cal.heading(readings.arrays["accel"], readings.arrays["mag"], dec)
+    h = cal.heading(readings.arrays["accel"], readings.arrays["mag"], dec, temperature=temp)
     cols = (["t"] if readings.time is not None else []) + [f"heading_{north}_deg"]
     lines = [",".join(cols)]
     for i, v in enumerate(h):
@@ -225,7 +237,10 @@ def run_apply_both(args, cal) -> int:
     from bayescal.files import write_output
 
     readings = _paired(args.file, args.skip_bad_rows)
-    a, m = cal.apply(readings.arrays["accel"], readings.arrays["mag"])
+    from bayescal.cli.temperature import TemperatureColumn
+
+    temp = TemperatureColumn(cal, "apply", args.file)(readings.temperature, {})  # read in °C already
+    a, m = cal.apply(readings.arrays["accel"], readings.arrays["mag"], temperature=temp)
     cols = (["t"] if readings.time is not None else []) + ["ax", "ay", "az", "mx", "my", "mz"]
     lines = [",".join(cols)]
     for i in range(len(a)):

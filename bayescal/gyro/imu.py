@@ -20,11 +20,15 @@ import numpy as np
 
 from bayescal.calibration import GyroCalibration, ImuCalibration
 from bayescal.errors import InputError
+from bayescal.fitting.entry import fit_with_temperature
 from bayescal.fitting.sensor import fit
+from bayescal.fitting.temperature import corrected
 from bayescal.gyro import fit as _fit
 from bayescal.gyro.motions import bias_and_drift, motions_between
 from bayescal.gyro.posterior import sample_gyro
+from bayescal.gyro.temperature import bias_slopes
 from bayescal.posterior.summary import save_chain
+from bayescal.readings.formats import celsius
 from bayescal.readings.static import bursty
 from bayescal.vocabulary import INT16_RAILS
 
@@ -41,11 +45,17 @@ def guess_unit(gyro, intervals) -> str:
 
 def fit_imu(accel, gyro, t, *, unit: str | None = None, accel_model: str | None = None, source=None, lines=None,
             rails=INT16_RAILS, seed: int = 0, samples: int | None = None, walkers: int | None = None,
-            chain=None) -> ImuCalibration:
+            chain=None, temperature=None, temperature_model: str = "linear") -> ImuCalibration:
     """Calibrate both sensors of a timed session (see the module docstring); ``t`` in seconds.
 
     ``samples=N`` also samples the gyroscope's posterior (:mod:`bayescal.gyro.posterior`) into
-    ``cal.gyro.posterior``; ``chain`` saves its draws as netCDF."""
+    ``cal.gyro.posterior``; ``chain`` saves its draws as netCDF.
+
+    ``temperature`` (°C, one a row; kelvin when its median is above 200) adds offset slopes: the
+    accelerometer's from its static poses (:func:`bayescal.fitting.entry.fit_with_temperature`), the gyro
+    bias's from its static intervals (:mod:`bayescal.gyro.temperature`). Where they are significant, the
+    rows are moved to ``T₀`` before the gyro bias and the rotations are fitted, and ``cal.accel.temperature``
+    / ``cal.gyro.temperature`` say so (``applied``)."""
     if t is None:
         raise InputError("the gyroscope needs a time column (t, time, t_host, TimeUS ...)", path=source,
                          hint="log a timestamp with every reading")
@@ -63,10 +73,24 @@ def fit_imu(accel, gyro, t, *, unit: str | None = None, accel_model: str | None 
     if len(t) > 2 and t[-1] > t[0] and bursty(float(np.median(np.diff(t))), mean):
         t = t[0] + np.arange(len(t)) * mean
         timing = f"host time stamps in bursts: rows taken as evenly spaced, {mean * 1e3:.4g} ms apart"
-    cal_a = fit(accel, sensor="accel", model=accel_model, t=t, static="time", source=source, lines=lines,
-                rails=rails, seed=seed)
+    options = dict(sensor="accel", model=accel_model, t=t, static="time", source=source, lines=lines, rails=rails,
+                   seed=seed)
+    temp, section = None, None
+    if temperature is None:
+        cal_a = fit(accel, **options)
+    else:
+        temp = celsius(np.asarray(temperature, dtype=float).reshape(-1), {})
+        cal_a = fit_with_temperature(accel, temp, temperature_model, **options)
+        temp = np.where(np.isfinite(temp), temp, cal_a.temperature["reference_c"])
+        if cal_a.temperature["applied"]:  # the gravity of each pose at T0, as the accelerometer was fitted
+            accel = corrected(accel, temp, cal_a.temperature)
     intervals = [tuple(iv) for iv in cal_a.static["intervals"]]
     unit = unit or guess_unit(gyro, intervals)
+    if temp is not None:
+        section = bias_slopes(gyro, temp, intervals, temperature_model)
+        if section["significant"] and not section["undetermined"]:
+            gyro = corrected(gyro, temp, section)
+            section["applied"] = True
     bias = bias_and_drift(gyro, intervals)
     mo = motions_between(t, accel, gyro, intervals, lines=lines, source=source)
     g0, g1 = cal_a.apply(mo.before), cal_a.apply(mo.after)
@@ -91,7 +115,7 @@ def fit_imu(accel, gyro, t, *, unit: str | None = None, accel_model: str | None 
     }
     cal_g = GyroCalibration(unit=unit, offset=bias["offset"], scale=theta[:3].copy(), misalignment=m, matrix=a,
                             uncertainty=unc, quality=quality, converged=rot["converged"], steps=rot["steps"],
-                            undetermined=undetermined, theta=theta, cov=cov)
+                            undetermined=undetermined, theta=theta, cov=cov, temperature=section)
     if samples:
         cal_g.posterior, idata = sample_gyro(rot["args"], theta, cov, samples, walkers=walkers, seed=seed)
         if chain:

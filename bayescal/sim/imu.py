@@ -66,6 +66,11 @@ class ImuSession:
         path = Path(path)
         header = "t,ax,ay,az,gx,gy,gz" + (",mx,my,mz" if self.mag is not None else "")
         np.savetxt(path, self.table(), delimiter=",", fmt="%.9g", header=header, comments="")
+        path.with_suffix(".truth.json").write_text(json.dumps(self.truth_json(), indent=2) + "\n")
+        return path
+
+    def truth_json(self) -> dict:
+        """The truth as the ``.truth.json`` beside the CSV holds it (plain lists)."""
         truth = {"format": "bayescal.sim.imu.truth", "version": 1, "seed": self.seed,
                  "accel": {k: np.asarray(v).tolist() for k, v in self.truth["accel"].items() if k != "model"}
                  | {"model": self.truth["accel"]["model"]},
@@ -76,8 +81,7 @@ class ImuSession:
             truth["mag"] = {k: np.asarray(v).tolist() for k, v in m.items() if k != "model"} | {"model": m["model"]}
             truth["rotation"] = np.asarray(self.truth["rotation"]).tolist()
             truth["dip_deg"] = self.truth["dip_deg"]
-        path.with_suffix(".truth.json").write_text(json.dumps(truth, indent=2) + "\n")
-        return path
+        return truth
 
 
 def simulate_imu(motions: int = 36, rate_hz: float = 100.0, still_s: float = 50.0, pause_s=(2.5, 4.0),
