@@ -69,16 +69,18 @@ def algebraic_fit(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]
     return mu + s * x0, field * root / s
 
 
-def sphere_residual_percent(readings) -> float:
-    """The raw cloud's spread about its best sphere, ``100 · std(|r − c| − R) / R``."""
-    centre, radius = sphere_fit(readings)
+def sphere_residual_percent(readings, sphere=None) -> float:
+    """The raw cloud's spread about its best sphere, ``100 · std(|r − c| − R) / R`` (``sphere``: its
+    ``(centre, radius)`` from :func:`bayescal.readings.sphere_coverage.sphere_fit`, when already fitted)."""
+    centre, radius = sphere_fit(readings) if sphere is None else sphere
     d = np.linalg.norm(np.asarray(readings, dtype=float) - centre, axis=1)
     return float(100.0 * np.std(d - radius) / radius) if radius > 0 else float("nan")
 
 
-def closed_form_starts(r, field, gauge):
+def closed_form_starts(r, field, gauge, sphere=None):
     """``(name, theta)`` starting points in the order tried: the paper's OLS, the algebraic fit, a sphere
-    (each in the parameters of ``gauge``); a start that cannot be computed is left out."""
+    (each in the parameters of ``gauge``); a start that cannot be computed is left out. ``sphere``: the
+    ``(centre, radius)`` of :func:`bayescal.readings.sphere_coverage.sphere_fit` when already fitted."""
 
     try:
         b, a = paper_ols(r, field)
@@ -91,7 +93,7 @@ def closed_form_starts(r, field, gauge):
     except (ValueError, np.linalg.LinAlgError):
         pass
     try:
-        c, radius = sphere_fit(r)
+        c, radius = sphere_fit(r) if sphere is None else sphere
     except (ValueError, np.linalg.LinAlgError):
         return
     yield "sphere", theta_from(c, np.eye(3) * field / max(radius, 1e-300), gauge)

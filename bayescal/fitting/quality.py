@@ -6,7 +6,7 @@ import numpy as np
 
 from bayescal import model as _model
 from bayescal.fitting.ols import sphere_residual_percent
-from bayescal.readings.sphere_coverage import session_coverage
+from bayescal.readings.sphere_coverage import N_BINS, session_bins_many
 
 # Relative standard errors above these mean "the data does not determine it".
 UNDETERMINED_OFFSET = 0.05  # offset sd as a fraction of the field
@@ -20,19 +20,24 @@ def residual_percent(calibrated, field: float) -> float:
     return float(100.0 * np.std(norms - field) / field)
 
 
-def report(raw, calibrated, field: float) -> dict:
-    """``residual_percent`` after calibration, ``residual_percent_raw`` of the raw cloud about its best sphere,
-    and the fraction of the sphere of directions covered, counted on the raw cloud's own spheres
+def report(raw, calibrated, field: float, sphere=None) -> dict:
+    """``residual_percent`` after calibration, ``residual_percent_raw`` of the raw cloud about its best sphere
+    (``sphere``: its ``(centre, radius)`` when already fitted, as for the sphere start), and the fraction of
+    the sphere of directions covered, counted on the raw cloud's own spheres
     (:func:`bayescal.readings.sphere_coverage.session_coverage`): it does not depend on the fit it judges, and it never
     decreases as readings are added."""
+    return reports([raw], [calibrated], field, [sphere])[0]
 
-    out = {
-        "residual_percent": residual_percent(calibrated, field),
-        "residual_percent_raw": sphere_residual_percent(raw),
-    }
 
-    out["coverage"] = float(session_coverage(raw))
-    return out
+def reports(raws, calibrateds, fields, spheres=None) -> list[dict]:
+    """:func:`report` of many sessions at once (the fleet fit), each the same as :func:`report` of that one:
+    the coverage of all of them in one batched call (:func:`bayescal.readings.sphere_coverage.session_bins_many`).
+    ``fields``: one field for all, or one a session; ``spheres``: as for :func:`report`, one a session."""
+    fields = np.broadcast_to(np.asarray(fields, dtype=float), (len(raws),))
+    spheres = [None] * len(raws) if spheres is None else spheres
+    hits = np.count_nonzero(session_bins_many(raws), axis=1) if len(raws) else []
+    return [{"residual_percent": residual_percent(c, float(f)), "residual_percent_raw": sphere_residual_percent(r, sph),
+             "coverage": float(h / N_BINS)} for r, c, f, sph, h in zip(raws, calibrateds, fields, spheres, hits)]
 
 
 def undetermined(values: dict, unc: dict, gauge: str, drift: dict | None = None) -> list[str]:

@@ -257,13 +257,15 @@ def best_solve(tried: list, source=None):
 
 
 def calibration_from(r, sensor: str, gauge: str, field: float, tried: list, best, cov, sigma: float, *,
-                     continued=None, cleaning: dict | None = None, unc: dict | None = None) -> Calibration:
+                     continued=None, cleaning: dict | None = None, unc: dict | None = None,
+                     report: dict | None = None) -> Calibration:
     """The :class:`Calibration` of a solved fit: ``best`` (one of the solves ``tried`` on the cleaned
     readings ``r``) with its Laplace ``cov`` and ``sigma``.
 
     ``continued`` is the solve continued from a ``best`` that did not converge (what moves is
     running off, so it is undetermined); ``unc`` the standard errors when already computed (the
-    fleet fit computes them batched), else :func:`derived_uncertainty` computes them here.
+    fleet fit computes them batched), else :func:`derived_uncertainty` computes them here; ``report``
+    likewise the :func:`bayescal.fitting.quality.report` of ``r`` and its calibrated readings.
     """
 
     theta = best.theta
@@ -274,8 +276,9 @@ def calibration_from(r, sensor: str, gauge: str, field: float, tried: list, best
         moved = _model.derived(continued.theta, gauge, np)
         drift = {k: np.abs(np.asarray(moved[k]) - values[k]) for k in values}
     undetermined = quality.undetermined(values, unc, gauge, drift)
-    calibrated = _model.apply(r, values["offset"], values["matrix"])
-    q = quality.report(r, calibrated, field)
+    if report is None:
+        report = quality.report(r, _model.apply(r, values["offset"], values["matrix"]), field)
+    q = dict(report)
     q["starts"] = {s.start: {"converged": s.converged, "cost": s.cost, "steps": s.steps} for s in tried}
     q["start"] = best.start
     q.update(cleaning or {})

@@ -68,7 +68,7 @@ import numpy as np
 from bayescal import model as _model
 from bayescal.errors import BayescalError, InputError
 from bayescal.files import write_atomic, write_atomic_with
-from bayescal.fitting import nlls, ols
+from bayescal.fitting import nlls, ols, quality
 from bayescal.fitting.nlls import Solve
 from bayescal.fitting.sensor import best_solve, calibration_from, uncertainty_from_jacobian
 from bayescal.fleet import batch_lm
@@ -77,6 +77,7 @@ from bayescal.fleet.table_columns import COLUMNS, OFF_DIAGONAL
 from bayescal.readings.clean import clean
 from bayescal.readings.formats import Readings, read_readings
 from bayescal.readings.infer import infer_sensor
+from bayescal.readings.sphere_coverage import sphere_fit
 from bayescal.runtime import enable_compilation_cache, jax, jnp
 from bayescal.vocabulary import AXES, DEFAULT_MODEL, PAIR, SENSORS
 
@@ -226,6 +227,7 @@ class _Prepared:
     padded: np.ndarray  # normalised readings padded to a power of two
     mask: np.ndarray
     starts: list  # [(name, theta0 in sensor units)]
+    sphere: tuple | None  # (centre, radius) of the raw cloud's sphere fit, for the sphere start and the report
     tried: list = dc_field(default_factory=list)
     unpolished: list = dc_field(default_factory=list)  # converged solves in tried not yet polished
     best: object = None
@@ -279,8 +281,12 @@ def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_mo
     padded[n:] = padded[0]  # a real reading: its residual is finite, and the mask makes it 0
     mask = np.zeros(size)
     mask[:n] = 1.0
-    starts = list(ols.closed_form_starts(r, field, gauge))
-    return _Prepared(row, r, sensor, gauge, field, cleaning, norm, padded, mask, starts)
+    try:  # one sphere fit for the sphere start and the quality report (fit computes it twice, the same)
+        sphere = sphere_fit(r)
+    except (ValueError, np.linalg.LinAlgError):
+        sphere = None
+    starts = list(ols.closed_form_starts(r, field, gauge, sphere=sphere))
+    return _Prepared(row, r, sensor, gauge, field, cleaning, norm, padded, mask, starts, sphere)
 
 
 # -- the batched numerical work -------------------------------------------------------------------
@@ -325,13 +331,28 @@ def _finish(prepared: list, batch_size: int) -> None:
         jac = jac[:n]
         e = np.asarray(_residuals(th_n, p.padded[:n], p.gauge))
         p.cov, p.sigma = nlls.covariance_from(jac.T @ jac, float(e @ e), n, p.field, p.gauge, p.norm)
-    # delta-method Jacobians of the derived quantities, batched; then each Calibration
+    # delta-method Jacobians of the derived quantities, batched; the quality reports batched; then each Calibration
     grads = _batched(live, [(p.best.theta,) for p in live], lambda g, n: _derived_jacobian_fn(g), batch_size)
+    ready = []
     for p, (g,) in zip(live, grads):
         try:
             unc = uncertainty_from_jacobian(g, p.cov, p.gauge)
+            values = _model.derived(p.best.theta, p.gauge, np)
+            ready.append((p, unc, _model.apply(p.r, values["offset"], values["matrix"])))
+        except Exception as e:  # noqa: BLE001
+            p.row.error = _message(e)
+    try:
+        reports = quality.reports([p.r for p, _, _ in ready], [c for _, _, c in ready], [p.field for p, _, _ in ready],
+                                  [p.sphere for p, _, _ in ready])
+    except Exception:  # noqa: BLE001 - one session's report failed: each on its own, so the others keep theirs
+        reports = [None] * len(ready)
+    for (p, unc, calibrated), q in zip(ready, reports):
+        try:
+            if q is None:
+                q = quality.report(p.r, calibrated, p.field, p.sphere)
             p.row.calibration = calibration_from(p.r, p.sensor, p.gauge, p.field, p.tried, p.best, p.cov,
-                                                 p.sigma, continued=p.continued, cleaning=p.cleaning, unc=unc)
+                                                 p.sigma, continued=p.continued, cleaning=p.cleaning, unc=unc,
+                                                 report=q)
         except Exception as e:  # noqa: BLE001
             p.row.error = _message(e)
 

@@ -195,7 +195,9 @@ def session_bins(readings, block: int = 256, center=None) -> np.ndarray:
     skipped). ``block`` is the spacing of the prefixes whose sphere fit gives a
     centre; ``center`` bins every row about that fixed point instead.
     """
-    return SessionCoverage(block, center).add(readings).hit.copy()
+    if center is not None:
+        return SessionCoverage(block, center).add(readings).hit.copy()
+    return session_bins_many([readings], block)[0]  # SessionCoverage fed all at once, computed as for many
 
 
 class SessionCoverage:
@@ -208,10 +210,7 @@ class SessionCoverage:
     """
 
     def __init__(self, block: int = 256, center=None):
-        block = int(block)
-        if block < 16:
-            raise ValueError(f"block must be at least 16 (got {block})")
-        self.block = block
+        self.block = _checked_block(block)
         self.center = None if center is None else np.asarray(center, dtype=float).reshape(3)
         self.n = 0  # finite rows seen
         self.hit = np.zeros(N_BINS, dtype=bool)
@@ -281,8 +280,7 @@ class SessionCoverage:
     def _close_segment(self):
         seg = np.concatenate(self._segment)  # the same array however the rows arrived
         self._segment = []
-        w = np.column_stack([np.einsum("ij,ij->i", seg, seg), seg, np.ones(len(seg))])
-        self._sums = self._sums + w.T @ w
+        self._sums = self._sums + segment_moments(seg[None])[0]
         c = _trusted_centre(self._sums, self.n)
         if c is not None:
             self._centre = c
@@ -295,61 +293,176 @@ class SessionCoverage:
 
 
 def _trusted_centre(sums, m):
-    """The centre (in the shifted frame) of the sphere fitted to ``m`` rows with moments ``sums``, or None.
+    """The centre (in the shifted frame) of the sphere fitted to ``m`` rows with moments ``sums``, or None:
+    :func:`trusted_centres` of one prefix."""
+    c, ok = trusted_centres(np.asarray(sums, dtype=float)[None], np.array([m]))
+    return c[0] if ok[0] else None
+
+
+def segment_moments(segments) -> np.ndarray:
+    """``Σ w wᵀ`` (b, 5, 5) with ``w = [|y|², y, 1]`` over each of ``b`` stacked segments (b, L, 3) of rows.
+
+    The live and the batched coverage both go through this one batched product, so a session's sums are
+    the same bits whether it was computed alone or among others."""
+    y = np.ascontiguousarray(segments, dtype=float)
+    w = np.concatenate([np.einsum("bij,bij->bi", y, y)[..., None], y, np.ones(y.shape[:2] + (1,))], axis=-1)
+    return np.swapaxes(w, 1, 2) @ w
+
+
+def trusted_centres(sums, m) -> tuple[np.ndarray, np.ndarray]:
+    """``(centres (b, 3), trusted (b,))`` of the spheres fitted to prefixes of ``m`` rows (b,) with moments
+    ``sums`` (b, 5, 5), in the shifted frame; a centre that is not trusted is NaN.
 
     ``sums`` is ``Σ w wᵀ`` with ``w = [|y|², y, 1]``. The fit is Pratt's: the algebraic sphere
     ``a |y|² + b·y + d = 0`` minimising ``Σ (a |y|² + b·y + d)²`` subject to ``|b|² - 4ad = 1``,
     whose residual is the geometric distance to first order. (The plain linear fit
     ``|y|² = 2 y·c + k`` weighs each residual by the radius, so on a small noisy patch
-    it picks a sphere far too small and the patch would look like a large cap.)
+    it picks a sphere far too small and the patch would look like a large cap.) The tests of the
+    module docstring decide trust, for every prefix at once.
     """
-    if m < 10 or not np.all(np.isfinite(sums)):
-        return None
-    s0 = np.sqrt(sums[0, 4] / m)  # rms |y|: a scale from the prefix itself
-    if not s0 > 0:
-        return None
-    scale = np.array([s0 ** -2, 1 / s0, 1 / s0, 1 / s0, 1.0])
-    mom = sums * np.outer(scale, scale)  # the moments of y / s0
-    ninv = np.zeros((5, 5))  # the inverse of Pratt's constraint matrix
-    ninv[1:4, 1:4] = np.eye(3)
-    ninv[0, 4] = ninv[4, 0] = -0.5
-    ev, vec = np.linalg.eig(ninv @ mom)
-    if not np.all(np.isfinite(ev)):
-        return None
-    vec = np.real(vec)
-    norm = np.sum(vec[1:4] ** 2, axis=0) - 4 * vec[0] * vec[4]  # vᵀ N v: Pratt's constraint
-    ok = norm > 0
-    if not np.any(ok):
-        return None
-    cost = np.full(5, np.inf)  # vᵀ M v / vᵀ N v: the sum of squared (geometric) residuals
-    cost[ok] = np.einsum("ij,ik,kj->j", vec[:, ok], mom, vec[:, ok]) / norm[ok]
-    j = int(np.argmin(cost))
-    a, b = vec[0, j] / np.sqrt(norm[j]), vec[1:4, j] / np.sqrt(norm[j])
-    if abs(a) < 1e-9:  # a plane, or a sphere a billion times the cloud
-        return None
-    c = -b / (2 * a)
-    rho = 1 / (2 * abs(a))  # ρ² = (|b|² - 4ad) / 4a² = 1 / 4a²
-    sigma2 = max(cost[j], 0.0) / (m - 4)  # geometric residual variance (units of s0)
-    if np.sqrt(sigma2) > RESIDUAL_MAX * rho:
-        return None
-    # the centre's covariance, linearised: the residual |y - c| - ρ has gradient ≈ -[(y - c)/ρ, 1]
-    sy, syy = mom[1:4, 4], mom[1:4, 1:4]
-    h = np.empty((4, 4))
-    h[:3, :3] = (syy - np.outer(c, sy) - np.outer(sy, c) + m * np.outer(c, c)) / rho ** 2
-    h[:3, 3] = h[3, :3] = (sy - m * c) / rho
-    h[3, 3] = m
-    try:
-        cov = sigma2 * np.linalg.inv(h)
-    except np.linalg.LinAlgError:
-        return None
-    se = np.sqrt(max(np.trace(cov[:3, :3]), 0.0))
-    if not np.isfinite(se) or se > SE_MAX * rho:
-        return None
-    mean = sy / m
-    spread = np.trace(syy) / m - mean @ mean
-    if spread < (SPREAD_MIN * rho) ** 2:
-        return None
-    return c * s0
+    sums = np.asarray(sums, dtype=float).reshape(-1, 5, 5)
+    m = np.broadcast_to(np.asarray(m, dtype=float), (len(sums),))
+    out = np.full((len(sums), 3), np.nan)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        s0 = np.sqrt(sums[:, 0, 4] / m)  # rms |y|: a scale from the prefix itself
+        ok = (m >= 10) & np.all(np.isfinite(sums), axis=(1, 2)) & (s0 > 0)
+        if not np.any(ok):
+            return out, ok
+        scale = np.stack([s0 ** -2, 1 / s0, 1 / s0, 1 / s0, np.ones_like(s0)], axis=1)
+        mom = sums * scale[:, :, None] * scale[:, None, :]  # the moments of y / s0
+        mom = np.where(ok[:, None, None], mom, np.eye(5))  # a harmless matrix where the prefix is refused
+        ninv = np.zeros((5, 5))  # the inverse of Pratt's constraint matrix
+        ninv[1:4, 1:4] = np.eye(3)
+        ninv[0, 4] = ninv[4, 0] = -0.5
+        prod = ninv @ mom
+        fin = np.all(np.isfinite(prod), axis=(1, 2))
+        ok &= fin
+        ev, vec = np.linalg.eig(np.where(fin[:, None, None], prod, np.eye(5)))
+        ok &= np.all(np.isfinite(ev), axis=1)
+        vec = np.real(vec)
+        norm = np.sum(vec[:, 1:4] ** 2, axis=1) - 4 * vec[:, 0] * vec[:, 4]  # vᵀ N v: Pratt's constraint
+        good = norm > 0
+        ok &= np.any(good, axis=1)
+        # vᵀ M v / vᵀ N v: the sum of squared (geometric) residuals
+        cost = np.where(good, np.einsum("bij,bik,bkj->bj", vec, mom, vec) / np.where(good, norm, 1.0), np.inf)
+        j = np.argmin(cost, axis=1)
+        rows = np.arange(len(sums))
+        vj, nj = vec[rows, :, j], np.sqrt(np.where(ok, norm[rows, j], 1.0))
+        a, b = vj[:, 0] / nj, vj[:, 1:4] / nj[:, None]
+        ok &= ~(np.abs(a) < 1e-9)  # a plane, or a sphere a billion times the cloud
+        a = np.where(ok, a, 1.0)
+        c = -b / (2 * a[:, None])
+        rho = 1 / (2 * np.abs(a))  # ρ² = (|b|² - 4ad) / 4a² = 1 / 4a²
+        sigma2 = np.maximum(cost[rows, j], 0.0) / (m - 4)  # geometric residual variance (units of s0)
+        ok &= ~(np.sqrt(sigma2) > RESIDUAL_MAX * rho)
+        # the centre's covariance, linearised: the residual |y - c| - ρ has gradient ≈ -[(y - c)/ρ, 1]
+        sy, syy = mom[:, 1:4, 4], mom[:, 1:4, 1:4]
+        h = np.empty((len(sums), 4, 4))
+        h[:, :3, :3] = (syy - c[:, :, None] * sy[:, None, :] - sy[:, :, None] * c[:, None, :]
+                        + m[:, None, None] * c[:, :, None] * c[:, None, :]) / (rho ** 2)[:, None, None]
+        h[:, :3, 3] = h[:, 3, :3] = (sy - m[:, None] * c) / rho[:, None]
+        h[:, 3, 3] = m
+        ok &= np.all(np.isfinite(h), axis=(1, 2))
+        cov = np.full_like(h, np.nan)
+        live = np.flatnonzero(ok)
+        try:
+            cov[live] = sigma2[live, None, None] * np.linalg.inv(h[live])
+        except np.linalg.LinAlgError:  # a singular one refuses that prefix alone
+            for k in live:
+                try:
+                    cov[k] = sigma2[k] * np.linalg.inv(h[k])
+                except np.linalg.LinAlgError:
+                    ok[k] = False
+        se = np.sqrt(np.maximum(np.trace(cov[:, :3, :3], axis1=1, axis2=2), 0.0))
+        ok &= np.isfinite(se) & ~(se > SE_MAX * rho)
+        mean = sy / m[:, None]
+        spread = np.trace(syy, axis1=1, axis2=2) / m - np.einsum("bi,bi->b", mean, mean)
+        ok &= ~(spread < (SPREAD_MIN * rho) ** 2)
+    out[ok] = c[ok] * s0[ok, None]
+    return out, ok
+
+
+def session_bins_many(sessions, block: int = 256) -> np.ndarray:
+    """:func:`session_bins` of each of many sessions: a bool array (sessions, 100), each row equal to
+    ``session_bins(session, block)``. Sessions of one length are computed together: their prefix
+    sums (:func:`segment_moments`), trust tests (:func:`trusted_centres`) and binning are each one
+    numpy call for all of them, instead of a Python loop of small calls per session."""
+    block = _checked_block(block)
+    xs = []
+    for s in sessions:
+        x = np.asarray(s, dtype=float).reshape(-1, 3)
+        xs.append(x[np.all(np.isfinite(x), axis=1)])
+    hit = np.zeros((len(xs), N_BINS), dtype=bool)
+    groups: dict = {}
+    for k, x in enumerate(xs):
+        groups.setdefault(len(x), []).append(k)
+    for n, idx in groups.items():
+        if n:
+            hit[idx] = _bins_of_equal_length(np.stack([xs[k] for k in idx]), block)
+    return hit
+
+
+def _checked_block(block) -> int:
+    block = int(block)
+    if block < 16:
+        raise ValueError(f"block must be at least 16 (got {block})")
+    return block
+
+
+def _boundaries(n: int, block: int) -> list:
+    """The prefix lengths at which a sphere is fitted, up to ``n`` (see the module docstring)."""
+    out = [b for b in _FIRST_BOUNDARIES if b < block and b <= n]
+    return out + list(range(block, n + 1, block))
+
+
+def _bins_of_equal_length(x, block: int) -> np.ndarray:
+    """The hit regions (S, 100) of S sessions of n finite rows each (x: S, n, 3); see :func:`session_bins_many`.
+
+    Every prefix of every session at once: the segments' moments in one product per segment length,
+    their running sums by ``cumsum`` (the same additions, in the same order, as the live class makes),
+    one trust test for all prefixes, and one binning of every (row, centre) pair."""
+    n_s, n = x.shape[:2]
+    y = x - x[:, :1]
+    bounds = _boundaries(n, block)
+    k_n = len(bounds)
+    if not k_n:  # under 16 rows: no sphere fitted, nothing hit
+        return np.zeros((n_s, N_BINS), dtype=bool)
+    starts = [0] + bounds[:-1]
+    moments = np.empty((n_s, k_n, 5, 5))
+    first = [k for k, (lo, hi) in enumerate(zip(starts, bounds)) if hi - lo != block]
+    for k in first:  # the short segments of the first boundaries (16, 32, 64, 128)
+        moments[:, k] = segment_moments(y[:, starts[k]:bounds[k]])
+    full = [k for k in range(k_n) if k not in first]
+    if full:  # the segments of ``block`` rows, all of them in one product
+        lo = starts[full[0]]
+        segs = y[:, lo:lo + len(full) * block].reshape(n_s * len(full), block, 3)
+        moments[:, full] = segment_moments(segs).reshape(n_s, len(full), 5, 5)
+    sums = np.cumsum(moments, axis=1)
+    m = np.broadcast_to(np.asarray(bounds, dtype=float), (n_s, k_n))
+    centres, trusted = trusted_centres(sums.reshape(-1, 5, 5), m.reshape(-1))
+    centres, trusted = centres.reshape(n_s, k_n, 3), trusted.reshape(n_s, k_n)
+    # each row's segment (k_n: the one still open), and each segment's centres: the last trusted prefix
+    # closed before it and the first trusted one at or after its end (see the module docstring)
+    seg = np.searchsorted(np.asarray(bounds, dtype=int), np.arange(n), side="right")
+    ks = np.arange(k_n + 1)
+    col = np.arange(k_n)
+    before = np.where(trusted[:, None, :] & (col[None, None, :] < ks[None, :, None]), col, -1).max(axis=2)
+    after = np.where(trusted[:, None, :] & (col[None, None, :] >= ks[None, :, None]), col, k_n).min(axis=2)
+    last = np.where(before[:, :k_n] >= 0, np.asarray(bounds)[np.maximum(before[:, :k_n], 0)], 0)
+    if np.any(~trusted & (np.asarray(bounds)[None, :] - last > PENDING_LIMIT)):
+        # more rows than PENDING_LIMIT waiting for a centre: the live class thins them, so it decides
+        return np.stack([SessionCoverage(block).add(s).hit for s in x])
+    padded = np.concatenate([centres, np.full((n_s, 1, 3), np.nan)], axis=1)  # index k_n (or -1): none
+    rows = np.arange(n_s)[:, None]
+    hit = np.zeros((n_s, N_BINS), dtype=bool)
+    for j in (before, after):
+        j = np.where(j < 0, k_n, j)[:, seg]  # (S, n)
+        has = j < k_n
+        v = y[has] - padded[rows, j][has]
+        sid = np.broadcast_to(rows, has.shape)[has]
+        keep = np.einsum("ij,ij->i", v, v) > 0
+        hit[sid[keep], bin_index(v[keep])] = True
+    return hit
 
 
 def sphere_fit(readings) -> tuple[np.ndarray, float]:

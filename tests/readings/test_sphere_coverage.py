@@ -244,3 +244,27 @@ def test_the_live_coverage_of_two_sensors_and_a_missing_one():
     none = _CoverageTracker(["ax", "ay", "az", "mx", "my", "mz"], None)
     live = _feed(none, np.column_stack([acc, np.zeros_like(mag)]), rng)
     assert "mag" not in live[-1] and live[-1]["accel"] > 0.1  # a sensor that is not there prints zeros
+
+
+def test_many_sessions_at_once_are_each_the_live_figure():
+    """session_bins_many (the fleet's batched coverage) gives every session what SessionCoverage fed row by row
+    gives it: lengths on and off the block boundaries, still boards, too few rows, a session whose first 70 000
+    rows never give a trusted centre (thinned by the live class), rows that are not finite."""
+    rng = np.random.default_rng(3)
+    sessions = [simulate(sensor, n=n, coverage=kind, seed=k, noise=noise).readings
+                for k, (sensor, kind, n, noise) in enumerate(
+                    [(s, c, n, e) for s in ("mag", "accel") for c in ("full", "cap", "band")
+                     for n, e in ((12, 0.01), (16, 0.01), (100, 0.05), (256, 0.01), (257, 0.001), (500, 0.01),
+                                  (1300, 0.01))])]
+    still = (np.array([0.0, 0.0, 1.0]) + rng.uniform(-0.012, 0.012, (70_000, 3))) * 16384
+    bad = sessions[5].copy()
+    bad[::7] = np.nan
+    sessions += [still[:2000], np.concatenate([still, simulate("accel", n=3000, seed=1).readings]), bad,
+                 np.empty((0, 3)), np.tile([1.0, 2.0, 3.0], (500, 1))]
+    many = cv.session_bins_many(sessions)
+    for k, s in enumerate(sessions):
+        live = cv.SessionCoverage()
+        for lo in range(0, len(s), 97):  # fed in pieces, as a live session arrives
+            live.add(s[lo:lo + 97])
+        assert np.array_equal(many[k], live.hit), k
+        assert np.array_equal(cv.session_bins_many([s])[0], many[k]), k  # alone or among others: the same
