@@ -14,3 +14,7 @@ COLUMNS = (
     + [f"sd_misalignment_{AXES[i]}{AXES[j]}" for i, j in OFF_DIAGONAL]
     + ["undetermined", "pass", "reasons", "error"]
 )
+
+# the value and sd columns: with fit-many --pool they hold the pooled fit, and unpooled_<column> the board's own
+VALUE_COLUMNS = [c for c in COLUMNS if c.startswith(("offset_", "scale_", "misalignment_", "sd_"))]
+POOL_COLUMNS = tuple(COLUMNS) + ("shrinkage", "outlier", "outlier_reason") + tuple(f"unpooled_{c}" for c in VALUE_COLUMNS)

@@ -73,7 +73,7 @@ from bayescal.fitting.nlls import Solve
 from bayescal.fitting.sensor import best_solve, calibration_from, uncertainty_from_jacobian
 from bayescal.fleet import batch_lm
 from bayescal.fleet.limits import as_limits
-from bayescal.fleet.table_columns import COLUMNS, OFF_DIAGONAL
+from bayescal.fleet.table_columns import COLUMNS, OFF_DIAGONAL, POOL_COLUMNS
 from bayescal.readings.clean import clean
 from bayescal.readings.formats import Readings, read_readings
 from bayescal.readings.infer import infer_sensor
@@ -539,7 +539,8 @@ def _derived_jacobian_fn(gauge: str):
 
 def write_table(records: list[dict], path) -> Path:
     """Write table rows to ``path``: ``.csv`` (text, numbers as Python writes them: 17 significant
-    digits, ``inf`` for an undetermined sd, empty for none) or ``.parquet`` (pyarrow), atomically."""
+    digits, ``inf`` for an undetermined sd, empty for none) or ``.parquet`` (pyarrow), atomically.
+    The columns are :data:`COLUMNS`, or ``POOL_COLUMNS`` for the rows of ``fit-many --pool``."""
 
     path = Path(path)
     suffix = path.suffix.lower()
@@ -556,11 +557,15 @@ def csv_text(records: list[dict]) -> str:
     import io
 
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=COLUMNS, extrasaction="ignore", lineterminator="\n")
+    w = csv.DictWriter(buf, fieldnames=_columns(records), extrasaction="ignore", lineterminator="\n")
     w.writeheader()
     for rec in records:
         w.writerow({k: ("" if v is None else repr(v) if isinstance(v, float) else v) for k, v in rec.items()})
     return buf.getvalue()
+
+
+def _columns(records) -> tuple:
+    return POOL_COLUMNS if records and "outlier" in records[0] else tuple(COLUMNS)
 
 
 def _write_csv(records, path: Path) -> Path:
@@ -577,7 +582,8 @@ def _write_parquet(records, path: Path) -> Path:
                          hint="pip install 'bayescal[fleet]', or name the output .csv") from None
     types = {"id": pa.string(), "sensor": pa.string(), "model": pa.string(), "n": pa.int64(),
              "converged": pa.bool_(), "undetermined": pa.string(), "pass": pa.bool_(),
-             "reasons": pa.string(), "error": pa.string()}
-    schema = pa.schema([(c, types.get(c, pa.float64())) for c in COLUMNS])
-    tbl = pa.Table.from_pylist([{c: rec.get(c) for c in COLUMNS} for rec in records], schema=schema)
+             "reasons": pa.string(), "error": pa.string(), "outlier": pa.bool_(), "outlier_reason": pa.string()}
+    columns = _columns(records)
+    schema = pa.schema([(c, types.get(c, pa.float64())) for c in columns])
+    tbl = pa.Table.from_pylist([{c: rec.get(c) for c in columns} for rec in records], schema=schema)
     return write_atomic_with(path, lambda tmp: pq.write_table(tbl, tmp))
