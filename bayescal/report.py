@@ -76,8 +76,10 @@ def summary(cal) -> str:
     lines.append(f"  noise sigma: {cal.sigma:.4g}{unit}")
     obj = cal.objective
     if obj:
-        lines.append(f"  estimate: {obj['estimate']} of the {obj['residual']} residual"
-                     + (" under the weakly informative priors" if obj.get("prior") else ""))
+        pop = (obj.get("prior") or {}).get("population")
+        under = (f" under the population prior of {pop.get('boards')} boards ({pop.get('source') or 'this tray'}, "
+                 f"{pop.get('date')})" if pop else " under the weakly informative priors" if obj.get("prior") else "")
+        lines.append(f"  estimate: {obj['estimate']} of the {obj['residual']} residual{under}")
     lc = q.get("laplace_check")
     if lc and np.isfinite(lc.get("pareto_k", np.nan)):
         esc = lc.get("escalated")

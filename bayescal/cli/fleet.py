@@ -64,6 +64,12 @@ def register(sub) -> None:
                         f"{LOCAL_PROCESSES_FROM} files, else the CPU count)")
     p.add_argument("--batch-files", type=int, default=None, metavar="N",
                    help="files per batch (default: the files spread over 4 batches per worker, 16 to 256 each)")
+    p.add_argument("--pool", action="store_true",
+                   help="learn the lot's population (offsets, scales, misalignment) from the tray and refit each "
+                        "board with it as the prior; the table gains shrinkage, outlier and the boards' own values "
+                        "as unpooled_ columns (see docs/pool.md)")
+    p.add_argument("--population", default=None, metavar="FILE",
+                   help="with --pool: write the population (JSON), for 'bayescal fit NEW --prior-from FILE'")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_fit_many)
 
@@ -99,13 +105,19 @@ def run_fit_many(args) -> int:
         raise InputError(f"--workers must be at least 1, not {workers}")
     if args.batch_files is not None and args.batch_files < 1:
         raise InputError(f"--batch-files must be at least 1, not {args.batch_files}")
+    if args.population and not args.pool:
+        raise InputError("--population needs --pool", hint="add --pool")
+    if args.population:
+        from bayescal.files import check_output
+
+        check_output(args.population)
     options = {"sensor": args.sensor, "model": args.model, "field": args.field, "limits": limits,
                "columns": args.columns, "skip_bad_rows": args.skip_bad_rows}
 
-    if args.scheduler:
-        records = _run_dask(files, options, args)
+    if args.pool:
+        records, note = _run_pooled(files, options, args, workers)
     else:
-        records = _run_local(files, options, args, workers)
+        records, note = _run(files, options, args, workers), ""
 
     from bayescal.fleet.tray import csv_text, write_table
 
@@ -116,9 +128,47 @@ def run_fit_many(args) -> int:
     passed = sum(1 for r in records if r["pass"])
     errors = sum(1 for r in records if r["error"])
     print(f"bayescal fit-many: {len(records)} files: {passed} passed, {len(records) - passed - errors} failed the "
-          f"limits, {errors} could not be fitted" + (f"; table written to {args.out}" if args.out else ""),
+          f"limits, {errors} could not be fitted" + note + (f"; table written to {args.out}" if args.out else ""),
           file=sys.stderr)
     return 0
+
+
+def _run(files, options, args, workers, fn=None, extra=None, error_rows=None) -> list:
+    """``fn`` (default :func:`bayescal.fleet.tray.fit_batch`) on every batch of ``files``, here, in local
+    processes or on Dask; ``extra(batch)`` adds keyword arguments per batch; the results in file order."""
+    if fn is None:
+        from bayescal.fleet.tray import fit_batch as fn
+    extra = extra or (lambda batch: {})
+    error_rows = error_rows or _error_rows
+    if args.scheduler:
+        return _run_dask(files, options, args, fn, extra, error_rows)
+    return _run_local(files, options, args, workers, fn, extra, error_rows)
+
+
+def _run_pooled(files, options, args, workers):
+    """``fit-many --pool`` (:mod:`bayescal.fleet.pool`): each board alone and summarised, on the workers; the
+    population here; each board refitted under it, on the workers. ``(table rows, summary note)``."""
+    from bayescal.fleet import pool
+
+    def summary_error(batch, e):
+        return [{"id": r["id"], "record": r, "summary": None} for r in _error_rows(batch, e)]
+
+    summaries = _run(files, options, args, workers, pool.summarise_batch, error_rows=summary_error)
+    ids = [str(f) for f in files]
+    fits, populations, per_board = pool.plan(summaries, ids)
+    refits = _run(files, options, args, workers, pool.refit_batch,
+                  extra=lambda batch: {"populations": {str(f): per_board[str(f)] for f in batch if str(f) in per_board}},
+                  error_rows=_error_rows)
+    records = pool.pooled_table(summaries, refits, fits)
+    if args.population:
+        pool.write_population(populations, args.population)
+    outliers = [r["id"] for r in records if r["outlier"]]
+    pooled = sum(1 for r in refits if r)
+    note = (f"; {pooled} pooled ({', '.join(f'{p['boards']} {p['sensor']} boards' for p in populations)} in the "
+            f"population), {len(outliers)} outlier{'s' * (len(outliers) != 1)}"
+            + (f" ({', '.join(outliers[:5])}{', ...' if len(outliers) > 5 else ''})" if outliers else "")
+            + (f"; population written to {args.population}" if args.population else ""))
+    return records, note
 
 
 def expand_paths(paths, exclude=()) -> list[str]:
@@ -156,14 +206,14 @@ def expand_paths(paths, exclude=()) -> list[str]:
 
 def _is_results_table(path) -> bool:
     """A table fit-many wrote (its header is the table's columns), not a session."""
-    from bayescal.fleet.table_columns import COLUMNS
+    from bayescal.fleet.table_columns import COLUMNS, POOL_COLUMNS
 
     try:
         with open(path, "rb") as f:
-            first = f.readline(4096).decode("utf-8", "replace").strip()
+            first = f.readline(16384).decode("utf-8", "replace").strip()
     except OSError:
         return False
-    return first == ",".join(COLUMNS)
+    return first in (",".join(COLUMNS), ",".join(POOL_COLUMNS))
 
 
 def batches(files: list, workers: int, batch_files: int | None) -> list[list]:
@@ -184,9 +234,7 @@ def _progress(total: int, args):
     return tqdm(total=total, unit="file", desc="fit-many", file=sys.stderr, disable=True if args.no_progress else None)
 
 
-def _run_local(files, options, args, workers: int) -> list[dict]:
-    from bayescal.fleet.tray import fit_batch
-
+def _run_local(files, options, args, workers: int, fn, extra, error_rows) -> list:
     parts = batches(files, workers, args.batch_files)
     results = [None] * len(parts)
     with _progress(len(files), args) as bar:
@@ -195,7 +243,7 @@ def _run_local(files, options, args, workers: int) -> list[dict]:
 
             enable_compilation_cache()
             for k, batch in enumerate(parts):
-                results[k] = fit_batch(batch, **options, cache=False)
+                results[k] = fn(batch, **options, **extra(batch), cache=False)
                 bar.update(len(batch))
         else:
             import concurrent.futures as cf
@@ -205,20 +253,20 @@ def _run_local(files, options, args, workers: int) -> list[dict]:
             n_proc = min(workers, len(parts))
             threads = max(1, (os.cpu_count() or 1) // n_proc)  # the cores shared out: no oversubscription
             with cf.ProcessPoolExecutor(max_workers=n_proc, mp_context=multiprocessing.get_context("spawn")) as pool:
-                futures = {pool.submit(fit_batch, batch, **options, threads=threads): k for k, batch in enumerate(parts)}
+                futures = {pool.submit(fn, batch, **options, **extra(batch), threads=threads): k
+                           for k, batch in enumerate(parts)}
                 for fut in cf.as_completed(futures):
                     k = futures[fut]
                     try:
                         results[k] = fut.result()
                     except Exception as e:  # noqa: BLE001 - a lost worker is rows with its error
-                        results[k] = _error_rows(parts[k], e)
+                        results[k] = error_rows(parts[k], e)
                     bar.update(len(parts[k]))
     return [row for part in results for row in part]
 
 
-def _run_dask(files, options, args) -> list[dict]:
+def _run_dask(files, options, args, fn, extra, error_rows) -> list:
     from bayescal.errors import InputError
-    from bayescal.fleet.tray import fit_batch
 
     try:
         from distributed import Client, as_completed
@@ -234,8 +282,8 @@ def _run_dask(files, options, args) -> list[dict]:
         parts = batches(files, n_workers, args.batch_files)
         results = [None] * len(parts)
         # the workers read the files: absolute paths, so a worker in another folder finds them
-        futures = [client.submit(fit_batch, [os.path.abspath(f) for f in batch], **options, ids=batch, pure=False)
-                   for batch in parts]
+        futures = [client.submit(fn, [os.path.abspath(f) for f in batch], **options, **extra(batch), ids=batch,
+                                 pure=False) for batch in parts]
         index = {f.key: k for k, f in enumerate(futures)}
         with _progress(len(files), args) as bar:
             for fut in as_completed(futures):
@@ -243,7 +291,7 @@ def _run_dask(files, options, args) -> list[dict]:
                 try:
                     results[k] = fut.result()
                 except Exception as e:  # noqa: BLE001 - a lost worker is rows with its error
-                    results[k] = _error_rows(parts[k], e)
+                    results[k] = error_rows(parts[k], e)
                 bar.update(len(parts[k]))
     finally:
         client.close()

@@ -36,6 +36,9 @@ def add_arguments(p) -> None:
     g.add_argument("--prior", default=None, metavar="FILE",
                    help="TOML or JSON prior settings (nominal_scale, scale_sd, coupling_sd, offset_sd, gain_sd, nu); "
                         "they shape the point fit (the posterior mode) too")
+    g.add_argument("--prior-from", default=None, metavar="POP",
+                   help="the prior of a population file (fit-many --pool --population POP): a board of the same lot "
+                        "gets the lot's information instead of the weak defaults (see docs/pool.md)")
     g.add_argument("--chain", default=None, metavar="FILE", help="save the posterior draws as netCDF (ArviZ DataTree)")
     g.add_argument("--seed", type=int, default=0, help="random seed of the sampler (default 0)")
     g.add_argument("--quiet", action="store_true", help="no progress bar (none either when stdout is not a terminal)")
@@ -50,7 +53,7 @@ def options_from_args(args) -> dict:
                 raise InputError(f"--{flag} needs --samples N", hint="add --samples 2000, for example")
         if getattr(args, "robust", False):
             raise InputError("--robust needs --samples N", hint="add --samples 2000, for example")
-        if getattr(args, "prior", None) is None:
+        if getattr(args, "prior", None) is None and getattr(args, "prior_from", None) is None:
             return {}
     if args.chain:
         from bayescal.posterior.summary import netcdf_engine  # imports jax: here, not at the top (module docstring)
@@ -66,16 +69,43 @@ def options_from_args(args) -> dict:
             pair_priors(args.prior)  # both sensors' settings, or [accel] and [mag] tables
         else:
             prior_for("accel", args.prior)  # read and check the file now, before the fit
+    prior = args.prior
+    if getattr(args, "prior_from", None) is not None:
+        prior = _population_prior(args)
     if samples is None:  # the priors of the point fit (the MAP estimate) only
-        return {"prior": args.prior}
+        return {"prior": prior}
     from bayescal.posterior.sampler import check_int  # imports jax: here, not at the top
 
     return {
         "samples": check_int(samples, "samples", 20), "walkers": args.walkers, "robust": bool(args.robust),
         "ess": _ess(getattr(args, "ess", None)),
-        "prior": args.prior, "seed": args.seed, "chain": args.chain,
+        "prior": prior, "seed": args.seed, "chain": args.chain,
         "progress": (not args.quiet) and bool(getattr(sys.stdout, "isatty", lambda: False)()),
     }
+
+
+def _population_prior(args) -> dict:
+    """``--prior-from POP``: the population's prior (:func:`bayescal.fleet.pool.prior_of`), checked against
+    the sensor, gauge and field of this fit; without ``--model`` the fit takes the population's gauge."""
+    from bayescal.fleet import pool
+
+    if args.prior is not None:
+        raise InputError("give --prior or --prior-from, not both",
+                         hint="--prior-from POP holds the whole prior of a board of the lot")
+    sensor = getattr(args, "sensor", None)
+    if sensor not in (None, "accel", "mag"):
+        raise InputError(f"--prior-from is for one sensor (accel or mag), not --sensor {sensor}")
+    field = args.field if getattr(args, "field", None) is not None else (None if _located(args) else 1.0)
+    pop = pool.load_population(args.prior_from, sensor, getattr(args, "model", None), field)
+    if getattr(args, "model", None) is None:
+        args.model = pop["model"]
+    if sensor is None:
+        args.sensor = pop["sensor"]
+    return pool.prior_of(pop)
+
+
+def _located(args) -> bool:
+    return any(getattr(args, k, None) is not None for k in ("lat", "location"))
 
 
 def _ess(value) -> float | None:

@@ -22,7 +22,6 @@ from __future__ import annotations
 from functools import partial
 
 import lineax as lx
-import numpy as np
 import optimistix as optx
 
 from bayescal import model
@@ -84,14 +83,7 @@ _masked_distances.defjvp(_masked_distances_jvp, symbolic_zeros=True)
 
 def _prior_residuals(th_n, shift, diag, prior, gauge: str):
     """The prior's standardised coordinates ``u`` (``-½|u|²`` is its log density, less the log-Jacobian)."""
-    theta = shift + diag * th_n
-    u = _priors.coordinates(theta, gauge)
-    o, lk = u[:3] / prior["offset_sd"], u[3:6] - prior["log_k_mean"]
-    lk = prior["log_k_chol"] @ lk  # Lᵀ with LLᵀ the precision
-    parts = [o, lk]
-    if gauge != "diagonal":
-        parts.append(u[6:9] / prior["coupling_sd"])
-    return jnp.concatenate(parts)
+    return _priors.standardised(shift + diag * th_n, gauge, prior)
 
 
 @partial(jax.jit, static_argnames=("gauge", "max_steps"))
@@ -115,7 +107,5 @@ def solve_map(theta0, readings, mask, shift, diag, prior, sigma, gauge: str, max
 
 
 def prior_arrays(prior_params: dict) -> dict:
-    """:func:`bayescal.posterior.priors.params` with the Cholesky factor of the log-scale precision added."""
-    out = {k: to_device(v) for k, v in prior_params.items()}
-    out["log_k_chol"] = to_device(np.linalg.cholesky(np.asarray(prior_params["log_k_prec"])).T)
-    return out
+    """:func:`bayescal.posterior.priors.params` on the device."""
+    return {k: to_device(v) for k, v in prior_params.items()}

@@ -84,7 +84,7 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
     pr = _priors.resolve(_priors.prior_for(sensor, prior), r, field)
     prob = problem.Problem.build(r, field, gauge, pr, "gaussian")
     norm, a = prob.norm, prob.args
-    prior_arr = geometric.prior_arrays(_priors.params(pr))
+    prior_arr = geometric.prior_arrays(_priors.params(pr, gauge))
     sub = evenly_spaced(len(r), START_ROWS)
     if sub is None:
         candidates, tried = _solved_starts(prob, prior_arr)

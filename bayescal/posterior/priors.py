@@ -35,7 +35,12 @@ coupling            triangular: ``m_yx, m_zx, m_zy``; symmetric:                
   Student-t likelihood (``robust=True``) has ``nu`` = 4 degrees of freedom.
 
 Everything is overridable: ``prior={"scale_sd": 0.1}`` from Python, or a small
-TOML/JSON file with the same keys (``bayescal fit --prior FILE``). Priors stay
+TOML/JSON file with the same keys (``bayescal fit --prior FILE``).
+
+**A population prior** (``Prior.population``, from ``bayescal fit-many --pool --population pop.json``
+and ``bayescal fit --prior-from pop.json``; :mod:`bayescal.fleet.pool`) replaces the independent
+normals above by one multivariate normal over the same coordinates, learned from a lot of boards:
+its ``mean`` and ``cov`` (q×q, q = 9, or 6 in the diagonal gauge). The noise prior and ``nu`` stay. Priors stay
 out of the way when the data determine a parameter; under partial coverage
 they keep the posterior finite, and the report names the parameters whose
 posterior sd is close to their prior sd (see ``prior_sd``).
@@ -71,6 +76,7 @@ class Prior:
     nominal_scale: tuple | None = None
     log_k_mean: tuple | None = None  # (3,), filled by resolve()
     gain_source: str = ""
+    population: dict | None = None  # {"gauge", "mean" (q,), "cov" (q×q), "source", "boards"}: see the module docstring
 
     def log_k_cov(self) -> np.ndarray:
         cov = self.scale_sd ** 2 * np.eye(3)
@@ -78,10 +84,31 @@ class Prior:
             cov = cov + self.gain_sd ** 2 * np.ones((3, 3))
         return cov
 
+    def moments(self, gauge: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(mean, cov)`` of the prior coordinates (:func:`coordinates`) of ``gauge``: the population's
+        when there is one, else the independent defaults (``log_k_mean`` must be resolved)."""
+        q = 6 if gauge == "diagonal" else 9
+        if self.population is not None:
+            pop = self.population
+            if pop.get("gauge") != gauge:
+                raise InputError(f"the population prior is for the {pop.get('gauge')} gauge, not {gauge}",
+                                 path=pop.get("source"), hint=f"fit with --model {pop.get('gauge')}")
+            return np.asarray(pop["mean"], dtype=float).reshape(q), np.asarray(pop["cov"], dtype=float).reshape(q, q)
+        mean = np.zeros(q)
+        mean[3:6] = np.asarray(self.log_k_mean, dtype=float)
+        cov = np.zeros((q, q))
+        cov[:3, :3] = self.offset_sd ** 2 * np.eye(3)
+        cov[3:6, 3:6] = self.log_k_cov()
+        if q == 9:
+            cov[6:, 6:] = self.coupling_sd ** 2 * np.eye(3)
+        return mean, cov
+
     def to_json(self) -> dict:
-        d = {k: v for k, v in asdict(self).items() if k not in ("log_k_mean",)}
+        d = {k: v for k, v in asdict(self).items() if k not in ("log_k_mean", "population")}
         d["nominal_scale"] = None if self.nominal_scale is None else list(self.nominal_scale)
         d["scale_centre"] = None if self.log_k_mean is None else [float(np.exp(v)) for v in self.log_k_mean]
+        if self.population is not None:
+            d["population"] = {k: self.population.get(k) for k in ("source", "boards", "date", "sensor", "gauge")}
         return d
 
 
@@ -90,6 +117,10 @@ def prior_for(sensor: str, prior=None) -> Prior:
     if isinstance(prior, Prior):
         return prior
     base = dict(DEFAULTS["mag" if sensor == "mag" else "accel"])
+    if isinstance(prior, dict) and "population" in prior:  # a population (bayescal.fleet.pool), with settings
+        prior = dict(prior)
+        population = prior.pop("population")
+        return replace(prior_for(sensor, prior or None), population=population)
     where = None
     if isinstance(prior, (str, Path)):
         where = prior
@@ -107,8 +138,20 @@ def prior_for(sensor: str, prior=None) -> Prior:
     return Prior(nominal_scale=nominal, **base)
 
 
+def from_json(sensor: str, d: dict) -> Prior:
+    """The resolved prior :meth:`Prior.to_json` wrote (a calibration's ``objective.prior``); the defaults
+    for what it lacks."""
+    base = prior_for(sensor, {k: d[k] for k in KEYS if d.get(k) is not None})
+    centre = d.get("scale_centre")
+    return replace(base, log_k_mean=None if centre is None else tuple(float(np.log(c)) for c in centre),
+                   gain_source=d.get("gain_source", ""))
+
+
 def resolve(prior: Prior, readings, field: float) -> Prior:
     """Fix the centre of the log-scale prior for this session (see the module docstring)."""
+    if prior.population is not None:
+        mean = np.asarray(prior.population["mean"], dtype=float)
+        return replace(prior, log_k_mean=tuple(mean[3:6]), gain_source="population")
     if prior.nominal_scale is not None:
         k = np.broadcast_to(np.asarray(prior.nominal_scale, dtype=float), (3,))
         return replace(prior, log_k_mean=tuple(np.log(k)), gain_source="nominal_scale")
@@ -200,14 +243,13 @@ def valid(theta, gauge: str):
     return jnp.all(theta[3:6] > 0)
 
 
-def params(prior: Prior) -> dict:
-    """The prior as arrays, for :func:`log_density` (passed into jitted code as an argument)."""
-    return {
-        "log_k_mean": np.asarray(prior.log_k_mean, dtype=float),
-        "log_k_prec": np.linalg.inv(prior.log_k_cov()),
-        "offset_sd": np.asarray(prior.offset_sd, dtype=float),
-        "coupling_sd": np.asarray(prior.coupling_sd, dtype=float),
-    }
+def params(prior: Prior, gauge: str) -> dict:
+    """The prior as arrays, for :func:`log_density` (passed into jitted code as an argument): the mean of
+    the prior coordinates and ``chol`` = Lᵀ, where L Lᵀ is their precision (so ``|chol (u − mean)|²`` is
+    the Mahalanobis distance)."""
+    mean, cov = prior.moments(gauge)
+    prec = np.linalg.inv(0.5 * (cov + cov.T))
+    return {"mean": mean, "chol": np.linalg.cholesky(0.5 * (prec + prec.T)).T}
 
 
 def log_density(theta, gauge: str, p: dict):
@@ -217,17 +259,17 @@ def log_density(theta, gauge: str, p: dict):
     """
     import jax.numpy as jnp
 
-    n_coupling = {"triangular": 3, "symmetric": 3, "diagonal": 0}[gauge]
     ok = valid(theta, gauge)
     safe = jnp.where(ok, theta, _safe_point(gauge, theta))
-    u = coordinates(safe, gauge)
-    o, lk, c = u[:3], u[3:6], u[6:6 + n_coupling]
-    dk = lk - p["log_k_mean"]
-    lp = -0.5 * jnp.sum((o / p["offset_sd"]) ** 2) - 0.5 * dk @ p["log_k_prec"] @ dk
-    if n_coupling:
-        lp = lp - 0.5 * jnp.sum((c / p["coupling_sd"]) ** 2)
-    lp = lp + log_jacobian(safe, gauge)
+    z = standardised(safe, gauge, p)
+    lp = -0.5 * jnp.sum(z * z) + log_jacobian(safe, gauge)
     return jnp.where(ok & jnp.isfinite(lp), lp, -jnp.inf)
+
+
+def standardised(theta, gauge: str, p: dict):
+    """``Lᵀ (u − mean)``, u the prior coordinates of ``theta``: ``−½|·|²`` is the prior's log density less
+    its log-Jacobian (the least-squares form the point fit solves)."""
+    return p["chol"] @ (coordinates(theta, gauge) - p["mean"])
 
 
 def log_jacobian(theta, gauge: str):
@@ -255,13 +297,15 @@ def _safe_point(gauge, theta):
 def sample_prior(prior: Prior, gauge: str, size: int = 4000, seed: int = 0) -> np.ndarray:
     """Draws of ``theta`` (sensor units) from the prior, to compare prior and posterior sd."""
     rng = np.random.default_rng(seed)
-    log_k = rng.multivariate_normal(np.asarray(prior.log_k_mean), prior.log_k_cov(), size)
+    mean, cov = prior.moments(gauge)
+    u = rng.multivariate_normal(mean, cov, size)
+    log_k = u[:, 3:6]
     k = np.exp(log_k)
     g = np.exp(log_k.mean(axis=1))
-    b = rng.normal(0.0, prior.offset_sd, (size, 3)) * g[:, None]
+    b = u[:, :3] * g[:, None]
     if gauge == "diagonal":
         return np.column_stack([b, k])
-    c = rng.normal(0.0, prior.coupling_sd, (size, 3))
+    c = u[:, 6:9]
     if gauge == "triangular":
         return np.column_stack([b, k, c])
     d = 1.0 / k

@@ -66,7 +66,7 @@ class Problem:
             "n": to_device(float(n)),
             "shift": to_device(norm.shift(gauge)),
             "diag": to_device(norm.diag(gauge)),
-            "prior": {k: to_device(v) for k, v in _priors.params(prior).items()},
+            "prior": {k: to_device(v) for k, v in _priors.params(prior, gauge).items()},
             "w": to_device(float(w)),
             "nu": to_device(float(prior.nu)),
         }

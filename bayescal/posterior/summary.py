@@ -285,6 +285,10 @@ def convergence_warning(post) -> str:
 
 def describe_prior(p) -> str:
     """The priors of ``p`` (:meth:`bayescal.posterior.priors.Prior.to_json`) in a line of the report."""
+    if p.get("population"):
+        pop = p["population"]
+        return (f"prior: the population of {pop.get('boards')} boards in {pop.get('source') or 'a tray'} "
+                f"(multivariate normal over offset, log scale and coupling); flat in log sigma")
     if p.get("nominal_scale") is not None:
         scale = f"log scale ~ N(log nominal, {p['scale_sd']:g})"
     else:

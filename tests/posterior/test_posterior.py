@@ -61,7 +61,7 @@ def test_prior_centres_never_come_from_a_fit_or_the_data_mean():
     # the prior density at b = 0 is highest whatever the data mean
     import jax.numpy as jnp
 
-    par = {k: jnp.asarray(v) for k, v in priors.params(nominal).items()}
+    par = {k: jnp.asarray(v) for k, v in priors.params(nominal, "triangular").items()}
     base = np.array([0, 0, 0, 16384, 16384, 16384, 0, 0, 0.0])
     shifted = base + np.array([2000.0, 0, 0, 0, 0, 0, 0, 0, 0])
     assert float(priors.log_density(jnp.asarray(base), "triangular", par)) > float(
