@@ -55,6 +55,8 @@ def n_params(gauge: str) -> int:
 def matrix(theta, gauge: str, xp=None):
     """``A(theta)`` as a 3×3 array (``xp`` = numpy or jax.numpy; inferred)."""
     xp = xp or _xp(theta)
+    if xp is np and np.ndim(theta) == 1:  # one θ in numpy: the same entries, without the stacks (fleet: per sensor)
+        return _matrix_np(np.asarray(theta), gauge)
     if gauge == "symmetric":
         a = theta[3:9]
         return xp.stack(
@@ -77,6 +79,18 @@ def matrix(theta, gauge: str, xp=None):
             ]
         )
         return m * inv_k[None, :]
+    raise ValueError(f"unknown model {gauge!r}: choose one of {', '.join(GAUGES)}")
+
+
+def _matrix_np(t, gauge: str):
+    if gauge == "symmetric":
+        return np.array([[t[3], t[4], t[5]], [t[4], t[6], t[7]], [t[5], t[7], t[8]]])
+    inv_k = 1.0 / t[3:6]
+    if gauge == "diagonal":
+        return np.diag(inv_k)
+    if gauge == "triangular":
+        one, zero = np.ones_like(t[0]), np.zeros_like(t[0])
+        return np.array([[one, zero, zero], [t[6], one, zero], [t[7], t[8], one]]) * inv_k[None, :]
     raise ValueError(f"unknown model {gauge!r}: choose one of {', '.join(GAUGES)}")
 
 

@@ -33,9 +33,12 @@ def paper_ols(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """
     r = np.asarray(readings, dtype=float)
     b = r.mean(axis=0)
-    x = r - b
-    design = x * x
-    g, *_ = np.linalg.lstsq(design, np.ones(len(r)), rcond=None)
+    return _paper(r - b, b, field)
+
+
+def _paper(x, b, field):
+    """:func:`paper_ols` of the readings ``x + b`` centred by their mean ``b``."""
+    g, *_ = np.linalg.lstsq(x * x, np.ones(len(x)), rcond=None)
     if not np.all(g > 0):
         raise ValueError("the paper's OLS found a non-positive 1/a²: the cloud is not an axis-aligned ellipsoid around its mean")
     return b, field * np.diag(np.sqrt(g))
@@ -51,10 +54,19 @@ def algebraic_fit(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]
     """
     r = np.asarray(readings, dtype=float)
     mu = r.mean(axis=0)
-    s = float(np.sqrt(np.mean(np.sum((r - mu) ** 2, axis=1)))) or 1.0
-    x, y, z = ((r - mu) / s).T
-    design = np.column_stack([x * x, y * y, z * z, 2 * y * z, 2 * x * z, 2 * x * y, 2 * x, 2 * y, 2 * z])
-    p, *_ = np.linalg.lstsq(design, np.ones(len(r)), rcond=None)
+    x = r - mu
+    s = float(np.sqrt(np.mean(np.sum(x * x, axis=1)))) or 1.0
+    return _algebraic(x / s, mu, s, field)
+
+
+def _algebraic(scaled, mu, s, field):
+    """:func:`algebraic_fit` of the readings ``mu + s · scaled`` (centred by their mean, scaled by their spread)."""
+    x, y, z = scaled.T
+    design = np.empty((len(scaled), 9))
+    design[:, 0], design[:, 1], design[:, 2] = x * x, y * y, z * z
+    design[:, 3], design[:, 4], design[:, 5] = 2 * y * z, 2 * x * z, 2 * x * y
+    design[:, 6:] = 2 * scaled
+    p, *_ = np.linalg.lstsq(design, np.ones(len(scaled)), rcond=None)
     q = np.array([[p[0], p[5], p[4]], [p[5], p[1], p[3]], [p[4], p[3], p[2]]])
     v = p[6:9]
     try:
@@ -77,18 +89,25 @@ def sphere_residual_percent(readings, sphere=None) -> float:
     return float(100.0 * np.std(d - radius) / radius) if radius > 0 else float("nan")
 
 
-def closed_form_starts(r, field, gauge, sphere=None):
+def closed_form_starts(r, field, gauge, sphere=None, norm=None):
     """``(name, theta)`` starting points in the order tried: the paper's OLS, the algebraic fit, a sphere
     (each in the parameters of ``gauge``); a start that cannot be computed is left out. ``sphere``: the
-    ``(centre, radius)`` of :func:`bayescal.readings.sphere_coverage.sphere_fit` when already fitted."""
+    ``(centre, radius)`` of :func:`bayescal.readings.sphere_coverage.sphere_fit` when already fitted;
+    ``norm``: the readings' :class:`bayescal.fitting.nlls.Normaliser` (mean and spread) when already
+    computed. The fits share one centring: each start is what :func:`paper_ols` and
+    :func:`algebraic_fit` return, to the bit."""
 
+    r = np.asarray(r, dtype=float)
+    mu = r.mean(axis=0) if norm is None else norm.mu
+    x = r - mu
     try:
-        b, a = paper_ols(r, field)
+        b, a = _paper(x, mu, field)
         yield "paper", theta_from(b, a, gauge)
     except (ValueError, np.linalg.LinAlgError):
         pass
     try:
-        b, a = algebraic_fit(r, field)
+        s = (float(np.sqrt(np.mean(np.sum(x * x, axis=1)))) or 1.0) if norm is None else norm.s
+        b, a = _algebraic(x / s, mu, s, field)
         yield "algebraic", theta_from(b, a, gauge)
     except (ValueError, np.linalg.LinAlgError):
         pass

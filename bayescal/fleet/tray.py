@@ -285,7 +285,7 @@ def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_mo
         sphere = sphere_fit(r)
     except (ValueError, np.linalg.LinAlgError):
         sphere = None
-    starts = list(ols.closed_form_starts(r, field, gauge, sphere=sphere))
+    starts = list(ols.closed_form_starts(r, field, gauge, sphere=sphere, norm=norm))
     return _Prepared(row, r, sensor, gauge, field, cleaning, norm, padded, mask, starts, sphere)
 
 

@@ -122,8 +122,13 @@ def saturated(readings, rails=INT16_RAILS) -> np.ndarray:
     (:func:`bayescal.pair.joint.fit_pair` averages static poses before the fit sees them)."""
     r = np.asarray(readings, dtype=float)
     at_rail = np.zeros(len(r), dtype=bool)
+    if not r.size:
+        return at_rail
+    lo, hi = float(r.min()), float(r.max())  # a rail outside the readings' range cannot be hit: no pass for it
+    every = not (np.isfinite(lo) and np.isfinite(hi))  # NaN rows: the range says nothing, test every rail
     for v in rails or ():
-        at_rail |= np.any(r == v, axis=1)
+        if every or lo <= v <= hi:
+            at_rail |= np.any(r == v, axis=1)
     return at_rail
 
 

@@ -441,9 +441,8 @@ def _bins_of_equal_length(x, block: int) -> np.ndarray:
     m = np.broadcast_to(np.asarray(bounds, dtype=float), (n_s, k_n))
     centres, trusted = trusted_centres(sums.reshape(-1, 5, 5), m.reshape(-1))
     centres, trusted = centres.reshape(n_s, k_n, 3), trusted.reshape(n_s, k_n)
-    # each row's segment (k_n: the one still open), and each segment's centres: the last trusted prefix
-    # closed before it and the first trusted one at or after its end (see the module docstring)
-    seg = np.searchsorted(np.asarray(bounds, dtype=int), np.arange(n), side="right")
+    # each segment's centres (segment k_n: the one still open): the last trusted prefix closed before it
+    # and the first trusted one at or after its end (see the module docstring); k_n (or -1) for none
     ks = np.arange(k_n + 1)
     col = np.arange(k_n)
     before = np.where(trusted[:, None, :] & (col[None, None, :] < ks[None, :, None]), col, -1).max(axis=2)
@@ -452,16 +451,20 @@ def _bins_of_equal_length(x, block: int) -> np.ndarray:
     if np.any(~trusted & (np.asarray(bounds)[None, :] - last > PENDING_LIMIT)):
         # more rows than PENDING_LIMIT waiting for a centre: the live class thins them, so it decides
         return np.stack([SessionCoverage(block).add(s).hit for s in x])
-    padded = np.concatenate([centres, np.full((n_s, 1, 3), np.nan)], axis=1)  # index k_n (or -1): none
-    rows = np.arange(n_s)[:, None]
+    padded = np.concatenate([centres, np.full((n_s, 1, 3), np.nan)], axis=1)  # index k_n (and -1): NaN, none
+    rows = np.arange(n_s)
+    vecs = []
+    for k, (lo, hi) in enumerate(zip(starts + [bounds[-1]], bounds + [n])):
+        if hi > lo:
+            for j in (before[:, k], after[:, k]):
+                if np.any((j >= 0) & (j < k_n)):
+                    vecs.append(y[:, lo:hi] - padded[rows, j][:, None, :])  # NaN rows: no centre
     hit = np.zeros((n_s, N_BINS), dtype=bool)
-    for j in (before, after):
-        j = np.where(j < 0, k_n, j)[:, seg]  # (S, n)
-        has = j < k_n
-        v = y[has] - padded[rows, j][has]
-        sid = np.broadcast_to(rows, has.shape)[has]
-        keep = np.einsum("ij,ij->i", v, v) > 0
-        hit[sid[keep], bin_index(v[keep])] = True
+    if vecs:
+        v = np.concatenate(vecs, axis=1)  # (S, rows × centres, 3)
+        keep = np.einsum("sij,sij->si", v, v) > 0  # False for NaN (no centre) and for a row on its centre
+        sid = np.broadcast_to(rows[:, None], keep.shape)[keep]
+        hit[sid, bin_index(v[keep])] = True
     return hit
 
 
