@@ -34,7 +34,7 @@ def header(cal, source: str, date: str, name: str | None = None) -> str:
         parts = [_sensor_block(cal.accel, f"{prefix}accel", cal.accel.matrix, source),
                  _sensor_block(cal.mag, f"{prefix}mag", cal.mag_matrix_in_accel_frame, source,
                                note="matrix R · A_m: the result is in the accelerometer frame"),
-                 _heading_block(prefix, cal.declination_deg)]
+                 _heading_block(prefix, cal.declination_deg, _slopes(cal.accel), _slopes(cal.mag))]
         title = "accelerometer + magnetometer pair"
     elif getattr(cal, "kind", "sensor") == "imu":
         prefix = f"{check_name(name)}_" if name else ""
@@ -44,7 +44,7 @@ def header(cal, source: str, date: str, name: str | None = None) -> str:
         if cal.pair is not None:  # --sensor all: the magnetometer in the accelerometer frame, and the heading
             parts += [_sensor_block(cal.pair.mag, f"{prefix}mag", cal.pair.mag_matrix_in_accel_frame, source,
                                     note="matrix R · A_m: the result is in the accelerometer frame"),
-                      _heading_block(prefix, cal.pair.declination_deg)]
+                      _heading_block(prefix, cal.pair.declination_deg, _slopes(cal.accel), _slopes(cal.pair.mag))]
             title = "accelerometer + gyroscope + magnetometer"
     else:
         name = check_name(name or cal.sensor or "sensor")
@@ -77,13 +77,24 @@ def _sensor_block(cal, name: str, matrix, source: str, note: str = "") -> str:
             f"{mis[i, j]:.6g} +- {se[i, j]:.2g}" for i, j in ((1, 0), (2, 0), (2, 1))))
     if note:
         lines.append(f" * {note}")
-    t = cal.temperature if cal.temperature and cal.temperature.get("applied") else None
-    if t is not None:
-        lines.append(f" * offsets drift with temperature: OFFSET + SLOPE (temp_c - {t['reference_c']:.4g} C)"
-                     + (" + CURVE (temp_c - T0)^2" if t.get("offset_curvature") is not None else "")
-                     + f", fitted over {t['range_c'][0]:.1f} to {t['range_c'][1]:.1f} C")
+    t = _slopes(cal)
+    lines += _slope_comment(t)
     lines.append(" * out = MATRIX (raw - OFFSET), in the units of the field */")
     return "\n".join(lines + _apply_function(name, cal.offset, matrix, t))
+
+
+def _slopes(cal) -> dict | None:
+    """The calibration's ``temperature`` section when its slopes are applied (the apply function then takes ``temp_c``)."""
+    t = getattr(cal, "temperature", None)
+    return t if t and t.get("applied") else None
+
+
+def _slope_comment(t) -> list[str]:
+    if t is None:
+        return []
+    return [f" * offsets drift with temperature: OFFSET + SLOPE (temp_c - {t['reference_c']:.4g} C)"
+            + (" + CURVE (temp_c - T0)^2" if t.get("offset_curvature") is not None else "")
+            + f", fitted over {t['range_c'][0]:.1f} to {t['range_c'][1]:.1f} C"]
 
 
 def _apply_function(name: str, offset, matrix, t: dict | None = None) -> list[str]:
@@ -123,23 +134,28 @@ def _gyro_block(g, name: str) -> str:
              f"{miss.get('raw', float('nan')):.3g} deg raw, {miss.get('calibrated', float('nan')):.3g} deg calibrated"]
     lines += [f" * {k}: {_vec(getattr(g, k))} +- {_vec(unc[k])} (1 sd)" for k in ("offset", "scale") if k in unc]
     lines += [f" * WARNING: {_comment(u)}" for u in g.undetermined]
+    t = _slopes(g)
+    lines += _slope_comment(t)
     lines.append(f" * out = MATRIX (raw - OFFSET), in {g.unit} */")
-    return "\n".join(lines + _apply_function(name, g.offset, g.matrix))
+    return "\n".join(lines + _apply_function(name, g.offset, g.matrix, t))
 
 
-def _heading_block(prefix: str, declination) -> str:
+def _heading_block(prefix: str, declination, accel_slopes=None, mag_slopes=None) -> str:
     dec = 0.0 if declination is None else float(declination)
+    temp = bool(accel_slopes or mag_slopes)  # a sensor with applied offset slopes: the heading takes temp_c too
     north = (f"true north (declination {dec:.4g} deg east, from the fit's location)" if declination is not None
              else "magnetic north (the fit had no location: no declination)")
     return "\n".join([
         f"/* Tilt-compensated heading of the accelerometer x axis, degrees in [0, 360), clockwise from {north};",
-        " * NAN when the x axis points straight up or down. As bayescal heading computes it. */",
+        " * NAN when the x axis points straight up or down. As bayescal heading computes it"
+        + (" (temp_c: the board's temperature, C)." if temp else ".") + " */",
         f"static const float BAYESCAL_{prefix.upper()}DECLINATION_DEG = {_f(dec)};", "",
-        f"static inline float bayescal_{prefix}heading_deg(const float acc[3], const float mag[3])",
+        f"static inline float bayescal_{prefix}heading_deg(const float acc[3], const float mag[3]"
+        + (", float temp_c)" if temp else ")"),
         "{",
         "    float a[3], m[3], d[3], e[3], north_x, norm, h;",
-        f"    bayescal_{prefix}accel_apply(acc, a);",
-        f"    bayescal_{prefix}mag_apply(mag, m);",
+        f"    bayescal_{prefix}accel_apply(acc{', temp_c' if accel_slopes else ''}, a);",
+        f"    bayescal_{prefix}mag_apply(mag{', temp_c' if mag_slopes else ''}, m);",
         "    norm = sqrtf(a[0] * a[0] + a[1] * a[1] + a[2] * a[2]);",
         "    d[0] = -a[0] / norm; d[1] = -a[1] / norm; d[2] = -a[2] / norm; /* down */",
         "    e[0] = d[1] * m[2] - d[2] * m[1]; e[1] = d[2] * m[0] - d[0] * m[2]; e[2] = d[0] * m[1] - d[1] * m[0];",
