@@ -154,3 +154,16 @@ def test_the_c_header_applies_the_gyro_slopes(tmp_path):
     got = np.array([[float(v) for v in line.split()] for line in run.stdout.splitlines()])
     a, g = cal.apply(rows[:, 1:4], rows[:, 4:7], temperature=rows[:, 0])
     assert np.max(np.abs(got[:, :3] - a)) < 1e-5 and np.max(np.abs(got[:, 3:] - g)) < 1e-4  # float against double
+
+
+@pytest.mark.parametrize("argv, part", [
+    (["--sensor", "imu", "--gyro-temp-slope", "0.1"], "--gyro-temp-slope needs --warm-up"),
+    (["--sensor", "mag", "--warm-up", "20:45", "--gyro-temp-slope", "0.1"], "--gyro-temp-slope needs --sensor imu"),
+    (["--sensor", "imu", "--warm-up", "20-45"], "--warm-up FROM:TO in °C, not '20-45'"),
+])
+def test_bad_warm_up_options_are_one_line_errors(tmp_path, capsys, argv, part):
+    code = main(["simulate", *argv, "--out", str(tmp_path / "x.csv")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and err.startswith("bayescal simulate: error: ")
+    assert part in err and "; " in err.split(": error: ", 1)[1], err  # what, and what to do
+    assert not (tmp_path / "x.csv").exists()
