@@ -6,10 +6,18 @@
    (centre the mean, every scale the RMS radius, no misalignment): the ten lines a user would write.
 3. ``bayescal.fit_many`` of sessions × rows, against a Python loop of that same scipy solve.
 4. ``bayescal fit F`` on a 10 000-row accelerometer file, against the same import floor.
+
+The four alone (the ``speed`` section of :mod:`benchmarks.run` runs them too, with the point-fit tables)::
+
+    .venv/bin/python -m benchmarks.speed_goals               # print the ratios, the profiles and the load
+    .venv/bin/python -m benchmarks.speed_goals --write       # and put them into benchmarks/RESULTS.md (§4)
+    .venv/bin/python -m benchmarks.speed_goals --json F      # and keep the figures
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import statistics
 import sys
@@ -42,6 +50,16 @@ FIT_PARTS = (
     ("prior share", "posterior/summary.py", "prior_share"),
     ("quality report (coverage, residuals)", "fitting/quality.py", "report"),
     ("verdict, heading bound, MotionCal figures", "fitting/sensor.py", "add_verdict"),
+)
+FLEET_PARTS = (
+    ("preparation (read, clean, normalise, closed-form starts)", "fleet/tray.py", "_prepare"),
+    ("closed-form starts", "fitting/ols.py", "closed_form_starts"),
+    ("cleaning", "readings/clean.py", "clean"),
+    ("multi-start LM (batch_lm, re-batched rounds, stragglers by optimistix)", "fleet/tray.py", "_solve_starts"),
+    ("the rest: choice, polish, Laplace, delta method, quality, Calibration objects", "fleet/tray.py", "_finish"),
+    ("quality reports, batched", "fitting/quality.py", "reports"),
+    ("session coverage, batched", "readings/sphere_coverage.py", "session_bins_many"),
+    ("Calibration objects", "fitting/sensor.py", "calibration_from"),
 )
 SAMPLE_PARTS = (
     ("point fit", "fitting/sensor.py", "_fit_geometric"),
@@ -118,7 +136,9 @@ def run(config: Config) -> dict:
     t = time.perf_counter()
     for x in batch:
         scipy_one_start(x)
-    out["fleet"] = {"sessions": sessions, "rows": m, "bayescal_s": t_many, "scipy_loop_s": time.perf_counter() - t}
+    out["fleet"] = {"sessions": sessions, "rows": m, "bayescal_s": t_many, "scipy_loop_s": time.perf_counter() - t,
+                    "profile": profile(lambda: bayescal.fit_many(batch, sensor="accel"), FLEET_PARTS)}
+    out["load"] = [round(x, 2) for x in os.getloadavg()]
     return out
 
 
@@ -157,4 +177,46 @@ def markdown(g: dict) -> str:
         f"- `bayescal.fit` on {f['rows']} rows: " + (prof(f["profile"]) if "profile" in f else "not measured"),
         f"- `bayescal.fit(..., samples={s['samples']})` on the {s['rows']}-row magnetometer session, in process "
         "(no imports, no start-up): " + (prof(s["profile"]) if "profile" in s else "not measured"),
-    ])
+        f"- `bayescal.fit_many` of {fl['sessions']} sessions × {fl['rows']} rows: "
+        + (prof(fl["profile"]) if "profile" in fl else "not measured"),
+    ] + (["", f"Load average at the end of the run: {' / '.join(str(x) for x in g['load'])} (1 / 5 / 15 min; "
+          "2 cores)."] if "load" in g else []))
+
+
+GOALS_BEGIN = "Issue 16's four ratios"
+GOALS_END = "Point fits (warm;"
+
+
+def write(g: dict, results=None) -> Path:
+    """Replace the four ratios and their profile in RESULTS.md's §4 (the text from :data:`GOALS_BEGIN` up to the
+    point-fit table) with ``g``'s."""
+    from .common import HERE
+
+    path = Path(results or HERE / "RESULTS.md")
+    text = path.read_text()
+    lo, hi = text.index(GOALS_BEGIN), text.index(GOALS_END)
+    path.write_text(text[:lo] + markdown(g) + "\n\n" + text[hi:])
+    return path
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m benchmarks.speed_goals", description="Issue 16's four speed ratios, "
+                                "each against its floor in one run, with the profiles behind them.")
+    p.add_argument("--repeats", type=int, default=None, help="command runs per ratio (default: the full config's)")
+    p.add_argument("--write", action="store_true", help="put the figures into benchmarks/RESULTS.md (§4)")
+    p.add_argument("--json", default=None, metavar="PATH", help="also write the figures as JSON")
+    args = p.parse_args(argv)
+    config = Config.full(peers=False)
+    if args.repeats:
+        config.cli_repeats = config.speed_repeats = args.repeats
+    g = run(config)
+    print(markdown(g))
+    if args.json:
+        Path(args.json).write_text(json.dumps(g, indent=1))
+    if args.write:
+        print(write(g))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
