@@ -14,8 +14,9 @@ the rest of the lot says. The design has three stages, so that the two expensive
    weighs nothing in stage 2.
 2. **The population** (:func:`learn`, here: q = 9 numbers per board): a normal ``u ~ N(μ, Σ)``
    whose ``μ`` and ``Σ`` maximise the marginal likelihood of the boards' summaries (empirical Bayes,
-   by EM; each E step is the closed-form normal–normal shrinkage of every board; the covariance is
-   shrunk towards its diagonal for the directions a tray of a few dozen boards cannot see). Robust to
+   by EM; each E step is the closed-form normal–normal shrinkage of every board; the correlations are
+   shrunk towards 0 by the Schäfer–Strimmer intensity, for the directions a tray of a few dozen boards
+   cannot see). Robust to
    defective boards: it starts from the coordinate-wise median and MAD; then a board is excluded when
    one of its coordinates is implausible under the population (posterior predictive: its own estimate
    against ``N(μ_j, Σ_jj + C_jj)``, a two-sided Student-t tail on the boards' degrees of freedom, times
@@ -24,8 +25,8 @@ the rest of the lot says. The design has three stages, so that the two expensive
    population is included again. The uncertainty of ``μ`` and ``Σ`` is a bootstrap over the boards
    (:data:`BOOTSTRAP` replicates).
 3. **Each board under the population** (:func:`refit`, on the workers): ``bayescal.fit`` again, with
-   the prior ``N(μ, Σ + cov μ̂)`` (the predictive for a board of the lot, so the uncertainty of ``μ``
-   is carried) in place of the default one: the exact posterior mode and its Laplace covariance under
+   the predictive of a board of the lot as its prior (:func:`prior_of`: the uncertainty of ``μ`` and of
+   ``Σ`` carried) in place of the default one: the exact posterior mode and its Laplace covariance under
    the population, not a linearised shrinkage. An outlier keeps its own fit (the population does not
    describe it) and is marked, with the reason: ``"x-offset 12.3 population sd from the lot mean"``.
    A board's ``shrinkage`` is the population's share of its posterior precision, averaged over its
@@ -207,21 +208,23 @@ def groups(summaries: list[dict]) -> dict:
 
 
 def _em(info, eta, mu, sigma, steps: int = EM_STEPS):
-    """Empirical Bayes by EM: ``(μ, Σ)``. The M step's covariance is shrunk towards its diagonal, as the
-    mode under an inverse-Wishart prior of ``q + 1`` degrees of freedom centred on that diagonal would
-    be: the correlations are multiplied by ``n / (n + q + 1)`` (a 9-dimensional covariance from a tray
-    of a few dozen boards has directions it cannot see), the variances are kept."""
+    """Empirical Bayes by EM: ``(μ, Σ)``. The M step's correlations are shrunk towards 0 by the
+    Schäfer–Strimmer intensity (:func:`_shrinkage_intensity`) of the boards' posterior means: a
+    9-dimensional covariance from a few dozen boards has directions it cannot see (its sample
+    correlations are about ``1/√n`` even when the truth has none), and a prior that believed them
+    would be too narrow there. The variances are kept."""
     n, q = eta.shape
-    keep = n / (n + q + 1.0)
     for _ in range(steps):
         s_inv = np.linalg.inv(sigma)
         v = np.linalg.inv(info + s_inv[None])
         m = np.einsum("nij,nj->ni", v, eta + (s_inv @ mu)[None])
         mu_new = m.mean(axis=0)
         d = m - mu_new
-        sigma_new = (d.T @ d + v.sum(axis=0)) / n
-        sigma_new = keep * sigma_new + (1 - keep) * np.diag(np.diag(sigma_new))
-        sigma_new = 0.5 * (sigma_new + sigma_new.T) + VAR_FLOOR * np.eye(q)
+        full = (d.T @ d + v.sum(axis=0)) / n
+        sd = np.sqrt(np.diag(full))
+        corr = full / np.outer(sd, sd)
+        lam = _shrinkage_intensity(d)
+        sigma_new = np.outer(sd, sd) * ((1 - lam) * corr + lam * np.eye(q)) + VAR_FLOOR * np.eye(q)
         done = (np.max(np.abs(mu_new - mu) / np.sqrt(np.diag(sigma_new))) < EM_TOL
                 and np.max(np.abs(sigma_new - sigma) / np.sqrt(np.outer(np.diag(sigma_new), np.diag(sigma_new))))
                 < EM_TOL)
@@ -229,6 +232,21 @@ def _em(info, eta, mu, sigma, steps: int = EM_STEPS):
         if done:
             break
     return mu, sigma
+
+
+def _shrinkage_intensity(d) -> float:
+    """Schäfer and Strimmer's (2005) shrinkage intensity of the correlations of the rows of ``d`` towards
+    0: the estimated variance of the sample correlations over their sum of squares, in [0, 1]."""
+    n = len(d)
+    if n < 3:
+        return 1.0
+    x = (d - d.mean(axis=0)) / np.maximum(d.std(axis=0, ddof=1), 1e-300)
+    w = x[:, :, None] * x[:, None, :]
+    r = w.sum(axis=0) / (n - 1)
+    var = n / (n - 1) ** 3 * np.sum((w - w.mean(axis=0)) ** 2, axis=0)
+    off = ~np.eye(d.shape[1], dtype=bool)
+    den = float(np.sum(r[off] ** 2))
+    return 1.0 if den <= 0 else float(np.clip(np.sum(var[off]) / den, 0.0, 1.0))
 
 
 def predictive_z(own, own_cov, mu, sigma) -> np.ndarray:
@@ -340,9 +358,11 @@ def _derived_moments(mu, sigma, gauge, draws: int = 20000) -> dict:
 
 def prior_of(population: dict) -> dict:
     """The prior settings (for ``bayescal.fit(prior=...)``) of a population file's content: the predictive
-    ``N(μ, Σ + cov μ̂)`` of a new board of the lot."""
+    of a new board of the lot, ``N(μ, (Σ + cov μ̂) ν / (ν − 2))`` with ``ν`` = boards − 1: the uncertainty of
+    the lot mean carried, and the variance of the Student-t predictive that an estimated ``Σ`` gives."""
     c = population["coordinates"]
-    cov = np.asarray(c["cov"], dtype=float) + np.asarray(c["mean_cov"], dtype=float)
+    nu = max(float(population["boards"]) - 1.0, 3.0)
+    cov = (np.asarray(c["cov"], dtype=float) + np.asarray(c["mean_cov"], dtype=float)) * nu / (nu - 2.0)
     return {"population": {"gauge": population["model"], "mean": np.asarray(c["mean"], dtype=float), "cov": cov,
                            "source": population.get("source"), "boards": population["boards"],
                            "date": population["date"], "sensor": population["sensor"]}}

@@ -90,10 +90,12 @@ class Prior:
         q = 6 if gauge == "diagonal" else 9
         if self.population is not None:
             pop = self.population
-            if pop.get("gauge") != gauge:
+            mean, cov = np.asarray(pop["mean"], dtype=float), np.asarray(pop["cov"], dtype=float)
+            if pop.get("gauge") != gauge and gauge != "diagonal":
                 raise InputError(f"the population prior is for the {pop.get('gauge')} gauge, not {gauge}",
                                  path=pop.get("source"), hint=f"fit with --model {pop.get('gauge')}")
-            return np.asarray(pop["mean"], dtype=float).reshape(q), np.asarray(pop["cov"], dtype=float).reshape(q, q)
+            # the diagonal gauge (the significance check's comparison model): the offsets' and scales' marginal
+            return mean[:q], cov[:q, :q]
         mean = np.zeros(q)
         mean[3:6] = np.asarray(self.log_k_mean, dtype=float)
         cov = np.zeros((q, q))
