@@ -100,6 +100,12 @@ def test_prior_from_helps_new_cap_boards_of_the_same_lot(lot, tmp_path):
         pooled.append(cal.offset - b.truth["offset"])
         assert cal.objective["prior"]["population"]["boards"] == 40
     assert np.sqrt(np.mean(np.square(pooled))) < 0.7 * np.sqrt(np.mean(np.square(alone)))
+    # the posterior samples the same prior (and its diagonal comparison model takes the population's marginal)
+    sampled = fit(new[0].readings, prior=prior_of(pop), samples=400)
+    assert sampled.posterior["prior"]["population"]["boards"] == 40
+    assert "the population of 40 boards" in sampled.summary()
+    assert np.all(np.abs(np.asarray(sampled.posterior["offset"]["mean"]) - new[0].truth["offset"])
+                  < 4 * np.asarray(sampled.posterior["offset"]["sd"]))
 
 
 def _write_tray(folder, boards):
@@ -218,6 +224,11 @@ def test_prior_from_says_what_does_not_match(small_tray, tmp_path, capsys, args,
     capsys.readouterr()
     assert main(["fit", str(board), "--prior-from", str(pop), "--out", str(out), *args]) == 2
     assert message in capsys.readouterr().err and not out.exists()
+
+
+def test_population_needs_pool(small_tray, tmp_path, capsys):
+    assert main(["fit-many", str(small_tray / "tray"), "--population", str(tmp_path / "p.json")]) == 2
+    assert "--population needs --pool" in capsys.readouterr().err and not (tmp_path / "p.json").exists()
 
 
 def test_not_a_population_file(tmp_path, capsys):
