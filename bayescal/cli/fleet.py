@@ -156,9 +156,11 @@ def _run_pooled(files, options, args, workers):
     summaries = _run(files, options, args, workers, pool.summarise_batch, error_rows=summary_error)
     ids = [str(f) for f in files]
     fits, populations, per_board = pool.plan(summaries, ids)
-    refits = _run(files, options, args, workers, pool.refit_batch,
-                  extra=lambda batch: {"populations": {str(f): per_board[str(f)] for f in batch if str(f) in per_board}},
-                  error_rows=_error_rows)
+
+    def of_batch(batch):  # each batch gets the populations of its own boards
+        return {"populations": {str(f): per_board[str(f)] for f in batch if str(f) in per_board}}
+
+    refits = _run(files, options, args, workers, pool.refit_batch, extra=of_batch, error_rows=_error_rows)
     records = pool.pooled_table(summaries, refits, fits)
     if args.population:
         pool.write_population(populations, args.population)

@@ -47,11 +47,18 @@ from pathlib import Path
 import numpy as np
 
 from bayescal import model as _model
-from bayescal.errors import InputError
+from bayescal.errors import BayescalError, InputError
 from bayescal.files import write_atomic
+from bayescal.fitting.sensor import fit
 from bayescal.fleet.limits import as_limits
 from bayescal.fleet.table_columns import COLUMNS, POOL_COLUMNS, VALUE_COLUMNS
+from bayescal.fleet.tray import FleetRow
 from bayescal.posterior import priors as _priors
+from bayescal.posterior.summary import prior_derived
+from bayescal.readings.formats import Readings, read_readings
+from bayescal.readings.infer import infer_sensor
+from bayescal.runtime import enable_compilation_cache, jax, jnp
+from bayescal.vocabulary import PAIR
 
 MIN_BOARDS = 8
 OUTLIER_P = 1e-3  # posterior-predictive tail probability below which a board is an outlier
@@ -67,10 +74,6 @@ VERSION = 1
 
 def _read(item, sensor, columns, skip_bad_rows):
     """``(readings, sensor, fit keyword arguments, skipped rows)`` of a path, Readings or array."""
-    from bayescal.readings.formats import Readings, read_readings
-    from bayescal.readings.infer import infer_sensor
-    from bayescal.vocabulary import PAIR
-
     if isinstance(item, (str, os.PathLike)):
         item = read_readings(item, columns=columns, skip_bad_rows=skip_bad_rows)
     if not isinstance(item, Readings):
@@ -87,8 +90,6 @@ def _read(item, sensor, columns, skip_bad_rows):
 
 
 def _fit(item, sensor, model, field, columns, skip_bad_rows, prior=None):
-    from bayescal.fitting.sensor import fit
-
     r, sensor, kwargs, skipped = _read(item, sensor, columns, skip_bad_rows)
     cal = fit(r, sensor=sensor, model=model, field=field, prior=prior, **kwargs)
     if skipped:
@@ -100,8 +101,6 @@ def summarise(item, sensor=None, model=None, field=None, columns=None, skip_bad_
               id=None) -> dict:
     """Stage 1 for one board: ``{"id", "record"`` (its table row, fitted alone) ``, "summary"}`` (None when
     it cannot be pooled). Never raises for a bad board: the record carries the error."""
-    from bayescal.fleet.tray import FleetRow
-
     row = FleetRow(str(id if id is not None else item))
     try:
         cal = _fit(item, sensor, model, field, columns, skip_bad_rows)
@@ -117,10 +116,6 @@ def likelihood_summary(cal) -> dict | None:
     """The board's likelihood in the prior coordinates, in information form (stage 1 of the module
     docstring): ``u`` (its estimate), ``info`` (Λ) and ``eta`` (η), with ``post_cov`` (its own
     posterior covariance of u); None when its fit has no finite covariance."""
-    import jax
-
-    from bayescal.runtime import jnp
-
     theta = np.asarray(cal.theta, dtype=float)
     cov = np.asarray(cal.cov, dtype=float)
     if not (cal.converged and np.all(np.isfinite(cov)) and np.all(np.isfinite(theta))):
@@ -145,8 +140,6 @@ def refit(item, population: dict, sensor=None, model=None, field=None, columns=N
           limits=None, id=None) -> dict:
     """Stage 3 for one board: its table row fitted under ``population`` (:func:`prior_of`), with its
     ``shrinkage``."""
-    from bayescal.fleet.tray import FleetRow
-
     row = FleetRow(str(id if id is not None else item))
     try:
         cal = _fit(item, sensor, model, field, columns, skip_bad_rows, prior=prior_of(population))
@@ -183,14 +176,10 @@ def refit_batch(paths, populations: dict, ids=None, cache: bool = True, threads=
 
 def _cache(cache: bool) -> None:
     if cache:
-        from bayescal.runtime import enable_compilation_cache
-
         enable_compilation_cache()
 
 
 def _message(e: BaseException) -> str:
-    from bayescal.errors import BayescalError
-
     text = str(e) if isinstance(e, (BayescalError, OSError)) else f"{type(e).__name__}: {e}"
     return " ".join(text.split())
 
@@ -324,15 +313,15 @@ def coordinate_labels(gauge: str) -> list[str]:
 
 # -- the population file ----------------------------------------------------------------------------
 
-def population_json(fit: dict, key: tuple, ids: list, excluded: list, date: str | None = None) -> dict:
+def population_json(learned: dict, key: tuple, ids: list, excluded: list, date: str | None = None) -> dict:
     """The population as a file's content: ``offset``, ``scale``, ``misalignment`` each with ``mean``
     and ``sd`` (sensor units, the shapes of a calibration file) and their ``uncertainty`` (bootstrap
     sd), and ``coordinates`` (what ``fit --prior-from`` uses)."""
     sensor, gauge, field = key
-    derived = _derived_moments(fit["mean"], fit["cov"], gauge)
-    reps = [_derived_moments(m, s, gauge, draws=2000) for m, s in fit["replicates"]]
+    derived = _derived_moments(learned["mean"], learned["cov"], gauge)
+    reps = [_derived_moments(m, s, gauge, draws=2000) for m, s in learned["replicates"]]
     out = {"format": FORMAT, "version": VERSION, "sensor": sensor, "model": gauge, "field": field,
-           "boards": int(np.sum(fit["included"])), "ids": [i for i, ok in zip(ids, fit["included"]) if ok],
+           "boards": int(np.sum(learned["included"])), "ids": [i for i, ok in zip(ids, learned["included"]) if ok],
            "excluded": excluded, "date": date or _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")}
     for name in ("offset", "scale", "misalignment"):
         out[name] = {"mean": derived[name]["mean"].tolist(), "sd": derived[name]["sd"].tolist(),
@@ -340,7 +329,8 @@ def population_json(fit: dict, key: tuple, ids: list, excluded: list, date: str 
                                      for stat in ("mean", "sd")}}
     out["coordinates"] = {"names": coordinate_labels(gauge), "kind": "offset / gain (field units), log scale, "
                           + ("coupling" if gauge != "diagonal" else "").strip(", "),
-                          "mean": fit["mean"].tolist(), "cov": fit["cov"].tolist(), "mean_cov": fit["mean_cov"].tolist()}
+                          "mean": learned["mean"].tolist(), "cov": learned["cov"].tolist(),
+                          "mean_cov": learned["mean_cov"].tolist()}
     out["method"] = ("empirical Bayes (EM) on each board's Laplace summary of its geometric-residual likelihood; "
                      f"outliers excluded at posterior-predictive p < {OUTLIER_P:g}; uncertainty from "
                      f"{BOOTSTRAP} bootstrap replicates over the boards")
@@ -350,8 +340,6 @@ def population_json(fit: dict, key: tuple, ids: list, excluded: list, date: str 
 def _derived_moments(mu, sigma, gauge, draws: int = 20000) -> dict:
     """Mean and sd of offset, scale and misalignment (sensor units) over draws of ``u ~ N(μ, Σ)``."""
     prior = _priors.Prior(0, 0, 0, 0, 4.0, population={"gauge": gauge, "mean": mu, "cov": sigma})
-    from bayescal.posterior.summary import prior_derived
-
     d = prior_derived(_priors.sample_prior(prior, gauge, draws, seed=1), gauge)
     return {k: {"mean": np.asarray(v).mean(axis=0), "sd": np.asarray(v).std(axis=0)} for k, v in d.items()}
 
@@ -383,7 +371,8 @@ def load_population(path, sensor: str | None, gauge: str | None, field: float | 
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise InputError("no such population file", path=path, hint="write one with fit-many --pool --population") from None
+        raise InputError("no such population file", path=path,
+                         hint="write one with fit-many --pool --population") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise InputError(f"not a population file (not JSON: {e})", path=path) from None
     pops = data.get("populations", [data]) if isinstance(data, dict) else []
@@ -426,9 +415,9 @@ def pooled_table(summaries: list[dict], refits: list, fits: dict) -> list[dict]:
     ``unpooled_`` columns, ``shrinkage``, ``outlier`` and ``outlier_reason`` (see :data:`POOL_COLUMNS`)."""
     out = []
     status = {}
-    for key, (idx, fit) in fits.items():
+    for key, (idx, learned) in fits.items():
         for j, k in enumerate(idx):
-            status[k] = (key, fit, j)
+            status[k] = (key, learned, j)
     for k, s in enumerate(summaries):
         own = s["record"]
         row = dict.fromkeys(POOL_COLUMNS)
@@ -438,13 +427,13 @@ def pooled_table(summaries: list[dict], refits: list, fits: dict) -> list[dict]:
             row[f"unpooled_{c}"] = own.get(c)
         row["outlier"], row["shrinkage"] = False, (pooled or {}).get("shrinkage", 0.0 if own["error"] is None else None)
         if k in status:
-            key, fit, j = status[k]
-            if fit is None:
+            key, learned, j = status[k]
+            if learned is None:
                 row["outlier_reason"] = f"not pooled: fewer than {MIN_BOARDS} {key[0]} boards in the {key[1]} gauge"
-            elif not fit["included"][j]:
+            elif not learned["included"][j]:
                 row["outlier"] = True
-                row["outlier_reason"] = (outlier_reason(fit["own"][j], fit["own_cov"][j], fit["mean"], fit["cov"], key[1])
-                                         + f" (posterior predictive p = {fit['p'][j]:.2g})")
+                reason = outlier_reason(learned["own"][j], learned["own_cov"][j], learned["mean"], learned["cov"], key[1])
+                row["outlier_reason"] = f"{reason} (posterior predictive p = {learned['p'][j]:.2g})"
         elif own["error"] is None:
             row["outlier_reason"] = "not pooled: its fit has no finite covariance"
         out.append({c: row.get(c) for c in POOL_COLUMNS})
@@ -465,14 +454,14 @@ def plan(summaries: list[dict], ids: list, date: str | None = None):
         if len(idx) < MIN_BOARDS:
             fits[key] = (idx, None)
             continue
-        fit = learn([summaries[k]["summary"] for k in idx])
-        fits[key] = (idx, fit)
+        learned = learn([summaries[k]["summary"] for k in idx])
+        fits[key] = (idx, learned)
         group_ids = [ids[k] for k in idx]
-        excluded = [i for i, ok in zip(group_ids, fit["included"]) if not ok]
-        pop = population_json(fit, key, group_ids, excluded, date)
+        excluded = [i for i, ok in zip(group_ids, learned["included"]) if not ok]
+        pop = population_json(learned, key, group_ids, excluded, date)
         populations.append(pop)
         for j, k in enumerate(idx):
-            if fit["included"][j]:
+            if learned["included"][j]:
                 per_board[str(ids[k])] = pop
     return fits, populations, per_board
 
