@@ -108,7 +108,7 @@ class Calibration:
     def determined(self) -> bool:
         return not self.undetermined
 
-    def heading(self, accel, mag, declination_deg: float | None = None) -> np.ndarray:
+    def heading(self, accel, mag, declination_deg: float | None = None, temperature=None) -> np.ndarray:
         """A heading needs both sensors: only a :class:`PairCalibration` (``fit --sensor both``) gives one."""
         raise InputError(
             f"this is a {self.sensor or 'single-sensor'} calibration, not one of an accelerometer and magnetometer together",
@@ -441,6 +441,12 @@ class ImuCalibration:
         if self.pair is None:
             raise InputError("this calibration has no magnetometer", hint="fit with --sensor all")
         return a, g, self.pair.apply(accel, mag, temperature)[1]
+
+    def heading(self, accel, mag, declination_deg: float | None = None, temperature=None) -> np.ndarray:
+        """The heading of the magnetometer's pair fit (a ``--sensor all`` calibration): :meth:`PairCalibration.heading`."""
+        if self.pair is None:
+            raise InputError("this calibration has no magnetometer", hint="fit with --sensor all (or --sensor both)")
+        return self.pair.heading(accel, mag, declination_deg, temperature)
 
     def to_json(self) -> dict:
         out = {"format": FORMAT, "version": VERSION, "kind": self.kind, "bayescal_version": __version__,

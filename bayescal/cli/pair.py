@@ -207,8 +207,9 @@ def run_heading(args) -> int:
     from bayescal.files import write_output
 
     cal = load(args.calibration)
-    if cal.kind == "pair" and cal.alignment.undetermined:
-        for u in cal.alignment.undetermined:
+    pair = cal.pair if cal.kind == "imu" and cal.pair is not None else cal  # --sensor all: its pair fit
+    if pair.kind == "pair" and pair.alignment.undetermined:
+        for u in pair.alignment.undetermined:
             print(f"bayescal heading: warning: {args.calibration}: alignment: {u}; headings may be off by it",
                   file=sys.stderr)
     readings = _paired(args.file, args.skip_bad_rows)
@@ -220,7 +221,7 @@ def run_heading(args) -> int:
     elif args.declination is not None:
         dec, north = args.declination, "true"
     else:
-        dec = getattr(cal, "declination_deg", None)
+        dec = getattr(pair, "declination_deg", None)
         north = "magnetic" if dec is None else "true"
     h = cal.heading(readings.arrays["accel"], readings.arrays["mag"], dec, temperature=temp)
     cols = (["t"] if readings.time is not None else []) + [f"heading_{north}_deg"]

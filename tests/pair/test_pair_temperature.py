@@ -103,3 +103,16 @@ def test_the_c_header_of_a_warming_pair_takes_the_temperature(tmp_path, capsys):
     got = np.array([float(v) for v in run.stdout.split()])
     dh = np.mod(got - cal.heading(rows[:, 1:4], rows[:, 4:7], temperature=rows[:, 0]) + 180, 360) - 180
     assert np.max(np.abs(dh)) < 1e-3  # degrees (float against double)
+
+
+def test_heading_of_a_warming_sensor_all_session_uses_its_pair_and_the_temperature(tmp_path, capsys):
+    session, path = tmp_path / "all.csv", tmp_path / "all.json"
+    assert main(["simulate", "--sensor", "all", "--warm-up", "20:45", "--seed", "1", "--out", str(session)]) == 0
+    assert main(["fit", str(session), "--sensor", "all", "--out", str(path)]) == 0
+    cal = bayescal.load(path)
+    assert cal.gyro.temperature["applied"] and cal.pair.accel.temperature["applied"]
+    raw = np.loadtxt(session, delimiter=",", skiprows=1)  # t, temp_c, ax..az, gx..gz, mx..mz
+    out = tmp_path / "heading.csv"
+    assert main(["heading", str(path), str(session), "--out", str(out)]) == 0
+    got = np.loadtxt(out, delimiter=",", skiprows=1)[:, 1]
+    np.testing.assert_allclose(got, cal.heading(raw[:, 2:5], raw[:, 8:11], temperature=raw[:, 1]), atol=1e-4)
