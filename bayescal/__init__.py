@@ -17,6 +17,7 @@ _PUBLIC = {
     "fit": ("bayescal.fitting.entry", "fit"),
     "fit_pair": ("bayescal.pair.joint", "fit_pair"),
     "fit_many": ("bayescal.fleet.tray", "fit_many"),
+    "fit_pooled": ("bayescal.fleet.pool", "fit_pooled"),
     "Calibration": ("bayescal.calibration", "Calibration"),
     "PairCalibration": ("bayescal.calibration", "PairCalibration"),
     "load": ("bayescal.calibration", "load"),
