@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import Config, best_time
+from .common import Config
 from .speed import _cli, _time_cmd, scipy_fit
 
 
@@ -89,6 +89,22 @@ def profile(fn, parts) -> dict:
     return out
 
 
+def interleaved(fn, ref, repeats: int):
+    """``((best s of fn, its result), (best s of ref, its result), median of the per-repeat ratios fn / ref)``,
+    the two timed in turns: a change of the shared machine's load reaches both."""
+    import jax
+
+    times, refs, out, out_ref = [], [], None, None
+    for _ in range(max(repeats, 1)):
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        out_ref = ref()
+        refs.append(time.perf_counter() - t)
+    return (min(times), out), (min(refs), out_ref), statistics.median(a / b for a, b in zip(times, refs))
+
+
 def _paired(cmd, env, reps) -> tuple[float, float]:
     """Medians of ``cmd`` and of the floor (``python -c "import jax, optimistix"``), timed in turns: a change in
     the shared machine's load during the run reaches both sides of the ratio."""
@@ -119,9 +135,9 @@ def run(config: Config) -> dict:
         out["cli"] = {"rows": config.cli_rows, "seconds": seconds, "floor_s": floor}
     r = simulate.simulate("accel", n=config.goal_rows, noise=0.01, seed=3, noise_in="raw").readings
     bayescal.fit(r, sensor="accel")  # compiled for this shape
-    t_fit, cal = best_time(lambda: bayescal.fit(r, sensor="accel"), config.speed_repeats)
-    t_sp, th = best_time(lambda: scipy_one_start(r), config.speed_repeats)
-    out["fit"] = {"rows": config.goal_rows, "bayescal_s": t_fit, "scipy_s": t_sp,
+    (t_fit, cal), (t_sp, th), paired = interleaved(lambda: bayescal.fit(r, sensor="accel"), lambda: scipy_one_start(r),
+                                                   config.speed_repeats)
+    out["fit"] = {"rows": config.goal_rows, "bayescal_s": t_fit, "scipy_s": t_sp, "paired_ratio": paired,
                   "offset_diff": float(np.max(np.abs(np.asarray(cal.offset) - th[:3]))),
                   "profile": profile(lambda: bayescal.fit(r, sensor="accel"), FIT_PARTS)}
     m = simulate.simulate("mag", n=config.goal_mag_rows, noise=0.01, seed=11).readings
@@ -132,11 +148,12 @@ def run(config: Config) -> dict:
     batch = [simulate.simulate("accel", n=m, noise=0.01, seed=1000 + i, noise_in="raw").readings
              for i in range(sessions)]
     bayescal.fit_many(batch[:2], sensor="accel")
-    t_many, _ = best_time(lambda: bayescal.fit_many(batch, sensor="accel"), max(1, min(config.speed_repeats, 3)))
-    t = time.perf_counter()
-    for x in batch:
-        scipy_one_start(x)
-    out["fleet"] = {"sessions": sessions, "rows": m, "bayescal_s": t_many, "scipy_loop_s": time.perf_counter() - t,
+    bayescal.fit_many(batch, sensor="accel")  # every batch shape compiled
+    (t_many, _), (t_loop, _), paired = interleaved(lambda: bayescal.fit_many(batch, sensor="accel"),
+                                                   lambda: [scipy_one_start(x) for x in batch],
+                                                   max(1, min(config.speed_repeats, 3)))
+    out["fleet"] = {"sessions": sessions, "rows": m, "bayescal_s": t_many, "scipy_loop_s": t_loop,
+                    "paired_ratio": paired,
                     "profile": profile(lambda: bayescal.fit_many(batch, sensor="accel"), FLEET_PARTS)}
     out["load"] = [round(x, 2) for x in os.getloadavg()]
     return out
@@ -170,7 +187,10 @@ def markdown(g: dict) -> str:
         table(["what", "time", "ratio", "goal"], rows),
         "",
         f"The {f['rows']}-row fit's offsets agree with scipy's to {f['offset_diff']:.2g} raw units (different residuals: "
-        "geometric against radial).",
+        "geometric against radial)."
+        + (f" In-process ratios above are best against best, each timed in turns with its scipy reference; the median "
+           f"of the per-turn ratios: fit {f['paired_ratio']:.2f}×, fit_many {fl['paired_ratio']:.2f}×."
+           if "paired_ratio" in f and "paired_ratio" in fl else ""),
         "",
         "Where the time goes (cProfile, one warm call in this process; parts overlap where one calls another):",
         "",

@@ -13,7 +13,10 @@ How the batch runs
 ------------------
 1. Each session is read (a path) or taken as it is (an array), then cleaned and
    checked by :func:`bayescal.readings.clean.clean`, normalised (:class:`bayescal.fitting.nlls.Normaliser`)
-   and given fit's starts (``ols.closed_form_starts``): every (session, start) pair is one solve.
+   and given fit's starts (``ols.closed_form_starts``, sharing the normaliser's mean and spread and
+   one sphere fit; each start is fit's to the bit): every (session, start) pair is one solve. What is
+   left per session here is mostly LAPACK (three least-squares solves, an SVD): batching them through
+   normal equations would change the starts' rounding, and with it where a run-off solve ends.
    A session that cannot be read, cleaned or fitted becomes a row with its error.
 2. Solves are grouped by gauge and by length. Each session is padded to the next
    power of two (at least :data:`MIN_ROWS_PADDED` rows) with copies of its first
@@ -46,7 +49,9 @@ How the batch runs
 5. The Laplace covariance: the masked Jacobian at every best solve is computed
    batched (``vmap`` of ``nlls.jacobian_normalised``), the padded rows are cut off
    and ``nlls.covariance_from`` finishes each sensor as ``nlls.laplace`` does; the
-   delta-method Jacobian of the derived quantities is batched as well, and
+   delta-method Jacobian of the derived quantities is batched as well, and so is the quality
+   report (``quality.reports``: the session coverage of every session in one batched call,
+   ``sphere_coverage.session_bins_many``, the raw sphere fit kept from the sphere start);
    ``fitting.calibration_from`` builds each :class:`~bayescal.calibration.Calibration`.
 6. :mod:`bayescal.fleet.limits` turns each calibration into pass or fail with reasons.
 
