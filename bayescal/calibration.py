@@ -443,7 +443,7 @@ class ImuCalibration:
         return a, g, self.pair.apply(accel, mag, temperature)[1]
 
     def heading(self, accel, mag, declination_deg: float | None = None, temperature=None) -> np.ndarray:
-        """The heading of the magnetometer's pair fit (a ``--sensor all`` calibration): :meth:`PairCalibration.heading`."""
+        """The heading of the pair fit of a ``--sensor all`` calibration (:meth:`PairCalibration.heading`)."""
         if self.pair is None:
             raise InputError("this calibration has no magnetometer", hint="fit with --sensor all (or --sensor both)")
         return self.pair.heading(accel, mag, declination_deg, temperature)

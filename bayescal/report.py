@@ -285,7 +285,11 @@ def temperature_lines(t) -> list[str]:
     elif "offset_slope" in post:
         e = post["offset_slope"]
         lines.append("  slopes' posterior (94 % HDI): " + ", ".join(
-            f"{m:.4g} ± {d:.2g} [{lo:.4g}, {hi:.4g}]" for m, d, lo, hi in zip(e["mean"], e["sd"], e["hdi_low"], e["hdi_high"])))
-        lines.append(f"  posterior test (joint region of the slopes reaching 0): p = {post['test']['p_value']:.3g}: "
-                     + verdict)
+            f"{m:.4g} ± {d:.2g} [{lo:.4g}, {hi:.4g}]"
+            for m, d, lo, hi in zip(e["mean"], e["sd"], e["hdi_low"], e["hdi_high"])))
+        if post["test"].get("used", True):
+            lines.append("  posterior test (joint region of the slopes reaching 0): "
+                         f"p = {post['test']['p_value']:.3g}: {verdict}")
+        else:
+            lines.append(f"  WARNING: slopes' posterior: {post['test']['why_not']}")
     return lines + [f"  WARNING: {u}" for u in t.get("undetermined", [])]

@@ -336,7 +336,8 @@ def _warm_up(args):
     except ValueError:
         raise InputError(f"--warm-up FROM:TO in °C, not {args.warm_up!r}", hint="e.g. --warm-up 20:45") from None
     if not (math.isfinite(lo) and math.isfinite(hi)):
-        raise InputError(f"--warm-up FROM:TO takes two numbers of °C, not {args.warm_up!r}", hint="e.g. --warm-up 20:45")
+        raise InputError(f"--warm-up FROM:TO takes two numbers of °C, not {args.warm_up!r}",
+                         hint="e.g. --warm-up 20:45")
     return lo, hi
 
 

@@ -84,7 +84,7 @@ def _sensor_block(cal, name: str, matrix, source: str, note: str = "") -> str:
 
 
 def _slopes(cal) -> dict | None:
-    """The calibration's ``temperature`` section when its slopes are applied (the apply function then takes ``temp_c``)."""
+    """The calibration's ``temperature`` section when its slopes are applied (its apply function takes ``temp_c``)."""
     t = getattr(cal, "temperature", None)
     return t if t and t.get("applied") else None
 

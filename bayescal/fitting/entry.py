@@ -49,7 +49,8 @@ def fit_with_temperature(readings, temperature, temperature_model: str = "linear
     2. The slopes (:func:`bayescal.fitting.temperature.solve_slopes`) on the same rows: the rows not at the
        ``rails``, or a timed accelerometer's static pose means, each with its mean temperature.
     3. With ``samples=N`` and slopes the range determines, their posterior
-       (:func:`bayescal.fitting.temperature_posterior.sample_slopes`); it then decides ``significant``.
+       (:func:`bayescal.fitting.temperature_posterior.sample_slopes`); it then decides ``significant``,
+       unless its chain did not mix.
     4. When they are significant, the fit again on the readings moved to ``T₀`` (``applied: true``), else the
        plain fit; with ``samples=N`` this fit samples the calibration's posterior as :func:`fit` does.
 
@@ -86,8 +87,9 @@ def fit_with_temperature(readings, temperature, temperature_model: str = "linear
                                     seed=fit_options.get("seed", 0), progress=posterior.get("progress"),
                                     ess=posterior.get("ess", ESS_DEFAULT))
             section["posterior"] = post
-            section["significant"] = post["test"]["significant"]
-            section["decided_by"] = "posterior"
+            if post["test"]["used"]:  # a chain that did not mix decides nothing (temperature_posterior)
+                section["significant"] = post["test"]["significant"]
+                section["decided_by"] = "posterior"
     if section["significant"] and not section["undetermined"]:
         moved = corrected(r, np.where(np.isfinite(temp), temp, section["reference_c"]), section)
         cal = fit_sensor(moved, rails=rails, samples=samples, **posterior, **fit_options)

@@ -21,9 +21,9 @@ whether they do.
    sequence, and slopes and offsets trade off.
 
 With ``--samples`` the slopes also get a posterior (:mod:`bayescal.fitting.temperature_posterior`).
-:func:`bayescal.fitting.entry.fit_with_temperature` runs the steps: when the slopes are significant, it refits the sensor on ``r − s (T − T₀) [− q (T − T₀)²]``
-(:func:`corrected`), so the calibration's offset is ``b₀``; otherwise the slopes are recorded with
-``applied: false`` and the readings are used as they are.
+:func:`bayescal.fitting.entry.fit_with_temperature` runs the steps: when the slopes are significant, it
+refits the sensor on ``r − s (T − T₀) [− q (T − T₀)²]`` (:func:`corrected`), so the calibration's offset
+is ``b₀``; otherwise the slopes are recorded with ``applied: false`` and the readings are used as they are.
 """
 
 from __future__ import annotations

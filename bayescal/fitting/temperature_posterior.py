@@ -21,6 +21,10 @@ Laplace errors and the likelihood-ratio test use (:mod:`bayescal.fitting.tempera
   the drift is significant when 0 lies outside the 99 % region, ``p < 0.01``. With ``--samples`` this
   decides ``temperature.significant`` (``decided_by: "posterior"``); the likelihood-ratio test is kept
   beside it in ``temperature.test``.
+- **A chain that did not mix decides nothing.** When a slope's r_hat is above :data:`RHAT_MAX` or its
+  ess_bulk below :data:`ESS_MIN` (under partial coverage, where the flat prior lets θ wander along
+  the weak directions), ``test.used`` is false with the reason, and the likelihood-ratio test keeps
+  deciding: more ``--samples`` may fix it.
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ from bayescal.runtime import jax, jnp, to_device
 from bayescal.vocabulary import ESS_DEFAULT
 
 NAMES = ("offset_slope", "offset_curvature")
+RHAT_MAX = 1.05  # unmixed (band coverage: 1.3-1.4); at 400 steps r_hat reads ~1.01 with ess_bulk 2400
+ESS_MIN = 100.0  # effective draws below which a 99 % region is not read from the chain
 
 
 def _log_posterior(phi, arrays, k: int, gauge: str, weight, n):
@@ -53,7 +59,8 @@ _batch_jit = jax.jit(_batch, static_argnames=("k", "gauge"))
 
 def sample_slopes(fit: SlopeFit, samples: int = 2000, walkers: int | None = None, seed: int = 0,
                   progress=None, ess: float | None = ESS_DEFAULT) -> tuple[dict, object]:
-    """``(posterior section, ArviZ DataTree)`` of the slopes of ``fit`` (:func:`bayescal.fitting.temperature.solve_slopes`);
+    """``(posterior section, ArviZ DataTree)`` of the slopes of ``fit``
+    (:func:`bayescal.fitting.temperature.solve_slopes`);
     ``samples`` the most ensemble steps, stopping once every coordinate's ess_bulk reaches ``ess``."""
     samples, progress = sampling_options(samples, "iid", progress)
     arrays, k, gauge = fit.arrays, fit.k, fit.gauge
@@ -83,5 +90,12 @@ def sample_slopes(fit: SlopeFit, samples: int = 2000, walkers: int | None = None
     pval = chi2_sf(stat, 3 * k)
     out["test"] = {"kind": "posterior: the highest-density region of the slopes (joint, normal approximation of the "
                            "draws) that reaches 0", "statistic": stat, "dof": 3 * k, "p_value": pval,
-                   "excludes_zero_at": 1 - SIGNIFICANCE_P, "significant": bool(pval < SIGNIFICANCE_P)}
+                   "excludes_zero_at": 1 - SIGNIFICANCE_P, "significant": bool(pval < SIGNIFICANCE_P), "used": True}
+    rhat = max(max(out[name]["r_hat"]) for name in draws)
+    ess_low = min(min(out[name]["ess_bulk"]) for name in draws)
+    if not (rhat <= RHAT_MAX and ess_low >= ESS_MIN):
+        out["test"]["used"] = False
+        out["test"]["why_not"] = (f"the chain did not mix (largest r_hat {rhat:.3f}, smallest ess_bulk {ess_low:.0f}; "
+                                  f"it needs r_hat <= {RHAT_MAX:g} and ess_bulk >= {ESS_MIN:g}): the likelihood-ratio "
+                                  "test decides; more --samples may mix it")
     return out, idata

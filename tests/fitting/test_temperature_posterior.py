@@ -104,3 +104,17 @@ def test_the_cli_samples_the_slopes(tmp_path, capsys):
     assert t["decided_by"] == "posterior" and t["posterior"]["test"]["kind"].startswith("posterior")
     assert len(t["posterior"]["offset_slope"]["hdi_low"]) == 3 and t["posterior"]["sampler"] == "emcee"
     assert bayescal.load(path).temperature == t
+
+
+def test_a_chain_that_did_not_mix_leaves_the_decision_to_the_likelihood_ratio():
+    """A band of directions (a board kept level): the flat prior lets θ wander along the weak directions, and
+    200 steps do not mix (measured at 2000 steps: r_hat 1.3-1.4, posterior sd 1.5-1.9 times the Laplace one)."""
+    w = warm(simulate("mag", n=3000, noise=0.01, seed=7, coverage="band"), 20.0, 45.0, 0.002, seed=7)
+    cal = fit_sensor(w.readings, sensor="mag")
+    section, fit = solve_slopes(w.readings, w.temperature, cal)
+    post, _ = sample_slopes(fit, 200, seed=1)
+    assert not post["test"]["used"] and "did not mix" in post["test"]["why_not"]
+    full = bayescal.fit(w.readings, sensor="mag", temperature=w.temperature, samples=200, compare=False, seed=1)
+    t = full.temperature
+    assert t["decided_by"] == "likelihood ratio" and t["significant"] == (t["test"]["p_value"] < 0.01)
+    assert "did not mix" in full.summary()
