@@ -77,7 +77,7 @@ def run(config: Config, sections=SECTIONS, log=None, merge: bool = False) -> dic
         results = _merged(json.loads((out_dir / "results.json").read_text()), results, sections)
     figures = write_figures(results, out_dir) if config.figures else []
     text = report(results, config, figures, kept_block(out_dir / "RESULTS.md"), kept_block(out_dir / "RESULTS.md", "fleet"),
-                  kept_block(out_dir / "RESULTS.md", "guidance"))
+                  kept_block(out_dir / "RESULTS.md", "guidance"), kept_block(out_dir / "RESULTS.md", "pool"))
     (out_dir / "RESULTS.md").write_text(text)
     (out_dir / "results.json").write_text(json.dumps(_jsonable(_without_runs(results)), indent=1) + "\n")
     return results
@@ -129,8 +129,9 @@ def realdata_figure(result: dict, path) -> None:
 POSTERIOR_BEGIN, POSTERIOR_END = "<!-- posterior -->", "<!-- /posterior -->"
 FLEET_BEGIN, FLEET_END = "<!-- fleet -->", "<!-- /fleet -->"
 GUIDANCE_BEGIN, GUIDANCE_END = "<!-- guidance -->", "<!-- /guidance -->"
+POOL_BEGIN, POOL_END = "<!-- pool -->", "<!-- /pool -->"
 BLOCKS = {"posterior": (POSTERIOR_BEGIN, POSTERIOR_END, "bench_posterior"), "fleet": (FLEET_BEGIN, FLEET_END, "bench_fleet"),
-          "guidance": (GUIDANCE_BEGIN, GUIDANCE_END, "bench_guidance")}
+          "guidance": (GUIDANCE_BEGIN, GUIDANCE_END, "bench_guidance"), "pool": (POOL_BEGIN, POOL_END, "bench_pool")}
 
 
 def kept_block(path: Path, name: str = "posterior") -> str:
@@ -145,7 +146,7 @@ def kept_block(path: Path, name: str = "posterior") -> str:
 
 
 def report(results: dict, config: Config, figures: list[str], posterior_block: str = "", fleet_block: str = "",
-           guidance_block: str = "") -> str:
+           guidance_block: str = "", pool_block: str = "") -> str:
     from . import accuracy, coverage_intervals, crlb, realdata, speed
 
     env = results["environment"]
@@ -193,6 +194,8 @@ def report(results: dict, config: Config, figures: list[str], posterior_block: s
         lines += ["", "### Fleet calibration (`python -m benchmarks.bench_fleet --write`)", "", fleet_block]
     if guidance_block:
         lines += ["", "### The live view's suggestion (`python -m benchmarks.bench_guidance --write`)", "", guidance_block]
+    if pool_block:
+        lines += ["", "### Pooling a lot (`python -m benchmarks.bench_pool --write`)", "", pool_block]
     if "realdata" in results:
         lines += ["", "## 5. Real recordings", "", realdata.markdown(results["realdata"])]
         if "realdata.png" in figures:
