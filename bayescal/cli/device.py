@@ -70,6 +70,9 @@ def register(sub) -> None:
                         "--temp-slope; CSV lines gain temp_c (needs --format csv); the truth holds the slopes")
     p.add_argument("--temp-slope", type=float, default=0.002,
                    help="with --warm-up: offset drift per °C as a fraction of the field")
+    p.add_argument("--gyro-temp-slope", type=float, default=None, metavar="DPS",
+                   help="with --warm-up and --sensor imu: gyro bias drift in °/s per °C (default 0.02; 0 for a "
+                        "drift-free twin)")
     p.add_argument("--follow", metavar="URL",
                    help="turn the board towards the live view's suggestion, read from URL (e.g. "
                         "http://127.0.0.1:8765/state of 'bayescal record --view')")
@@ -190,9 +193,13 @@ def run_emulate(args) -> int:
             assert len(warm_up) == 2
         except (ValueError, AssertionError):
             raise InputError(f"--warm-up FROM:TO in °C, not {args.warm_up!r}", hint="e.g. --warm-up 20:45") from None
+    if args.gyro_temp_slope is not None and (warm_up is None or args.sensor != "imu"):
+        raise InputError("--gyro-temp-slope needs --warm-up FROM:TO and --sensor imu",
+                         hint="e.g. --sensor imu --format csv --warm-up 20:45")
     try:
+        extra = {} if args.gyro_temp_slope is None else {"gyro_temp_slope": args.gyro_temp_slope}
         emu = Emulator(args.sensor, args.rate, args.fmt, args.seed, args.noise, args.turn_rate, warm_up=warm_up,
-                       temp_slope=args.temp_slope)
+                       temp_slope=args.temp_slope, **extra)
     except ValueError as e:
         raise InputError(str(e)) from None
 

@@ -54,6 +54,7 @@ from bayescal.files import write_atomic
 from bayescal.pair.align import rotation_from_vector
 from bayescal.sim.imu import simulate_imu
 from bayescal.sim.sensor import distort, random_truth
+from bayescal.sim.temperature import GYRO_SLOPE_DPS
 from bayescal.vocabulary import RAW_COUNTS
 
 GRAVITY = np.array([0.0, 0.0, 1.0])  # specific force at rest points up
@@ -120,7 +121,8 @@ class Emulator:
     """Generates the lines; :func:`run` puts them on a pseudo-terminal in real time."""
 
     def __init__(self, sensor: str = "both", rate: float = 100.0, fmt: str = "raw", seed: int = 0,
-                 noise: float = 0.01, turn_rate: float = 90.0, warm_up: tuple | None = None, temp_slope: float = 0.002):
+                 noise: float = 0.01, turn_rate: float = 90.0, warm_up: tuple | None = None, temp_slope: float = 0.002,
+                 gyro_temp_slope: float = GYRO_SLOPE_DPS):
         if sensor not in ("accel", "mag", "both", "imu"):
             raise ValueError("sensor must be accel, mag, both or imu")
         if fmt not in ("raw", "csv"):
@@ -153,6 +155,9 @@ class Emulator:
             self.warm_up = {"from_c": lo, "to_c": hi, "tau_s": WARM_TAU_S, "reference_c": (lo + hi) / 2,
                             "offset_slope": {s: (temp_slope * signs[i] * np.mean(np.abs(self.truth[s]["scale"])))
                                              for i, s in enumerate(("accel", "mag"))}}
+            if sensor == "imu":  # the gyro bias follows too, in °/s per °C (its own stream: the others keep theirs)
+                self.warm_up["offset_slope"]["gyro"] = (gyro_temp_slope
+                                                        * np.random.default_rng([self.seed, 20]).choice([-1.0, 1.0], 3))
         self.stored = {"accel_offset": np.zeros(3), "gyro_offset": np.zeros(3), "mag_offset": np.zeros(3),
                        "field": 50.0, "softiron": np.eye(3)}
         self.lines = 0
@@ -196,8 +201,9 @@ class Emulator:
         d = self.samples(n)
         if self.warm_up is not None:
             temp = self.temperature(n)
-            for s in ("accel", "mag"):
-                d[s] = d[s] + (temp - self.warm_up["reference_c"])[:, None] * self.warm_up["offset_slope"][s][None, :]
+            for s, slope in self.warm_up["offset_slope"].items():
+                if s in self.sensors:
+                    d[s] = d[s] + (temp - self.warm_up["reference_c"])[:, None] * slope[None, :]
         if self.fmt == "raw":
             a = np.rint(d["accel"] * RAW_COUNTS["accel"]).astype(np.int64) if "accel" in self.sensors else np.zeros((n, 3), np.int64)
             g = np.rint(d["gyro"] * 16).astype(np.int64)

@@ -167,3 +167,28 @@ def test_bad_warm_up_options_are_one_line_errors(tmp_path, capsys, argv, part):
     assert code == 2 and len(err.splitlines()) == 1 and err.startswith("bayescal simulate: error: ")
     assert part in err and "; " in err.split(": error: ", 1)[1], err  # what, and what to do
     assert not (tmp_path / "x.csv").exists()
+
+
+def test_the_emulator_streams_a_warming_imu_with_its_gyro_slopes(tmp_path, capsys):
+    from bayescal.device.emulator import Emulator
+
+    emu = Emulator("imu", 100, "csv", seed=4, warm_up=(20.0, 45.0))
+    assert emu.header() == "ax,ay,az,gx,gy,gz,temp_c"
+    lines = emu.format_lines(len(emu.imu.t)).replace("\r", "").splitlines()
+    path = tmp_path / "warm_imu.csv"  # as bayescal record writes it, with the device's own clock
+    path.write_text("t," + emu.header() + "\n" + "".join(f"{t:.4f},{line}\n" for t, line in zip(emu.imu.t, lines)))
+    out = tmp_path / "imu.json"
+    assert main(["fit", str(path), "--sensor", "imu", "--out", str(out)]) == 0
+    capsys.readouterr()
+    cal, truth = bayescal.load(out), emu.truth_json()
+    assert set(truth["offset_slope"]) == {"accel", "gyro"} and truth["warm_up"]["from_c"] == 20.0
+    for part, key in ((cal.gyro, "gyro"), (cal.accel, "accel")):
+        t = part.temperature
+        assert t["significant"] and t["applied"], key
+        z = (np.array(t["offset_slope"]) - truth["offset_slope"][key]) / np.array(t["uncertainty"]["offset_slope"])
+        assert np.all(np.abs(z) < 4), (key, z)
+    assert np.all(np.abs(cal.gyro.scale - truth["gyro"]["scale"]) < 4 * cal.gyro.uncertainty["scale"] + 2e-4)
+    drift_free = Emulator("imu", 100, "csv", seed=4, warm_up=(20.0, 45.0), gyro_temp_slope=0.0)
+    assert np.all(np.asarray(drift_free.truth_json()["offset_slope"]["gyro"]) == 0.0)
+    assert main(["emulate", "--sensor", "mag", "--gyro-temp-slope", "0.01", "--warm-up", "20:45"]) == 2
+    assert "--gyro-temp-slope needs --warm-up FROM:TO and --sensor imu" in capsys.readouterr().err
