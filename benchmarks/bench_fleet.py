@@ -126,6 +126,7 @@ def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, 
     out["scipy_vs_batched_maxrel"] = float(np.max(np.abs(xs - theta_batched[:scipy_sensors])
                                                   / np.maximum(np.abs(theta_batched[:scipy_sensors]), 1.0)))
     out.update(stragglers(batch_size, n_sensors=straggler_sensors, n_runoff=max(1, straggler_sensors // 24)))
+    out["load"] = [round(x, 2) for x in os.getloadavg()]
     return out
 
 
@@ -169,7 +170,9 @@ def markdown(res: dict) -> str:
     rows = [
         f"Fleet calibration, {n} accelerometers × {res['points']} points (full coverage, 1 % noise), "
         f"after compilation, one run; {res['cpus']} CPUs ({res['machine']}), JAX {res['jax']} on {res['device']}, "
-        f"batches of {res['batch_size']} solves. `python -m benchmarks.bench_fleet`.",
+        f"batches of {res['batch_size']} solves. `python -m benchmarks.bench_fleet`."
+        + (f" Load average at the end: {' / '.join(str(x) for x in res['load'])} (shared machine)." if "load" in res
+           else ""),
         "",
         "| what | wall s | CPU s | sensors/s (wall) | note |",
         "|---|---:|---:|---:|---|",

@@ -34,10 +34,29 @@ def reports(raws, calibrateds, fields, spheres=None) -> list[dict]:
     the coverage of all of them in one batched call (:func:`bayescal.readings.sphere_coverage.session_bins_many`).
     ``fields``: one field for all, or one a session; ``spheres``: as for :func:`report`, one a session."""
     fields = np.broadcast_to(np.asarray(fields, dtype=float), (len(raws),))
-    spheres = [None] * len(raws) if spheres is None else spheres
+    spheres = [None] * len(raws) if spheres is None else list(spheres)
     hits = np.count_nonzero(session_bins_many(raws), axis=1) if len(raws) else []
-    return [{"residual_percent": residual_percent(c, float(f)), "residual_percent_raw": sphere_residual_percent(r, sph),
-             "coverage": float(h / N_BINS)} for r, c, f, sph, h in zip(raws, calibrateds, fields, spheres, hits)]
+    res, raw_res = [None] * len(raws), [None] * len(raws)
+    groups: dict = {}
+    for k, (r, c, sph) in enumerate(zip(raws, calibrateds, spheres)):
+        if sph is None or np.ndim(r) != 2 or np.shape(c) != np.shape(r):
+            res[k], raw_res[k] = residual_percent(c, float(fields[k])), sphere_residual_percent(r, sph)
+        else:
+            groups.setdefault(len(r), []).append(k)
+    for idx in groups.values():  # sessions of one length: the same reductions, row by row, in one call each
+        f = fields[idx]
+        norms = np.linalg.norm(np.stack([np.asarray(calibrateds[k], dtype=float) for k in idx]), axis=2)
+        spread = 100.0 * np.std(norms - f[:, None], axis=1) / f
+        centre = np.stack([np.asarray(spheres[k][0], dtype=float) for k in idx])
+        radius = np.array([float(spheres[k][1]) for k in idx])
+        d = np.linalg.norm(np.stack([np.asarray(raws[k], dtype=float) for k in idx]) - centre[:, None, :], axis=2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            raw_spread = 100.0 * np.std(d - radius[:, None], axis=1) / radius
+        for pos, k in enumerate(idx):
+            res[k] = float(spread[pos])
+            raw_res[k] = float(raw_spread[pos]) if radius[pos] > 0 else float("nan")
+    return [{"residual_percent": a, "residual_percent_raw": b, "coverage": float(h / N_BINS)}
+            for a, b, h in zip(res, raw_res, hits)]
 
 
 def undetermined(values: dict, unc: dict, gauge: str, drift: dict | None = None) -> list[str]:

@@ -331,11 +331,8 @@ def _finish(prepared: list, batch_size: int) -> None:
     # Laplace covariance: batched masked Jacobians, finished per sensor as nlls.laplace does
     thetas_n = [p.norm.to_normalised(p.best.theta, p.gauge) for p in live]
     jacs = _batched(live, [(t,) for t in thetas_n], lambda g, n: _jacobian_fn(g), batch_size, with_readings=True)
-    for p, th_n, (jac,) in zip(live, thetas_n, jacs):
-        n = len(p.r)
-        jac = jac[:n]
-        e = np.asarray(_residuals(th_n, p.padded[:n], p.gauge))
-        p.cov, p.sigma = nlls.covariance_from(jac.T @ jac, float(e @ e), n, p.field, p.gauge, p.norm)
+    for p, jtj, sum_e2 in _normal_matrices(live, thetas_n, [j for (j,) in jacs]):
+        p.cov, p.sigma = nlls.covariance_from(jtj, sum_e2, len(p.r), p.field, p.gauge, p.norm)
     # delta-method Jacobians of the derived quantities, batched; the quality reports batched; then each Calibration
     grads = _batched(live, [(p.best.theta,) for p in live], lambda g, n: _derived_jacobian_fn(g), batch_size)
     ready = []
@@ -362,8 +359,24 @@ def _finish(prepared: list, batch_size: int) -> None:
             p.row.error = _message(e)
 
 
-def _residuals(theta_n, readings_n, gauge):
-    return _model.residuals(np.asarray(theta_n), np.asarray(readings_n), 1.0, gauge)
+def _normal_matrices(live, thetas_n, jacs):
+    """``(prepared, JᵀJ, Σe²)`` of each session at its best solve, as ``nlls.laplace`` computes them: the
+    sessions of one gauge and length stacked, ``JᵀJ`` one batched product and the residuals one batched
+    ``model.residuals`` (each slice the same BLAS call as one session's alone), ``Σe²`` each its own dot."""
+    groups: dict = {}
+    for k, p in enumerate(live):
+        groups.setdefault((p.gauge, len(p.r)), []).append(k)
+    out = [None] * len(live)
+    for (gauge, n), idx in groups.items():
+        jac = np.stack([jacs[k][:n] for k in idx])
+        jtj = np.swapaxes(jac, 1, 2) @ jac
+        theta = np.stack([np.asarray(thetas_n[k], dtype=float) for k in idx])
+        a = np.stack([_model.matrix(t, gauge, np) for t in theta])
+        c = (np.stack([live[k].padded[:n] for k in idx]) - theta[:, None, :3]) @ np.swapaxes(a, 1, 2)
+        e = np.sqrt(np.sum(c * c, axis=-1)) - 1.0
+        for pos, k in enumerate(idx):
+            out[k] = (live[k], jtj[pos], float(e[pos] @ e[pos]))
+    return out
 
 
 def _as_solve(p, name, res):
