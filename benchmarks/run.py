@@ -77,7 +77,8 @@ def run(config: Config, sections=SECTIONS, log=None, merge: bool = False) -> dic
         results = _merged(json.loads((out_dir / "results.json").read_text()), results, sections)
     figures = write_figures(results, out_dir) if config.figures else []
     text = report(results, config, figures, kept_block(out_dir / "RESULTS.md"), kept_block(out_dir / "RESULTS.md", "fleet"),
-                  kept_block(out_dir / "RESULTS.md", "guidance"), kept_block(out_dir / "RESULTS.md", "pool"))
+                  kept_block(out_dir / "RESULTS.md", "guidance"), kept_block(out_dir / "RESULTS.md", "pool"),
+                  kept_block(out_dir / "RESULTS.md", "issue16"))
     (out_dir / "RESULTS.md").write_text(text)
     (out_dir / "results.json").write_text(json.dumps(_jsonable(_without_runs(results)), indent=1) + "\n")
     return results
@@ -131,7 +132,8 @@ FLEET_BEGIN, FLEET_END = "<!-- fleet -->", "<!-- /fleet -->"
 GUIDANCE_BEGIN, GUIDANCE_END = "<!-- guidance -->", "<!-- /guidance -->"
 POOL_BEGIN, POOL_END = "<!-- pool -->", "<!-- /pool -->"
 BLOCKS = {"posterior": (POSTERIOR_BEGIN, POSTERIOR_END, "bench_posterior"), "fleet": (FLEET_BEGIN, FLEET_END, "bench_fleet"),
-          "guidance": (GUIDANCE_BEGIN, GUIDANCE_END, "bench_guidance"), "pool": (POOL_BEGIN, POOL_END, "bench_pool")}
+          "guidance": (GUIDANCE_BEGIN, GUIDANCE_END, "bench_guidance"), "pool": (POOL_BEGIN, POOL_END, "bench_pool"),
+          "issue16": ("<!-- issue16 -->", "<!-- /issue16 -->", None)}  # a hand-measured note: kept, never made
 
 
 def kept_block(path: Path, name: str = "posterior") -> str:
@@ -142,11 +144,13 @@ def kept_block(path: Path, name: str = "posterior") -> str:
         if begin in old and end in old:
             inner = old.split(begin, 1)[1].split(end, 1)[0]
             return f"{begin}{inner}{end}"
+    if script is None:
+        return ""
     return f"{begin}\n_Not run yet: `python -m benchmarks.{script} --write` fills this part._\n{end}"
 
 
 def report(results: dict, config: Config, figures: list[str], posterior_block: str = "", fleet_block: str = "",
-           guidance_block: str = "", pool_block: str = "") -> str:
+           guidance_block: str = "", pool_block: str = "", issue16_block: str = "") -> str:
     from . import accuracy, coverage_intervals, crlb, realdata, speed
 
     env = results["environment"]
@@ -192,6 +196,8 @@ def report(results: dict, config: Config, figures: list[str], posterior_block: s
         lines += ["", "### Posterior sampler in detail (`benchmarks/bench_posterior.py --write`)", "", posterior_block]
     if fleet_block:
         lines += ["", "### Fleet calibration (`python -m benchmarks.bench_fleet --write`)", "", fleet_block]
+    if issue16_block:  # a measured before/after note, kept as written
+        lines += ["", "### Issue 16: the tray's per-session work, before and after", "", issue16_block]
     if guidance_block:
         lines += ["", "### The live view's suggestion (`python -m benchmarks.bench_guidance --write`)", "", guidance_block]
     if pool_block:
