@@ -324,3 +324,25 @@ def test_fit_many_skips_its_own_table_when_run_twice_in_a_folder(tmp_path, capsy
     other.write_text(tables[0])
     assert main(["fit-many", str(folder), "--sensor", "mag", "--workers", "1", "--no-progress"]) == 0
     assert capsys.readouterr().out == tables[0]
+
+
+def test_the_batched_steps_are_each_sessions_own_to_the_bit():
+    """quality.reports (the tray's batched report) and the starts from the normaliser's mean and spread give each
+    session exactly what quality.report and closed_form_starts give it alone: rows of fit_many and fit agree
+    because the numbers are the same, not merely close."""
+    from bayescal.fitting import nlls, ols, quality
+    from bayescal.readings.sphere_coverage import sphere_fit
+
+    raws = [sim.simulate(s, n=n, seed=k, coverage=c, noise=0.01).readings
+            for k, (s, n, c) in enumerate([("accel", 160, "full"), ("mag", 250, "band"), ("accel", 250, "cap"),
+                                           ("mag", 500, "full"), ("accel", 500, "full")])]
+    cals = [r / np.linalg.norm(r, axis=1).mean() for r in raws]
+    fields = [1.0, 2.5, 1.0, 2.5, 1.0]
+    spheres = [sphere_fit(r) for r in raws]
+    assert quality.reports(raws, cals, fields, spheres) == [quality.report(r, c, f) for r, c, f in zip(raws, cals, fields)]
+    for r in raws:
+        for gauge in model.GAUGES:
+            alone = list(ols.closed_form_starts(r, 1.0, gauge))
+            shared = list(ols.closed_form_starts(r, 1.0, gauge, sphere=sphere_fit(r), norm=nlls.Normaliser.of(r, 1.0)))
+            assert [n for n, _ in alone] == [n for n, _ in shared]
+            assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(alone, shared))
