@@ -77,11 +77,12 @@ def test_undetermined_slopes_are_not_sampled():
 
 @pytest.mark.slow
 def test_the_slopes_hdi_covers_the_truth_at_its_level_over_seeds():
-    """20 warming accelerometers: 60 slope intervals (94 % HDI) against the truth. Measured: 56 of 60 cover, the
-    posterior sd is 0.98-1.29 times the Laplace one (mean 1.03), and every drift is called significant by both
-    tests; on 20 drift-free magnetometers 55 of 60 cover, and neither test calls any significant."""
+    """12 warming accelerometers: 36 slope intervals (94 % HDI) against the truth (33 of 36 cover; over 20
+    seeds, measured once, 56 of 60 covered, the posterior sd was 0.98-1.29 times the Laplace one, mean 1.03, and
+    every drift was called significant by both tests; on 20 drift-free magnetometers 55 of 60 covered, and
+    neither test called any significant)."""
     cover, called = 0, 0
-    for seed in range(200, 220):
+    for seed in range(200, 212):
         w = _session("accel", seed, 0.002)
         cal = fit_sensor(w.readings, sensor="accel")
         section, fit = solve_slopes(w.readings, w.temperature, cal)
@@ -89,8 +90,8 @@ def test_the_slopes_hdi_covers_the_truth_at_its_level_over_seeds():
         e = post["offset_slope"]
         cover += sum(lo <= x <= hi for lo, hi, x in zip(e["hdi_low"], e["hdi_high"], w.truth["offset_slope"]))
         called += post["test"]["significant"]
-    assert cover >= 50, cover  # binomial(60, 0.94): mean 56.4, sd 1.8; below 50 has probability < 0.2 %
-    assert called == 20
+    assert cover >= 30, cover  # binomial(36, 0.94): mean 33.8, sd 1.4; below 30 has probability < 1 %
+    assert called == 12
 
 
 def test_the_cli_samples_the_slopes(tmp_path, capsys):

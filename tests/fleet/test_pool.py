@@ -206,16 +206,21 @@ def test_mixed_sensors_are_pooled_separately(small_tray, tmp_path, capsys):
     assert "11 pooled" in capsys.readouterr().err
 
 
+@pytest.fixture(scope="module")
+def small_population(small_tray):
+    pop = small_tray / "pop.json"
+    assert main(["fit-many", str(small_tray / "tray"), "--pool", "--population", str(pop), "--out",
+                 str(small_tray / "t.csv"), "--workers", "1", "--no-progress"]) == 0
+    return small_tray, pop
+
+
 @pytest.mark.parametrize("args, message", [
     (["--sensor", "mag"], "the population file holds accel (triangular), not mag"),
     (["--field", "9.81"], "the population was learned with field 1, not 9.81"),
     (["--prior", "PRIOR"], "give --prior or --prior-from, not both"),
 ])
-def test_prior_from_says_what_does_not_match(small_tray, tmp_path, capsys, args, message):
-    pop = tmp_path / "pop.json"
-    if not pop.exists():
-        assert main(["fit-many", str(small_tray / "tray"), "--pool", "--population", str(pop), "--out",
-                     str(tmp_path / "t.csv"), "--workers", "1", "--no-progress"]) == 0
+def test_prior_from_says_what_does_not_match(small_population, tmp_path, capsys, args, message):
+    small_tray, pop = small_population
     prior = tmp_path / "p.toml"
     prior.write_text("scale_sd = 0.1\n")
     board = small_tray / "tray" / "b000.csv"
