@@ -47,18 +47,15 @@ from pathlib import Path
 import numpy as np
 
 from bayescal import model as _model
-from bayescal.errors import BayescalError, InputError
+from bayescal.errors import InputError
 from bayescal.files import write_atomic
 from bayescal.fitting.sensor import fit
 from bayescal.fleet.limits import as_limits
-from bayescal.fleet.table_columns import COLUMNS, POOL_COLUMNS, VALUE_COLUMNS
-from bayescal.fleet.tray import FleetRow
+from bayescal.fleet.table_columns import POOL_COLUMNS, VALUE_COLUMNS
+from bayescal.fleet.tray import FleetRow, error_message, read_session
 from bayescal.posterior import priors as _priors
 from bayescal.posterior.summary import prior_derived
-from bayescal.readings.formats import Readings, read_readings
-from bayescal.readings.infer import infer_sensor
 from bayescal.runtime import enable_compilation_cache, jax, jnp
-from bayescal.vocabulary import PAIR
 
 MIN_BOARDS = 8
 OUTLIER_P = 1e-3  # posterior-predictive tail probability below which a board is an outlier
@@ -72,26 +69,10 @@ VERSION = 1
 
 # -- stage 1 and 3: one board (run on the workers) ------------------------------------------------
 
-def _read(item, sensor, columns, skip_bad_rows):
-    """``(readings, sensor, fit keyword arguments, skipped rows)`` of a path, Readings or array."""
-    if isinstance(item, (str, os.PathLike)):
-        item = read_readings(item, columns=columns, skip_bad_rows=skip_bad_rows)
-    if not isinstance(item, Readings):
-        return np.asarray(item, dtype=float), sensor or "accel", {}, 0
-    if sensor is None:
-        sensor, _ = infer_sensor(item)
-        if sensor == PAIR:
-            raise InputError("accelerometer and magnetometer columns: fit-many fits one sensor a file",
-                             path=item.path, hint="pass --sensor accel or --sensor mag")
-    kwargs = {"lines": item.lines, "source": item.path}
-    if item.rails(sensor) is not None:
-        kwargs["rails"] = item.rails(sensor)
-    return item.data(sensor), sensor, kwargs, item.skipped
-
-
 def _fit(item, sensor, model, field, columns, skip_bad_rows, prior=None):
-    r, sensor, kwargs, skipped = _read(item, sensor, columns, skip_bad_rows)
-    cal = fit(r, sensor=sensor, model=model, field=field, prior=prior, **kwargs)
+    r, sensor, lines, rails, source, skipped = read_session(item, sensor, columns, skip_bad_rows)
+    kwargs = {} if rails is None else {"rails": rails}
+    cal = fit(r, sensor=sensor, model=model, field=field, prior=prior, lines=lines, source=source, **kwargs)
     if skipped:
         cal.quality["skipped_rows"] = int(skipped)
     return cal
@@ -107,7 +88,7 @@ def summarise(item, sensor=None, model=None, field=None, columns=None, skip_bad_
         row.calibration = cal
         row.failures = as_limits(limits).check(cal)
     except Exception as e:  # noqa: BLE001 - one bad board is a row, never the end of the run
-        row.error = _message(e)
+        row.error = error_message(e)
         return {"id": row.id, "record": row.record(), "summary": None}
     return {"id": row.id, "record": row.record(), "summary": likelihood_summary(cal)}
 
@@ -146,7 +127,7 @@ def refit(item, population: dict, sensor=None, model=None, field=None, columns=N
         row.calibration = cal
         row.failures = as_limits(limits).check(cal)
     except Exception as e:  # noqa: BLE001
-        row.error = _message(e)
+        row.error = error_message(e)
         return {**row.record(), "shrinkage": None}
     return {**row.record(), "shrinkage": shrinkage(cal)}
 
@@ -177,11 +158,6 @@ def refit_batch(paths, populations: dict, ids=None, cache: bool = True, threads=
 def _cache(cache: bool) -> None:
     if cache:
         enable_compilation_cache()
-
-
-def _message(e: BaseException) -> str:
-    text = str(e) if isinstance(e, (BayescalError, OSError)) else f"{type(e).__name__}: {e}"
-    return " ".join(text.split())
 
 
 # -- stage 2: the population ------------------------------------------------------------------------
@@ -482,4 +458,4 @@ def fit_pooled(sessions, sensor=None, model=None, field=None, limits=None, *, co
 
 
 __all__ = ["fit_pooled", "learn", "load_population", "plan", "pooled_table", "prior_of", "summarise",
-           "refit", "write_population", "COLUMNS", "POOL_COLUMNS"]
+           "refit", "write_population"]

@@ -178,14 +178,14 @@ def fit_many(sessions, sensor: str | None = None, model: str | None = None, fiel
             try:
                 prepared.append(_prepare(row, item, sensor, model, field, columns, skip_bad_rows, DEFAULT_MODEL))
             except Exception as e:  # noqa: BLE001 - one bad session is a row, never the end of the run
-                row.error = _message(e)
+                row.error = error_message(e)
         _fit_prepared(prepared, int(batch_size))
         for p in prepared:
             if p.row.error is None and p.row.calibration is not None:
                 try:
                     p.row.failures = limits.check(p.row.calibration)
                 except Exception as e:  # noqa: BLE001
-                    p.row.error = _message(e)
+                    p.row.error = error_message(e)
     return rows
 
 
@@ -252,27 +252,29 @@ def _default_id(item, k: int) -> str:
     return str(path) if path else str(k)
 
 
-def _message(e: BaseException) -> str:
+def error_message(e: BaseException) -> str:
+    """One line saying what went wrong with a session (a row's ``error``)."""
     text = str(e) if isinstance(e, (BayescalError, OSError)) else f"{type(e).__name__}: {e}"
     return " ".join(text.split())
 
 
-def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_model) -> _Prepared:
-    lines, rails, source = None, None, row.id
+def read_session(item, sensor, columns=None, skip_bad_rows: bool = False, source=None):
+    """One session of a tray: ``(readings, sensor, lines, rails, source, skipped rows)`` of a path (read with
+    ``columns`` and ``skip_bad_rows``), :class:`Readings` or array; ``sensor`` None: from its columns."""
     if isinstance(item, (str, os.PathLike)):
         item = read_readings(item, columns=columns, skip_bad_rows=skip_bad_rows)
-    if isinstance(item, Readings):
-        if sensor is None:
-            sensor, _ = infer_sensor(item)  # named columns, or the sphere's radius
-            if sensor == PAIR:
-                raise InputError("accelerometer and magnetometer columns: fit-many fits one sensor a file",
-                                 path=item.path, hint="pass --sensor accel or --sensor mag")
-        data = item.data(sensor)
-        lines, rails, source = item.lines, item.rails(sensor), item.path
-        skipped = item.skipped
-    else:
-        sensor = sensor or "accel"
-        data, skipped = item, 0
+    if not isinstance(item, Readings):
+        return item, sensor or "accel", None, None, source, 0
+    if sensor is None:
+        sensor, _ = infer_sensor(item)  # named columns, or the sphere's radius
+        if sensor == PAIR:
+            raise InputError("accelerometer and magnetometer columns: fit-many fits one sensor a file",
+                             path=item.path, hint="pass --sensor accel or --sensor mag")
+    return item.data(sensor), sensor, item.lines, item.rails(sensor), item.path, item.skipped
+
+
+def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_model) -> _Prepared:
+    data, sensor, lines, rails, source, skipped = read_session(item, sensor, columns, skip_bad_rows, source=row.id)
     gauge = model or default_model[sensor]
     kwargs = {} if rails is None else {"rails": rails}
     r, cleaning = clean(data, source=source, lines=lines, **kwargs)
@@ -319,7 +321,7 @@ def _finish(prepared: list, batch_size: int) -> None:
             p.best = best_solve(p.tried, p.row.id)
             live.append(p)
         except Exception as e:  # noqa: BLE001
-            p.row.error = _message(e)
+            p.row.error = error_message(e)
     # the chosen solve is polished as fit polishes every converged one (the others keep LM's point:
     # a polish moves a converged solve by < 1e-9 relative, far less than separates two minima)
     _polish([(p, p.best) for p in live if any(s is p.best for s in p.unpolished)], batch_size)
@@ -342,7 +344,7 @@ def _finish(prepared: list, batch_size: int) -> None:
             values = _model.derived(p.best.theta, p.gauge, np)
             ready.append((p, unc, _model.apply(p.r, values["offset"], values["matrix"])))
         except Exception as e:  # noqa: BLE001
-            p.row.error = _message(e)
+            p.row.error = error_message(e)
     try:
         reports = quality.reports([p.r for p, _, _ in ready], [c for _, _, c in ready], [p.field for p, _, _ in ready],
                                   [p.sphere for p, _, _ in ready])
@@ -356,7 +358,7 @@ def _finish(prepared: list, batch_size: int) -> None:
                                                  p.sigma, continued=p.continued, cleaning=p.cleaning, unc=unc,
                                                  report=q)
         except Exception as e:  # noqa: BLE001
-            p.row.error = _message(e)
+            p.row.error = error_message(e)
 
 
 def _normal_matrices(live, thetas_n, jacs):
