@@ -42,6 +42,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +94,12 @@ def summarise(item, sensor=None, model=None, field=None, columns=None, skip_bad_
     return {"id": row.id, "record": row.record(), "summary": likelihood_summary(cal)}
 
 
+@partial(jax.jit, static_argnames=("gauge",))
+def _coordinates_and_jacobian(theta, gauge: str):
+    """The prior coordinates of ``theta`` and their Jacobian (compiled once a gauge)."""
+    return _priors.coordinates(theta, gauge), jax.jacfwd(lambda t: _priors.coordinates(t, gauge))(theta)
+
+
 def likelihood_summary(cal) -> dict | None:
     """The board's likelihood in the prior coordinates, in information form (stage 1 of the module
     docstring): ``u`` (its estimate), ``info`` (Λ) and ``eta`` (η), with ``post_cov`` (its own
@@ -102,8 +109,7 @@ def likelihood_summary(cal) -> dict | None:
     if not (cal.converged and np.all(np.isfinite(cov)) and np.all(np.isfinite(theta))):
         return None
     gauge = cal.model
-    u = np.asarray(_priors.coordinates(jnp.asarray(theta), gauge))
-    jac = np.asarray(jax.jacfwd(lambda t: _priors.coordinates(t, gauge))(jnp.asarray(theta)))
+    u, jac = (np.asarray(x) for x in _coordinates_and_jacobian(jnp.asarray(theta), gauge))
     post_cov = jac @ cov @ jac.T
     post_prec = np.linalg.inv(0.5 * (post_cov + post_cov.T))
     default = _priors.from_json(cal.sensor, (cal.objective or {}).get("prior") or {})
