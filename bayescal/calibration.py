@@ -40,6 +40,7 @@ import numpy as np
 
 from bayescal import __version__
 from bayescal import model as _model
+from bayescal.draws import LazyDraws
 from bayescal.errors import InputError
 from bayescal.files import write_atomic
 from bayescal.pair.align import Alignment
@@ -89,7 +90,7 @@ class Calibration:
     reference: dict | None = None
     static: dict | None = None
     temperature: dict | None = None
-    draws: Any = dc_field(default=None, repr=False)
+    draws: Any = LazyDraws()  # the ArviZ DataTree, built from the arrays when first read (bayescal.draws)
 
     kind = "sensor"
 
@@ -254,7 +255,7 @@ class PairCalibration:
     reference: dict | None = None
     static: dict | None = None
     posterior: dict | None = None
-    draws: Any = dc_field(default=None, repr=False)
+    draws: Any = LazyDraws()  # the ArviZ DataTree, built from the arrays when first read (bayescal.draws)
     fit_rows: dict | None = dc_field(default=None, repr=False)
     pairs: dict | None = dc_field(default=None, repr=False)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from bayescal import draws as _draws
 from bayescal import model as _model
 from bayescal.calibration import Calibration
 from bayescal.errors import CannotCalibrate, InputError, NotConverged
@@ -194,7 +195,7 @@ def add_verdict(cal: Calibration, r, dip_deg: float | None = None) -> None:
     metrics, the sample-to-sample noise and the verdict with its reasons (:mod:`bayescal.fitting.verdict`)."""
 
     q = cal.quality
-    post = cal.posterior if cal.draws is not None else None  # sampled: the posterior's draws decide
+    post = cal.posterior if _draws.stored(cal) is not None else None  # sampled: the posterior's draws decide
     theta = np.asarray(cal.theta, dtype=float)
     cov = np.asarray(cal.cov, dtype=float) if cal.cov is not None else None
     held = list(q.get("held_by_prior", []))
@@ -233,10 +234,10 @@ VERDICT_DRAWS = 2000  # posterior draws the verdict's field error and heading bo
 
 
 def _theta_draws(cal) -> np.ndarray:
-    """At most :data:`VERDICT_DRAWS` θ draws (sensor units) from a sampled calibration's DataTree."""
-    post = cal.draws["posterior"]
-    off = np.asarray(post["offset"].values).reshape(-1, 3)
-    mat = np.asarray(post["matrix"].values).reshape(-1, 3, 3)
+    """At most :data:`VERDICT_DRAWS` θ draws (sensor units) from a sampled calibration's draws."""
+    post = _draws.arrays(_draws.stored(cal))
+    off = np.asarray(post["offset"]).reshape(-1, 3)
+    mat = np.asarray(post["matrix"]).reshape(-1, 3, 3)
     keep = np.unique(np.linspace(0, len(off) - 1, min(len(off), VERDICT_DRAWS)).astype(int))
     return np.stack([_model.theta_from(o, a, cal.model) for o, a in zip(off[keep], mat[keep])])
 

@@ -31,10 +31,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from bayescal.draws import Draws
 from bayescal.fitting.temperature import SIGNIFICANCE_P, SlopeFit, residuals
 from bayescal.posterior.checks import chi2_sf
 from bayescal.posterior.sampler import check_ess, run_ensemble, sampling_options
-from bayescal.posterior.summary import datatree_of, sampler_summary, summary_stats
+from bayescal.posterior.summary import sampler_summary, summary_stats
 from bayescal.runtime import jax, jnp, to_device
 from bayescal.vocabulary import ESS_DEFAULT
 
@@ -59,7 +60,7 @@ _batch_jit = jax.jit(_batch, static_argnames=("k", "gauge"))
 
 def sample_slopes(fit: SlopeFit, samples: int = 2000, walkers: int | None = None, seed: int = 0,
                   progress=None, ess: float | None = ESS_DEFAULT) -> tuple[dict, object]:
-    """``(posterior section, ArviZ DataTree)`` of the slopes of ``fit``
+    """``(posterior section, the draws (:class:`~bayescal.draws.Draws`))`` of the slopes of ``fit``
     (:func:`bayescal.fitting.temperature.solve_slopes`);
     ``samples`` the most ensemble steps, stopping once every coordinate's ess_bulk reaches ``ess``."""
     samples, progress = sampling_options(samples, "iid", progress)
@@ -75,7 +76,7 @@ def sample_slopes(fit: SlopeFit, samples: int = 2000, walkers: int | None = None
     p = len(fit.phi) - 3 * k
     slopes = (run.phis[..., p:] * scale[p:]).reshape(run.phis.shape[:2] + (k, 3))
     draws = {NAMES[j]: slopes[..., j, :] for j in range(k)}
-    idata = datatree_of(draws, run.lp, {name: ["axis"] for name in draws})
+    idata = Draws(draws, run.lp, {name: ["axis"] for name in draws})
     out = sampler_summary(run)
     out["density"] = ("radial residuals of the model with slopes, sigma integrated out (prior 1/sigma), tempered by "
                       "the likelihood weight; flat prior in theta and the slopes")

@@ -1,5 +1,5 @@
 """The gyroscope's posterior (``fit --sensor imu --samples N``): emcee over the nine scale and
-misalignment parameters, summarised by ArviZ.
+misalignment parameters, summarised as ArviZ does (bayescal.posterior.diagnostics).
 
 The log posterior is ``−½ |res(θ)|²`` with the residuals of :mod:`bayescal.gyro.fit` (the motions'
 gravity misses over the noise ``σ`` found by the point fit, and the weak prior). The bias is not
@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from bayescal.draws import Draws
 from bayescal.gyro import fit as _fit
-from bayescal.posterior.summary import datatree_of, summary_stats
+from bayescal.posterior.sampler import import_emcee
+from bayescal.posterior.summary import summary_stats
 from bayescal.runtime import jax, jnp
 
 WIDEN = 1.2
@@ -24,7 +26,7 @@ WIDEN = 1.2
 
 def _independence(theta, cov):
     """emcee's Metropolis–Hastings move with proposals drawn from N(θ̂, (1.2)² Σ), whatever the state."""
-    import emcee
+    emcee = import_emcee()
 
     mean = np.asarray(theta, dtype=float)
     chol = WIDEN * np.linalg.cholesky(np.asarray(cov) + 1e-18 * np.eye(len(mean)))
@@ -47,8 +49,8 @@ def _log_posterior(thetas, args):
 
 
 def sample_gyro(args, theta, cov, samples: int, walkers: int | None = None, seed: int = 0):
-    """``(posterior summary for the file, ArviZ DataTree)``; ``args`` as :func:`bayescal.gyro.fit.residuals` takes them."""
-    import emcee
+    """``(posterior summary for the file, its draws: bayescal.draws.Draws)``; ``args`` as :func:`bayescal.gyro.fit.residuals` takes them."""
+    emcee = import_emcee()
 
     p = len(theta)
     w = int(walkers or 2 * p + 4)
@@ -73,7 +75,7 @@ def sample_gyro(args, theta, cov, samples: int, walkers: int | None = None, seed
         m[..., i, j] = chain[..., 3 + idx]
     draws = {"scale": k, "misalignment": m, "matrix": m / k[..., None, :]}
     dims = {"scale": ["axis"], "misalignment": ["axis", "column"], "matrix": ["axis", "column"]}
-    idata = datatree_of(draws, lp, dims)
+    idata = Draws(draws, lp, dims)
     out = {"sampled": True, "sampler": "emcee", "walkers": w, "steps": int(samples), "burn_in": burn,
            "draws": int(chain.shape[0] * chain.shape[1]), "acceptance": float(np.mean(sampler.acceptance_fraction)),
            "ci_prob": 0.94, "bias": "not sampled: the mean of the static rows, with its standard error"}

@@ -23,7 +23,7 @@ calibration's own values stay the least-squares ones; the posterior goes beside 
     posterior covariance of ``(δ_x, δ_y, δ_z, I)`` in radians (4×4); and
     ``undetermined``: the rotation directions / dip whose *posterior* sd exceeds
     :data:`bayescal.pair.align.MAX_SD_DEG` / :data:`~bayescal.pair.align.MAX_DIP_SD_DEG`;
-- ``pair.draws``: the ArviZ ``xarray.DataTree`` (memory only; ``chain=``
+- ``pair.draws``: the ArviZ ``xarray.DataTree``, built when first read (memory only; ``chain=``
   writes it as netCDF);
 - with a location, ``pair.reference["dip_minus_model_sd_deg"]`` becomes the
   posterior one (the Laplace one stays as ``dip_minus_model_laplace_sd_deg``).
@@ -89,6 +89,7 @@ import numpy as np
 from jax.scipy.special import gammaln
 
 from bayescal import model as _model
+from bayescal.draws import Draws
 from bayescal.errors import InputError, NotConverged
 from bayescal.pair.align import (
     MAX_DIP_SD_DEG,
@@ -115,7 +116,6 @@ from bayescal.posterior.summary import (
     RHAT_MAX,
     chain_line,
     convergence_warning,
-    datatree_of,
     derived_draws,
     describe_prior,
     prior_sd,
@@ -427,8 +427,8 @@ def sample_pair(cal, samples: int = 2000, walkers: int | None = None, robust: bo
 # ---------------------------------------------------------------------------
 
 def to_datatree(prob, run):
-    """The draws as an ArviZ ``xarray.DataTree``: ``accel_*``, ``mag_*`` (offset, scale, misalignment, matrix,
-    sigma), ``rotation_vector_deg``, ``rotation_perturbation_deg``, ``rotation``, ``dip_deg``,
+    """The draws (:class:`~bayescal.draws.Draws`; an ArviZ ``xarray.DataTree`` when read as ``cal.draws``):
+    ``accel_*``, ``mag_*`` (offset, scale, misalignment, matrix, sigma), ``rotation_vector_deg``, ``rotation_perturbation_deg``, ``rotation``, ``dip_deg``,
     ``mag_matrix_in_accel_frame``, ``invariant_sigma``; dims ``axis`` (and ``column``) = x, y, z; walkers are
     the chains."""
     post = prob.draws(run.phis)
@@ -436,7 +436,7 @@ def to_datatree(prob, run):
     for name, v in post.items():
         extra_dims = v.ndim - 2
         dims[name] = ["axis", "column"][:extra_dims]
-    return datatree_of(post, run.lp, dims)
+    return Draws(post, run.lp, dims)
 
 
 def summarise(idata, prob, run, method) -> dict:
@@ -468,9 +468,9 @@ def summarise(idata, prob, run, method) -> dict:
     out["laplace"] = {"rotation_sd_deg": [float(v) for v in al.rotation_sd_deg], "dip_sd_deg": float(al.dip_sd_deg),
                       "rotation_vector_deg": al.rotation_vector_deg.tolist(), "dip_deg": float(al.dip_deg)}
     # posterior sd of (δ, I) -> the same undetermined rule as the Laplace alignment
-    draws = idata["posterior"]
-    d = np.radians(np.asarray(draws["rotation_perturbation_deg"].values).reshape(-1, 3))
-    i = np.radians(np.asarray(draws["dip_deg"].values).reshape(-1, 1))
+    draws = idata.posterior
+    d = np.radians(draws["rotation_perturbation_deg"].reshape(-1, 3))
+    i = np.radians(draws["dip_deg"].reshape(-1, 1))
     cov = np.cov(np.hstack([d, i]), rowvar=False)
     out["cov"] = cov
     out["undetermined"] = alignment_undetermined(cov, max_dip_sd_deg=MAX_DIP_SD_DEG)

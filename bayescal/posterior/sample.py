@@ -1,4 +1,4 @@
-"""Posterior of every calibration parameter and the noise, sampled with emcee; summaries and significance with ArviZ.
+"""Posterior of every calibration parameter and the noise, sampled with emcee; ArviZ's summaries and significance.
 
 ``sample(cal, readings, samples=N)`` fills a :class:`~bayescal.calibration.Calibration`
 from :func:`bayescal.fit` in place (``bayescal.fit(..., samples=N)`` calls it):
@@ -10,7 +10,7 @@ from :func:`bayescal.fit` in place (``bayescal.fit(..., samples=N)`` calls it):
 - ``cal.significance``: per offset and coupling term whether the 94 %
   HDI excludes 0 and the posterior probability of its sign; PSIS-LOO of the
   chosen model against ``diagonal`` (the paper's model);
-- ``cal.draws``: the ArviZ ``xarray.DataTree`` (in memory only; ``cal.summary()`` renders the
+- ``cal.draws``: the ArviZ ``xarray.DataTree``, built when first read (in memory only; ``cal.summary()`` renders the
   posterior's table and sentences from ``posterior`` and ``significance``).
 
 The calibration's own values stay the point fit's: by default the posterior mode of the same
@@ -70,14 +70,14 @@ def sample(cal, readings, samples: int = 2000, walkers: int | None = None, robus
     phi = prob.find_mode([phi_iid]) if checks["applied"] else phi_iid
     run = prob.run_emcee(phi, samples, walkers, seed, progress, check_ess(ess))
 
-    idata = to_datatree(prob, run)
-    post = summarise(idata, prob, run, checks)
-    sig = significance(idata, prob, post)
+    draws = to_datatree(prob, run)
+    post = summarise(draws, prob, run, checks)
+    sig = significance(draws, prob, post)
     if compare and prob.gauge != "diagonal":
         sig["loo"] = compare_diagonal(prob, run, samples, seed)
     sig["sentences"] = significance_sentences(sig, prob.gauge)
 
-    cal.posterior, cal.significance, cal.draws = post, sig, idata
+    cal.posterior, cal.significance, cal.draws = post, sig, draws  # the DataTree is built when cal.draws is read
     if chain:
-        save_chain(idata, chain)
+        save_chain(draws, chain)
     return cal

@@ -45,6 +45,7 @@ import numpy as np
 
 from bayescal.errors import InputError
 from bayescal.linalg import floored_inverse
+from bayescal.posterior.diagnostics import ess_bulk, rhat
 from bayescal.runtime import to_device
 
 TAU_FACTOR = 50  # emcee: trust the autocorrelation time only for chains longer than 50 τ
@@ -84,7 +85,7 @@ def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress, ess: f
     :class:`~bayescal.posterior.problem.Problem` and the joint
     accelerometer + magnetometer posterior (:mod:`bayescal.pair.posterior`).
     """
-    import emcee  # heavy: imported when a chain is run
+    emcee = import_emcee()
 
     ndim = len(phi)
     walkers = _walkers(walkers, ndim)
@@ -143,6 +144,37 @@ def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress, ess: f
                accepted / (walkers * (adapt + main)), describe_moves(MOVES), np.asarray(phi), main, steps, ess)
 
 
+def import_emcee():
+    """``emcee``, imported without scipy.stats.
+
+    emcee's ``moves`` package imports ``scipy.stats.gaussian_kde`` for its KDE move, which bayescal never
+    uses, and scipy.stats takes about 0.7 s to import: half a ``bayescal fit --samples`` start-up. emcee
+    guards that import (without scipy the KDE move says it needs it), so while emcee itself is imported
+    ``scipy.stats`` is marked absent (``sys.modules[name] = None``, Python's documented way); afterwards the
+    KDE move is given a function that imports ``gaussian_kde`` when first called, so it still works.
+    Where scipy.stats or emcee is already imported, this is the plain import.
+    """
+    if "emcee" in sys.modules or "scipy.stats" in sys.modules:
+        import emcee
+
+        return emcee
+    sys.modules["scipy.stats"] = None
+    try:
+        import emcee
+        import emcee.moves.kde as kde
+    finally:
+        del sys.modules["scipy.stats"]
+
+    def gaussian_kde(*args, **kwargs):
+        from scipy.stats import gaussian_kde as real
+
+        return real(*args, **kwargs)
+
+    if kde.gaussian_kde is None:
+        kde.gaussian_kde = gaussian_kde
+    return emcee
+
+
 ESS_BLOCK = 100  # steps between effective-sample-size checks
 ESS_MARGIN = 1.25  # the smallest ess_bulk (over the sampled coordinates) must exceed the target by this
 RHAT_STOP = 1.008  # and the largest r_hat be below this (the report warns above 1.01)
@@ -151,11 +183,9 @@ ESS_MIN_TAUS = 50  # and the kept chain at least this many autocorrelation times
 
 
 def _run_to_ess(sampler, z0, cap, walkers, ess, progress) -> int:
-    """Run ``sampler`` from ``z0`` in blocks until ArviZ's rank-normalised ess_bulk of every coordinate
+    """Run ``sampler`` from ``z0`` in blocks until the rank-normalised ess_bulk of every coordinate
     (the walkers as chains, after a burn-in of two autocorrelation times) reaches ``ess`` × the margin
     and its r_hat is below :data:`RHAT_STOP`, or for ``cap`` steps. Returns the steps run."""
-    from arviz_stats.base import array_stats
-
     done = 0
     state = z0
     while done < cap:
@@ -167,8 +197,7 @@ def _run_to_ess(sampler, z0, cap, walkers, ess, progress) -> int:
             continue
         burn = min(int(math.ceil(2 * float(tau.max()))), done // 2)
         chains = sampler.get_chain(discard=burn).transpose(2, 1, 0)  # (ndim, walkers as chains, draws)
-        e = array_stats.ess(chains, chain_axis=-2, draw_axis=-1, method="bulk")
-        rh = array_stats.rhat(chains, chain_axis=-2, draw_axis=-1)
+        e, rh = ess_bulk(chains), rhat(chains)
         if np.all(np.isfinite(e)) and np.min(e) >= ESS_MARGIN * ess and np.max(rh) < RHAT_STOP:
             break
     return done

@@ -14,6 +14,7 @@ import numpy as np
 
 from bayescal import model as _model
 from bayescal.posterior import psis
+from bayescal.posterior.diagnostics import ess_mean
 from bayescal.posterior.problem import Problem
 from bayescal.posterior.summary import CI_PROB
 
@@ -21,14 +22,15 @@ LOO_DRAWS = 240  # draws used for PSIS-LOO (memory and time: draws × n)
 LOO_MAX_ROWS = 20000  # ... and at most this many (evenly spaced) readings
 
 
-def significance(idata, prob, post) -> dict:
-    """Per offset and coupling term: does the 94 % HDI exclude 0, and the posterior probability of its sign."""
-    draws = idata["posterior"]
+def significance(draws, prob, post) -> dict:
+    """Per offset and coupling term of ``draws`` (:class:`~bayescal.draws.Draws`): does the 94 % HDI exclude 0, and
+    the posterior probability of its sign."""
+    draws = draws.posterior
     out = {"ci_prob": CI_PROB, "null": 0.0, "terms": {}}
     for key, idx, label in _model.derived_labels(prob.gauge):
         if key == "scale":
             continue
-        x = np.asarray(draws[key].values)[(..., *idx)].ravel()
+        x = draws[key][(..., *idx)].ravel()
         lo, hi = post[key]["hdi_low"][idx], post[key]["hdi_high"][idx]
         p_pos = float(np.mean(x > 0))
         out["terms"][label] = {
@@ -41,8 +43,6 @@ def significance(idata, prob, post) -> dict:
 
 def compare_diagonal(prob, run, samples, seed) -> dict:
     """PSIS-LOO of ``prob``'s model against ``diagonal`` on the same data, likelihood and checks."""
-    from arviz_stats.base import array_stats  # heavy: imported when the models are compared
-
     diag = Problem.build(prob.r, prob.field, "diagonal", prob.prior, prob.kind, w=float(prob.args["w"]))
     diag.args["phi_v"], diag.args["g_eig"], diag.args["s2d"] = prob.args["phi_v"], prob.args["g_eig"], prob.args["s2d"]
     theta_full = prob.theta_of(run.phis.reshape(-1, prob.p + 1).mean(axis=0))
@@ -60,7 +60,7 @@ def compare_diagonal(prob, run, samples, seed) -> dict:
         phis = _subsample(rn.phis, LOO_DRAWS)
         ll = np.stack([pr.pointwise(c)[:, rows] for c in phis])  # (chain, draw, reading)
         sig = pr.sigma_of(phis)  # r_eff as ArviZ's loo takes it: the relative ESS of the posterior's variables
-        r_eff = float(array_stats.ess(sig, chain_axis=-2, draw_axis=-1, method="mean")) / sig.size
+        r_eff = float(ess_mean(sig)) / sig.size
         elpd_i[name], k = psis.loo_pointwise(ll.reshape(-1, len(rows)), r_eff)
         k_bad += int(np.sum(k > 0.7))
     w = float(prob.args["w"])

@@ -1,24 +1,27 @@
-"""What a posterior run becomes: derived draws, the ArviZ DataTree and summaries, which parameters the prior
+"""What a posterior run becomes: derived draws (:class:`~bayescal.draws.Draws`, an ArviZ DataTree when read) and
+their summaries (ArviZ's numbers, in numpy: :mod:`bayescal.posterior.diagnostics`), which parameters the prior
 holds, the report's lines, and the chain on disk.
 
 :func:`summarise` makes ``posterior`` of the calibration file (the layout of
 :mod:`bayescal.posterior.sample`); :func:`sampler_summary`, :func:`summary_stats`, :func:`prior_sd`,
-:func:`datatree_of`, :func:`describe_prior`, :func:`chain_line` and :func:`convergence_warning` serve
+:func:`describe_prior`, :func:`chain_line` and :func:`convergence_warning` serve
 the joint accelerometer + magnetometer posterior (:mod:`bayescal.pair.posterior`) too.
 """
 
 from __future__ import annotations
 
 import math
-import warnings
 from functools import partial
 
 import numpy as np
 
+from bayescal import draws as _draws
 from bayescal import model as _model
+from bayescal.draws import Draws
 from bayescal.errors import InputError
 from bayescal.files import write_atomic_with
 from bayescal.linalg import pinv_psd
+from bayescal.posterior import diagnostics as _diagnostics
 from bayescal.posterior import priors as _priors
 from bayescal.posterior.likelihood import compiled
 from bayescal.posterior.sampler import TAU_FACTOR, steps_needed
@@ -60,33 +63,15 @@ def derived_batch(theta, gauge) -> dict:
     return {"offset": t[..., :3].copy(), "scale": scale, "misalignment": misalignment, "matrix": a}
 
 
-def to_datatree(prob, run):
-    """The draws as an ArviZ ``xarray.DataTree`` with dims ``axis`` (and ``column``) = x, y, z."""
+def to_datatree(prob, run) -> Draws:
+    """The draws (:class:`~bayescal.draws.Draws`; a DataTree when read as ``cal.draws``) with dims ``axis`` (and
+    ``column``) = x, y, z."""
     post = derived_draws(prob, run.phis)
     dims = {"offset": ["axis"], "scale": ["axis"], "misalignment": ["axis", "column"], "matrix": ["axis", "column"]}
-    return datatree_of(post, run.lp, dims)
+    return Draws(post, run.lp, dims)
 
 
-def datatree_of(draws, lp, dims):
-    """An ArviZ ``xarray.DataTree`` of ``draws`` (``{name: (walkers, draws, ...)}``) and their log posterior ``lp``:
-    walkers are the chains, ``dims`` name the trailing dimensions, ``axis`` and ``column`` are x, y, z."""
-    from arviz_base import from_dict  # heavy: imported when there are draws (not `arviz`, which loads matplotlib)
-
-    coords = {"axis": list(AXES), "column": list(AXES)}
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Found chain dimension")  # walkers are the chains
-        return from_dict({"posterior": draws, "sample_stats": {"lp": lp}}, dims=dims, coords=coords)
-
-
-def _az_summary(idata):
-    from arviz_stats import summary  # heavy (arviz_stats itself: `arviz` would load arviz_plots and matplotlib too)
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # constant entries (fixed by the gauge) give NaN r_hat
-        return summary(idata, ci_kind="hdi", ci_prob=CI_PROB, fmt="xarray", round_to="none", kind="all")
-
-
-STATS = {"mean": "mean", "sd": "sd", "hdi_low": None, "hdi_high": None, "ess_bulk": "ess_bulk", "r_hat": "r_hat"}
+STATS = ("mean", "sd", "hdi_low", "hdi_high", "ess_bulk", "r_hat")
 
 
 def sampler_summary(run) -> dict:
@@ -111,20 +96,15 @@ def sampler_summary(run) -> dict:
     }
 
 
-def summary_stats(idata, names) -> dict:
-    """``{name: {mean, sd, hdi_low, hdi_high (94 %), ess_bulk, r_hat}}`` (arrays of the variable's shape) from
-    ArviZ; ``ess_bulk`` and ``r_hat`` are NaN for entries that do not vary (fixed by the gauge)."""
-    s = _az_summary(idata)
-    labels = [str(v) for v in s.coords["summary"].values]
-    lo_label = next(v for v in labels if v.startswith("hdi") and v.endswith("_lb"))
-    hi_label = next(v for v in labels if v.startswith("hdi") and v.endswith("_ub"))
+def summary_stats(draws, names) -> dict:
+    """``{name: {mean, sd, hdi_low, hdi_high (94 %), ess_bulk, r_hat}}`` (arrays of the variable's shape) of
+    ``draws`` (:class:`~bayescal.draws.Draws` or a DataTree), ArviZ's numbers computed in numpy
+    (:mod:`bayescal.posterior.diagnostics`); ``ess_bulk`` and ``r_hat`` are NaN for entries that do not vary
+    (fixed by the gauge)."""
+    post = _draws.arrays(draws)
     out = {}
     for name in names:
-        da = s[name]
-        entry = {}
-        for key, label in STATS.items():
-            label = label or (lo_label if key == "hdi_low" else hi_label)
-            entry[key] = np.asarray(da.sel(summary=label).values, dtype=float)
+        entry = _diagnostics.summary(post[name], CI_PROB)
         fixed = entry["sd"] == 0
         entry["ess_bulk"] = np.where(fixed, np.nan, entry["ess_bulk"])
         entry["r_hat"] = np.where(fixed, np.nan, entry["r_hat"])
@@ -132,7 +112,7 @@ def summary_stats(idata, names) -> dict:
     return out
 
 
-def summarise(idata, prob, run, checks) -> dict:
+def summarise(draws, prob, run, checks) -> dict:
     """``posterior`` for the calibration file (:mod:`bayescal.posterior.sample`)."""
     out = sampler_summary(run)
     out.update({
@@ -146,7 +126,7 @@ def summarise(idata, prob, run, checks) -> dict:
         },
         "prior": prob.prior.to_json(),
     })
-    out.update(summary_stats(idata, ("offset", "scale", "misalignment", "matrix", "sigma")))
+    out.update(summary_stats(draws, ("offset", "scale", "misalignment", "matrix", "sigma")))
 
     # which parameters the prior, not the data, determines
     out["prior_sd"] = prior_sd(prob.prior, prob.gauge)
@@ -309,12 +289,13 @@ def netcdf_engine(path) -> str:
     raise InputError("saving the chain needs the h5netcdf package", path=path, hint="pip install h5netcdf")
 
 
-def save_chain(idata, path) -> None:
-    """Write the DataTree to netCDF (needs h5netcdf or netCDF4)."""
+def save_chain(draws, path) -> None:
+    """Write the draws (:class:`~bayescal.draws.Draws` or a DataTree) to netCDF (needs h5netcdf or netCDF4)."""
     from pathlib import Path
 
     path = Path(path)
     if not (path.parent if str(path.parent) else Path(".")).is_dir():
         raise InputError("the folder for --chain does not exist", path=path)
     engine = netcdf_engine(path)
-    write_atomic_with(path, lambda tmp: idata.to_netcdf(tmp, engine=engine))  # a reader never sees half a file
+    tree = _draws.as_tree(draws)
+    write_atomic_with(path, lambda tmp: tree.to_netcdf(tmp, engine=engine))  # a reader never sees half a file
