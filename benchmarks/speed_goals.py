@@ -65,8 +65,9 @@ SAMPLE_PARTS = (
     ("point fit", "fitting/sensor.py", "_fit_geometric"),
     ("posterior sampling, all of it", "posterior/sample.py", "sample"),
     ("emcee runs (both models)", "posterior/problem.py", "run_emcee"),
-    ("draws to an ArviZ DataTree (imports ArviZ)", "posterior/summary.py", "to_datatree"),
-    ("ArviZ summary", "posterior/summary.py", "summarise"),
+    ("the kept chain, run in blocks to the target ESS (emcee and the checks)", "posterior/sampler.py", "_run_to_ess"),
+    ("ess_bulk and r_hat, in the checks and the file's summary (numpy)", "posterior/diagnostics.py", "_per_variable"),
+    ("the file's summary: mean, sd, HDI, ess_bulk, r_hat (numpy)", "posterior/summary.py", "summarise"),
     ("diagonal model and PSIS-LOO", "posterior/significance.py", "compare_diagonal"),
 )
 
