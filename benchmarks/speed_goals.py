@@ -66,7 +66,7 @@ SAMPLE_PARTS = (
     ("posterior sampling, all of it", "posterior/sample.py", "sample"),
     ("emcee runs (both models)", "posterior/problem.py", "run_emcee"),
     ("the kept chain, run in blocks to the target ESS (emcee and the checks)", "posterior/sampler.py", "_run_to_ess"),
-    ("ess_bulk and r_hat, in the checks and the file's summary (numpy)", "posterior/diagnostics.py", "_per_variable"),
+    ("ess_bulk and r_hat, in the checks and the file's summary (numpy)", "posterior/diagnostics.py", "diagnose"),
     ("the file's summary: mean, sd, HDI, ess_bulk, r_hat (numpy)", "posterior/summary.py", "summarise"),
     ("diagonal model and PSIS-LOO", "posterior/significance.py", "compare_diagonal"),
 )

@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-__all__ = ["ndtri", "z_scale", "ess_bulk", "ess_mean", "rhat", "hdi", "summary"]
+__all__ = ["ndtri", "z_scale", "ess_bulk", "ess_mean", "rhat", "diagnose", "hdi", "summary"]
 
 
 # Wichura (1988), Algorithm AS 241 (PPND16): the normal quantile to about 1e-16 (the coefficients of CPython's
@@ -55,53 +55,59 @@ def ndtri(p) -> np.ndarray:
     return out
 
 
-def _rank_average(x) -> np.ndarray:
-    """Ranks 1…n of the flattened ``x``, ties given their average rank (scipy's ``rankdata(method="average")``)."""
-    flat = np.asarray(x, dtype=float).ravel()
-    order = np.argsort(flat, kind="mergesort")
-    s = flat[order]
-    first = np.concatenate([[True], s[1:] != s[:-1]])
+def _ranks(x) -> np.ndarray:
+    """Ranks 1…n along the last axis of ``x``, ties given their average rank (scipy's ``rankdata(method="average")``
+    of each row)."""
+    x = np.asarray(x, dtype=float)
+    rows, n = int(np.prod(x.shape[:-1])), x.shape[-1]
+    flat = x.reshape(rows, n)
+    order = np.argsort(flat, axis=1)  # any order within ties: they share their average rank
+    s = np.take_along_axis(flat, order, 1)
+    first = np.ones((rows, n), dtype=bool)
+    first[:, 1:] = s[:, 1:] != s[:, :-1]  # a row starts a group: groups never span rows
     starts = np.flatnonzero(first)
-    counts = np.diff(np.append(starts, len(s)))
-    ranks = np.empty(len(s))
-    ranks[order] = np.repeat(starts + (counts + 1) / 2.0, counts)
-    return ranks.reshape(np.shape(x))
+    counts = np.diff(np.append(starts, rows * n))
+    ranked = np.empty((rows, n))
+    np.put_along_axis(ranked, order, np.repeat(starts % n + (counts + 1) / 2.0, counts).reshape(rows, n), 1)
+    return ranked.reshape(x.shape)
 
 
 def z_scale(x) -> np.ndarray:
     """Rank-normalised ``x``: the normal quantiles of its Blom-offset ranks, over the whole array."""
-    return ndtri((_rank_average(x) - 0.375) / (np.size(x) + 0.25))
+    x = np.asarray(x, dtype=float)
+    return _z_rows(x.reshape(1, -1)).reshape(x.shape)
+
+
+def _z_rows(x) -> np.ndarray:
+    """:func:`z_scale` of each row of the 2-d ``x``: average ranks are multiples of ½, so the quantiles come from one
+    table of the 2n − 1 possible ranks (the same numbers as computing each)."""
+    n = x.shape[-1]
+    table = ndtri((np.arange(2, 2 * n + 1) / 2.0 - 0.375) / (n + 0.25))
+    return table[(2.0 * _ranks(x)).astype(np.int64) - 2]
 
 
 def _split(x) -> np.ndarray:
-    """Each chain (rows of the 2-d ``x``) split into its first and last halves: twice the chains."""
-    half = x.shape[1] // 2
-    return np.vstack((x[:, :half], x[:, x.shape[1] - half:]))
-
-
-def _valid(x, min_chains: int) -> bool:
-    return x.ndim == 2 and x.shape[0] >= min_chains and x.shape[1] >= 4 and not np.any(np.isnan(x))
+    """Each chain (axis -2 of ``x``, draws on -1) split into its first and last halves: twice the chains."""
+    half = x.shape[-1] // 2
+    return np.concatenate((x[..., :half], x[..., x.shape[-1] - half:]), axis=-2)
 
 
 def _autocov(x) -> np.ndarray:
-    """Autocovariance of each row of ``x`` at every lag (FFT, zero-padded to a linear correlation), over n."""
-    n = x.shape[1]
+    """Autocovariance along the last axis of ``x`` at every lag (FFT, zero-padded to a linear correlation), over n."""
+    n = x.shape[-1]
     m = 1 << (2 * n - 1).bit_length()
-    f = np.fft.rfft(x - x.mean(axis=1, keepdims=True), n=m, axis=1)
-    return np.fft.irfft(f * np.conjugate(f), n=m, axis=1)[:, :n] / n
+    f = np.fft.rfft(x - x.mean(axis=-1, keepdims=True), n=m, axis=-1)
+    return np.fft.irfft(f * np.conjugate(f), n=m, axis=-1)[..., :n] / n
 
 
-def _ess(x) -> float:
-    """The effective sample size of a 2-d (chain, draw) array by Geyer's initial monotone sequence (ArviZ's)."""
-    x = np.asarray(x, dtype=float)
-    if np.max(x) - np.min(x) < np.finfo(float).resolution:
-        return float(x.size)
-    chains, n = x.shape
-    acov = _autocov(x).mean(axis=0)
+def _geyer(acov, chain_means, size) -> float:
+    """The effective sample size from the chains' mean autocovariance ``acov`` (lags 0…n−1) and their means, by
+    Geyer's initial monotone sequence (ArviZ's ``_ess``)."""
+    chains, n = len(chain_means), len(acov)
     mean_var = acov[0] * n / (n - 1.0)
     var_plus = mean_var * (n - 1.0) / n
     if chains > 1:
-        var_plus += np.var(x.mean(axis=1), ddof=1)
+        var_plus += np.var(chain_means, ddof=1)
     rho = np.zeros(n)
     rho[0] = even = 1.0
     rho[1] = odd = 1.0 - (mean_var - acov[1]) / var_plus
@@ -120,47 +126,89 @@ def _ess(x) -> float:
         if rho[t + 1] + rho[t + 2] > rho[t - 1] + rho[t]:
             rho[t + 1] = rho[t + 2] = (rho[t - 1] + rho[t]) / 2.0
         t += 2
-    size = chains * n
     tau = -1.0 + 2.0 * np.sum(rho[:max_t + 1]) + np.sum(rho[max_t + 1:max_t + 2])
     tau = max(tau, 1.0 / math.log10(size))
     return float("nan") if np.isnan(rho).any() else size / tau
 
 
-def _rhat_plain(x) -> float:
-    n = x.shape[1]
-    between = n * np.var(x.mean(axis=1), ddof=1)
-    within = np.mean(np.var(x, axis=1, ddof=1))
-    return float(np.sqrt((between / within + n - 1) / n))
+def _ess_rows(x) -> np.ndarray:
+    """The effective sample size of each (chain, draw) slab of ``x`` (k, chain, draw)."""
+    acov = _autocov(x).mean(axis=1)
+    means = x.mean(axis=-1)
+    out = np.empty(len(x))
+    for i, v in enumerate(x):
+        if np.max(v) - np.min(v) < np.finfo(float).resolution:
+            out[i] = v.size
+        else:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                out[i] = _geyer(acov[i], means[i], v.size)
+    return out
 
 
-def _per_variable(fn, x):
+def _rhat_rows(x) -> np.ndarray:
+    """The plain R-hat of each (chain, draw) slab of ``x`` (k, chain, draw)."""
+    n = x.shape[-1]
+    with np.errstate(invalid="ignore", divide="ignore"):  # a constant entry: 0/0, NaN as in ArviZ
+        between = n * np.var(x.mean(axis=-1), axis=-1, ddof=1)
+        within = np.mean(np.var(x, axis=-1, ddof=1), axis=-1)
+        return np.sqrt((between / within + n - 1) / n)
+
+
+def _as_slabs(x):
+    """``x`` (..., chain, draw) as (k, chain, draw), the leading shape, and which slabs are valid (finite, at
+    least 4 draws)."""
     x = np.asarray(x, dtype=float)
     lead = x.shape[:-2]
-    flat = x.reshape((-1,) + x.shape[-2:])
-    return np.array([fn(v) for v in flat], dtype=float).reshape(lead)
+    slabs = x.reshape((-1,) + x.shape[-2:])
+    valid = np.ones(len(slabs), dtype=bool) if x.shape[-1] >= 4 else np.zeros(len(slabs), dtype=bool)
+    return slabs, lead, valid & ~np.isnan(slabs).any(axis=(1, 2))
+
+
+def _bulk(slabs):
+    """Rank-normalised split chains of ``slabs`` (k, chain, draw): ``(z, split)``."""
+    split = _split(slabs)
+    k, c, d = split.shape
+    return _z_rows(split.reshape(k, c * d)).reshape(k, c, d), split
+
+
+def diagnose(x) -> tuple[np.ndarray, np.ndarray]:
+    """``(ess_bulk, r_hat)`` of ``x`` (..., chain, draw), sharing their rank normalisation."""
+    slabs, lead, valid = _as_slabs(x)
+    ess, rh = np.full(len(slabs), np.nan), np.full(len(slabs), np.nan)
+    constant = valid & (np.ptp(slabs, axis=(1, 2)) == 0)  # fixed by the gauge: ArviZ's size and NaN, unranked
+    ess[constant] = slabs.shape[1] * 2 * (slabs.shape[2] // 2)
+    valid &= ~constant
+    if valid.any():
+        z, split = _bulk(slabs[valid])
+        ess[valid] = _ess_rows(z)
+        k, c, d = split.shape
+        folded = np.abs(split - np.median(split.reshape(k, -1), axis=1)[:, None, None])
+        zf = _z_rows(folded.reshape(k, c * d)).reshape(k, c, d)
+        rh[valid] = np.where(slabs.shape[1] >= 2, np.maximum(_rhat_rows(z), _rhat_rows(zf)), np.nan)
+    return ess.reshape(lead), rh.reshape(lead)
 
 
 def ess_bulk(x) -> np.ndarray:
     """Bulk effective sample size (rank-normalised split chains) of ``x`` (..., chain, draw)."""
-    return _per_variable(lambda v: _ess(z_scale(_split(v))) if _valid(v, 1) else np.nan, x)
+    slabs, lead, valid = _as_slabs(x)
+    out = np.full(len(slabs), np.nan)
+    if valid.any():
+        out[valid] = _ess_rows(_bulk(slabs[valid])[0])
+    return out.reshape(lead)
 
 
 def ess_mean(x) -> np.ndarray:
     """Effective sample size of the mean (split chains, no rank normalisation) of ``x`` (..., chain, draw)."""
-    return _per_variable(lambda v: _ess(_split(v)) if _valid(v, 1) else np.nan, x)
-
-
-def _rhat_rank(v) -> float:
-    if not _valid(v, 2):
-        return float("nan")
-    s = _split(v)
-    return max(_rhat_plain(z_scale(s)), _rhat_plain(z_scale(np.abs(s - np.median(s)))))
+    slabs, lead, valid = _as_slabs(x)
+    out = np.full(len(slabs), np.nan)
+    if valid.any():
+        out[valid] = _ess_rows(_split(slabs[valid]))
+    return out.reshape(lead)
 
 
 def rhat(x) -> np.ndarray:
     """Rank-normalised split R-hat, the larger of the bulk and the folded (tail) one, of ``x`` (..., chain, draw)."""
-    with np.errstate(invalid="ignore", divide="ignore"):  # a constant entry: 0/0, NaN as in ArviZ
-        return _per_variable(_rhat_rank, x)
+    return diagnose(x)[1]
 
 
 def hdi(x, prob: float) -> tuple[np.ndarray, np.ndarray]:
@@ -180,5 +228,6 @@ def summary(x, prob: float) -> dict:
     x = np.moveaxis(np.asarray(x, dtype=float), (0, 1), (-2, -1))
     flat = x.reshape(x.shape[:-2] + (-1,))
     lo, hi = hdi(x, prob)
+    ess, rh = diagnose(x)
     return {"mean": flat.mean(axis=-1), "sd": flat.std(axis=-1, ddof=1), "hdi_low": lo, "hdi_high": hi,
-            "ess_bulk": ess_bulk(x), "r_hat": rhat(x)}
+            "ess_bulk": ess, "r_hat": rh}

@@ -45,7 +45,7 @@ import numpy as np
 
 from bayescal.errors import InputError
 from bayescal.linalg import floored_inverse
-from bayescal.posterior.diagnostics import ess_bulk, rhat
+from bayescal.posterior.diagnostics import diagnose
 from bayescal.runtime import to_device
 
 TAU_FACTOR = 50  # emcee: trust the autocorrelation time only for chains longer than 50 τ
@@ -197,7 +197,7 @@ def _run_to_ess(sampler, z0, cap, walkers, ess, progress) -> int:
             continue
         burn = min(int(math.ceil(2 * float(tau.max()))), done // 2)
         chains = sampler.get_chain(discard=burn).transpose(2, 1, 0)  # (ndim, walkers as chains, draws)
-        e, rh = ess_bulk(chains), rhat(chains)
+        e, rh = diagnose(chains)
         if np.all(np.isfinite(e)) and np.min(e) >= ESS_MARGIN * ess and np.max(rh) < RHAT_STOP:
             break
     return done
