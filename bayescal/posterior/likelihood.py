@@ -113,6 +113,10 @@ def pointwise_log_likelihood(phi, a, gauge, kind):
     return a["w"] * ll * a["mask"]
 
 
+SEQUENTIAL_HESSIAN_SIZE = 300_000  # array elements in the data above which value_grad_hess takes the Hessian
+# column by column (lax.map): faster from about 3·10⁴ readings on, slower below (2·10³ readings: 7.5 against 3.1 ms)
+
+
 def density_functions(log_post):
     """``(batch, value_grad_hess)``: jitted, for a log density ``log_post(phi, a, *settings)``.
 
@@ -132,8 +136,18 @@ def density_functions(log_post):
 
     @partial(jax.jit, static_argnames=("settings",))
     def value_grad_hess(phi, a, settings):
+        def neg(q):
+            return -log_post(q, a, *settings)
+
+        if sum(x.size for x in jax.tree_util.tree_leaves(a)) > SEQUENTIAL_HESSIAN_SIZE:
+            # large data: one Hessian-vector product per coordinate in turn, not all at once (the tangents of
+            # every reading at once leave the cache: 0.30 s against 0.14 s at 10⁵ readings)
+            v, g = jax.value_and_grad(neg)(phi)
+            h = jax.lax.map(lambda e: jax.jvp(jax.grad(neg), (phi,), (e,))[1], jnp.eye(phi.shape[0], dtype=phi.dtype))
+            return v, g, h
+
         def grad_with_value(ph):
-            v, g = jax.value_and_grad(lambda q: -log_post(q, a, *settings))(ph)
+            v, g = jax.value_and_grad(neg)(ph)
             return g, (v, g)
 
         h, (v, g) = jax.jacfwd(grad_with_value, has_aux=True)(phi)  # one trace of the density, not three

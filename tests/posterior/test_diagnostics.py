@@ -55,43 +55,33 @@ def test_ess_rhat_hdi_equal_arviz(seed):
     np.testing.assert_array_equal(hi, ref["hdi"][..., 1])
 
 
-@pytest.fixture(scope="module")
-def sampled():
-    r = simulate("mag", n=600, noise=0.01, seed=4).readings
-    return bayescal.fit(r, samples=300, seed=2)
-
-
-def test_the_file_summary_equals_arviz_summary(sampled):
-    """Every statistic of the calibration file's posterior, against arviz_stats.summary on the same draws."""
+def test_the_draws_and_the_file_summary():
+    """The fit keeps the draws as arrays; reading ``cal.draws`` builds the DataTree once; every statistic of the
+    calibration file's posterior equals arviz_stats.summary on that tree."""
+    import xarray as xr
     from arviz_stats import summary
 
-    cal = sampled
-    tree = cal.draws  # read: built now
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        s = summary(tree, ci_kind="hdi", ci_prob=0.94, fmt="xarray", round_to="none", kind="all")
-    labels = {"mean": "mean", "sd": "sd", "hdi_low": "hdi94_lb", "hdi_high": "hdi94_ub", "ess_bulk": "ess_bulk",
-              "r_hat": "r_hat"}
-    for name in ("offset", "scale", "misalignment", "matrix", "sigma"):
-        for key, label in labels.items():
-            ref = np.asarray(s[name].sel(summary=label).values, dtype=float)
-            mine = np.asarray(cal.posterior[name][key], dtype=float)
-            varies = np.asarray(cal.posterior[name]["sd"]) > 0
-            np.testing.assert_allclose(np.where(varies, mine, 0), np.where(varies, ref, 0), rtol=1e-9, atol=1e-12,
-                                       err_msg=f"{name} {key}")
-
-
-def test_draws_are_a_datatree_built_once_when_read():
-    import xarray as xr
-
-    r = simulate("accel", n=400, noise=0.01, seed=6).readings
-    cal = bayescal.fit(r, samples=200, seed=1)
+    r = simulate("mag", n=600, noise=0.01, seed=4).readings
+    cal = bayescal.fit(r, samples=300, seed=2)
     held = _draws.stored(cal)
     assert isinstance(held, _draws.Draws) and held.posterior["offset"].shape[-1] == 3  # not built by the fit
     tree = cal.draws
     assert isinstance(tree, xr.DataTree) and cal.draws is tree  # built on reading, once
     np.testing.assert_array_equal(tree["posterior"]["offset"].values, held.posterior["offset"])
     assert list(tree["posterior"]["misalignment"].dims) == ["chain", "draw", "axis", "column"]
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        s = summary(tree, ci_kind="hdi", ci_prob=0.94, fmt="xarray", round_to="none", kind="all")
+    labels = {"mean": "mean", "sd": "sd", "hdi_low": "hdi94_lb", "hdi_high": "hdi94_ub", "ess_bulk": "ess_bulk",
+              "r_hat": "r_hat"}
+    for name in ("offset", "scale", "misalignment", "matrix", "sigma"):
+        varies = np.asarray(cal.posterior[name]["sd"]) > 0
+        for key, label in labels.items():
+            ref = np.asarray(s[name].sel(summary=label).values, dtype=float)
+            mine = np.asarray(cal.posterior[name][key], dtype=float)
+            np.testing.assert_allclose(np.where(varies, mine, 0), np.where(varies, ref, 0), rtol=1e-9, atol=1e-12,
+                                       err_msg=f"{name} {key}")
     cal.draws = None
     assert cal.draws is None and _draws.stored(cal) is None
 
