@@ -49,7 +49,8 @@ def _log_posterior(thetas, args):
 
 
 def sample_gyro(args, theta, cov, samples: int, walkers: int | None = None, seed: int = 0):
-    """``(posterior summary for the file, its draws: bayescal.draws.Draws)``; ``args`` as :func:`bayescal.gyro.fit.residuals` takes them."""
+    """``(posterior summary for the file, its draws)`` (a :class:`~bayescal.draws.Draws`); ``args`` as
+    :func:`bayescal.gyro.fit.residuals` takes them."""
     emcee = import_emcee()
 
     p = len(theta)

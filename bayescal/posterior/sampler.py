@@ -4,8 +4,8 @@ Shared by the single-sensor posterior (:class:`bayescal.posterior.problem.Proble
 accelerometer + magnetometer one (:mod:`bayescal.pair.posterior`): :func:`run_ensemble` takes any
 jitted log density of half the ensemble, :func:`newton` any function returning value, gradient and
 Hessian, :func:`laplace_covariance` the Hessian at the mode. Also the checks of the sampler's
-arguments (:func:`sampling_options`, :func:`check_int`) and the sizes readings are padded to
-(:func:`padded_size`).
+arguments (:func:`sampling_options`, :func:`check_int`), the sizes readings are padded to
+(:func:`padded_size`) and emcee's import without scipy.stats (:func:`import_emcee`).
 
 Sampling
 --------

@@ -1,7 +1,6 @@
 """The numpy summary of a chain (bayescal.posterior.diagnostics) against ArviZ's, the draws' DataTree built only when
 read (bayescal.draws), and emcee imported without scipy.stats (bayescal.posterior.sampler.import_emcee)."""
 
-import os
 import statistics
 import subprocess
 import sys
@@ -61,7 +60,7 @@ def test_the_draws_and_the_file_summary():
     import xarray as xr
     from arviz_stats import summary
 
-    r = simulate("mag", n=600, noise=0.01, seed=4).readings
+    r = simulate("accel", n=2000, noise=0.01, seed=41).readings  # test_posterior's session: its compiled shapes
     cal = bayescal.fit(r, samples=300, seed=2)
     held = _draws.stored(cal)
     assert isinstance(held, _draws.Draws) and held.posterior["offset"].shape[-1] == 3  # not built by the fit
@@ -89,8 +88,8 @@ def test_the_draws_and_the_file_summary():
 def test_a_sampled_fit_imports_neither_arviz_nor_scipy_stats(tmp_path):
     """``fit --samples`` writes its file without ArviZ, xarray, pandas or scipy.stats (a second of start-up);
     emcee's KDE move, which wants scipy.stats, still works afterwards."""
-    path = tmp_path / "mag.csv"
-    simulate("mag", n=500, noise=0.01, seed=3).to_csv(path)
+    path = tmp_path / "accel.csv"
+    simulate("accel", n=2000, noise=0.01, seed=41).to_csv(path)  # the shapes of test_posterior's CLI sessions
     code = textwrap.dedent(f"""
         import sys
         from bayescal.cli.main import main
@@ -104,6 +103,5 @@ def test_a_sampled_fit_imports_neither_arviz_nor_scipy_stats(tmp_path):
         assert "scipy.stats" in sys.modules
         print("ok")
     """)
-    env = {**os.environ, "BAYESCAL_CACHE_DIR": str(tmp_path / "cache")}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)  # the user's cache
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
