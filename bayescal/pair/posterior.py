@@ -428,9 +428,9 @@ def sample_pair(cal, samples: int = 2000, walkers: int | None = None, robust: bo
 
 def to_datatree(prob, run):
     """The draws (:class:`~bayescal.draws.Draws`; an ArviZ ``xarray.DataTree`` when read as ``cal.draws``):
-    ``accel_*``, ``mag_*`` (offset, scale, misalignment, matrix, sigma), ``rotation_vector_deg``, ``rotation_perturbation_deg``, ``rotation``, ``dip_deg``,
-    ``mag_matrix_in_accel_frame``, ``invariant_sigma``; dims ``axis`` (and ``column``) = x, y, z; walkers are
-    the chains."""
+    ``accel_*``, ``mag_*`` (offset, scale, misalignment, matrix, sigma), ``rotation_vector_deg``,
+    ``rotation_perturbation_deg``, ``rotation``, ``dip_deg``, ``mag_matrix_in_accel_frame``, ``invariant_sigma``;
+    dims ``axis`` (and ``column``) = x, y, z; walkers are the chains."""
     post = prob.draws(run.phis)
     dims = {}
     for name, v in post.items():

@@ -113,8 +113,9 @@ def pointwise_log_likelihood(phi, a, gauge, kind):
     return a["w"] * ll * a["mask"]
 
 
-SEQUENTIAL_HESSIAN_SIZE = 300_000  # array elements in the data above which value_grad_hess takes the Hessian
-# column by column (lax.map): faster from about 3·10⁴ readings on, slower below (2·10³ readings: 7.5 against 3.1 ms)
+SEQUENTIAL_HESSIAN_SIZE = 300_000  # array elements in the data (about 6·10⁴ readings) above which value_grad_hess
+# takes the Hessian column by column (lax.map): 0.14 against 0.30 s at 10⁵ readings, the same at 10⁴, slower at
+# 2·10³ (7.5 against 3.1 ms)
 
 
 def density_functions(log_post):

@@ -71,9 +71,6 @@ def to_datatree(prob, run) -> Draws:
     return Draws(post, run.lp, dims)
 
 
-STATS = ("mean", "sd", "hdi_low", "hdi_high", "ess_bulk", "r_hat")
-
-
 def sampler_summary(run) -> dict:
     """The sampler's settings and diagnostics for ``posterior`` in the calibration file."""
     return {
