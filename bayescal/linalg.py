@@ -58,3 +58,40 @@ def positive_definite_inverse(h) -> np.ndarray | None:
     if not w.min() > 0:
         return None
     return (v / w) @ v.T
+
+
+GRAM_RCOND = 1e-10  # lstsq_many: an equilibrated Gram matrix less well conditioned than this goes to np.linalg.lstsq
+
+
+def lstsq_many(design, y) -> np.ndarray:
+    """Least squares ``argmin |D x − y|`` of each of a batch (``design`` B×n×k, ``y`` B×n): B×k.
+
+    By the normal equations of the column-equilibrated design, with one step of iterative refinement:
+    about 15× faster than a loop of ``np.linalg.lstsq`` (SVD) at 500×9, and as accurate for the
+    well-conditioned designs of the closed-form starts (the refinement recovers the digits the normal
+    equations give up). A design whose equilibrated Gram matrix has its eigenvalues further apart than
+    :data:`GRAM_RCOND` (a column nearly constant or nearly a combination of others: readings on a
+    plane) is solved by ``np.linalg.lstsq`` itself, its least-norm answer (NaN where that fails). Each session's numbers are
+    the same in a batch of one as in any other batch (one LAPACK/BLAS call per slice).
+    """
+    raw = np.asarray(design, dtype=float)
+    y = np.asarray(y, dtype=float)[..., None]
+    rt = np.swapaxes(raw, 1, 2)
+    gram = rt @ raw
+    k = gram.shape[-1]
+    norms = np.sqrt(gram[:, range(k), range(k)])  # B×k column norms
+    inv = 1.0 / np.where(norms > 0, norms, 1.0)
+    gram = gram * inv[:, :, None] * inv[:, None, :]  # of the equilibrated design D S⁻¹
+    finite = np.all(np.isfinite(gram), axis=(1, 2))  # a non-finite slice must not stop the batch's eigvalsh
+    w = np.linalg.eigvalsh(np.where(finite[:, None, None], gram, np.eye(k)))
+    bad = ~finite | ~(w[:, 0] > GRAM_RCOND * w[:, -1])
+    gram[bad] = np.eye(k)
+    x = inv[..., None] * np.linalg.solve(gram, inv[..., None] * (rt @ y))
+    x = x + inv[..., None] * np.linalg.solve(gram, inv[..., None] * (rt @ (y - raw @ x)))
+    x = x[..., 0]
+    for j in np.flatnonzero(bad):
+        try:
+            x[j] = np.linalg.lstsq(raw[j], y[j, :, 0], rcond=None)[0]
+        except np.linalg.LinAlgError:  # the SVD did not converge (non-finite input): no answer, not an abort
+            x[j] = np.nan
+    return x

@@ -152,25 +152,45 @@ def theta_from(offset, a, gauge: str) -> np.ndarray:
 
     ``a`` may be any invertible 3×3 matrix (for instance from an algebraic
     ellipsoid fit); only ``AᵀA`` is kept, which is all the data determines.
-    For ``diagonal`` the off-diagonal part of ``AᵀA`` is dropped.
+    For ``diagonal`` the off-diagonal part of ``AᵀA`` is dropped. Raises ``numpy.linalg.LinAlgError``
+    for a singular ``a`` in the triangular gauge.
     """
+    theta = theta_from_many(np.asarray(offset, dtype=float).reshape(1, 3), np.asarray(a, dtype=float)[None], gauge)[0]
+    if theta is None:
+        raise np.linalg.LinAlgError("the matrix is singular: AᵀA has no Cholesky factor")
+    return theta
+
+
+def theta_from_many(offsets, matrices, gauge: str) -> list:
+    """:func:`theta_from` of each ``(offsets[k], matrices[k])`` (B×3 and B×3×3), computed as one batch
+    (a session's numbers are the same in any batch): a list of parameter vectors, None where
+    ``matrices[k]`` is singular in the triangular gauge."""
     check_gauge(gauge)
-    b = np.asarray(offset, dtype=float).reshape(3)
-    s = np.asarray(a, dtype=float).T @ np.asarray(a, dtype=float)
-    s = 0.5 * (s + s.T)
+    b = np.asarray(offsets, dtype=float).reshape(-1, 3)
+    a = np.asarray(matrices, dtype=float).reshape(-1, 3, 3)
+    if not len(b):
+        return []
+    s = np.swapaxes(a, 1, 2) @ a
+    s = 0.5 * (s + np.swapaxes(s, 1, 2))
     if gauge == "diagonal":
-        return np.concatenate([b, 1.0 / np.sqrt(np.diag(s))])
+        return list(np.concatenate([b, 1.0 / np.sqrt(np.diagonal(s, axis1=1, axis2=2))], axis=1))
     if gauge == "symmetric":
         w, v = np.linalg.eigh(s)
-        root = (v * np.sqrt(np.clip(w, 1e-300, None))) @ v.T
-        return np.concatenate([b, [root[i, j] for i, j in _SYM_INDEX]])
+        root = (v * np.sqrt(np.clip(w, 1e-300, None))[:, None, :]) @ np.swapaxes(v, 1, 2)
+        rows, cols = zip(*_SYM_INDEX)
+        return list(np.concatenate([b, root[:, rows, cols]], axis=1))
     # triangular: S = LᵀL with L lower triangular, via a Cholesky of the reversed matrix.
     p = np.eye(3)[::-1]
-    upper = np.linalg.cholesky(p @ s @ p).T
+    try:
+        upper = np.swapaxes(np.linalg.cholesky(p @ s @ p), 1, 2)
+    except np.linalg.LinAlgError:  # one is singular: each alone (a batch of one: the same numbers)
+        if len(b) == 1:
+            return [None]
+        return [t for k in range(len(b)) for t in theta_from_many(b[k:k + 1], a[k:k + 1], gauge)]
     low = p @ upper @ p
-    k = 1.0 / np.diag(low)
-    m = low * k[None, :]
-    return np.concatenate([b, k, [m[1, 0], m[2, 0], m[2, 1]]])
+    k = 1.0 / np.diagonal(low, axis1=1, axis2=2)
+    m = low * k[:, None, :]
+    return list(np.concatenate([b, k, m[:, [1, 2, 2], [0, 0, 1]]], axis=1))
 
 
 def apply(readings, offset, a) -> np.ndarray:

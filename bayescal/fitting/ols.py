@@ -1,15 +1,21 @@
 """Closed-form starts: the paper's OLS (eqs. 2–4), a general algebraic ellipsoid fit, a sphere fit.
 
 All three are linear least squares, fast and deterministic. They serve as
-starting points for the nonlinear fit in :mod:`bayescal.fitting.nlls`.
+starting points for the nonlinear fit in :mod:`bayescal.fitting.nlls`. Each is computed for a
+batch of sessions at once (:func:`closed_form_starts_many`, sessions of one length stacked, the least
+squares by :func:`bayescal.linalg.lstsq_many`); one session is a batch of one, so a session's starts
+are the same to the bit alone as in a tray.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from bayescal.model import theta_from
-from bayescal.readings.sphere_coverage import sphere_fit
+from bayescal.linalg import lstsq_many
+from bayescal.model import theta_from_many
+from bayescal.readings.sphere_coverage import sphere_fit, sphere_fit_many
+
+STARTS = ("paper", "algebraic", "sphere")
 
 
 def paper_ols(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -33,15 +39,18 @@ def paper_ols(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """
     r = np.asarray(readings, dtype=float)
     b = r.mean(axis=0)
-    return _paper(r - b, b, field)
+    (b, a), = _paper((r - b)[None], b[None], field)
+    if a is None:
+        raise ValueError("the paper's OLS found a non-positive 1/a²: the cloud is not an axis-aligned ellipsoid around its mean")
+    return b, a
 
 
 def _paper(x, b, field):
-    """:func:`paper_ols` of the readings ``x + b`` centred by their mean ``b``."""
-    g, *_ = np.linalg.lstsq(x * x, np.ones(len(x)), rcond=None)
-    if not np.all(g > 0):
-        raise ValueError("the paper's OLS found a non-positive 1/a²: the cloud is not an axis-aligned ellipsoid around its mean")
-    return b, field * np.diag(np.sqrt(g))
+    """``[(offset, A) or (offset, None)]``: :func:`paper_ols` of each session ``x[k] + b[k]`` (``x`` B×n×3,
+    centred by the means ``b``); None where a solved ``1/a²`` is not positive."""
+    g = lstsq_many(x * x, np.ones(x.shape[:2]))
+    ok = np.all(g > 0, axis=1)
+    return [(bk, field * np.diag(np.sqrt(gk)) if good else None) for bk, gk, good in zip(b, g, ok)]
 
 
 def algebraic_fit(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -56,29 +65,32 @@ def algebraic_fit(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]
     mu = r.mean(axis=0)
     x = r - mu
     s = float(np.sqrt(np.mean(np.sum(x * x, axis=1)))) or 1.0
-    return _algebraic(x / s, mu, s, field)
+    (b, a), = _algebraic((x / s)[None], mu[None], np.array([s]), field)
+    if a is None:
+        raise ValueError("the algebraic fit is not an ellipsoid (the data may cover too little of the sphere)")
+    return b, a
 
 
 def _algebraic(scaled, mu, s, field):
-    """:func:`algebraic_fit` of the readings ``mu + s · scaled`` (centred by their mean, scaled by their spread)."""
-    x, y, z = scaled.T
-    design = np.empty((len(scaled), 9))
-    design[:, 0], design[:, 1], design[:, 2] = x * x, y * y, z * z
-    design[:, 3], design[:, 4], design[:, 5] = 2 * y * z, 2 * x * z, 2 * x * y
-    design[:, 6:] = 2 * scaled
-    p, *_ = np.linalg.lstsq(design, np.ones(len(scaled)), rcond=None)
-    q = np.array([[p[0], p[5], p[4]], [p[5], p[1], p[3]], [p[4], p[3], p[2]]])
-    v = p[6:9]
-    try:
-        x0 = -np.linalg.solve(q, v)
-    except np.linalg.LinAlgError as e:
-        raise ValueError("the algebraic fit is singular") from e
-    gain = 1.0 + x0 @ q @ x0
-    w, vec = np.linalg.eigh(q / gain)
-    if not np.all(w > 0) or not np.isfinite(gain):
-        raise ValueError("the algebraic fit is not an ellipsoid (the data may cover too little of the sphere)")
-    root = (vec * np.sqrt(w)) @ vec.T
-    return mu + s * x0, field * root / s
+    """``[(offset, A) or (None, None)]``: :func:`algebraic_fit` of each session ``mu[k] + s[k] · scaled[k]``
+    (``scaled`` B×n×3, centred by the means and scaled by the spreads); None where it is no ellipsoid."""
+    x, y, z = scaled[..., 0], scaled[..., 1], scaled[..., 2]
+    design = np.empty(scaled.shape[:2] + (9,))
+    design[..., 0], design[..., 1], design[..., 2] = x * x, y * y, z * z
+    design[..., 3], design[..., 4], design[..., 5] = 2 * y * z, 2 * x * z, 2 * x * y
+    design[..., 6:] = 2 * scaled
+    p = lstsq_many(design, np.ones(scaled.shape[:2]))
+    q = p[:, [[0, 5, 4], [5, 1, 3], [4, 3, 2]]]
+    v = p[:, 6:9]
+    finite = np.all(np.isfinite(p), axis=1) & (np.abs(np.linalg.det(np.where(np.isfinite(q), q, 0.0))) > 0)
+    q_ok = np.where(finite[:, None, None], q, np.eye(3))
+    x0 = -np.linalg.solve(q_ok, np.where(finite[:, None], v, 0.0)[..., None])[..., 0]
+    gain = 1.0 + np.einsum("bi,bij,bj->b", x0, q_ok, x0)
+    finite &= np.isfinite(gain) & (gain != 0)  # a near-singular q can send the centre off to infinity
+    w, vec = np.linalg.eigh(np.where(finite[:, None, None], q_ok / np.where(finite, gain, 1.0)[:, None, None], np.eye(3)))
+    good = finite & np.all(w > 0, axis=1)
+    root = (vec * np.sqrt(np.where(good[:, None], w, 1.0))[:, None, :]) @ np.swapaxes(vec, 1, 2)
+    return [(mu[k] + s[k] * x0[k], field * root[k] / s[k]) if good[k] else (None, None) for k in range(len(good))]
 
 
 def sphere_residual_percent(readings, sphere=None) -> float:
@@ -89,30 +101,43 @@ def sphere_residual_percent(readings, sphere=None) -> float:
     return float(100.0 * np.std(d - radius) / radius) if radius > 0 else float("nan")
 
 
-def closed_form_starts(r, field, gauge, sphere=None, norm=None):
-    """``(name, theta)`` starting points in the order tried: the paper's OLS, the algebraic fit, a sphere
-    (each in the parameters of ``gauge``); a start that cannot be computed is left out. ``sphere``: the
-    ``(centre, radius)`` of :func:`bayescal.readings.sphere_coverage.sphere_fit` when already fitted;
+def closed_form_starts(r, field, gauge, sphere=None, norm=None) -> list:
+    """``[(name, theta)]``, the starting points in the order tried: the paper's OLS, the algebraic fit, a
+    sphere (each in the parameters of ``gauge``); a start that cannot be computed is left out. ``sphere``:
+    the ``(centre, radius)`` of :func:`bayescal.readings.sphere_coverage.sphere_fit` when already fitted;
     ``norm``: the readings' :class:`bayescal.fitting.nlls.Normaliser` (mean and spread) when already
-    computed. The fits share one centring: each start is what :func:`paper_ols` and
-    :func:`algebraic_fit` return, to the bit."""
+    computed. One session of :func:`closed_form_starts_many`; each start is what :func:`paper_ols`,
+    :func:`algebraic_fit` and ``sphere_fit`` return, to the bit."""
+    return closed_form_starts_many([r], field, gauge, [sphere], [norm])[0]
 
-    r = np.asarray(r, dtype=float)
-    mu = r.mean(axis=0) if norm is None else norm.mu
-    x = r - mu
-    try:
-        b, a = _paper(x, mu, field)
-        yield "paper", theta_from(b, a, gauge)
-    except (ValueError, np.linalg.LinAlgError):
-        pass
-    try:
-        s = (float(np.sqrt(np.mean(np.sum(x * x, axis=1)))) or 1.0) if norm is None else norm.s
-        b, a = _algebraic(x / s, mu, s, field)
-        yield "algebraic", theta_from(b, a, gauge)
-    except (ValueError, np.linalg.LinAlgError):
-        pass
-    try:
-        c, radius = sphere_fit(r) if sphere is None else sphere
-    except (ValueError, np.linalg.LinAlgError):
-        return
-    yield "sphere", theta_from(c, np.eye(3) * field / max(radius, 1e-300), gauge)
+
+def closed_form_starts_many(rs, field, gauge, spheres=None, norms=None) -> list:
+    """:func:`closed_form_starts` of each session of ``rs`` (``spheres`` and ``norms`` one per session or
+    None), sessions of one length solved as one batch."""
+    rs = [np.asarray(r, dtype=float) for r in rs]
+    spheres = [None] * len(rs) if spheres is None else list(spheres)
+    norms = [None] * len(rs) if norms is None else list(norms)
+    out = [None] * len(rs)
+    groups: dict = {}
+    for k, r in enumerate(rs):
+        groups.setdefault(r.shape, []).append(k)
+    for idx in groups.values():
+        mu = np.stack([rs[k].mean(axis=0) if norms[k] is None else norms[k].mu for k in idx])
+        x = np.stack([rs[k] - m for k, m in zip(idx, mu)])
+        s = np.array([(float(np.sqrt(np.mean(np.sum(xk * xk, axis=1)))) or 1.0) if norms[k] is None else norms[k].s
+                      for k, xk in zip(idx, x)])
+        paper = _paper(x, mu, field)
+        algebraic = _algebraic(x / s[:, None, None], mu, s, field)
+        need = [k for k in idx if spheres[k] is None]
+        fitted = dict(zip(need, sphere_fit_many([rs[k] for k in need])))
+        sphere = [spheres[k] if spheres[k] is not None else fitted[k] for k in idx]
+        sphere = [(c, field * np.eye(3) / max(radius, 1e-300)) if c is not None else (None, None) for c, radius in sphere]
+        found = [(name, pos, b, a) for pos in range(len(idx))
+                 for name, (b, a) in zip(STARTS, (paper[pos], algebraic[pos], sphere[pos])) if a is not None]
+        thetas = theta_from_many(np.array([f[2] for f in found]).reshape(-1, 3),
+                                 np.array([f[3] for f in found]).reshape(-1, 3, 3), gauge)
+        for k in idx:
+            out[k] = []
+        for (name, pos, _, _), theta in zip(found, thetas):
+            out[idx[pos]].append((name, theta))
+    return out

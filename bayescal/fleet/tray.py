@@ -13,11 +13,10 @@ How the batch runs
 ------------------
 1. Each session is read (a path) or taken as it is (an array), then cleaned and
    checked by :func:`bayescal.readings.clean.clean`, normalised (:class:`bayescal.fitting.nlls.Normaliser`)
-   and given fit's starts (``ols.closed_form_starts``, sharing the normaliser's mean and spread and
-   one sphere fit; each start is fit's to the bit): every (session, start) pair is one solve. What is
-   left per session here is mostly LAPACK (three least-squares solves, an SVD): batching them through
-   normal equations would change the starts' rounding, and with it where a run-off solve ends.
-   A session that cannot be read, cleaned or fitted becomes a row with its error.
+   and given fit's starts (``ols.closed_form_starts_many`` and ``sphere_coverage.sphere_fit_many``: the
+   sessions of one gauge and length as one batch of least squares, sharing the normaliser's mean and spread
+   and one sphere fit; one session is a batch of one, so each start is fit's to the bit): every (session,
+   start) pair is one solve. A session that cannot be read, cleaned or fitted becomes a row with its error.
 2. Solves are grouped by gauge and by length. Each session is padded to the next
    power of two (at least :data:`MIN_ROWS_PADDED` rows) with copies of its first
    row whose mask is 0 (a masked residual is exactly 0, so padding changes the
@@ -82,7 +81,7 @@ from bayescal.fleet.table_columns import COLUMNS, OFF_DIAGONAL, POOL_COLUMNS
 from bayescal.readings.clean import clean
 from bayescal.readings.formats import Readings, read_readings
 from bayescal.readings.infer import infer_sensor
-from bayescal.readings.sphere_coverage import sphere_fit
+from bayescal.readings.sphere_coverage import sphere_fit_many
 from bayescal.runtime import enable_compilation_cache, jax, jnp
 from bayescal.vocabulary import AXES, DEFAULT_MODEL, PAIR, SENSORS
 
@@ -179,6 +178,7 @@ def fit_many(sessions, sensor: str | None = None, model: str | None = None, fiel
                 prepared.append(_prepare(row, item, sensor, model, field, columns, skip_bad_rows, DEFAULT_MODEL))
             except Exception as e:  # noqa: BLE001 - one bad session is a row, never the end of the run
                 row.error = error_message(e)
+        _add_starts(prepared)
         _fit_prepared(prepared, int(batch_size))
         for p in prepared:
             if p.row.error is None and p.row.calibration is not None:
@@ -231,8 +231,8 @@ class _Prepared:
     norm: object  # nlls.Normaliser
     padded: np.ndarray  # normalised readings padded to a power of two
     mask: np.ndarray
-    starts: list  # [(name, theta0 in sensor units)]
-    sphere: tuple | None  # (centre, radius) of the raw cloud's sphere fit, for the sphere start and the report
+    starts: list = dc_field(default_factory=list)  # [(name, theta0 in sensor units)], by _add_starts
+    sphere: tuple | None = None  # (centre, radius) of the raw cloud's sphere fit, for the sphere start and the report
     tried: list = dc_field(default_factory=list)
     unpolished: list = dc_field(default_factory=list)  # converged solves in tried not yet polished
     best: object = None
@@ -288,12 +288,35 @@ def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_mo
     padded[n:] = padded[0]  # a real reading: its residual is finite, and the mask makes it 0
     mask = np.zeros(size)
     mask[:n] = 1.0
-    try:  # one sphere fit for the sphere start and the quality report (fit computes it twice, the same)
-        sphere = sphere_fit(r)
-    except (ValueError, np.linalg.LinAlgError):
-        sphere = None
-    starts = list(ols.closed_form_starts(r, field, gauge, sphere=sphere, norm=norm))
-    return _Prepared(row, r, sensor, gauge, field, cleaning, norm, padded, mask, starts, sphere)
+    return _Prepared(row, r, sensor, gauge, field, cleaning, norm, padded, mask)
+
+
+def _add_starts(prepared: list) -> None:
+    """Each session's sphere (for the sphere start and the quality report: fit computes it twice, the same) and
+    fit's closed-form starts, computed for the sessions of one gauge and length as one batch (a session's
+    numbers are the same as alone)."""
+    for p, (centre, radius) in zip(prepared, sphere_fit_many([p.r for p in prepared])):
+        p.sphere = None if centre is None else (centre, radius)
+    groups: dict = {}
+    for p in prepared:
+        groups.setdefault((p.gauge, p.field), []).append(p)
+    for (gauge, field), group in groups.items():
+        try:
+            starts = ols.closed_form_starts_many([p.r for p in group], field, gauge, [p.sphere for p in group],
+                                                 [p.norm for p in group])
+        except Exception:  # noqa: BLE001 - one session's starts failed: each on its own, so the others keep theirs
+            starts = [_starts_alone(p) for p in group]
+        for p, s in zip(group, starts):
+            p.starts = s
+    prepared[:] = [p for p in prepared if p.row.error is None]
+
+
+def _starts_alone(p) -> list:
+    try:
+        return ols.closed_form_starts(p.r, p.field, p.gauge, sphere=p.sphere, norm=p.norm)
+    except Exception as e:  # noqa: BLE001
+        p.row.error = error_message(e)
+        return []
 
 
 # -- the batched numerical work -------------------------------------------------------------------

@@ -69,6 +69,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from bayescal.linalg import lstsq_many
+
 N_BINS = 100
 
 # Regions per band, north (+z) to south. A cap holding k of the 100 regions has
@@ -469,12 +471,34 @@ def _bins_of_equal_length(x, block: int) -> np.ndarray:
 
 
 def sphere_fit(readings) -> tuple[np.ndarray, float]:
-    """Best sphere by linear least squares on ``|r|² = 2 r·c + (R² − |c|²)``: returns ``(centre, radius)``."""
-    r = np.asarray(readings, dtype=float)
-    mu = r.mean(axis=0)
-    x = r - mu
-    design = np.column_stack([2 * x, np.ones(len(r))])
-    sol, *_ = np.linalg.lstsq(design, np.sum(x * x, axis=1), rcond=None)
-    c = sol[:3]
-    radius = float(np.sqrt(max(sol[3] + c @ c, 0.0)))
-    return mu + c, radius
+    """Best sphere by linear least squares on ``|r|² = 2 r·c + (R² − |c|²)``: returns ``(centre, radius)``
+    (one session of :func:`sphere_fit_many`). Readings that determine no unique sphere (all on a plane)
+    get the least-norm solution, as ``np.linalg.lstsq`` gives; raises ``numpy.linalg.LinAlgError`` when the
+    solution is not finite (no readings, or non-finite ones)."""
+    (centre, radius), = sphere_fit_many([readings])
+    if centre is None:
+        raise np.linalg.LinAlgError("the sphere fit has no finite solution (no readings, or non-finite ones)")
+    return centre, radius
+
+
+def sphere_fit_many(readings) -> list:
+    """:func:`sphere_fit` of each session (a list of n×3 arrays), sessions of one length solved as one
+    batch (:func:`bayescal.linalg.lstsq_many`; a session's numbers are the same in any batch):
+    ``[(centre, radius)]``, ``(None, nan)`` where the solution is not finite."""
+    rs = [np.asarray(r, dtype=float) for r in readings]
+    out = [None] * len(rs)
+    groups: dict = {}
+    for k, r in enumerate(rs):
+        groups.setdefault(r.shape, []).append(k)
+    for idx in groups.values():
+        mu = np.stack([rs[k].mean(axis=0) for k in idx])
+        x = np.stack([rs[k] - m for k, m in zip(idx, mu)])
+        design = np.concatenate([2 * x, np.ones(x.shape[:2] + (1,))], axis=2)
+        sol = lstsq_many(design, np.sum(x * x, axis=2))
+        for pos, k in enumerate(idx):
+            c = sol[pos, :3]
+            if not np.all(np.isfinite(sol[pos])):
+                out[k] = (None, float("nan"))
+                continue
+            out[k] = (mu[pos] + c, float(np.sqrt(max(sol[pos, 3] + c @ c, 0.0))))
+    return out
