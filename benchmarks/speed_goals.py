@@ -52,8 +52,8 @@ FIT_PARTS = (
     ("verdict, heading bound, MotionCal figures", "fitting/sensor.py", "add_verdict"),
 )
 FLEET_PARTS = (
-    ("preparation (read, clean, normalise, closed-form starts)", "fleet/tray.py", "_prepare"),
-    ("closed-form starts", "fitting/ols.py", "closed_form_starts"),
+    ("preparation (read, clean, normalise)", "fleet/tray.py", "_prepare"),
+    ("closed-form starts and sphere fits, batched", "fleet/tray.py", "_add_starts"),
     ("cleaning", "readings/clean.py", "clean"),
     ("multi-start LM (batch_lm, re-batched rounds, stragglers by optimistix)", "fleet/tray.py", "_solve_starts"),
     ("the rest: choice, polish, Laplace, delta method, quality, Calibration objects", "fleet/tray.py", "_finish"),
