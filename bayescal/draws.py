@@ -58,11 +58,13 @@ class LazyDraws:
     :func:`stored` reads what is held without building the tree."""
 
     def __set_name__(self, owner, name):
-        self.slot = f"_{name}_held"
+        self.name, self.slot = name, f"_{name}_held"
 
     def __get__(self, obj, owner=None):
         if obj is None:
             return None  # the dataclass's default
+        if self.slot not in obj.__dict__ and self.name in obj.__dict__:  # pickled before the field was lazy
+            obj.__dict__[self.slot] = obj.__dict__.pop(self.name)
         held = obj.__dict__.get(self.slot)
         if isinstance(held, Draws):
             held = obj.__dict__[self.slot] = held.tree()
@@ -75,4 +77,4 @@ class LazyDraws:
 def stored(obj, name: str = "draws"):
     """What ``obj``'s :class:`LazyDraws` field ``name`` holds (a :class:`Draws`, a DataTree or None), unbuilt."""
     field = next(c.__dict__[name] for c in type(obj).__mro__ if name in c.__dict__)
-    return obj.__dict__.get(field.slot)
+    return obj.__dict__.get(field.slot, obj.__dict__.get(name))

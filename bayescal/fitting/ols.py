@@ -139,5 +139,6 @@ def closed_form_starts_many(rs, field, gauge, spheres=None, norms=None) -> list:
         for k in idx:
             out[k] = []
         for (name, pos, _, _), theta in zip(found, thetas):
-            out[idx[pos]].append((name, theta))
+            if theta is not None:  # its matrix has no Cholesky factor in this gauge: left out, like any failed start
+                out[idx[pos]].append((name, theta))
     return out

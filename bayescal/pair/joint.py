@@ -60,6 +60,7 @@ import numpy as np
 
 from bayescal import model as _model
 from bayescal.calibration import PairCalibration
+from bayescal.draws import stored
 from bayescal.errors import InputError
 from bayescal.fitting import nlls, quality
 from bayescal.fitting.sensor import derived_uncertainty, fit
@@ -284,7 +285,7 @@ def _joint(acc, magc, al, a_fit, m_fit, pairs_a, pairs_m, solve: bool = True):
         q = {**cal.quality, **q, "joint": True}
         und = quality.undetermined(values, unc, gauge)
         return dataclasses.replace(cal, theta=theta, cov=cov_t, uncertainty=unc, sigma=sigma, quality=q,
-                                   undetermined=und, **values)
+                                   undetermined=und, draws=stored(cal), **values)  # draws as held: no tree built
 
     if solve:
         acc2 = rebuild(acc, theta_a, cov[sa, sa], a_fit, ga)

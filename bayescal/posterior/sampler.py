@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import math
 import sys
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -152,27 +153,33 @@ def import_emcee():
     guards that import (without scipy the KDE move says it needs it), so while emcee itself is imported
     ``scipy.stats`` is marked absent (``sys.modules[name] = None``, Python's documented way); afterwards the
     KDE move is given a function that imports ``gaussian_kde`` when first called, so it still works.
-    Where scipy.stats or emcee is already imported, this is the plain import.
+    Where scipy.stats or emcee is already imported, this is the plain import. Calls from several threads
+    are serialised (one lock), so none returns before the KDE move is mended; a thread importing
+    scipy.stats itself during the first call's few milliseconds would see it absent.
     """
-    if "emcee" in sys.modules or "scipy.stats" in sys.modules:
-        import emcee
+    with _EMCEE_LOCK:
+        if "emcee" in sys.modules or sys.modules.get("scipy.stats") is not None:
+            import emcee
 
+            return emcee
+        sys.modules["scipy.stats"] = None
+        try:
+            import emcee
+            import emcee.moves.kde as kde
+        finally:
+            del sys.modules["scipy.stats"]
+
+        def gaussian_kde(*args, **kwargs):
+            from scipy.stats import gaussian_kde as real
+
+            return real(*args, **kwargs)
+
+        if kde.gaussian_kde is None:
+            kde.gaussian_kde = gaussian_kde
         return emcee
-    sys.modules["scipy.stats"] = None
-    try:
-        import emcee
-        import emcee.moves.kde as kde
-    finally:
-        del sys.modules["scipy.stats"]
 
-    def gaussian_kde(*args, **kwargs):
-        from scipy.stats import gaussian_kde as real
 
-        return real(*args, **kwargs)
-
-    if kde.gaussian_kde is None:
-        kde.gaussian_kde = gaussian_kde
-    return emcee
+_EMCEE_LOCK = threading.Lock()
 
 
 ESS_BLOCK = 100  # steps between effective-sample-size checks

@@ -490,7 +490,11 @@ def sphere_fit_many(readings) -> list:
     groups: dict = {}
     for k, r in enumerate(rs):
         groups.setdefault(r.shape, []).append(k)
-    for idx in groups.values():
+    for shape, idx in groups.items():
+        if not shape[0]:  # no readings
+            for k in idx:
+                out[k] = (None, float("nan"))
+            continue
         mu = np.stack([rs[k].mean(axis=0) for k in idx])
         x = np.stack([rs[k] - m for k, m in zip(idx, mu)])
         design = np.concatenate([2 * x, np.ones(x.shape[:2] + (1,))], axis=2)

@@ -67,3 +67,13 @@ def test_lstsq_many_matches_the_svd_solution():
         np.testing.assert_allclose(x[k], ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
     # one slice's answer is the same alone as in the batch
     assert np.array_equal(lstsq_many(design[1:2], y[1:2])[0], x[1])
+
+
+def test_a_start_without_a_cholesky_factor_is_left_out_and_an_empty_session_has_no_sphere():
+    r = _sessions()[0]
+    # a sphere of infinite radius: its matrix is 0, which the triangular gauge cannot factor
+    starts = ols.closed_form_starts(r, 1.0, "triangular", sphere=(np.zeros(3), np.inf))
+    assert [name for name, _ in starts] == ["paper", "algebraic"]
+    assert all(theta is not None and np.all(np.isfinite(theta)) for _, theta in starts)
+    with pytest.raises(np.linalg.LinAlgError):
+        sphere_fit(np.zeros((0, 3)))

@@ -85,6 +85,20 @@ def test_the_draws_and_the_file_summary():
     assert cal.draws is None and _draws.stored(cal) is None
 
 
+def test_a_calibration_pickled_before_the_draws_were_lazy_keeps_its_tree():
+    """An object pickled when ``draws`` was a plain field has it in its ``__dict__``; it still reads."""
+    import pickle
+
+    cal = bayescal.fit(simulate("accel", n=300, noise=0.01, seed=1).readings)
+    state = dict(cal.__dict__)
+    state.pop("_draws_held", None)
+    state["draws"] = "a tree"
+    old = type(cal).__new__(type(cal))
+    old.__dict__.update(state)
+    back = pickle.loads(pickle.dumps(old))
+    assert _draws.stored(back) == "a tree" and back.draws == "a tree"
+
+
 def test_a_sampled_fit_imports_neither_arviz_nor_scipy_stats(tmp_path):
     """``fit --samples`` writes its file without ArviZ, xarray, pandas or scipy.stats (a second of start-up);
     emcee's KDE move, which wants scipy.stats, still works afterwards."""
