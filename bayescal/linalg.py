@@ -71,8 +71,9 @@ def lstsq_many(design, y) -> np.ndarray:
     well-conditioned designs of the closed-form starts (the refinement recovers the digits the normal
     equations give up). A design whose equilibrated Gram matrix has its eigenvalues further apart than
     :data:`GRAM_RCOND` (a column nearly constant or nearly a combination of others: readings on a
-    plane) is solved by ``np.linalg.lstsq`` itself, its least-norm answer (NaN where that fails). Each session's numbers are
-    the same in a batch of one as in any other batch (one LAPACK/BLAS call per slice).
+    plane), or is not finite, is solved by ``np.linalg.lstsq`` itself: its least-norm answer, NaN where
+    that fails. Each session's numbers are the same in a batch of one as in any other batch (one
+    LAPACK/BLAS call per slice).
     """
     raw = np.asarray(design, dtype=float)
     y = np.asarray(y, dtype=float)[..., None]

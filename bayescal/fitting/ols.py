@@ -87,7 +87,8 @@ def _algebraic(scaled, mu, s, field):
     x0 = -np.linalg.solve(q_ok, np.where(finite[:, None], v, 0.0)[..., None])[..., 0]
     gain = 1.0 + np.einsum("bi,bij,bj->b", x0, q_ok, x0)
     finite &= np.isfinite(gain) & (gain != 0)  # a near-singular q can send the centre off to infinity
-    w, vec = np.linalg.eigh(np.where(finite[:, None, None], q_ok / np.where(finite, gain, 1.0)[:, None, None], np.eye(3)))
+    scaled_q = q_ok / np.where(finite, gain, 1.0)[:, None, None]
+    w, vec = np.linalg.eigh(np.where(finite[:, None, None], scaled_q, np.eye(3)))
     good = finite & np.all(w > 0, axis=1)
     root = (vec * np.sqrt(np.where(good[:, None], w, 1.0))[:, None, :]) @ np.swapaxes(vec, 1, 2)
     return [(mu[k] + s[k] * x0[k], field * root[k] / s[k]) if good[k] else (None, None) for k in range(len(good))]
@@ -131,7 +132,8 @@ def closed_form_starts_many(rs, field, gauge, spheres=None, norms=None) -> list:
         need = [k for k in idx if spheres[k] is None]
         fitted = dict(zip(need, sphere_fit_many([rs[k] for k in need])))
         sphere = [spheres[k] if spheres[k] is not None else fitted[k] for k in idx]
-        sphere = [(c, field * np.eye(3) / max(radius, 1e-300)) if c is not None else (None, None) for c, radius in sphere]
+        sphere = [(c, field * np.eye(3) / max(radius, 1e-300)) if c is not None else (None, None)
+                  for c, radius in sphere]
         found = [(name, pos, b, a) for pos in range(len(idx))
                  for name, (b, a) in zip(STARTS, (paper[pos], algebraic[pos], sphere[pos])) if a is not None]
         thetas = theta_from_many(np.array([f[2] for f in found]).reshape(-1, 3),

@@ -295,7 +295,11 @@ def _add_starts(prepared: list) -> None:
     """Each session's sphere (for the sphere start and the quality report: fit computes it twice, the same) and
     fit's closed-form starts, computed for the sessions of one gauge and length as one batch (a session's
     numbers are the same as alone)."""
-    for p, (centre, radius) in zip(prepared, sphere_fit_many([p.r for p in prepared])):
+    try:
+        spheres = sphere_fit_many([p.r for p in prepared])
+    except Exception:  # noqa: BLE001 - each on its own: a session without a sphere keeps its other starts
+        spheres = [_sphere_alone(p.r) for p in prepared]
+    for p, (centre, radius) in zip(prepared, spheres):
         p.sphere = None if centre is None else (centre, radius)
     groups: dict = {}
     for p in prepared:
@@ -309,6 +313,13 @@ def _add_starts(prepared: list) -> None:
         for p, s in zip(group, starts):
             p.starts = s
     prepared[:] = [p for p in prepared if p.row.error is None]
+
+
+def _sphere_alone(r) -> tuple:
+    try:
+        return sphere_fit_many([r])[0]
+    except Exception:  # noqa: BLE001
+        return None, float("nan")
 
 
 def _starts_alone(p) -> list:
