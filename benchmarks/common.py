@@ -94,8 +94,9 @@ class Config:
         base = dict(
             name="tiny", coverages=("full", "cap"), noises=(0.01,), ns=(60,), distortions=("misaligned", "soft_iron"),
             seeds=2, limits={"ctef": (1, 60), "posterior": (1, 60)}, posterior_samples=100, crlb_seeds=8,
-            crlb_n=60, speed_ns=(500,), speed_repeats=1, batch=(8, 60), batch_scipy_sensors=4, cli_rows=200,
-            cli_repeats=1, goal_rows=2000, goal_fleet=(4, 60), goal_samples=200, goal_mag_rows=300, realdata=False, out_dir=Path(out_dir), figures=True, install_peers=False,
+            crlb_n=60, speed_ns=(500,), speed_repeats=1, batch=(8, 60), batch_scipy_sensors=4, cli_rows=60,
+            cli_repeats=1, goal_rows=60, goal_fleet=(4, 60), goal_samples=200, goal_mag_rows=60, realdata=False,
+            out_dir=Path(out_dir), figures=True, install_peers=False,  # n = 60 throughout: the shapes compiled once
             realdata_subsample={"ctef": 300, "posterior": None},
         )
         base.update(kw)

@@ -122,7 +122,7 @@ def run(config: Config) -> dict:
     reps = max(1, config.cli_repeats)
     with tempfile.TemporaryDirectory(prefix="bayescal-goals-") as tmp:
         tmp = Path(tmp)
-        env = {**os.environ, "BAYESCAL_CACHE_DIR": str(tmp / "cache")}
+        env = dict(os.environ)  # the user's compilation cache (filled by the first run of each command below)
         mag = simulate.simulate("mag", n=config.goal_mag_rows, noise=0.01, seed=11).to_csv(tmp / "mag.csv")
         cmd = _cli() + ["fit", str(mag), "--samples", str(config.goal_samples), "--out", str(tmp / "m.json")]
         _time_cmd(cmd, env, 1)  # fills the caches

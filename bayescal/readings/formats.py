@@ -558,15 +558,24 @@ class _TableParser:
                                      for line in lines):
             return None  # a row with another number of fields: the slow path names it
         try:
-            a = np.loadtxt(lines, delimiter=d, comments=None, ndmin=2, dtype=float, usecols=self.select)
+            a = self._load(lines)
         except ValueError:
             return None
-        if a.shape != (len(lines), len(self.select)):
+        if a is None or a.shape != (len(lines), len(self.select)):
             return None
         sensors = a if self.time_idx is None else np.delete(a, self.time_idx, axis=1)  # epoch ns exceed MAX_ABS
         if not np.isfinite(a).all() or np.abs(sensors).max(initial=0.0) > MAX_ABS:
             return None
         return a
+
+    def _load(self, lines):
+        """The selected fields of ``lines`` by ``np.loadtxt``; None when a row has another number of fields.
+        With a delimiter the caller has counted them; split on whitespace, every field is read, so that a
+        row of another width shows (numpy raises ValueError, or one row holds them all)."""
+        if self.delim is not None:
+            return np.loadtxt(lines, delimiter=self.delim, comments=None, ndmin=2, dtype=float, usecols=self.select)
+        a = np.loadtxt(lines, comments=None, ndmin=2, dtype=float)
+        return a[:, self.select] if a.shape[1] == self.width else None
 
     def _column(self, i: int) -> str:
         return self.names[i] if self.names else str(i)

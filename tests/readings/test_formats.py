@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from bayescal.errors import InputError
-from bayescal.readings.formats import read_readings
+from bayescal.readings.formats import iter_readings, read_readings
 
 
 def _write(tmp_path, text, name="s.csv"):
@@ -92,3 +92,26 @@ def test_empty_header_only_and_no_xyz(tmp_path):
         read_readings(_write(tmp_path, "x,y,z\n", "h.csv"))
     with pytest.raises(InputError, match="no x,y,z columns"):
         read_readings(_write(tmp_path, "a,b,c\n1,2,3\n", "n.csv"))
+
+
+@pytest.mark.parametrize("skip", [False, True])
+def test_a_row_of_another_width_split_on_whitespace_is_named_in_any_block(tmp_path, skip):
+    """A space-separated row with more (or fewer) fields than the others is named, or skipped, whatever the
+    file's blocks: numpy's fast path once read the first three fields of a wider row and said nothing
+    (found by hypothesis in tests/readings/test_properties.py)."""
+    rows = [f"{i} {i + 1} {2 * i}" for i in range(40)]
+    for odd in ("1 2 3 4 5 6", "1 2 3 4"):
+        for pos in (5, 20, 40):
+            p = tmp_path / "odd.txt"
+            p.write_text("\r\n".join(rows[:pos] + [odd] + rows[pos:]))
+            fields = len(odd.split())
+            for block_bytes in (64, 256, 1 << 20):
+                if skip:
+                    parts = list(iter_readings(p, skip_bad_rows=True, block_bytes=block_bytes))
+                    assert sum(q.n for q in parts) == 40
+                    assert [ln for q in parts for ln in q.skipped_lines] == [pos + 1]
+                else:
+                    with pytest.raises(InputError, match=f":{pos + 1}: expected 3 fields, found {fields}"):
+                        list(iter_readings(p, block_bytes=block_bytes))
+            with pytest.raises(InputError, match=f"expected 3 fields, found {fields}"):
+                read_readings(p)
