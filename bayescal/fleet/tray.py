@@ -294,40 +294,31 @@ def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_mo
 def _add_starts(prepared: list) -> None:
     """Each session's sphere (for the sphere start and the quality report: fit computes it twice, the same) and
     fit's closed-form starts, computed for the sessions of one gauge and length as one batch (a session's
-    numbers are the same as alone)."""
-    try:
-        spheres = sphere_fit_many([p.r for p in prepared])
-    except Exception:  # noqa: BLE001 - each on its own: a session without a sphere keeps its other starts
-        spheres = [_sphere_alone(p.r) for p in prepared]
-    for p, (centre, radius) in zip(prepared, spheres):
-        p.sphere = None if centre is None else (centre, radius)
+    numbers are the same as alone). Should a batch fail, its sessions are done one by one, so that one
+    session's error is its row's, not the run's."""
     groups: dict = {}
     for p in prepared:
         groups.setdefault((p.gauge, p.field), []).append(p)
-    for (gauge, field), group in groups.items():
+    for group in groups.values():
         try:
-            starts = ols.closed_form_starts_many([p.r for p in group], field, gauge, [p.sphere for p in group],
-                                                 [p.norm for p in group])
-        except Exception:  # noqa: BLE001 - one session's starts failed: each on its own, so the others keep theirs
-            starts = [_starts_alone(p) for p in group]
-        for p, s in zip(group, starts):
-            p.starts = s
+            _starts_of(group)
+        except Exception:  # noqa: BLE001
+            for p in group:
+                try:
+                    _starts_of([p])
+                except Exception as e:  # noqa: BLE001
+                    p.row.error = error_message(e)
     prepared[:] = [p for p in prepared if p.row.error is None]
 
 
-def _sphere_alone(r) -> tuple:
-    try:
-        return sphere_fit_many([r])[0]
-    except Exception:  # noqa: BLE001
-        return None, float("nan")
-
-
-def _starts_alone(p) -> list:
-    try:
-        return ols.closed_form_starts(p.r, p.field, p.gauge, sphere=p.sphere, norm=p.norm)
-    except Exception as e:  # noqa: BLE001
-        p.row.error = error_message(e)
-        return []
+def _starts_of(group: list) -> None:
+    """:func:`_add_starts` for sessions of one gauge and field."""
+    for p, (centre, radius) in zip(group, sphere_fit_many([p.r for p in group])):
+        p.sphere = None if centre is None else (centre, radius)
+    starts = ols.closed_form_starts_many([p.r for p in group], group[0].field, group[0].gauge,
+                                         [p.sphere for p in group], [p.norm for p in group])
+    for p, s in zip(group, starts):
+        p.starts = s
 
 
 # -- the batched numerical work -------------------------------------------------------------------

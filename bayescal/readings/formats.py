@@ -570,8 +570,9 @@ class _TableParser:
 
     def _load(self, lines):
         """The selected fields of ``lines`` by ``np.loadtxt``; None when a row has another number of fields.
-        With a delimiter the caller has counted them; split on whitespace, every field is read, so that a
-        row of another width shows (numpy raises ValueError, or one row holds them all)."""
+        With a delimiter the caller has counted them. Split on whitespace, every field is read and the width
+        checked: numpy raises ValueError where rows differ, and a block whose rows are all of one other width
+        (a single row, say) has that many columns."""
         if self.delim is not None:
             return np.loadtxt(lines, delimiter=self.delim, comments=None, ndmin=2, dtype=float, usecols=self.select)
         a = np.loadtxt(lines, comments=None, ndmin=2, dtype=float)

@@ -43,7 +43,7 @@ def test_the_flat_ring_still_gets_starts_and_a_nan_session_none():
     rs = _sessions()
     ring = rs[-1]
     names = [name for name, _ in ols.closed_form_starts(ring, 50.0, "symmetric")]
-    assert "sphere" in names and names  # the least-norm sphere of the ring: centre in its plane, radius 40
+    assert "sphere" in names  # the least-norm sphere of the ring: centre in its plane, radius 40
     (c, radius), = sphere_fit_many([ring])
     np.testing.assert_allclose(c[:2], [30, -10], atol=1e-9)
     np.testing.assert_allclose(radius, 40, rtol=1e-9)
