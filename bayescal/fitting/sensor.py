@@ -239,7 +239,10 @@ def _theta_draws(cal) -> np.ndarray:
     off = np.asarray(post["offset"]).reshape(-1, 3)
     mat = np.asarray(post["matrix"]).reshape(-1, 3, 3)
     keep = np.unique(np.linspace(0, len(off) - 1, min(len(off), VERDICT_DRAWS)).astype(int))
-    return np.stack([_model.theta_from(o, a, cal.model) for o, a in zip(off[keep], mat[keep])])
+    thetas = _model.theta_from_many(off[keep], mat[keep], cal.model)
+    if any(t is None for t in thetas):  # a singular draw: as theta_from would (never from a sampled posterior)
+        raise np.linalg.LinAlgError("a posterior draw's matrix is singular: AᵀA has no Cholesky factor")
+    return np.stack(thetas)
 
 
 def best_solve(tried: list, source=None):

@@ -102,7 +102,7 @@ def predicted_field_error(theta, cov, gauge: str, field: float = 1.0, draws=None
         t = np.asarray(draws, dtype=float)
 
         mats = derived_batch(t, gauge)["matrix"]
-        c = np.einsum("kij,knj->kni", mats, raw[None, :, :] - t[:, None, :3])
+        c = (raw[None, :, :] - t[:, None, :3]) @ np.swapaxes(mats, 1, 2)
         norms = np.linalg.norm(c, axis=-1)
         return float(100 * math.sqrt(np.mean(np.var(norms, axis=0))) / field)
     cov = np.asarray(cov, dtype=float)

@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-__all__ = ["ndtri", "z_scale", "ess_bulk", "ess_mean", "rhat", "diagnose", "hdi", "summary"]
+__all__ = ["ndtri", "z_scale", "ess_bulk", "ess_mean", "rhat", "diagnose", "hdi", "summary", "autocorr_time"]
 
 
 # Wichura (1988), Algorithm AS 241 (PPND16): the normal quantile to about 1e-16 (the coefficients of CPython's
@@ -231,3 +231,25 @@ def summary(x, prob: float) -> dict:
     ess, rh = diagnose(x)
     return {"mean": flat.mean(axis=-1), "sd": flat.std(axis=-1, ddof=1), "hdi_low": lo, "hdi_high": hi,
             "ess_bulk": ess, "r_hat": rh}
+
+
+def autocorr_time(chain, c: float = 5.0) -> np.ndarray:
+    """emcee's integrated autocorrelation time of ``chain`` (steps, walkers, ndim), per coordinate:
+    ``emcee.autocorr.integrated_time(chain, c, tol=0)`` (Sokal's window, the walkers' autocorrelation
+    functions averaged), with every walker and coordinate in one FFT instead of one each. NaN for a
+    constant coordinate, as there."""
+    x = np.asarray(chain, dtype=float)
+    n_t, n_w, _ = x.shape
+    n = 1 << max(n_t - 1, 0).bit_length()  # emcee's next power of two
+    f = np.fft.fft(x - np.mean(x, axis=0), n=2 * n, axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        acf = np.fft.ifft(f * np.conjugate(f), axis=0)[:n_t].real
+        acf /= acf[0]
+    mean = np.zeros(acf.shape[::2])
+    for k in range(n_w):  # summed walker by walker, in emcee's order
+        mean += acf[:, k]
+    mean /= n_w
+    taus = 2.0 * np.cumsum(mean, axis=0) - 1.0
+    inside = np.arange(n_t)[:, None] < c * taus
+    window = np.where(inside.any(axis=0), np.argmin(inside, axis=0), n_t - 1)
+    return taus[window, np.arange(taus.shape[1])]

@@ -46,7 +46,7 @@ import numpy as np
 
 from bayescal.errors import InputError
 from bayescal.linalg import floored_inverse
-from bayescal.posterior.diagnostics import diagnose
+from bayescal.posterior.diagnostics import autocorr_time, diagnose
 from bayescal.runtime import to_device
 
 TAU_FACTOR = 50  # emcee: trust the autocorrelation time only for chains longer than 50 τ
@@ -134,7 +134,7 @@ def run_ensemble(log_prob_half, phi, cov, steps, walkers, seed, progress, ess: f
                 pass
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # a constant coordinate: 0/0, taken as "main" below
-        tau = np.asarray(sampler.get_autocorr_time(tol=0, quiet=True), dtype=float)
+        tau = autocorr_time(sampler.get_chain())
     tau = np.where(np.isfinite(tau), tau, main)
     burn = min(int(math.ceil(2 * tau.max())), main // 2)
     thin = max(1, int(0.5 * tau.min()))
@@ -199,7 +199,7 @@ def _run_to_ess(sampler, z0, cap, walkers, ess, progress) -> int:
         block = min(ESS_BLOCK, cap - done)
         state = sampler.run_mcmc(state, block, progress=bool(progress))
         done += block
-        tau = np.asarray(sampler.get_autocorr_time(tol=0, quiet=True), dtype=float)
+        tau = autocorr_time(sampler.get_chain())
         if not np.all(np.isfinite(tau)) or done < ESS_MIN_TAUS * float(tau.max()):
             continue
         burn = min(int(math.ceil(2 * float(tau.max()))), done // 2)

@@ -36,6 +36,24 @@ def _chains(seed=0, chains=24, draws=500):
     return x
 
 
+@pytest.mark.parametrize("steps,walkers", [(1, 4), (7, 24), (100, 24), (257, 1), (300, 24)])
+def test_autocorr_time_is_emcees(steps, walkers):
+    """The one-FFT autocorrelation time equals emcee's integrated_time (tol 0) to rounding, NaN for a constant
+    coordinate included; a chain of another correlation gives another τ (the comparison can fail)."""
+    from emcee.autocorr import integrated_time
+
+    x = np.moveaxis(_chains(seed=steps, chains=walkers, draws=steps), (0, 1, 2), (2, 1, 0))  # (steps, walkers, 4)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        ref = integrated_time(x, tol=0, quiet=True)
+        got = d.autocorr_time(x)
+    assert np.isnan(got[3]) and np.isnan(ref[3])
+    np.testing.assert_allclose(got[:3], ref[:3], rtol=1e-12, atol=0)
+    if steps >= 100:
+        white = np.random.default_rng(0).normal(size=x.shape)
+        assert np.all(d.autocorr_time(white)[:3] < 0.5 * got[:3])
+
+
 @pytest.mark.parametrize("seed", [0, 1])
 def test_ess_rhat_hdi_equal_arviz(seed):
     from arviz_stats.base import array_stats
