@@ -35,6 +35,10 @@ from bayescal.fitting import geometric
 from bayescal.runtime import jax, jnp
 
 REPLICATES = 100
+# a replicate is solved to 1e-7 (the point fit to 1e-10): only the replicates' spread is kept, 0.01-0.16 in
+# normalised units on 1 %-noise bands and caps of 128-512 rows, so 1e-7 is below 1e-4 of it; the mean steps
+# per replicate go from 27 to 15 there, and a bootstrap takes about a fifth less time
+REPLICATE_TOL = 1e-7
 MIN_OK = 0.8  # share of replicates that must converge for the bootstrap to be used
 BATCH_ROWS = 2 ** 21  # readings per batched solve (memory: the Jacobian is rows × p)
 
@@ -68,7 +72,7 @@ def _solve_all(th_n, sims, mask, shift, diag, prior_arr, sigma, gauge, batch):
     call: thousands of programs in a long benchmark run, until the JIT ran out of memory maps)."""
 
     def one(rr):
-        value, ok, _, _ = geometric.solve_map(th_n, rr, mask, shift, diag, prior_arr, sigma, gauge)
+        value, ok, _, _ = geometric.solve_map(th_n, rr, mask, shift, diag, prior_arr, sigma, gauge, tol=REPLICATE_TOL)
         return value, ok
 
     return jax.lax.map(one, sims, batch_size=batch)

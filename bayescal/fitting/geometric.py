@@ -86,9 +86,11 @@ def _prior_residuals(th_n, shift, diag, prior, gauge: str):
     return _priors.standardised(shift + diag * th_n, gauge, prior)
 
 
-@partial(jax.jit, static_argnames=("gauge", "max_steps"))
-def solve_map(theta0, readings, mask, shift, diag, prior, sigma, gauge: str, max_steps: int = MAX_STEPS):
-    """Levenberg–Marquardt on ``[d ; σ u]`` from ``theta0`` (normalised coordinates).
+@partial(jax.jit, static_argnames=("gauge", "max_steps", "tol"))
+def solve_map(theta0, readings, mask, shift, diag, prior, sigma, gauge: str, max_steps: int = MAX_STEPS,
+              tol: float | None = None):
+    """Levenberg–Marquardt on ``[d ; σ u]`` from ``theta0`` (normalised coordinates), to ``tol`` (relative and
+    absolute; None: the point fit's :data:`~bayescal.fitting.nlls.RTOL` and :data:`~bayescal.fitting.nlls.ATOL`).
 
     Returns ``(theta, converged, steps, cost)``, ``cost = Σ mask·d² + σ² |u|²``; never the optimistix
     ``Solution`` (it cannot leave ``jit``).
@@ -99,7 +101,8 @@ def solve_map(theta0, readings, mask, shift, diag, prior, sigma, gauge: str, max
         data = _masked_distances(gauge, th, r, m)
         return jnp.concatenate([data, sigma * _prior_residuals(th, shift, diag, prior, gauge)])
 
-    solver = optx.LevenbergMarquardt(rtol=RTOL, atol=ATOL, linear_solver=lx.Normal(lx.Cholesky()))
+    rtol, atol = (RTOL, ATOL) if tol is None else (tol, tol)
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
     sol = optx.least_squares(fn, solver, theta0, args=(readings, mask), max_steps=max_steps, throw=False)
     ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
     e = fn(sol.value, (readings, mask))
