@@ -1,6 +1,7 @@
 import signal
 
 import jax
+import pytest
 
 # A test run started as a shell's background job (`make test &`, nohup) inherits SIGINT ignored, and so would
 # every `bayescal record/emulate/view` the tests start and stop with SIGINT, as a user does with Ctrl-C.
@@ -21,3 +22,35 @@ try:
         settings.load_profile("ci")
 except ImportError:  # pragma: no cover - hypothesis comes with the test extra
     pass
+
+
+# Longest tests first (tests/durations.txt: seconds and node id of the longest ones, from `pytest --durations=60`):
+# xdist hands tests to its workers in collection order, so with the long ones first neither worker is left
+# running one alone at the end (the whole suite's time is then about its total over the workers).
+def _durations():
+    from pathlib import Path
+
+    path = Path(__file__).with_name("durations.txt")
+    out = {}
+    for line in path.read_text().splitlines() if path.exists() else []:
+        seconds, _, node = line.strip().partition(" ")
+        if node and not line.startswith("#"):
+            out[node.strip()] = float(seconds)
+    return out
+
+
+def pytest_collection_modifyitems(config, items):
+    longest = _durations()
+    items.sort(key=lambda item: -longest.get(item.nodeid, 0.0))  # stable: the rest keep their order
+
+
+@pytest.fixture(autouse=True)
+def _no_compilation_cache_after_the_cli():
+    """A test that runs the CLI in process (``main([...])``) turns JAX's persistent compilation cache on for the
+    rest of its worker; every later compilation, in any test, was then written to it (a gyro test went from 46 s
+    to over ten minutes when it came after one). Each test starts with the cache as the process started."""
+    yield
+    from bayescal import runtime
+
+    if runtime.compilation_cache_enabled():
+        runtime.disable_compilation_cache()

@@ -21,7 +21,7 @@ misalignment ``0 ± 0.1`` rad. Where the prior supplies more than half of a para
 (``var_posterior / var_prior > 0.5``) the parameter is *held by the prior*.
 
 **Solve.** optimistix's Levenberg–Marquardt on the stacked residuals, compiled once per shape (the
-motions are padded to one length). The Laplace covariance is ``(JᵀJ)⁻¹`` at the solution.
+motions are padded to one length, and the count and the length to :func:`bucket` sizes: :func:`padded`). The Laplace covariance is ``(JᵀJ)⁻¹`` at the solution.
 
 **Excitation.** The total turn about each calibrated axis, ``Σ_motions |∫ ω_a dt|``. An axis turned
 by less than :data:`MIN_TURN_DEG` in all, or by less than a tenth of the most turned axis, names its
@@ -90,6 +90,13 @@ def residuals(theta, args):
     return jnp.concatenate([((pred - g1) / sigma).ravel(), prior])
 
 
+# the residuals and the rotations as one compiled program each (per shape), for the calls outside _solve: run
+# op by op, each of their few dozen operations was compiled on its own (and, with the persistent cache on,
+# written to it), minutes over a test's sessions
+_residuals = jax.jit(residuals)
+_integrate = jax.jit(integrate)
+
+
 @jax.jit
 def _solve(theta0, args):
     import optimistix as optx
@@ -100,9 +107,40 @@ def _solve(theta0, args):
     return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"], jac
 
 
+def bucket(n: int, least: int) -> int:
+    """``n`` rounded up to ``least``·2^j or 1.5·``least``·2^j: the sizes the motions are padded to."""
+    size = least
+    while size < n:
+        size = size * 3 // 2 if (size & (size - 1)) == 0 else size * 4 // 3
+    return size
+
+
+MOTIONS_LEAST, LENGTH_LEAST = 16, 64  # the smallest padded motion count and motion length
+
+
+def padded(rates, dt, g0, g1):
+    """The motions padded to :func:`bucket` sizes, so that sessions of similar size share one compiled program
+    (the persistent cache keeps it for the next session). A padded row has no step (``dt`` 0) and a padded
+    motion no rate and the same gravity before and after: its rotation is exactly the identity and its
+    residual exactly 0 at every θ, so the fit, its Jacobian and its sums are the unpadded ones."""
+    k, length = np.shape(dt)
+    kp, lp = bucket(k, MOTIONS_LEAST), bucket(length, LENGTH_LEAST)
+    rates_p = np.zeros((kp, lp, 3))
+    rates_p[:k, :length] = rates
+    dt_p = np.zeros((kp, lp))
+    dt_p[:k, :length] = dt
+    g = np.tile([0.0, 0.0, 1.0], (kp, 1))
+    g0_p, g1_p = g.copy(), g.copy()
+    g0_p[:k], g1_p[:k] = g0, g1
+    return rates_p, dt_p, g0_p, g1_p
+
+
 def gravity_miss_deg(theta, rates, dt, bias, unit, g0, g1) -> np.ndarray:
     """The angle (°) between the predicted and the measured gravity after each motion."""
-    r = np.asarray(integrate(jnp.asarray(theta), jnp.asarray(rates), jnp.asarray(dt), jnp.asarray(bias), unit))
+    k = len(g0)
+    rates, dt, _, _ = padded(rates, dt, g0, g1)
+    r = np.asarray(_integrate(jnp.asarray(theta), jnp.asarray(rates), jnp.asarray(dt), jnp.asarray(bias, dtype=float),
+                              float(unit)))[:k]
     pred = np.einsum("kji,kj->ki", r, g0)
     cos = np.sum(pred * g1, axis=1) / (np.linalg.norm(pred, axis=1) * np.linalg.norm(g1, axis=1))
     return np.degrees(np.arccos(np.clip(cos, -1, 1)))
@@ -137,16 +175,17 @@ def fit_rotations(rates, dt, bias, unit: float, g0, g1) -> dict:
 
 
 def _solve_once(rates, dt, bias, unit, g0, g1) -> dict:
+    k = len(g0)
+    rates, dt, g0, g1 = padded(rates, dt, g0, g1)
     base = (jnp.asarray(rates), jnp.asarray(dt), jnp.asarray(bias, dtype=float), float(unit),
             jnp.asarray(g0), jnp.asarray(g1))
     theta = np.concatenate([np.ones(3), np.zeros(6)])
-    k = len(g0)
     sigma = 0.01
     steps = 0
     for _ in range(2):  # the second solve at the noise the first one found
         th, ok, n, jac = _solve(jnp.asarray(theta), (*base, jnp.asarray(sigma)))
         theta, steps = np.asarray(th), steps + int(n)
-        data = np.asarray(residuals(th, (*base, 1.0)))[: 3 * k]
+        data = np.asarray(_residuals(th, (*base, 1.0)))[: 3 * k]
         sigma = float(max(np.sqrt(np.sum(data ** 2) / max(2 * k - 9, 1)), 1e-7))
     jac = np.asarray(jac)
     info = jac.T @ jac
@@ -177,7 +216,8 @@ def with_accel_uncertainty(fit: dict, accel_cal, before_raw, after_raw) -> np.nd
         off, a = ta[:3], _model.matrix(ta, accel_cal.model, np)
         g0, g1 = (np.asarray(before_raw) - off) @ a.T, (np.asarray(after_raw) - off) @ a.T
         g0, g1 = (g / np.linalg.norm(g, axis=1, keepdims=True) for g in (g0, g1))
-        return np.asarray(residuals(th, (*args[:4], jnp.asarray(g0), jnp.asarray(g1), args[6])))
+        _, _, g0, g1 = padded(np.zeros((len(g0), 1, 3)), np.zeros((len(g0), 1)), g0, g1)  # as fit["args"] are
+        return np.asarray(_residuals(th, (*args[:4], jnp.asarray(g0), jnp.asarray(g1), args[6])))
 
     cols = []
     for j in range(len(theta_a)):
