@@ -54,6 +54,9 @@ ALPHA = 0.01  # level of both model checks
 LR_CRIT = 6.635  # χ²₁ 99 %
 
 
+DISCREPANCY_TERMS = 7  # the columns of harmonics3
+
+
 def harmonics3(u) -> np.ndarray:
     """The seven real degree-3 spherical harmonics at unit vectors ``u`` (n×3), with mean square 1 over the sphere."""
     x, y, z = np.asarray(u, dtype=float).T

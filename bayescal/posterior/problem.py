@@ -22,6 +22,7 @@ from bayescal.posterior import priors as _priors
 from bayescal.posterior.checks import (
     ALPHA,
     BLOCKS,
+    DISCREPANCY_TERMS,
     LJUNG_BOX_LAGS,
     LR_CRIT,
     batch_means_ratio,
@@ -76,8 +77,8 @@ class Problem:
 
     def set_discrepancy(self, basis, s2d):
         """The discrepancy term ``s² Φ Φᵀ`` of the likelihood (``basis`` Φ, n × k; none when ``s2d`` is 0)."""
-        if basis is None or s2d <= 0:
-            basis, s2d = np.zeros((self.n, 1)), 0.0
+        if basis is None or s2d <= 0:  # zeros of the harmonics' width: one compiled program with and without
+            basis, s2d = np.zeros((self.n, DISCREPANCY_TERMS)), 0.0
         g, v = np.linalg.eigh(basis.T @ basis)
         size = int(self.args["mask"].shape[0])
         self.args["phi_v"] = to_device(np.concatenate([basis @ v, np.zeros((size - self.n, basis.shape[1]))]))  # Φ V: columns orthogonal, squared norms g
