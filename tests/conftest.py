@@ -1,3 +1,4 @@
+import os
 import signal
 
 import jax
@@ -13,8 +14,6 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 
 # Hypothesis: with CI=true every run draws the same examples (derandomised); locally a fresh draw each run.
 try:
-    import os
-
     from hypothesis import settings
 
     settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
@@ -24,9 +23,10 @@ except ImportError:  # pragma: no cover - hypothesis comes with the test extra
     pass
 
 
-# Longest tests first (tests/durations.txt: seconds and node id of the longest ones, from `pytest --durations=60`):
-# xdist hands tests to its workers in collection order, so with the long ones first neither worker is left
-# running one alone at the end (the whole suite's time is then about its total over the workers).
+# Longest tests first (tests/durations.txt: seconds and node id of the longest ones, from `pytest --durations=60`),
+# handed out one at a time (--maxschedchunk=1, unless given): xdist's load scheduling otherwise starts each worker
+# on a contiguous quarter of its share, which gave the longest 86 tests all to one worker (20 min against 10).
+# With the long ones first and one at a time, neither worker is left running one alone at the end.
 def _durations():
     from pathlib import Path
 
@@ -44,13 +44,39 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: -longest.get(item.nodeid, 0.0))  # stable: the rest keep their order
 
 
+# One compilation cache for the whole run, in a folder of its own (removed at the end): the two workers, the
+# tests that fit in process and the CLI the tests start in subprocesses (they inherit $BAYESCAL_CACHE_DIR) share
+# what each compiled, as the CLI's calls on one machine do. Where $BAYESCAL_CACHE_DIR is set, that one is used.
+# Only programs that took CACHE_MIN_SECONDS to compile are written (the CLI writes every one: with that, the many
+# small eager programs of a long statistical test were each written to disk, and one such test took ten minutes).
+CACHE_MIN_SECONDS = 0.1
+
+
+def pytest_configure(config):
+    if getattr(config.option, "maxschedchunk", 0) is None:
+        config.option.maxschedchunk = 1
+    if hasattr(config, "workerinput") or os.environ.get("BAYESCAL_CACHE_DIR"):
+        return  # a worker inherits the controller's folder
+    import tempfile
+
+    config._bayescal_cache = os.environ["BAYESCAL_CACHE_DIR"] = tempfile.mkdtemp(prefix="bayescal-test-cache-")
+
+
+def pytest_unconfigure(config):
+    folder = getattr(config, "_bayescal_cache", None)
+    if folder:
+        import shutil
+
+        shutil.rmtree(folder, ignore_errors=True)
+        os.environ.pop("BAYESCAL_CACHE_DIR", None)
+
+
 @pytest.fixture(autouse=True)
-def _no_compilation_cache_after_the_cli():
-    """A test that runs the CLI in process (``main([...])``) turns JAX's persistent compilation cache on for the
-    rest of its worker; every later compilation, in any test, was then written to it (a gyro test went from 46 s
-    to over ten minutes when it came after one). Each test starts with the cache as the process started."""
-    yield
+def _shared_compilation_cache():
+    """Every test starts with the run's compilation cache on, at the tests' threshold (a CLI call in process sets
+    its own)."""
     from bayescal import runtime
 
-    if runtime.compilation_cache_enabled():
-        runtime.disable_compilation_cache()
+    runtime.enable_compilation_cache()
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_SECONDS)
+    yield

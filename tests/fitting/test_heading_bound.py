@@ -132,8 +132,10 @@ def test_bad_inputs(one_fit):
 
 
 def test_compiles_once_per_gauge_and_shape(one_fit):
+    from bayescal import runtime
     from bayescal.fitting.heading_bound import _kernels
 
+    runtime.disable_compilation_cache()  # the jitted kernel itself, not a stored program (the next test turns it on)
     jac = _kernels()["jacobian"]
     jac = getattr(jac, "__wrapped__", jac)  # traced_once's wrapper: the jitted kernel inside
     if not hasattr(jac, "_cache_size"):

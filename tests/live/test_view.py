@@ -3,6 +3,7 @@ pseudo-terminal, real HTTP), the page in headless Chromium, and bayescal view FI
 
 from __future__ import annotations
 
+import concurrent.futures
 import fcntl
 import json
 import os
@@ -28,9 +29,8 @@ ARTIFACTS = ROOT / "test-artifacts"  # screenshots, kept by CI, never committed
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    cache = tmp_path_factory.mktemp("cache")  # one compilation cache for the module's processes
-    return {**os.environ, "PYTHONUNBUFFERED": "1", "BAYESCAL_CACHE_DIR": str(cache)}
+def env():
+    return {**os.environ, "PYTHONUNBUFFERED": "1"}  # the run's compilation cache (tests/conftest.py)
 
 
 def free_port() -> int:
@@ -81,14 +81,16 @@ def test_record_view_serves_state_and_the_page_and_stops_at_the_target_sd(tmp_pa
         rec = bayescal(["record", "--port", port, "--out", str(out), "--view", "--view-port", str(view_port),
                         "--until-sd", "0.003"], env)  # a strict target: many live fits before it stops
         seen, page = [], None
-        while rec.poll() is None and time.monotonic() - t0 < 100:
-            st = state(view_port)
-            if st is not None:
-                seen.append(st)
-                fitted = [f for f in st["sensors"].values() if f.get("fitted")]
-                if page is None and fitted and st["coverage"] > 0:
-                    page = _check_page(view_port)
-            time.sleep(0.3)
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:  # the page is checked while /state is polled
+            while rec.poll() is None and time.monotonic() - t0 < 100:
+                st = state(view_port)
+                if st is not None:
+                    seen.append(st)
+                    fitted = [f for f in st["sensors"].values() if f.get("fitted")]
+                    if page is None and fitted and st["coverage"] > 0:
+                        page = pool.submit(_check_page, view_port)
+                time.sleep(0.3)
+            page = page and page.result()
         out_, err = rec.communicate(timeout=30)
         took = time.monotonic() - t0
     finally:
