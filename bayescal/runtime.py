@@ -20,8 +20,8 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-__all__ = ["jax", "jnp", "enable_compilation_cache", "compilation_cache_enabled", "disable_compilation_cache",
-           "cache_folder", "traced_once", "to_device"]
+__all__ = ["jax", "jnp", "enable_compilation_cache", "disable_compilation_cache", "cache_folder", "traced_once",
+           "to_device"]
 
 _EXPORTS: dict = {"folder": None}  # where traced functions are kept (set with the compilation cache)
 
@@ -58,15 +58,9 @@ def enable_compilation_cache() -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-def compilation_cache_enabled() -> bool:
-    """True once :func:`enable_compilation_cache` has run in this process (and not been undone)."""
-    return _EXPORTS["folder"] is not None
-
-
 def disable_compilation_cache() -> None:
-    """Undo :func:`enable_compilation_cache` in this process: for in-process callers of the CLI (the tests),
-    whose later compilations would otherwise all be written to the cache (slower, for code that is not the
-    CLI's)."""
+    """Undo :func:`enable_compilation_cache` in this process: later calls compile in memory only, and
+    :func:`traced_once` functions run their jitted function itself (a test counts its compilations)."""
     from jax.experimental.compilation_cache import compilation_cache
 
     jax.config.update("jax_compilation_cache_dir", None)
