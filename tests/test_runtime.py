@@ -13,6 +13,7 @@ import sys
 import numpy as np
 
 import bayescal
+from bayescal import runtime
 from bayescal.sim.sensor import simulate
 
 
@@ -40,7 +41,8 @@ def test_saved_programs_are_reused_and_agree_with_tracing(tmp_path):
     stamps = {p.name: p.stat().st_mtime_ns for p in (cache / "traced").iterdir()}
     second = _fit(path, cache)  # loads them: nothing is written again
     assert {p.name: p.stat().st_mtime_ns for p in (cache / "traced").iterdir()} == stamps
-    plain = bayescal.fit(np.loadtxt(path, delimiter=",", skiprows=1), sensor="accel")  # no cache here: traced
+    runtime.disable_compilation_cache()  # traced here (the next test turns the run's cache on again)
+    plain = bayescal.fit(np.loadtxt(path, delimiter=",", skiprows=1), sensor="accel")
     for doc in (first, second):
         np.testing.assert_array_equal(doc["offset"], plain.offset)
         np.testing.assert_array_equal(doc["matrix"], plain.matrix)
