@@ -52,8 +52,12 @@ def log_likelihood(th_n, log_s, a, gauge, kind):
     ``kind`` ``"gaussian"`` (with the discrepancy term of ``a``, if any, marginalised) or
     ``"student-t"`` (``a["nu"]`` degrees of freedom), on :func:`distances`; padded rows are masked out.
     """
+    return log_likelihood_of_distances(distances(th_n, a["r"], gauge) * a["mask"], log_s, a, kind)
+
+
+def log_likelihood_of_distances(d, log_s, a, kind):
+    """:func:`log_likelihood` as a function of the masked distances ``d`` (0 on padded rows) and ``log σ'``."""
     m = a["mask"]  # 1 for readings, 0 for the rows that pad n up to a compiled size
-    d = distances(th_n, a["r"], gauge) * m
     n = a["n"]
     s2 = jnp.exp(2 * log_s)
     if kind == "gaussian":
@@ -89,6 +93,80 @@ def distances(th_n, r, gauge, xp=None):
     g1 = c0 * a[0, 1] + c1 * a[1, 1] + c2 * a[2, 1]
     g2 = c0 * a[0, 2] + c1 * a[1, 2] + c2 * a[2, 2]
     return (norm - 1.0) * norm / xp.sqrt(g0 * g0 + g1 * g1 + g2 * g2)  # |Aᵀĉ| = |Aᵀc| / |c|
+
+
+def value_grad_hess(phi, a, gauge: str, kind: str):
+    """``(−log p, gradient, Hessian)`` of :func:`log_posterior` at ``phi``, the Hessian exact by the chain rule
+    through the distances: at 10⁵ readings 0.02 s against 0.12–0.26 s by automatic differentiation (forward over
+    reverse, which XLA's CPU backend runs at about 1 µs a reading).
+
+    ``d_i = φ(s_i, q_i)`` with ``φ(s, q) = (s − √s)/√q``, ``s_i = u_iᵀ M u_i``, ``q_i = u_iᵀ M² u_i``,
+    ``u_i = r_i − b`` and ``M = AᵀA`` (:func:`distances`). With ``L(d, log σ')`` the log-likelihood of the
+    distances (:func:`log_likelihood_of_distances`), ``g = ∂L/∂d`` and ``J = ∂d/∂θ'``::
+
+        ∇²L = Jᵀ L_dd J + Σ_i g_i ∇²d_i
+        ∇²d_i = φ_ss ∇s_i ∇s_iᵀ + φ_sq (∇s_i ∇q_iᵀ + ∇q_i ∇s_iᵀ) + φ_qq ∇q_i ∇q_iᵀ + φ_s ∇²s_i + φ_q ∇²q_i
+
+    ``L_dd J`` are the tangents of ``∂L/∂d`` along J's columns (the discrepancy term's low rank stays
+    implicit). The last two terms are summed over the readings before they are differentiated:
+    ``Σ_i α_i s_i(θ')`` depends on the readings only through the α-weighted moments of ``u``, a function of
+    the nine parameters that jax differentiates twice. Equal to jax.hessian of :func:`log_posterior` to
+    rounding (tests/posterior/test_likelihood_hessian.py).
+    """
+    p = phi.shape[0] - 1
+    th, log_s = phi[:p], phi[p]
+    m, w = a["mask"], a["w"]
+    u = a["r"] - th[None, :3]
+    uu = (u[:, :, None] * u[:, None, :]).reshape(-1, 9)
+
+    def forms(t):  # M and M², flattened: s_i = uu_i · M, q_i = uu_i · M²
+        mat = _model.matrix(t, gauge, jnp)
+        mm = mat.T @ mat
+        return jnp.stack([mm.reshape(9), (mm @ mm).reshape(9)])
+
+    f0, df = forms(th), jax.jacfwd(forms)(th)  # (2, 9), (2, 9, p); A (so M) does not depend on b
+    s, q = uu @ f0[0], uu @ f0[1]
+    grad_s = (uu @ df[0]).at[:, :3].add(-2 * u @ f0[0].reshape(3, 3))
+    grad_q = (uu @ df[1]).at[:, :3].add(-2 * u @ f0[1].reshape(3, 3))
+    rs, rq = jnp.sqrt(s), jnp.sqrt(q)
+    phi_s, phi_q = (1 - 0.5 / rs) / rq, -0.5 * (s - rs) / (rq * q)
+    phi_ss, phi_sq, phi_qq = 0.25 / (s * rs * rq), -0.5 * (1 - 0.5 / rs) / (rq * q), 0.75 * (s - rs) / (rq * q * q)
+
+    d = distances(th, a["r"], gauge) * m  # the value exactly as log_posterior has it
+    jac = (phi_s[:, None] * grad_s + phi_q[:, None] * grad_q) * m[:, None]
+    dlike = jax.value_and_grad(log_likelihood_of_distances, argnums=(0, 1))
+    ll, (g_d, g_s) = dlike(d, log_s, a, kind)
+    tangents = (jnp.concatenate([jac.T, jnp.zeros((1, d.shape[0]))]), jnp.zeros(p + 1).at[p].set(1.0))
+    h_d, h_s = jax.vmap(lambda td, ts: jax.jvp(lambda x, y: dlike(x, y, a, kind)[1], (d, log_s), (td, ts))[1])(
+        *tangents)  # (p+1, n): L_dd J_k (and L_d,logσ); (p+1,): L_logσ,d J_k (and L_logσ,logσ)
+
+    gm = g_d * m
+    alpha, beta = gm * phi_s, gm * phi_q
+    mom = [(uu.T @ c, u.T @ c, jnp.sum(c)) for c in (alpha, beta)]
+
+    def moments(t):  # Σ α_i s_i(t) + Σ β_i q_i(t), u_i − δ for u_i, δ the change of b
+        delta, out = t[:3] - th[:3], 0.0
+        for f, (t2, t1, t0) in zip(forms(t), mom):
+            mat = f.reshape(3, 3)
+            out = out + t2 @ f - 2 * delta @ mat @ t1 + t0 * delta @ mat @ delta
+        return out
+
+    def outer(x, c, y):
+        return x.T @ (c[:, None] * y)
+
+    h_geo = (jax.hessian(moments)(th) + outer(grad_s, gm * phi_ss, grad_s) + outer(grad_q, gm * phi_qq, grad_q)
+             + outer(grad_s, gm * phi_sq, grad_q) + outer(grad_q, gm * phi_sq, grad_s))
+
+    def log_prior(t):
+        return _priors.log_density(a["shift"] + a["diag"] * t, gauge, a["prior"])
+
+    lp, lp_g = jax.value_and_grad(log_prior)(th)
+    h = jnp.zeros((p + 1, p + 1))
+    h = h.at[:p, :p].set(jax.hessian(log_prior)(th) + w * (h_d[:p] @ jac + h_geo))
+    h = h.at[:p, p].set(w * h_s[:p]).at[p, :p].set(w * h_s[:p]).at[p, p].set(w * h_s[p])
+    value = -(lp + w * ll)
+    grad = -jnp.concatenate([lp_g + w * (jac.T @ g_d), (w * g_s)[None]])
+    return jnp.where(jnp.isfinite(value), value, jnp.inf), grad, -0.5 * (h + h.T)
 
 
 def pointwise_log_likelihood(phi, a, gauge, kind):
@@ -175,7 +253,11 @@ def _build():
     """The single-sensor functions: ``batch`` and ``vgh`` (:func:`density_functions` of :func:`log_posterior`,
     settings ``(gauge, kind)``), ``pointwise``, ``scores`` and ``prior_hess``, each traced once per machine
     (:func:`~bayescal.runtime.traced_once`: static arguments by keyword)."""
-    batch, value_grad_hess = density_functions(log_posterior)
+    batch, _ = density_functions(log_posterior)
+
+    @partial(jax.jit, static_argnames=("settings",))
+    def vgh(phi, a, settings):
+        return value_grad_hess(phi, a, *settings)
 
     @partial(jax.jit, static_argnames=("gauge", "kind"))
     def pointwise(phis, a, gauge, kind):
@@ -194,7 +276,7 @@ def _build():
     def prior_hess(th_n, shift, diag, prior, gauge):
         return -jax.hessian(lambda t: _priors.log_density(shift + diag * t, gauge, prior))(th_n)
 
-    return {"batch": traced_once(batch, "batch"), "vgh": traced_once(value_grad_hess, "vgh"),
+    return {"batch": traced_once(batch, "batch"), "vgh": traced_once(vgh, "vgh"),
             "pointwise": traced_once(pointwise, "pointwise"), "scores": traced_once(scores, "scores"),
             "prior_hess": traced_once(prior_hess, "prior_hess")}
 

@@ -1,0 +1,48 @@
+"""The single-sensor density's value, gradient and chain-rule Hessian (``compiled("vgh")``) against jax's own
+differentiation of :func:`log_posterior`: every gauge, both likelihoods, with the discrepancy term and a weight."""
+
+import jax
+import numpy as np
+import pytest
+
+from bayescal.posterior import priors
+from bayescal.posterior.likelihood import compiled, log_posterior
+from bayescal.posterior.problem import Problem
+from bayescal.runtime import to_device
+from bayescal.sim import sensor as simulate
+
+
+def _problem(gauge, kind, partial):
+    sim = simulate.simulate("mag", n=300, noise=0.02, seed=4)
+    r = sim.readings
+    if partial:  # a cap: the prior holds directions, the mode is off the data's own
+        r = r[r[:, 2] > np.median(r[:, 2])]
+    pr = priors.resolve(priors.prior_for("mag", None), r, sim.field)
+    return Problem.build(r, sim.field, gauge, pr, kind)
+
+
+@pytest.mark.parametrize(("gauge", "kind", "checked"), [("triangular", "gaussian", True), ("triangular", "student-t", False),
+                                                      ("symmetric", "student-t", True), ("diagonal", "gaussian", False)])
+def test_chain_rule_hessian_is_jax_hessian(gauge, kind, checked):
+    prob = _problem(gauge, kind, partial=checked)
+    if checked:  # a discrepancy basis, its variance and a likelihood weight, as the real-data checks set them
+        u = prob.rn - prob.rn.mean(axis=0)
+        basis = np.column_stack([u, u[:, :1] * u[:, 1:2], u[:, 2:] ** 2 - 0.3, u[:, 0] ** 3, np.ones(prob.n)])
+        prob.set_discrepancy(basis, 0.02)
+        prob.args["w"] = to_device(0.3)
+    settings = (gauge, kind)
+    rng = np.random.default_rng(1)
+    for phi0 in prob.starts(None):
+        phi = np.asarray(phi0) + rng.normal(scale=0.02, size=len(phi0))  # off the mode: g ≠ 0 counts too
+        f, g, h = (np.asarray(x) for x in compiled("vgh")(to_device(phi), prob.args, settings=settings))
+
+        def neg(q):
+            return -log_posterior(q, prob.args, gauge, kind)
+
+        ref_f, ref_g, ref_h = jax.jit(lambda q: (*jax.value_and_grad(neg)(q), jax.hessian(neg)(q)))(to_device(phi))
+        ref_h = np.asarray(ref_h)
+        assert np.isfinite(f)
+        np.testing.assert_allclose(f, float(ref_f), rtol=1e-13)
+        np.testing.assert_allclose(g, np.asarray(ref_g), rtol=1e-9, atol=1e-9 * np.max(np.abs(ref_g)))
+        np.testing.assert_allclose(h, ref_h, rtol=1e-9, atol=1e-10 * np.max(np.abs(ref_h)))
+        np.testing.assert_array_equal(h, h.T)
