@@ -42,6 +42,16 @@ def _clock(fn):
     return time.perf_counter() - w, time.process_time() - c, out
 
 
+def _prepared(data):
+    """The tray's preparation of array sessions, as :func:`bayescal.fit_many` runs it: cleaned, normalised, with
+    their closed-form starts."""
+    from bayescal.fleet import tray
+
+    prepared = tray._prepare([(tray.FleetRow(str(i)), tray.read_session(d, None)) for i, d in enumerate(data)], None, 1.0)
+    tray._add_starts(prepared)
+    return prepared
+
+
 def sessions(n_sensors: int, n_points: int):
     from bayescal.sim import sensor as simulate
 
@@ -55,7 +65,6 @@ def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, 
     from bayescal import fit
     from bayescal.fitting import nlls
     from bayescal.fleet import tray as fleet
-    from bayescal.vocabulary import DEFAULT_MODEL
 
     from .speed import scipy_fit
 
@@ -69,11 +78,7 @@ def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, 
     out["fit_many"] = _clock(lambda: fleet.fit_many(data, batch_size=batch_size))[:2]
 
     # its parts, with the same functions fit_many runs
-    def prepare():
-        rows = [fleet.FleetRow(str(i)) for i in range(n_sensors)]
-        return [fleet._prepare(r, d, None, None, 1.0, None, False, DEFAULT_MODEL) for r, d in zip(rows, data)]
-
-    w, c, prepared = _clock(prepare)
+    w, c, prepared = _clock(lambda: _prepared(data))
     out["prepare"] = (w, c)
     w, c, _ = _clock(lambda: fleet._solve_starts(prepared, batch_size))
     out["multistart_lm"] = (w, c)
@@ -136,7 +141,6 @@ def stragglers(batch_size: int, n_sensors: int = 192, n_runoff: int = 8, n_point
     long as its slowest solve, up to the budget)."""
     from bayescal.fleet import tray as fleet
     from bayescal.sim import sensor as simulate
-    from bayescal.vocabulary import DEFAULT_MODEL
 
     data = [simulate.simulate("accel", n=n_points, noise=0.01, seed=10_000 + i,
                               coverage="cap" if i % (n_sensors // n_runoff) == 0 else "full").readings
@@ -146,8 +150,7 @@ def stragglers(batch_size: int, n_sensors: int = 192, n_runoff: int = 8, n_point
         old = fleet.ROUNDS
         fleet.ROUNDS = rounds
         try:
-            prepared = [fleet._prepare(fleet.FleetRow(str(i)), d, None, None, 1.0, None, False, DEFAULT_MODEL)
-                        for i, d in enumerate(data)]
+            prepared = _prepared(data)
             return _clock(lambda: fleet._solve_starts(prepared, batch_size))[:2]
         finally:
             fleet.ROUNDS = old

@@ -78,7 +78,7 @@ from bayescal.fitting.sensor import best_solve, calibration_from, uncertainty_fr
 from bayescal.fleet import batch_lm
 from bayescal.fleet.limits import as_limits
 from bayescal.fleet.table_columns import COLUMNS, OFF_DIAGONAL, POOL_COLUMNS
-from bayescal.readings.clean import clean
+from bayescal.readings.clean import clean_many
 from bayescal.readings.formats import Readings, read_readings
 from bayescal.readings.infer import infer_sensor
 from bayescal.readings.sphere_coverage import sphere_fit_many
@@ -170,14 +170,15 @@ def fit_many(sessions, sensor: str | None = None, model: str | None = None, fiel
     items = list(sessions.items()) if isinstance(sessions, Mapping) else [(None, s) for s in sessions]
     rows = []
     for lo in range(0, len(items), CHUNK_SESSIONS):  # bounded memory: a chunk of sessions at a time
-        prepared = []
+        read = []
         for k, (key, item) in enumerate(items[lo:lo + CHUNK_SESSIONS], lo):
             row = FleetRow(str(key) if key is not None else _default_id(item, k))
             rows.append(row)
             try:
-                prepared.append(_prepare(row, item, sensor, model, field, columns, skip_bad_rows, DEFAULT_MODEL))
+                read.append((row, read_session(item, sensor, columns, skip_bad_rows, source=row.id)))
             except Exception as e:  # noqa: BLE001 - one bad session is a row, never the end of the run
                 row.error = error_message(e)
+        prepared = _prepare(read, model, field)
         _add_starts(prepared)
         _fit_prepared(prepared, int(batch_size))
         for p in prepared:
@@ -273,13 +274,26 @@ def read_session(item, sensor, columns=None, skip_bad_rows: bool = False, source
     return item.data(sensor), sensor, item.lines, item.rails(sensor), item.path, item.skipped
 
 
-def _prepare(row, item, sensor, model, field, columns, skip_bad_rows, default_model) -> _Prepared:
-    data, sensor, lines, rails, source, skipped = read_session(item, sensor, columns, skip_bad_rows, source=row.id)
-    gauge = model or default_model[sensor]
-    kwargs = {} if rails is None else {"rails": rails}
-    r, cleaning = clean(data, source=source, lines=lines, **kwargs)
-    if skipped:
-        cleaning = {**cleaning, "skipped_rows": int(skipped)}
+def _prepare(read: list, model, field) -> list:
+    """The sessions ``[(row, read_session's tuple)]`` cleaned (:func:`clean_many`: :func:`clean` for each) and
+    normalised; a session that fails is its row's error."""
+    cleaned = clean_many([(data, source, lines, rails) for _, (data, _, lines, rails, source, _) in read])
+    prepared = []
+    for (row, (_, sensor, _, _, _, skipped)), res in zip(read, cleaned):
+        if isinstance(res, Exception):
+            row.error = error_message(res)
+            continue
+        r, cleaning = res
+        if skipped:
+            cleaning = {**cleaning, "skipped_rows": int(skipped)}
+        try:
+            prepared.append(_normalised(row, r, sensor, model or DEFAULT_MODEL[sensor], field, cleaning))
+        except Exception as e:  # noqa: BLE001
+            row.error = error_message(e)
+    return prepared
+
+
+def _normalised(row, r, sensor, gauge, field, cleaning) -> _Prepared:
     norm = nlls.Normaliser.of(r, field)
     n = len(r)
     size = max(MIN_ROWS_PADDED, 1 << (n - 1).bit_length())

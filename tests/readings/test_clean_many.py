@@ -1,0 +1,63 @@
+"""``clean_many`` returns what ``clean`` returns for each session, rows, notes and errors alike: on its stacked
+path (sessions of one length that need no repair) and through ``clean`` for every other session."""
+
+import numpy as np
+import pytest
+
+from bayescal.readings import clean
+from bayescal.sim import sensor as simulate
+
+
+def _sessions():
+    rng = np.random.default_rng(5)
+    good = [simulate.simulate("accel", n=200, noise=0.01, seed=s).readings for s in range(6)]
+    counts = np.round(simulate.simulate("accel", n=200, noise=0.01, seed=9).readings * 1000)  # int-valued, no rail
+    out = [(g, f"good{i}.csv", None, None) for i, g in enumerate(good)]
+    dup = good[0].copy()
+    dup[7] = dup[3]  # one repeated row
+    neg_zero = good[1].copy()
+    neg_zero[[4, 9], 0] = [0.0, -0.0]  # the same row but for the sign of a zero: a repeat, as np.unique has it
+    neg_zero[9, 1:] = neg_zero[4, 1:]
+    rail = counts.copy()
+    rail[5, 1] = 32767.0
+    nan = good[2].copy()
+    nan[11, 2] = np.nan
+    huge = good[3].copy()
+    huge[12, 0] = 1e13
+    stuck = np.tile(good[4][:1], (200, 1))
+    line = np.outer(rng.normal(size=200), [1.0, 2.0, 3.0]) + rng.normal(scale=1e-4, size=(200, 3))
+    plane = np.column_stack([rng.normal(size=(200, 2)), np.zeros(200)]) @ np.array([[1, 0, 0], [0, 1, 1], [0, 0, 1.0]])
+    repeats = np.repeat(good[5][:8], 25, axis=0)  # 8 distinct rows: too few
+    out += [(dup, "dup.csv", None, None), (neg_zero, "negzero.csv", None, None), (rail, "rail.csv", None, None),
+            (rail, "rail-off.csv", None, ()), (counts, "rails-given.csv", np.arange(200) + 2, (float(counts[0, 0]), -32768.0)),
+            (nan, "nan.csv", np.arange(200) + 2, None), (huge, "huge.csv", None, None), (stuck, "stuck.csv", None, None),
+            (line, "line.csv", None, None), (plane, "plane.csv", None, None), (repeats, "repeats.csv", None, None),
+            (good[0][:150], "short.csv", None, None), (good[1][:5], "tiny.csv", None, None),
+            (good[2][:, :2], "two-columns.csv", None, None), (counts, "counts.csv", None, None)]
+    return out
+
+
+@pytest.mark.parametrize("max_rows", [clean.FIT_MAX_ROWS, 150])
+def test_clean_many_is_clean_of_each(max_rows):
+    sessions = _sessions()
+    got = clean.clean_many(sessions, max_rows=max_rows)
+    for (readings, source, lines, rails), res in zip(sessions, got):
+        try:
+            want = clean.clean(readings, source=source, lines=lines, max_rows=max_rows,
+                               **({} if rails is None else {"rails": rails}))
+        except Exception as e:  # noqa: BLE001
+            assert type(res) is type(e) and str(res) == str(e), source
+            continue
+        assert not isinstance(res, Exception), (source, res)
+        np.testing.assert_array_equal(res[0], want[0])
+        assert res[0].flags.c_contiguous and res[1] == want[1], source
+
+
+def test_clean_many_stack_path_is_taken(monkeypatch):
+    calls = []
+    real = clean.clean
+    monkeypatch.setattr(clean, "clean", lambda r, **kw: calls.append(kw.get("source")) or real(r, **kw))
+    sessions = _sessions()
+    clean.clean_many(sessions)
+    assert not any(s.startswith("good") for s in calls)  # the six good sessions passed as one stack
+    assert {"dup.csv", "rail.csv", "nan.csv", "stuck.csv", "short.csv"} <= set(calls)
