@@ -13,6 +13,7 @@ Importing this module imports jax (with float64 on); import it lazily.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from dataclasses import field as dc_field
 from functools import partial
 
 import lineax as lx
@@ -41,6 +42,7 @@ class Normaliser:
     mu: np.ndarray
     s: float
     field: float
+    _made: dict = dc_field(default_factory=dict, compare=False, repr=False)  # diag and shift, per gauge
 
     @classmethod
     def of(cls, readings, field: float) -> "Normaliser":
@@ -53,19 +55,28 @@ class Normaliser:
         return (np.asarray(readings, dtype=float) - self.mu) / self.s
 
     def diag(self, gauge: str) -> np.ndarray:
-        """``D`` with ``theta = shift + D · theta'``."""
-        d = np.ones(model.n_params(gauge))
-        d[:3] = self.s
-        if gauge == "symmetric":
-            d[3:] = self.field / self.s
-        else:
-            d[3:6] = self.s / self.field
-        return d
+        """``D`` with ``theta = shift + D · theta'`` (read-only: one array per gauge, made on first use)."""
+        key = ("diag", gauge)
+        if key not in self._made:
+            d = np.ones(model.n_params(gauge))
+            d[:3] = self.s
+            if gauge == "symmetric":
+                d[3:] = self.field / self.s
+            else:
+                d[3:6] = self.s / self.field
+            d.flags.writeable = False
+            self._made[key] = d
+        return self._made[key]
 
     def shift(self, gauge: str) -> np.ndarray:
-        out = np.zeros(model.n_params(gauge))
-        out[:3] = self.mu
-        return out
+        """``theta`` at ``theta' = 0``'s offset part (read-only, like :meth:`diag`)."""
+        key = ("shift", gauge)
+        if key not in self._made:
+            out = np.zeros(model.n_params(gauge))
+            out[:3] = self.mu
+            out.flags.writeable = False
+            self._made[key] = out
+        return self._made[key]
 
     def to_normalised(self, theta, gauge: str) -> np.ndarray:
         return (np.asarray(theta, dtype=float) - self.shift(gauge)) / self.diag(gauge)
