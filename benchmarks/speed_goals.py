@@ -54,7 +54,7 @@ FIT_PARTS = (
 FLEET_PARTS = (
     ("preparation (read, clean, normalise)", "fleet/tray.py", "_prepare"),
     ("closed-form starts and sphere fits, batched", "fleet/tray.py", "_add_starts"),
-    ("cleaning", "readings/clean.py", "clean"),
+    ("cleaning, stacked", "readings/clean.py", "clean_many"),
     ("multi-start LM (batch_lm, re-batched rounds, stragglers by optimistix)", "fleet/tray.py", "_solve_starts"),
     ("the rest: choice, polish, Laplace, delta method, quality, Calibration objects", "fleet/tray.py", "_finish"),
     ("quality reports, batched", "fitting/quality.py", "reports"),
