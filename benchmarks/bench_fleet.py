@@ -47,7 +47,8 @@ def _prepared(data):
     their closed-form starts."""
     from bayescal.fleet import tray
 
-    prepared = tray._prepare([(tray.FleetRow(str(i)), tray.read_session(d, None)) for i, d in enumerate(data)], None, 1.0)
+    read = [(tray.FleetRow(str(i)), tray.read_session(d, None)) for i, d in enumerate(data)]
+    prepared = tray._prepare(read, None, 1.0)
     tray._add_starts(prepared)
     return prepared
 

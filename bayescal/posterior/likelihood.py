@@ -97,8 +97,8 @@ def distances(th_n, r, gauge, xp=None):
 
 def value_grad_hess(phi, a, gauge: str, kind: str):
     """``(−log p, gradient, Hessian)`` of :func:`log_posterior` at ``phi``, the Hessian exact by the chain rule
-    through the distances: at 10⁵ readings 0.02 s against 0.12–0.26 s by automatic differentiation (forward over
-    reverse, which XLA's CPU backend runs at about 1 µs a reading).
+    through the distances: at 10⁵ readings 0.06 s against 0.12–0.26 s by automatic differentiation (forward over
+    reverse, which XLA's CPU backend runs at about 1 µs a reading), 3 ms against 25–31 ms at 10⁴.
 
     ``d_i = φ(s_i, q_i)`` with ``φ(s, q) = (s − √s)/√q``, ``s_i = u_iᵀ M u_i``, ``q_i = u_iᵀ M² u_i``,
     ``u_i = r_i − b`` and ``M = AᵀA`` (:func:`distances`). With ``L(d, log σ')`` the log-likelihood of the
@@ -191,7 +191,7 @@ def pointwise_log_likelihood(phi, a, gauge, kind):
     return a["w"] * ll * a["mask"]
 
 
-SEQUENTIAL_HESSIAN_SIZE = 300_000  # array elements in the data (about 6·10⁴ readings) above which value_grad_hess
+SEQUENTIAL_HESSIAN_SIZE = 300_000  # array elements in the data (about 6·10⁴ readings) above which density_functions'
 # takes the Hessian column by column (lax.map): 0.14 against 0.30 s at 10⁵ readings, the same at 10⁴, slower at
 # 2·10³ (7.5 against 3.1 ms)
 
@@ -250,8 +250,9 @@ class FunctionCache:
 
 
 def _build():
-    """The single-sensor functions: ``batch`` and ``vgh`` (:func:`density_functions` of :func:`log_posterior`,
-    settings ``(gauge, kind)``), ``pointwise``, ``scores`` and ``prior_hess``, each traced once per machine
+    """The single-sensor functions: ``batch`` (:func:`density_functions` of :func:`log_posterior`, settings
+    ``(gauge, kind)``), ``vgh`` (:func:`value_grad_hess`), ``pointwise``, ``scores`` and ``prior_hess``, each
+    traced once per machine
     (:func:`~bayescal.runtime.traced_once`: static arguments by keyword)."""
     batch, _ = density_functions(log_posterior)
 

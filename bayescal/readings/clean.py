@@ -81,7 +81,7 @@ def clean_many(sessions, max_rows: int | None = FIT_MAX_ROWS) -> list:
     Sessions of one length and one set of rails that need none of clean's repairs or errors (every value finite
     and in range, none at a rail, no thinning, no row repeated, neither stuck nor on a line or a plane) pass as
     one stack: the same tests, in one numpy call each for all of them (a tray of 1000 sessions × 500 rows:
-    0.02 s against 0.18 s one by one). Every other session goes through :func:`clean` itself, so its rows,
+    0.05 s against 0.18 s one by one). Every other session goes through :func:`clean` itself, so its rows,
     notes and error are exactly clean's.
     """
     out: list = [None] * len(sessions)

@@ -21,8 +21,11 @@ def _problem(gauge, kind, partial):
     return Problem.build(r, sim.field, gauge, pr, kind)
 
 
-@pytest.mark.parametrize(("gauge", "kind", "checked"), [("triangular", "gaussian", True), ("triangular", "student-t", False),
-                                                      ("symmetric", "student-t", True), ("diagonal", "gaussian", False)])
+CASES = [("triangular", "gaussian", True), ("triangular", "student-t", False), ("symmetric", "student-t", True),
+         ("diagonal", "gaussian", False)]  # every gauge, both likelihoods, with and without the checks' terms
+
+
+@pytest.mark.parametrize(("gauge", "kind", "checked"), CASES)
 def test_chain_rule_hessian_is_jax_hessian(gauge, kind, checked):
     prob = _problem(gauge, kind, partial=checked)
     if checked:  # a discrepancy basis, its variance and a likelihood weight, as the real-data checks set them

@@ -29,8 +29,10 @@ def _sessions():
     plane = np.column_stack([rng.normal(size=(200, 2)), np.zeros(200)]) @ np.array([[1, 0, 0], [0, 1, 1], [0, 0, 1.0]])
     repeats = np.repeat(good[5][:8], 25, axis=0)  # 8 distinct rows: too few
     out += [(dup, "dup.csv", None, None), (neg_zero, "negzero.csv", None, None), (rail, "rail.csv", None, None),
-            (rail, "rail-off.csv", None, ()), (counts, "rails-given.csv", np.arange(200) + 2, (float(counts[0, 0]), -32768.0)),
-            (nan, "nan.csv", np.arange(200) + 2, None), (huge, "huge.csv", None, None), (stuck, "stuck.csv", None, None),
+            (rail, "rail-off.csv", None, ()),
+            (counts, "rails-given.csv", np.arange(200) + 2, (float(counts[0, 0]), -32768.0)),
+            (nan, "nan.csv", np.arange(200) + 2, None), (huge, "huge.csv", None, None),
+            (stuck, "stuck.csv", None, None),
             (line, "line.csv", None, None), (plane, "plane.csv", None, None), (repeats, "repeats.csv", None, None),
             (good[0][:150], "short.csv", None, None), (good[1][:5], "tiny.csv", None, None),
             (good[2][:, :2], "two-columns.csv", None, None), (counts, "counts.csv", None, None)]
