@@ -21,9 +21,18 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 __all__ = ["jax", "jnp", "enable_compilation_cache", "disable_compilation_cache", "cache_folder", "traced_once",
-           "to_device"]
+           "to_device", "bucket"]
 
 _EXPORTS: dict = {"folder": None}  # where traced functions are kept (set with the compilation cache)
+
+
+def bucket(n: int, least: int) -> int:
+    """``n`` rounded up to ``least``·2^j or 1.5·``least``·2^j (``least`` a power of two): the sizes data are
+    padded to, so that one compiled program serves many sizes (sessions, motions)."""
+    size = least
+    while size < n:
+        size = size * 3 // 2 if (size & (size - 1)) == 0 else size * 4 // 3
+    return size
 
 
 def to_device(x, dtype=None):

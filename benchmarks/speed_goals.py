@@ -52,7 +52,7 @@ FIT_PARTS = (
     ("verdict, heading bound, MotionCal figures", "fitting/sensor.py", "add_verdict"),
 )
 FLEET_PARTS = (
-    ("preparation (read, clean, normalise)", "fleet/tray.py", "_prepare"),
+    ("preparation (clean, normalise)", "fleet/tray.py", "_prepare"),
     ("closed-form starts and sphere fits, batched", "fleet/tray.py", "_add_starts"),
     ("cleaning, stacked", "readings/clean.py", "clean_many"),
     ("multi-start LM (batch_lm, re-batched rounds, stragglers by optimistix)", "fleet/tray.py", "_solve_starts"),

@@ -21,7 +21,8 @@ misalignment ``0 ± 0.1`` rad. Where the prior supplies more than half of a para
 (``var_posterior / var_prior > 0.5``) the parameter is *held by the prior*.
 
 **Solve.** optimistix's Levenberg–Marquardt on the stacked residuals, compiled once per shape (the
-motions are padded to one length, and the count and the length to :func:`bucket` sizes: :func:`padded`). The Laplace covariance is ``(JᵀJ)⁻¹`` at the solution.
+motions are padded to one length, and the count and the length to :func:`bayescal.runtime.bucket` sizes:
+:func:`padded`). The Laplace covariance is ``(JᵀJ)⁻¹`` at the solution.
 
 **Excitation.** The total turn about each calibrated axis, ``Σ_motions |∫ ω_a dt|``. An axis turned
 by less than :data:`MIN_TURN_DEG` in all, or by less than a tenth of the most turned axis, names its
@@ -33,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 
 from bayescal import model as _model
-from bayescal.runtime import jax, jnp
+from bayescal.runtime import bucket, jax, jnp
 from bayescal.vocabulary import AXES
 
 PRIOR_SCALE_SD = 0.2
@@ -107,20 +108,12 @@ def _solve(theta0, args):
     return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"], jac
 
 
-def bucket(n: int, least: int) -> int:
-    """``n`` rounded up to ``least``·2^j or 1.5·``least``·2^j: the sizes the motions are padded to."""
-    size = least
-    while size < n:
-        size = size * 3 // 2 if (size & (size - 1)) == 0 else size * 4 // 3
-    return size
-
-
 MOTIONS_LEAST, LENGTH_LEAST = 16, 64  # the smallest padded motion count and motion length
 
 
 def padded(rates, dt, g0, g1):
-    """The motions padded to :func:`bucket` sizes, so that sessions of similar size share one compiled program
-    (the persistent cache keeps it for the next session). A padded row has no step (``dt`` 0) and a padded
+    """The motions padded to :func:`~bayescal.runtime.bucket` sizes, so that sessions of similar size share one
+    compiled program (the persistent cache keeps it for the next session). A padded row has no step (``dt`` 0) and a padded
     motion no rate and the same gravity before and after: its rotation is exactly the identity and its
     residual exactly 0 at every θ, so the fit, its Jacobian and its sums are the unpadded ones."""
     k, length = np.shape(dt)

@@ -47,7 +47,7 @@ import numpy as np
 from bayescal.errors import InputError
 from bayescal.linalg import floored_inverse
 from bayescal.posterior.diagnostics import autocorr_time, diagnose
-from bayescal.runtime import to_device
+from bayescal.runtime import bucket, to_device
 
 TAU_FACTOR = 50  # emcee: trust the autocorrelation time only for chains longer than 50 τ
 
@@ -297,10 +297,7 @@ def newton(fun, phi, max_iter):
 
 def padded_size(n: int) -> int:
     """``n`` rounded up to 2^k or 1.5·2^k (at least 64): one compiled program serves many session sizes."""
-    size = 64
-    while size < n:
-        size = size * 3 // 2 if (size & (size - 1)) == 0 else size * 4 // 3
-    return size
+    return bucket(n, 64)
 
 
 def laplace_covariance(h) -> np.ndarray:

@@ -85,15 +85,19 @@ def clean_many(sessions, max_rows: int | None = FIT_MAX_ROWS) -> list:
     notes and error are exactly clean's.
     """
     out: list = [None] * len(sessions)
-    groups: dict = {}
+    arrays, groups = {}, {}
     for i, (readings, _, _, rails) in enumerate(sessions):
-        r = np.asarray(readings, dtype=float)
+        try:
+            r = np.asarray(readings, dtype=float)
+        except (TypeError, ValueError):
+            continue  # clean says what is wrong with it, below
         if r.ndim == 2 and r.shape[1] == 3 and MIN_ROWS <= len(r) and not (max_rows and len(r) > max_rows):
+            arrays[i] = r
             groups.setdefault((len(r), tuple(INT16_RAILS if rails is None else rails or ())), []).append(i)
     for (n, rails), idx in groups.items():
         if len(idx) > 1:
-            for i in _pass_as_stack(np.stack([np.asarray(sessions[i][0], dtype=float) for i in idx]), n, rails, idx):
-                out[i] = (np.ascontiguousarray(np.asarray(sessions[i][0], dtype=float)), {"duplicate_rows": 0})
+            for i in _pass_as_stack(np.stack([arrays[i] for i in idx]), n, rails, idx):
+                out[i] = (np.ascontiguousarray(arrays[i]), {"duplicate_rows": 0})
     for i, (readings, source, lines, rails) in enumerate(sessions):
         if out[i] is None:
             try:

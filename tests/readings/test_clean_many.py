@@ -35,7 +35,8 @@ def _sessions():
             (stuck, "stuck.csv", None, None),
             (line, "line.csv", None, None), (plane, "plane.csv", None, None), (repeats, "repeats.csv", None, None),
             (good[0][:150], "short.csv", None, None), (good[1][:5], "tiny.csv", None, None),
-            (good[2][:, :2], "two-columns.csv", None, None), (counts, "counts.csv", None, None)]
+            (good[2][:, :2], "two-columns.csv", None, None), (counts, "counts.csv", None, None),
+            ([[1.0, 2.0, 3.0], [4.0, 5.0]], "ragged.csv", None, None)]  # not an array at all: clean's error
     return out
 
 
