@@ -94,6 +94,25 @@ def _matrix_np(t, gauge: str):
     raise ValueError(f"unknown model {gauge!r}: choose one of {', '.join(GAUGES)}")
 
 
+def matrices(thetas, gauge: str) -> np.ndarray:
+    """``A(θ)`` of each row of ``thetas`` (…, p) in numpy, as one array (…, 3, 3): the same entries as
+    :func:`matrix` row by row."""
+    t = np.asarray(thetas, dtype=float)
+    out = np.zeros(t.shape[:-1] + (3, 3))
+    if gauge == "symmetric":
+        for col, (i, j) in enumerate(_SYM_INDEX, start=3):
+            out[..., i, j] = out[..., j, i] = t[..., col]
+        return out
+    check_gauge(gauge)
+    inv_k = 1.0 / t[..., 3:6]
+    for j in range(3):
+        out[..., j, j] = inv_k[..., j]
+    if gauge == "triangular":
+        for col, (i, j) in zip(range(6, 9), ((1, 0), (2, 0), (2, 1))):
+            out[..., i, j] = t[..., col] * inv_k[..., j]
+    return out
+
+
 def matrix_derivative(theta, gauge: str) -> np.ndarray:
     """``∂A/∂θ`` (3×3×p) in closed form, numpy: ``A`` is linear in θ (symmetric), or ``M · diag(1/k)``."""
     t = np.asarray(theta, dtype=float)

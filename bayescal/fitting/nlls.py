@@ -214,6 +214,50 @@ def solve(readings, field: float, gauge: str, theta0, start: str = "", norm: Nor
     return Solve(norm.from_normalised(np.asarray(th), gauge), bool(ok), int(steps), float(cost), start)
 
 
+def start_costs(readings_n, thetas_n, gauge: str) -> np.ndarray:
+    """``Σe²`` of the radial residual at each start (inf where it is not finite): ``readings_n`` (S, n, 3)
+    normalised readings of S sessions, ``thetas_n`` (S, k, p) k normalised starts of each → (S, k). Each
+    number is the same in any batch (the fleet fit computes all its sessions' starts at once)."""
+    r = np.asarray(readings_n, dtype=float)
+    th = np.asarray(thetas_n, dtype=float)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # a start may be far off: inf, not a warning
+        c = (r[:, None] - th[:, :, None, :3]) @ np.swapaxes(model.matrices(th, gauge), -1, -2)
+        e = np.sqrt(np.einsum("skni,skni->skn", c, c)) - 1.0
+        cost = np.einsum("skn,skn->sk", e, e)
+    return np.where(np.isfinite(cost), cost, np.inf)
+
+
+def screened(costs) -> list[int]:
+    """The order the starts are solved in: least start cost first (ties in the order given). Only the first
+    is solved when it converges (:func:`enough`); the others only when it does not."""
+    return [int(k) for k in np.argsort(np.asarray(costs, dtype=float), kind="stable")]
+
+
+def enough(first: Solve) -> bool:
+    """Whether the solve from the least-cost start ends the multi-start search: it converged to a finite
+    point. Measured on 648 simulated sessions (both sensors; full, band and 30–90° cap coverage; noise 0.3–6 %;
+    40–1000 readings): wherever that solve converged, no other start converged to a lower cost (the
+    others converged to the same point, to 1e-9 in cost, or ran off)."""
+    return bool(first.converged and np.all(np.isfinite(first.theta)))
+
+
+def solve_starts(readings, field: float, gauge: str, starts, norm: Normaliser | None = None):
+    """``(tried, start costs)``: the solves from ``starts`` (``[(name, theta0)]``, sensor units) that the
+    screening asks for (:func:`screened`), in the order of ``starts``, and each start's cost by name."""
+    norm = norm or Normaliser.of(readings, field)
+    if not starts:
+        return [], {}
+    rn = norm.readings(readings)
+    thetas = np.stack([norm.to_normalised(t, gauge) for _, t in starts])
+    costs = start_costs(rn[None], thetas[None], gauge)[0]
+    order = screened(costs)
+    solved = {order[0]: solve(readings, field, gauge, starts[order[0]][1], start=starts[order[0]][0], norm=norm)}
+    if not enough(solved[order[0]]):
+        for k in order[1:]:
+            solved[k] = solve(readings, field, gauge, starts[k][1], start=starts[k][0], norm=norm)
+    return [solved[k] for k in sorted(solved)], {name: float(c) for (name, _), c in zip(starts, costs)}
+
+
 def laplace(theta, readings, field: float, gauge: str, norm: Normaliser | None = None):
     """``(cov, sigma)``: ``σ̂² (JᵀJ)⁻¹`` in sensor units and σ̂ in field units.
 

@@ -48,8 +48,9 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
     to the ellipsoid under the weakly informative priors (``prior``: :mod:`bayescal.posterior.priors`), with
     a checked Laplace covariance (:mod:`bayescal.fitting.pointfit`). ``residual="radial"`` is the least
     squares of ``|A(r − b)| − F`` that most tools use, for the paper's comparison: biased under
-    partial coverage, where it runs off. Either way the solve starts from the paper's OLS, the
-    general algebraic fit and a sphere fit.
+    partial coverage, where it runs off. Either way the starts are the paper's OLS, the general algebraic
+    fit and a sphere fit; the radial least squares solves from the one of least cost first, and from the
+    others only when that solve does not converge (:func:`bayescal.fitting.nlls.solve_starts`).
 
     Every calibration gets ``quality["verdict"]`` (``good``, ``limited`` or ``redo``) and
     ``quality["reasons"]`` (:mod:`bayescal.fitting.verdict`); a magnetometer also gets
@@ -99,9 +100,7 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
             raise NotConverged(f"the fit did not converge ({cal.steps} steps from the {cal.quality.get('start')} start)")
     else:
         norm = nlls.Normaliser.of(r, field)
-        tried = []
-        for name, start in ols.closed_form_starts(r, field, gauge):
-            tried.append(nlls.solve(r, field, gauge, start, start=name, norm=norm))
+        tried, start_costs = nlls.solve_starts(r, field, gauge, ols.closed_form_starts(r, field, gauge), norm)
         best = best_solve(tried, source)
         if not best.converged and raise_on_failure:
             raise NotConverged(f"the fit did not converge from any start ({', '.join(s.start for s in tried)})",)
@@ -109,7 +108,8 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
         if not best.converged:  # is it running off? continue once and see what moves
             continued = nlls.solve(r, field, gauge, best.theta, start="continued", norm=norm)
         cov, sigma = nlls.laplace(best.theta, r, field, gauge, norm=norm)
-        cal = calibration_from(r, sensor, gauge, field, tried, best, cov, sigma, continued=continued, cleaning=cleaning)
+        cal = calibration_from(r, sensor, gauge, field, tried, best, cov, sigma, continued=continued, cleaning=cleaning,
+                               start_costs=start_costs)
         cal.objective = {"residual": "radial", "estimate": "least squares", "prior": None}
         add_verdict(cal, r, dip_deg=dip_deg)
     if samples and not cal.converged:  # no mode to start from: the point fit says why
@@ -262,14 +262,15 @@ def best_solve(tried: list, source=None):
 
 def calibration_from(r, sensor: str, gauge: str, field: float, tried: list, best, cov, sigma: float, *,
                      continued=None, cleaning: dict | None = None, unc: dict | None = None,
-                     report: dict | None = None) -> Calibration:
+                     report: dict | None = None, start_costs: dict | None = None) -> Calibration:
     """The :class:`Calibration` of a solved fit: ``best`` (one of the solves ``tried`` on the cleaned
     readings ``r``) with its Laplace ``cov`` and ``sigma``.
 
     ``continued`` is the solve continued from a ``best`` that did not converge (what moves is
     running off, so it is undetermined); ``unc`` the standard errors when already computed (the
     fleet fit computes them batched), else :func:`derived_uncertainty` computes them here; ``report``
-    likewise the :func:`bayescal.fitting.quality.report` of ``r`` and its calibrated readings.
+    likewise the :func:`bayescal.fitting.quality.report` of ``r`` and its calibrated readings. ``start_costs``
+    (``{start: Σe² at it}``, :func:`bayescal.fitting.nlls.solve_starts`) names the starts screened out too.
     """
 
     theta = best.theta
@@ -283,7 +284,7 @@ def calibration_from(r, sensor: str, gauge: str, field: float, tried: list, best
     if report is None:
         report = quality.report(r, _model.apply(r, values["offset"], values["matrix"]), field)
     q = dict(report)
-    q["starts"] = {s.start: {"converged": s.converged, "cost": s.cost, "steps": s.steps} for s in tried}
+    q["starts"] = starts_record(tried, start_costs)
     q["start"] = best.start
     q.update(cleaning or {})
     return Calibration(
@@ -291,6 +292,19 @@ def calibration_from(r, sensor: str, gauge: str, field: float, tried: list, best
         steps=best.steps, sigma=sigma, n=len(r), undetermined=undetermined, theta=theta, cov=cov,
         field_unit=FIELD_UNITS.get(sensor, ""), **values,
     )
+
+
+def starts_record(tried: list, start_costs: dict | None = None) -> dict:
+    """``quality["starts"]``: each solve's ``converged``, ``cost`` and ``steps``; with ``start_costs``, every
+    start's ``start_cost`` and whether it was ``solved`` (one screened out has ``converged`` and ``cost`` None)."""
+    solved = {s.start: {"converged": s.converged, "cost": s.cost, "steps": s.steps} for s in tried}
+    if start_costs is None:
+        return solved
+    out = {}
+    for name, c in start_costs.items():
+        out[name] = {**solved.get(name, {"converged": None, "cost": None, "steps": 0}),
+                     "start_cost": float(c) if np.isfinite(c) else None, "solved": name in solved}
+    return out
 
 
 def derived_uncertainty(theta, cov, gauge: str) -> dict:

@@ -15,8 +15,10 @@ How the batch runs
    checked by :func:`bayescal.readings.clean.clean`, normalised (:class:`bayescal.fitting.nlls.Normaliser`)
    and given fit's starts (``ols.closed_form_starts_many`` and ``sphere_coverage.sphere_fit_many``: the
    sessions of one gauge and length as one batch of least squares, sharing the normaliser's mean and spread
-   and one sphere fit; one session is a batch of one, so each start is fit's to the bit): every (session,
-   start) pair is one solve. A session that cannot be read, cleaned or fitted becomes a row with its error.
+   and one sphere fit; one session is a batch of one, so each start is fit's to the bit). As in fit, each session is solved from its
+   start of least radial cost, and from its other starts only when that solve does not converge
+   (``nlls.solve_starts``): each solve is one (session, start) pair, the first starts of all sessions one
+   pass, the others a second. A session that cannot be read, cleaned or fitted becomes a row with its error.
 2. Solves are grouped by gauge and by length. Each session is padded to the next
    power of two (at least :data:`MIN_ROWS_PADDED` rows) with copies of its first
    row whose mask is 0 (a masked residual is exactly 0, so padding changes the
@@ -233,6 +235,7 @@ class _Prepared:
     padded: np.ndarray  # normalised readings padded to a power of two
     mask: np.ndarray
     starts: list = dc_field(default_factory=list)  # [(name, theta0 in sensor units)], by _add_starts
+    start_costs: dict = dc_field(default_factory=dict)  # {name: Σe² at the start}, by _start_costs
     sphere: tuple | None = None  # (centre, radius) of the raw cloud's sphere fit, for the sphere start and the report
     tried: list = dc_field(default_factory=list)
     unpolished: list = dc_field(default_factory=list)  # converged solves in tried not yet polished
@@ -343,12 +346,36 @@ def _fit_prepared(prepared: list, batch_size: int) -> None:
 
 
 def _solve_starts(prepared: list, batch_size: int) -> None:
-    """The multi-start least squares: every start of every session, batched; fills ``tried``."""
-    jobs = [(p, name, p.norm.to_normalised(theta0, p.gauge)) for p in prepared for name, theta0 in p.starts]
-    for (p, name, _), res in zip(jobs, _solve(jobs, batch_size, polish=False)):
-        p.tried.append(_as_solve(p, name, res))
-        if res[1] and not res[4]:
-            p.unpolished.append(p.tried[-1])
+    """The multi-start least squares as fit screens it (:func:`bayescal.fitting.nlls.solve_starts`): each
+    session's start of least cost, batched; then, for the sessions whose solve from it did not converge,
+    their other starts, batched. Fills ``start_costs`` and ``tried`` (in the order of ``starts``)."""
+    _start_costs(prepared)
+    first = [(p, nlls.screened(list(p.start_costs.values()))) for p in prepared if p.starts]
+    solved = {id(p): {} for p, _ in first}
+    for rounds in ("first", "rest"):
+        picks = [(p, k) for p, order in first for k in (order[:1] if rounds == "first" else order[1:])
+                 if rounds == "first" or not nlls.enough(solved[id(p)][order[0]])]
+        jobs = [(p, p.starts[k][0], p.norm.to_normalised(p.starts[k][1], p.gauge)) for p, k in picks]
+        for (p, k), (_, name, _), res in zip(picks, jobs, _solve(jobs, batch_size, polish=False)):
+            solved[id(p)][k] = s = _as_solve(p, name, res)
+            if res[1] and not res[4]:
+                p.unpolished.append(s)
+    for p, _ in first:
+        p.tried = [solved[id(p)][k] for k in sorted(solved[id(p)])]
+
+
+def _start_costs(prepared: list) -> None:
+    """Each session's ``start_costs`` (``{name: Σe²}``, :func:`bayescal.fitting.nlls.start_costs`): the sessions
+    of one gauge, length and number of starts as one batch, each number the one fit computes alone."""
+    groups: dict = {}
+    for p in prepared:
+        if p.starts:
+            groups.setdefault((p.gauge, len(p.r), len(p.starts)), []).append(p)
+    for (gauge, n, _), group in groups.items():
+        thetas = np.stack([[p.norm.to_normalised(t, gauge) for _, t in p.starts] for p in group])
+        costs = nlls.start_costs(np.stack([p.padded[:n] for p in group]), thetas, gauge)
+        for p, c in zip(group, costs):
+            p.start_costs = {name: float(x) for (name, _), x in zip(p.starts, c)}
 
 
 def _finish(prepared: list, batch_size: int) -> None:
@@ -395,7 +422,7 @@ def _finish(prepared: list, batch_size: int) -> None:
                 q = quality.report(p.r, calibrated, p.field, p.sphere)
             p.row.calibration = calibration_from(p.r, p.sensor, p.gauge, p.field, p.tried, p.best, p.cov,
                                                  p.sigma, continued=p.continued, cleaning=p.cleaning, unc=unc,
-                                                 report=q)
+                                                 report=q, start_costs=p.start_costs)
         except Exception as e:  # noqa: BLE001
             p.row.error = error_message(e)
 
