@@ -24,17 +24,24 @@ def _eigh(h):
 def inverse_psd(h) -> np.ndarray:
     """Inverse of a symmetric PSD matrix; directions with no information (eigenvalues below 1e-14 of the
     largest) get infinite variance, and every entry they touch is infinite."""
-    w, v = _eigh(h)
-    tiny = w.max() * 1e-14 if w.max() > 0 else 1.0
+    return inverse_psd_many(np.asarray(h, dtype=float)[None])[0]
+
+
+def inverse_psd_many(h) -> np.ndarray:
+    """:func:`inverse_psd` of each matrix of a stack (S, p, p): one LAPACK call a slice, so each is the same
+    in any batch (the fleet fit's covariances are fit's to the bit)."""
+    h = np.asarray(h, dtype=float)
+    w, v = np.linalg.eigh(0.5 * (h + np.swapaxes(h, -1, -2)))
+    top = w.max(axis=-1, keepdims=True)
+    tiny = np.where(top > 0, top * 1e-14, 1.0)
     inv_w = np.where(w > tiny, 1.0 / np.where(w > tiny, w, 1.0), np.inf)
     with np.errstate(invalid="ignore"):
-        out = (v * inv_w) @ v.T
+        out = (v * inv_w[:, None, :]) @ np.swapaxes(v, -1, -2)
     bad = ~np.isfinite(inv_w)
-    if bad.any():
-        touched = np.any(np.abs(v[:, bad]) > 1e-8, axis=1)
-        out[touched, :] = np.inf
-        out[:, touched] = np.inf
-        out[np.ix_(touched, touched)] = np.inf
+    for k in np.flatnonzero(bad.any(axis=-1)):
+        touched = np.any(np.abs(v[k][:, bad[k]]) > 1e-8, axis=1)
+        out[k, touched, :] = np.inf
+        out[k, :, touched] = np.inf
     return out
 
 

@@ -149,6 +149,14 @@ def derived(theta, gauge: str, xp=None) -> dict:
     return {"offset": theta[:3], "scale": scale, "misalignment": misalignment, "matrix": a}
 
 
+def derived_many(thetas, gauge: str) -> dict:
+    """:func:`derived` of each row of ``thetas`` (S, p) in numpy, as stacked arrays (the same numbers)."""
+    t = np.asarray(thetas, dtype=float)
+    a = matrices(t, gauge)
+    scale = 1.0 / np.diagonal(a, axis1=1, axis2=2)
+    return {"offset": t[:, :3], "scale": scale, "misalignment": a * scale[:, None, :], "matrix": a}
+
+
 def derived_flat(theta, gauge: str, xp=None):
     """:func:`derived` as one flat vector (3 + 3 + 9 + 9 = 24), for the delta method."""
     xp = xp or _xp(theta)

@@ -21,7 +21,7 @@ import numpy as np
 import optimistix as optx
 
 from bayescal import model
-from bayescal.linalg import inverse_psd
+from bayescal.linalg import inverse_psd_many
 from bayescal.runtime import jax, jnp
 
 RTOL = 1e-10
@@ -274,13 +274,18 @@ def laplace(theta, readings, field: float, gauge: str, norm: Normaliser | None =
 
 
 def covariance_from(jtj, sum_e2: float, n: int, field: float, gauge: str, norm: Normaliser):
-    """``(cov, sigma)`` of :func:`laplace` from ``JᵀJ`` and ``Σe²`` in normalised coordinates over ``n`` readings.
+    """``(cov, sigma)`` of :func:`laplace` from ``JᵀJ`` and ``Σe²`` in normalised coordinates over ``n`` readings
+    (:func:`covariances_from` of one)."""
+    cov, sigma = covariances_from(np.asarray(jtj)[None], [sum_e2], [n], [field], gauge, [norm.diag(gauge)])
+    return cov[0], float(sigma[0])
 
-    Shared by :func:`laplace` and the batched fleet fit (:mod:`bayescal.fleet.tray`), which computes
-    the Jacobians of many sensors at once.
-    """
+
+def covariances_from(jtj, sum_e2, n, field, gauge: str, diag):
+    """``(cov (S, p, p), sigma (S,))`` of S sensors at once: ``jtj`` (S, p, p), ``sum_e2``, ``n`` and ``field``
+    (S,) each, ``diag`` (S, p) their normalisers' ``diag``. Shared by :func:`laplace` and the batched fleet fit
+    (:mod:`bayescal.fleet.tray`), each sensor's numbers the same in any batch."""
     p = model.n_params(gauge)
-    sigma2 = float(sum_e2) / max(n - p, 1)
-    cov_n = sigma2 * inverse_psd(np.asarray(jtj))
-    d = norm.diag(gauge)
-    return cov_n * np.outer(d, d), float(np.sqrt(sigma2)) * field
+    sigma2 = np.asarray(sum_e2, dtype=float) / np.maximum(np.asarray(n) - p, 1)
+    cov_n = sigma2[:, None, None] * inverse_psd_many(np.asarray(jtj, dtype=float))
+    d = np.asarray(diag, dtype=float)
+    return cov_n * (d[:, :, None] * d[:, None, :]), np.sqrt(sigma2) * np.asarray(field, dtype=float)

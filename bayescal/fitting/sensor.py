@@ -262,7 +262,8 @@ def best_solve(tried: list, source=None):
 
 def calibration_from(r, sensor: str, gauge: str, field: float, tried: list, best, cov, sigma: float, *,
                      continued=None, cleaning: dict | None = None, unc: dict | None = None,
-                     report: dict | None = None, start_costs: dict | None = None) -> Calibration:
+                     report: dict | None = None, start_costs: dict | None = None,
+                     values: dict | None = None) -> Calibration:
     """The :class:`Calibration` of a solved fit: ``best`` (one of the solves ``tried`` on the cleaned
     readings ``r``) with its Laplace ``cov`` and ``sigma``.
 
@@ -270,11 +271,12 @@ def calibration_from(r, sensor: str, gauge: str, field: float, tried: list, best
     running off, so it is undetermined); ``unc`` the standard errors when already computed (the
     fleet fit computes them batched), else :func:`derived_uncertainty` computes them here; ``report``
     likewise the :func:`bayescal.fitting.quality.report` of ``r`` and its calibrated readings. ``start_costs``
-    (``{start: Σe² at it}``, :func:`bayescal.fitting.nlls.solve_starts`) names the starts screened out too.
+    (``{start: Σe² at it}``, :func:`bayescal.fitting.nlls.solve_starts`) names the starts screened out too;
+    ``values`` the :func:`bayescal.model.derived` quantities of ``best.theta`` when already computed.
     """
 
     theta = best.theta
-    values = {k: np.asarray(v) for k, v in _model.derived(theta, gauge, np).items()}
+    values = {k: np.asarray(v) for k, v in (values or _model.derived(theta, gauge, np)).items()}
     unc = derived_uncertainty(theta, cov, gauge) if unc is None else unc
     drift = None
     if continued is not None:
@@ -319,18 +321,27 @@ def derived_uncertainty(theta, cov, gauge: str) -> dict:
 
 
 def uncertainty_from_jacobian(g, cov, gauge: str) -> dict:
-    """:func:`derived_uncertainty` given ``g = ∂ derived_flat / ∂ theta`` (24 × p); the fleet fit
-    computes ``g`` for many sensors at once."""
+    """:func:`derived_uncertainty` given ``g = ∂ derived_flat / ∂ theta`` (24 × p): :func:`uncertainties_from_jacobians`
+    of one."""
+    return uncertainties_from_jacobians(np.asarray(g, dtype=float)[None], np.asarray(cov, dtype=float)[None], gauge)[0]
+
+
+def uncertainties_from_jacobians(g, cov, gauge: str) -> list[dict]:
+    """:func:`uncertainty_from_jacobian` of S sensors at once (``g`` S × 24 × p, ``cov`` S × p × p): the fleet fit
+    computes them batched, each sensor's numbers the same in any batch."""
     g = np.asarray(g, dtype=float)
     cov = np.asarray(cov, dtype=float)
-    inf_param = ~np.isfinite(np.diag(cov))
+    inf_param = ~np.isfinite(np.diagonal(cov, axis1=1, axis2=2))
     finite_cov = np.where(np.isfinite(cov), cov, 0.0)
-    var = np.einsum("ja,ab,jb->j", g, finite_cov, g)
-    touches_inf = np.any((np.abs(g) > 0) & inf_param[None, :], axis=1)
+    var = np.einsum("sja,sab,sjb->sj", g, finite_cov, g)
+    touches_inf = np.any((np.abs(g) > 0) & inf_param[:, None, :], axis=2)
     sd = np.where(touches_inf, np.inf, np.sqrt(np.clip(var, 0, None)))
-    out = _model.unflatten_derived(sd)
     fixed = np.ones((3, 3), bool)
     for i, j in _model.FREE_MISALIGNMENT[gauge]:
         fixed[i, j] = False
-    out["misalignment"][fixed] = 0.0  # exactly 0 where the gauge fixes the entry (not 1e-17 of rounding)
+    out = []
+    for row in sd:
+        unc = _model.unflatten_derived(row)  # views of this sensor's own row
+        unc["misalignment"][fixed] = 0.0  # exactly 0 where the gauge fixes the entry (not 1e-17 of rounding)
+        out.append(unc)
     return out

@@ -49,8 +49,9 @@ How the batch runs
    not converge is continued once (batched, as in 3) to see what runs off.
 5. The Laplace covariance: the masked Jacobian at every best solve is computed
    batched (``vmap`` of ``nlls.jacobian_normalised``), the padded rows are cut off
-   and ``nlls.covariance_from`` finishes each sensor as ``nlls.laplace`` does; the
-   delta-method Jacobian of the derived quantities is batched as well, and so is the quality
+   and ``nlls.covariances_from`` finishes the sensors of one gauge and length together, each as
+   ``nlls.laplace`` does; the delta-method Jacobian of the derived quantities and the standard errors
+   (``fitting.uncertainties_from_jacobians``) are batched as well, and so is the quality
    report (``quality.reports``: the session coverage of every session in one batched call,
    ``sphere_coverage.session_bins_many``, the raw sphere fit kept from the sphere start);
    ``fitting.calibration_from`` builds each :class:`~bayescal.calibration.Calibration`.
@@ -76,7 +77,7 @@ from bayescal.errors import BayescalError, InputError
 from bayescal.files import write_atomic, write_atomic_with
 from bayescal.fitting import nlls, ols, quality
 from bayescal.fitting.nlls import Solve
-from bayescal.fitting.sensor import best_solve, calibration_from, uncertainty_from_jacobian
+from bayescal.fitting.sensor import best_solve, calibration_from, uncertainties_from_jacobians
 from bayescal.fleet import batch_lm
 from bayescal.fleet.limits import as_limits
 from bayescal.fleet.table_columns import COLUMNS, OFF_DIAGONAL, POOL_COLUMNS
@@ -396,45 +397,63 @@ def _finish(prepared: list, batch_size: int) -> None:
     jobs = [(p, "continued", p.norm.to_normalised(p.best.theta, p.gauge)) for p in stuck]
     for (p, name, _), res in zip(jobs, _solve(jobs, batch_size)):
         p.continued = _as_solve(p, name, res)
-    # Laplace covariance: batched masked Jacobians, finished per sensor as nlls.laplace does
+    # Laplace covariance: batched masked Jacobians and covariances, each as nlls.laplace computes it
     thetas_n = [p.norm.to_normalised(p.best.theta, p.gauge) for p in live]
     jacs = _batched(live, [(t,) for t in thetas_n], lambda g, n: _jacobian_fn(g), batch_size, with_readings=True)
-    for p, jtj, sum_e2 in _normal_matrices(live, thetas_n, [j for (j,) in jacs]):
-        p.cov, p.sigma = nlls.covariance_from(jtj, sum_e2, len(p.r), p.field, p.gauge, p.norm)
+    _covariances(live, thetas_n, [j for (j,) in jacs])
     # delta-method Jacobians of the derived quantities, batched; the quality reports batched; then each Calibration
     grads = _batched(live, [(p.best.theta,) for p in live], lambda g, n: _derived_jacobian_fn(g), batch_size)
-    ready = []
-    for p, (g,) in zip(live, grads):
-        try:
-            unc = uncertainty_from_jacobian(g, p.cov, p.gauge)
-            values = _model.derived(p.best.theta, p.gauge, np)
-            ready.append((p, unc, _model.apply(p.r, values["offset"], values["matrix"])))
-        except Exception as e:  # noqa: BLE001
-            p.row.error = error_message(e)
+    ready = _calibrated([(p, unc) for p, unc in zip(live, _uncertainties(live, [g for (g,) in grads]))
+                         if unc is not None])
     try:
-        reports = quality.reports([p.r for p, _, _ in ready], [c for _, _, c in ready], [p.field for p, _, _ in ready],
-                                  [p.sphere for p, _, _ in ready])
+        reports = quality.reports([p.r for p, *_ in ready], [c for *_, c in ready], [p.field for p, *_ in ready],
+                                  [p.sphere for p, *_ in ready])
     except Exception:  # noqa: BLE001 - one session's report failed: each on its own, so the others keep theirs
         reports = [None] * len(ready)
-    for (p, unc, calibrated), q in zip(ready, reports):
+    for (p, unc, values, calibrated), q in zip(ready, reports):
         try:
             if q is None:
                 q = quality.report(p.r, calibrated, p.field, p.sphere)
             p.row.calibration = calibration_from(p.r, p.sensor, p.gauge, p.field, p.tried, p.best, p.cov,
                                                  p.sigma, continued=p.continued, cleaning=p.cleaning, unc=unc,
-                                                 report=q, start_costs=p.start_costs)
+                                                 report=q, start_costs=p.start_costs, values=values)
         except Exception as e:  # noqa: BLE001
             p.row.error = error_message(e)
 
 
-def _normal_matrices(live, thetas_n, jacs):
-    """``(prepared, JᵀJ, Σe²)`` of each session at its best solve, as ``nlls.laplace`` computes them: the
-    sessions of one gauge and length stacked, ``JᵀJ`` one batched product and the residuals one batched
-    ``model.residuals`` (each slice the same BLAS call as one session's alone), ``Σe²`` each its own dot."""
+def _calibrated(items) -> list:
+    """``[(prepared, unc, derived values, calibrated readings)]`` of ``[(prepared, unc)]``: the sessions of one
+    gauge and length as one batch (``model.derived_many``, one stacked ``model.apply``), each the numbers fit
+    computes alone; should a batch fail, its sessions one by one, so that one session's error is its row's."""
+    groups: dict = {}
+    for p, unc in items:
+        groups.setdefault((p.gauge, len(p.r)), []).append((p, unc))
+    out = []
+    for (gauge, _), group in groups.items():
+        try:
+            values = _model.derived_many(np.stack([p.best.theta for p, _ in group]), gauge)
+            calibrated = ((np.stack([p.r for p, _ in group]) - values["offset"][:, None, :])
+                          @ np.swapaxes(values["matrix"], 1, 2))
+            out += [(p, unc, {k: v[pos] for k, v in values.items()}, calibrated[pos])
+                    for pos, (p, unc) in enumerate(group)]
+        except Exception:  # noqa: BLE001
+            for p, unc in group:
+                try:
+                    values = _model.derived(p.best.theta, gauge, np)
+                    out.append((p, unc, values, _model.apply(p.r, values["offset"], values["matrix"])))
+                except Exception as e:  # noqa: BLE001
+                    p.row.error = error_message(e)
+    return out
+
+
+def _covariances(live, thetas_n, jacs) -> None:
+    """Each session's Laplace ``cov`` and ``sigma`` at its best solve, as ``nlls.laplace`` computes them: the
+    sessions of one gauge and length stacked, ``JᵀJ`` one batched product, the residuals one batched
+    ``model.residuals`` and the covariances one ``nlls.covariances_from`` (each slice the same LAPACK/BLAS
+    call as one session's alone), ``Σe²`` each its own dot."""
     groups: dict = {}
     for k, p in enumerate(live):
         groups.setdefault((p.gauge, len(p.r)), []).append(k)
-    out = [None] * len(live)
     for (gauge, n), idx in groups.items():
         jac = np.stack([jacs[k][:n] for k in idx])
         jtj = np.swapaxes(jac, 1, 2) @ jac
@@ -442,8 +461,34 @@ def _normal_matrices(live, thetas_n, jacs):
         a = np.stack([_model.matrix(t, gauge, np) for t in theta])
         c = (np.stack([live[k].padded[:n] for k in idx]) - theta[:, None, :3]) @ np.swapaxes(a, 1, 2)
         e = np.sqrt(np.sum(c * c, axis=-1)) - 1.0
-        for pos, k in enumerate(idx):
-            out[k] = (live[k], jtj[pos], float(e[pos] @ e[pos]))
+        group = [live[k] for k in idx]
+        cov, sigma = nlls.covariances_from(jtj, [float(x @ x) for x in e], [n] * len(idx), [p.field for p in group],
+                                           gauge, np.stack([p.norm.diag(gauge) for p in group]))
+        for p, c_, s_ in zip(group, cov, sigma):
+            p.cov, p.sigma = c_, float(s_)
+
+
+def _uncertainties(live, grads) -> list:
+    """Each session's standard errors by the delta method (``uncertainties_from_jacobians`` of the sessions
+    of one gauge at once); None for a session whose numbers failed (its row gets the error)."""
+    out = [None] * len(live)
+    groups: dict = {}
+    for k, p in enumerate(live):
+        groups.setdefault(p.gauge, []).append(k)
+    for gauge, idx in groups.items():
+        try:
+            uncs = uncertainties_from_jacobians(np.stack([grads[k] for k in idx]),
+                                                np.stack([live[k].cov for k in idx]), gauge)
+        except Exception:  # noqa: BLE001 - one at a time, so one session's error is its row's
+            uncs = []
+            for k in idx:
+                try:
+                    uncs.append(uncertainties_from_jacobians(grads[k][None], live[k].cov[None], gauge)[0])
+                except Exception as e:  # noqa: BLE001
+                    live[k].row.error = error_message(e)
+                    uncs.append(None)
+        for k, unc in zip(idx, uncs):
+            out[k] = unc
     return out
 
 

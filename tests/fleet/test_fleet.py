@@ -346,3 +346,36 @@ def test_the_batched_steps_are_each_sessions_own_to_the_bit():
             shared = list(ols.closed_form_starts(r, 1.0, gauge, sphere=sphere_fit(r), norm=nlls.Normaliser.of(r, 1.0)))
             assert [n for n, _ in alone] == [n for n, _ in shared]
             assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(alone, shared))
+
+
+def test_the_batched_covariances_errors_and_values_are_each_sessions_own_to_the_bit():
+    """inverse_psd_many, covariances_from, uncertainties_from_jacobians and derived_many (the tray's batched
+    Laplace and delta method) give each sensor exactly what the one-sensor functions fit uses give it,
+    undetermined directions (infinite variances) included."""
+    from bayescal.fitting import nlls
+    from bayescal.fitting.sensor import uncertainties_from_jacobians, uncertainty_from_jacobian
+    from bayescal.linalg import inverse_psd, inverse_psd_many
+
+    rng = np.random.default_rng(3)
+    jacs = rng.normal(size=(12, 200, 9))
+    jacs[::5, :, 4] = 0.0  # a direction the data do not inform
+    jtj = np.swapaxes(jacs, 1, 2) @ jacs
+    many = inverse_psd_many(jtj)
+    assert np.isinf(many[0]).any() and np.isfinite(many[1]).all()
+    assert all(np.array_equal(inverse_psd(h), m, equal_nan=True) for h, m in zip(jtj, many))
+    norms = [nlls.Normaliser.of(rng.normal(size=(50, 3)) * 40 + 7, 9.81) for _ in jtj]
+    sum_e2 = rng.uniform(0.1, 1.0, len(jtj))
+    cov, sigma = nlls.covariances_from(jtj, sum_e2, [200] * len(jtj), [9.81] * len(jtj), "triangular",
+                                       np.stack([n.diag("triangular") for n in norms]))
+    for k, norm in enumerate(norms):
+        c1, s1 = nlls.covariance_from(jtj[k], sum_e2[k], 200, 9.81, "triangular", norm)
+        assert np.array_equal(c1, cov[k], equal_nan=True) and s1 == sigma[k]
+    grads = rng.normal(size=(len(jtj), 24, 9))
+    for g, c, u in zip(grads, cov, uncertainties_from_jacobians(grads, cov, "triangular")):
+        alone = uncertainty_from_jacobian(g, c, "triangular")
+        assert all(np.array_equal(alone[key], u[key]) for key in alone)
+    thetas = np.column_stack([rng.normal(size=(6, 3)), rng.uniform(0.5, 2, (6, 3)), rng.normal(0, 0.1, (6, 3))])
+    for gauge in model.GAUGES:
+        t = thetas[:, :model.n_params(gauge)]
+        d = model.derived_many(t, gauge)
+        assert all(np.array_equal(d[key][k], np.asarray(model.derived(t[k], gauge, np)[key])) for k in range(6) for key in d)
