@@ -46,10 +46,15 @@ class Normaliser:
 
     @classmethod
     def of(cls, readings, field: float) -> "Normaliser":
+        return cls.of_many(np.asarray(readings, dtype=float)[None], field)[0]
+
+    @classmethod
+    def of_many(cls, readings, field: float) -> list["Normaliser"]:
+        """:meth:`of` of each session of a stack (S, n, 3), each the same in any batch."""
         r = np.asarray(readings, dtype=float)
-        mu = r.mean(axis=0)
-        s = float(np.sqrt(np.mean(np.sum((r - mu) ** 2, axis=1))))
-        return cls(mu, s if s > 0 else 1.0, float(field))
+        mu = r.mean(axis=1)
+        s = np.sqrt(np.mean(np.sum((r - mu[:, None, :]) ** 2, axis=2), axis=1))
+        return [cls(m, float(x) if x > 0 else 1.0, float(field)) for m, x in zip(mu, s)]
 
     def readings(self, readings) -> np.ndarray:
         return (np.asarray(readings, dtype=float) - self.mu) / self.s

@@ -237,6 +237,7 @@ class _Prepared:
     mask: np.ndarray
     starts: list = dc_field(default_factory=list)  # [(name, theta0 in sensor units)], by _add_starts
     start_costs: dict = dc_field(default_factory=dict)  # {name: Σe² at the start}, by _start_costs
+    starts_n: np.ndarray | None = None  # the starts normalised (k, p), by _start_costs
     sphere: tuple | None = None  # (centre, radius) of the raw cloud's sphere fit, for the sphere start and the report
     tried: list = dc_field(default_factory=list)
     unpolished: list = dc_field(default_factory=list)  # converged solves in tried not yet polished
@@ -280,9 +281,9 @@ def read_session(item, sensor, columns=None, skip_bad_rows: bool = False, source
 
 def _prepare(read: list, model, field) -> list:
     """The sessions ``[(row, read_session's tuple)]`` cleaned (:func:`clean_many`: :func:`clean` for each) and
-    normalised; a session that fails is its row's error."""
+    normalised (:func:`_normalised`); a session that fails is its row's error."""
     cleaned = clean_many([(data, source, lines, rails) for _, (data, _, lines, rails, source, _) in read])
-    prepared = []
+    ready = []
     for (row, (_, sensor, _, _, _, skipped)), res in zip(read, cleaned):
         if isinstance(res, Exception):
             row.error = error_message(res)
@@ -290,23 +291,38 @@ def _prepare(read: list, model, field) -> list:
         r, cleaning = res
         if skipped:
             cleaning = {**cleaning, "skipped_rows": int(skipped)}
+        ready.append((row, r, sensor, model or DEFAULT_MODEL[sensor], cleaning))
+    return _normalised(ready, field)
+
+
+def _normalised(ready: list, field) -> list:
+    """``[_Prepared]`` of the cleaned sessions ``[(row, r, sensor, gauge, cleaning)]``: the sessions of one length
+    normalised together (``nlls.Normaliser.of_many``, each as fit normalises it alone) and padded to a power of
+    two (at least :data:`MIN_ROWS_PADDED` rows) with copies of their first row, whose mask is 0."""
+    groups: dict = {}
+    for k, item in enumerate(ready):
+        groups.setdefault(np.shape(item[1]), []).append(k)
+    out = [None] * len(ready)
+    for shape, idx in groups.items():
         try:
-            prepared.append(_normalised(row, r, sensor, model or DEFAULT_MODEL[sensor], field, cleaning))
-        except Exception as e:  # noqa: BLE001
-            row.error = error_message(e)
-    return prepared
-
-
-def _normalised(row, r, sensor, gauge, field, cleaning) -> _Prepared:
-    norm = nlls.Normaliser.of(r, field)
-    n = len(r)
-    size = max(MIN_ROWS_PADDED, 1 << (n - 1).bit_length())
-    padded = np.empty((size, 3))
-    padded[:n] = norm.readings(r)
-    padded[n:] = padded[0]  # a real reading: its residual is finite, and the mask makes it 0
-    mask = np.zeros(size)
-    mask[:n] = 1.0
-    return _Prepared(row, r, sensor, gauge, field, cleaning, norm, padded, mask)
+            r = np.stack([ready[k][1] for k in idx]).astype(float, copy=False)
+            norms = nlls.Normaliser.of_many(r, field)
+            n = shape[0]
+            size = max(MIN_ROWS_PADDED, 1 << (n - 1).bit_length())
+            padded = np.empty((len(idx), size, 3))
+            padded[:, :n] = (r - np.stack([x.mu for x in norms])[:, None, :]) / np.array([x.s for x in norms])[:, None, None]
+            padded[:, n:] = padded[:, :1]  # a real reading: its residual is finite, and the mask makes it 0
+            mask = np.zeros(size)
+            mask[:n] = 1.0
+            mask.flags.writeable = False  # one mask for the sessions of this length
+        except Exception as e:  # noqa: BLE001 - not an (n, 3) array of numbers: each row gets the error
+            for k in idx:
+                ready[k][0].error = error_message(e)
+            continue
+        for pos, k in enumerate(idx):
+            row, rk, sensor, gauge, cleaning = ready[k]
+            out[k] = _Prepared(row, rk, sensor, gauge, field, cleaning, norms[pos], padded[pos], mask)
+    return [p for p in out if p is not None]
 
 
 def _add_starts(prepared: list) -> None:
@@ -356,7 +372,7 @@ def _solve_starts(prepared: list, batch_size: int) -> None:
     for rounds in ("first", "rest"):
         picks = [(p, k) for p, order in first for k in (order[:1] if rounds == "first" else order[1:])
                  if rounds == "first" or not nlls.enough(solved[id(p)][order[0]])]
-        jobs = [(p, p.starts[k][0], p.norm.to_normalised(p.starts[k][1], p.gauge)) for p, k in picks]
+        jobs = [(p, p.starts[k][0], p.starts_n[k]) for p, k in picks]
         for (p, k), (_, name, _), res in zip(picks, jobs, _solve(jobs, batch_size, polish=False)):
             solved[id(p)][k] = s = _as_solve(p, name, res)
             if res[1] and not res[4]:
@@ -373,10 +389,13 @@ def _start_costs(prepared: list) -> None:
         if p.starts:
             groups.setdefault((p.gauge, len(p.r), len(p.starts)), []).append(p)
     for (gauge, n, _), group in groups.items():
-        thetas = np.stack([[p.norm.to_normalised(t, gauge) for _, t in p.starts] for p in group])
+        shift = np.stack([p.norm.shift(gauge) for p in group])[:, None, :]
+        diag = np.stack([p.norm.diag(gauge) for p in group])[:, None, :]
+        thetas = (np.stack([[t for _, t in p.starts] for p in group]) - shift) / diag  # each norm.to_normalised
         costs = nlls.start_costs(np.stack([p.padded[:n] for p in group]), thetas, gauge)
-        for p, c in zip(group, costs):
+        for p, c, t in zip(group, costs, thetas):
             p.start_costs = {name: float(x) for (name, _), x in zip(p.starts, c)}
+            p.starts_n = t
 
 
 def _finish(prepared: list, batch_size: int) -> None:

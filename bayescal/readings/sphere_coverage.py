@@ -67,6 +67,8 @@ row about a fixed centre instead; that is monotone too.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from bayescal.linalg import lstsq_many
@@ -107,10 +109,11 @@ def bin_counts(readings_or_directions, center=None) -> np.ndarray:
 def bin_index(directions_) -> np.ndarray:
     """The region (0 to 99) of each direction in an (n, 3) array (need not be unit length)."""
     d = np.asarray(directions_, dtype=float).reshape(-1, 3)
-    norm = np.linalg.norm(d, axis=1)
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    norm = np.sqrt(x * x + y * y + z * z)  # np.linalg.norm's sum, in its order: the same bits, without its copy
     with np.errstate(invalid="ignore", divide="ignore"):
-        s = np.clip(d[:, 2] / norm, -1.0, 1.0)  # sin(latitude)
-    lon = np.arctan2(d[:, 1], d[:, 0]) + np.pi  # 0 .. 2π
+        s = np.clip(z / norm, -1.0, 1.0)  # sin(latitude)
+    lon = np.arctan2(y, x) + np.pi  # 0 .. 2π
     band = np.zeros(len(d), dtype=int)
     for edge in _EDGES:
         band += s < edge  # the equator itself belongs to the north, as in MotionCal
@@ -384,6 +387,10 @@ def trusted_centres(sums, m) -> tuple[np.ndarray, np.ndarray]:
     return out, ok
 
 
+MANY_CHUNK = 256  # sessions binned together by session_bins_many (memory, and work for each thread)
+MANY_THREADS = max(1, min(4, os.cpu_count() or 1))  # 1000 sessions × 500 rows: 0.16 s on one thread, 0.09 s on 2
+
+
 def session_bins_many(sessions, block: int = 256) -> np.ndarray:
     """:func:`session_bins` of each of many sessions: a bool array (sessions, 100), each row equal to
     ``session_bins(session, block)``. Sessions of one length are computed together: their prefix
@@ -398,9 +405,20 @@ def session_bins_many(sessions, block: int = 256) -> np.ndarray:
     groups: dict = {}
     for k, x in enumerate(xs):
         groups.setdefault(len(x), []).append(k)
-    for n, idx in groups.items():
-        if n:
-            hit[idx] = _bins_of_equal_length(np.stack([xs[k] for k in idx]), block)
+    chunks = [idx[lo:lo + MANY_CHUNK] for n, idx in groups.items() if n for lo in range(0, len(idx), MANY_CHUNK)]
+
+    def bins(idx):
+        return _bins_of_equal_length(np.stack([xs[k] for k in idx]), block)
+
+    if len(chunks) > 1 and MANY_THREADS > 1:  # numpy lets go of the GIL in these array operations
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(MANY_THREADS) as ex:
+            results = list(ex.map(bins, chunks))
+    else:
+        results = [bins(idx) for idx in chunks]
+    for idx, h in zip(chunks, results):
+        hit[idx] = h
     return hit
 
 
@@ -465,8 +483,11 @@ def _bins_of_equal_length(x, block: int) -> np.ndarray:
     if vecs:
         v = np.concatenate(vecs, axis=1)  # (S, rows × centres, 3)
         keep = np.einsum("sij,sij->si", v, v) > 0  # False for NaN (no centre) and for a row on its centre
-        sid = np.broadcast_to(rows[:, None], keep.shape)[keep]
-        hit[sid, bin_index(v[keep])] = True
+        if keep.all():  # the common case: no copy of the kept rows
+            hit[rows[:, None], bin_index(v).reshape(keep.shape)] = True
+        else:
+            sid = np.broadcast_to(rows[:, None], keep.shape)[keep]
+            hit[sid, bin_index(v[keep])] = True
     return hit
 
 

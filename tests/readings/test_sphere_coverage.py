@@ -246,7 +246,7 @@ def test_the_live_coverage_of_two_sensors_and_a_missing_one():
     assert "mag" not in live[-1] and live[-1]["accel"] > 0.1  # a sensor that is not there prints zeros
 
 
-def test_many_sessions_at_once_are_each_the_live_figure():
+def test_many_sessions_at_once_are_each_the_live_figure(monkeypatch):
     """session_bins_many (the fleet's batched coverage) gives every session what SessionCoverage fed row by row
     gives it: lengths on and off the block boundaries, still boards, too few rows, a session whose first 70 000
     rows never give a trusted centre (thinned by the live class), rows that are not finite."""
@@ -268,3 +268,6 @@ def test_many_sessions_at_once_are_each_the_live_figure():
             live.add(s[lo:lo + 97])
         assert np.array_equal(many[k], live.hit), k
         assert np.array_equal(cv.session_bins_many([s])[0], many[k]), k  # alone or among others: the same
+    monkeypatch.setattr(cv, "MANY_CHUNK", 2)  # the sessions of one length in chunks, binned on threads
+    monkeypatch.setattr(cv, "MANY_THREADS", 2)
+    assert np.array_equal(cv.session_bins_many(sessions + sessions[::-1]), np.concatenate([many, many[::-1]]))
