@@ -78,15 +78,18 @@ def disable_compilation_cache() -> None:
 
 
 def traced_once(fn, name: str):
-    """``fn`` (jitted; static arguments by keyword) traced once per machine, not once per process.
+    """``fn`` (jitted; static arguments by keyword) compiled once per machine, not once per process.
 
     With the persistent cache on (:func:`enable_compilation_cache`, as the CLI does), the first call
-    for each set of argument shapes and static values saves the traced, lowered program
-    (``jax.export``) under the cache folder; later processes load it and skip tracing, which costs
-    more than computing on a file of 10⁴ readings. The key holds the shapes and dtypes, the static
-    values, jax's version and backend (a program saved on a CPU is not run on a GPU) and a hash of
-    bayescal's own source, so an edit or an upgrade traces again. Without the cache, or for a call
-    under another transformation, ``fn`` runs as it is.
+    for each set of argument shapes and static values compiles ``fn`` and saves the executable
+    (``jax.experimental.serialize_executable``) under the cache folder; later processes load it and
+    skip tracing, lowering and the compilation cache's lookup, which together cost more than computing
+    on a file of 10⁴ readings (a saved ``jax.export`` program still had to be lowered again, 40–50 ms
+    each, and it set up LAPACK, 0.12 s, whether the program used it or not). The key holds the shapes
+    and dtypes, the static values, jax's and jaxlib's versions, the backend and this machine's CPU (the
+    code is compiled for it), ``XLA_FLAGS`` and a hash of bayescal's own source, so an edit, an upgrade
+    or another machine compiles again; a file that cannot be read or run is removed and made again.
+    Without the cache, or for a call under another transformation, ``fn`` runs as it is.
     """
     memo: dict = {}
 
@@ -99,10 +102,8 @@ def traced_once(fn, name: str):
         shapes = tuple(_signature(x) for x in leaves)
         run = memo.get((settings, tree, shapes), _MISSING)  # per call: no str(tree), which costs more
         if run is _MISSING:
-            key = (name, settings, str(tree), shapes)
-            exported = _exported(fn, static, args, folder, name, key)
-            # jit: the fast dispatch per call
-            run = memo[(settings, tree, shapes)] = None if exported is None else jax.jit(exported.call)
+            run = memo[(settings, tree, shapes)] = _compiled(fn, static, args, folder, name,
+                                                             (name, settings, str(tree), shapes))
         return fn(*args, **static) if run is None else run(*args)
 
     call.__wrapped__ = fn  # the jitted function itself (its jit cache, for tests)
@@ -125,23 +126,110 @@ def _dtype(x) -> str:
     return np.dtype(d).str if d is not None else np.result_type(x).str
 
 
-def _exported(fn, static, args, folder, name, key):
-    """The saved program for ``key``, loaded or made and saved; None where jax cannot export it."""
-    digest = hashlib.sha256(repr((key, jax.__version__, jax.default_backend(), _source_hash())).encode()).hexdigest()[:24]
-    path = folder / f"{name}-{digest}.jaxexport"
+def _compiled(fn, static, args, folder, name, key):
+    """The saved executable for ``key``, loaded, or compiled and saved; None where jax cannot serialise it."""
+    digest = hashlib.sha256(repr((key, jax.__version__, _jaxlib_version(), jax.default_backend(), _machine(),
+                                  os.environ.get("XLA_FLAGS", ""), _source_hash())).encode()).hexdigest()[:24]
+    path = folder / f"{name}-{digest}.xla"
+    return _load_executable(path, fn, static) or _compile(fn, static, args, path)
+
+
+def _compile(fn, static, args, path: Path):
+    """Compile ``fn`` for ``args`` and save its executable at ``path``, to be loaded as it is by later processes.
+
+    Compiled with jax's persistent cache off: an executable that cache supplies, serialised again, lacks
+    kernels of its own (a later process fails with "Function ... not found")."""
+    import pickle
+
+    from jax.experimental import serialize_executable
+    from jax.experimental.compilation_cache import compilation_cache
+
     try:
-        return jax.export.deserialize(bytearray(path.read_bytes()))
-    except FileNotFoundError:
-        pass
-    except Exception:  # noqa: BLE001 - a damaged or foreign file: made again below
-        pass
-    try:
-        exported = jax.export.export(jax.jit(partial(fn, **static)))(*args)
-        blob = exported.serialize()
+        lowered = jax.jit(partial(fn, **static)).lower(*args)
+        folder = jax.config.jax_compilation_cache_dir
+        jax.config.update("jax_compilation_cache_dir", None)
+        compilation_cache.reset_cache()
+        try:
+            compiled = lowered.compile()
+        finally:
+            jax.config.update("jax_compilation_cache_dir", folder)
+            compilation_cache.reset_cache()
+        payload, in_tree, out_tree = serialize_executable.serialize(compiled)
+        blob = pickle.dumps((payload, in_tree, out_tree, "lapack" in lowered.as_text()))
     except Exception:  # noqa: BLE001 - e.g. serialisation support missing: trace as usual
         return None
     _save(path, blob)
-    return exported
+    return compiled
+
+
+def _load_executable(path: Path, fn, static):
+    """The executable saved at ``path`` (None if there is none, or it cannot be read: then it is removed),
+    wrapped so that should its first call fail, it is compiled and saved again (:func:`_compile`)."""
+    import pickle
+
+    from jax.experimental import serialize_executable
+
+    try:
+        payload, in_tree, out_tree, lapack = pickle.loads(path.read_bytes())
+        if lapack:
+            _lapack_ready()
+        loaded = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+    except FileNotFoundError:
+        return None
+    except Exception:  # noqa: BLE001 - damaged, or from another jax: compiled again
+        _remove(path)
+        return None
+    state = {"use": None}  # after the first call: what runs (the loaded executable, or what replaced it)
+
+    def run(*args):
+        if state["use"] is not None:
+            return state["use"](*args)
+        try:
+            out = jax.block_until_ready(loaded(*args))
+            state["use"] = loaded
+        except Exception:  # noqa: BLE001 - an executable this jax cannot run after all: compiled again
+            _remove(path)
+            state["use"] = _compile(fn, static, args, path) or partial(fn, **static)
+            out = state["use"](*args)
+        return out
+
+    return run
+
+
+def _remove(path: Path) -> None:
+    try:
+        path.unlink()
+    except OSError:
+        pass
+
+
+def _lapack_ready() -> None:
+    """Set up jax's CPU LAPACK kernels (which a saved executable calling them needs, and which lowering a
+    linear-algebra operation does): lowering a 1×1 Cholesky, once a process."""
+    if "lapack" not in _ONCE:
+        jax.jit(jnp.linalg.cholesky).lower(jax.ShapeDtypeStruct((1, 1), np.float64))
+        _ONCE["lapack"] = True
+
+
+def _machine() -> str:
+    """This machine's processor: its architecture and (Linux) the CPU's feature flags, hashed."""
+    if "machine" not in _ONCE:
+        import platform
+
+        flags = ""
+        try:
+            with open("/proc/cpuinfo") as f:
+                flags = next((line for line in f if line.startswith(("flags", "Features"))), "")
+        except OSError:
+            pass
+        _ONCE["machine"] = platform.machine() + hashlib.sha256(flags.encode()).hexdigest()[:12]
+    return _ONCE["machine"]
+
+
+def _jaxlib_version() -> str:
+    import jaxlib
+
+    return getattr(jaxlib, "__version__", "")
 
 
 def _save(path: Path, blob) -> None:
@@ -154,13 +242,13 @@ def _save(path: Path, blob) -> None:
         pass  # a folder that cannot be written: traced again next time, not wrong
 
 
-_SOURCE: dict = {}
+_ONCE: dict = {}
 
 
 def _source_hash() -> str:
-    if "hash" not in _SOURCE:
+    if "hash" not in _ONCE:
         h = hashlib.sha256()
         for f in sorted(Path(__file__).resolve().parent.rglob("*.py")):
             h.update(f.read_bytes())
-        _SOURCE["hash"] = h.hexdigest()
-    return _SOURCE["hash"]
+        _ONCE["hash"] = h.hexdigest()
+    return _ONCE["hash"]

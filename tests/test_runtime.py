@@ -57,3 +57,38 @@ def test_a_damaged_saved_program_is_made_again(tmp_path):
     again = _fit(path, cache)
     np.testing.assert_array_equal(again["offset"], first["offset"])
     assert all(p.read_bytes() != b"not a program" for p in (cache / "traced").iterdir())
+
+
+def test_a_program_already_in_jaxs_cache_is_saved_whole(tmp_path):
+    """The executables are compiled afresh, not taken from jax's persistent cache: one taken from it and
+    serialised again lacks kernels, and the next process failed ("Function ... not found")."""
+    path, cache = _session(tmp_path, "accel", 2000, 7)
+    first = _fit(path, cache)
+    for p in (cache / "traced").iterdir():  # jax's own cache keeps every program; ours is gone
+        p.unlink()
+    second = _fit(path, cache)  # compiles again, with jax's cache holding each program
+    third = _fit(path, cache)  # loads what the second saved
+    assert sorted(p.suffix for p in (cache / "traced").iterdir()) == [".xla"] * len(list((cache / "traced").iterdir()))
+    for doc in (second, third):
+        np.testing.assert_array_equal(doc["offset"], first["offset"])
+        np.testing.assert_array_equal(doc["matrix"], first["matrix"])
+
+
+def test_a_saved_program_that_cannot_run_is_traced_and_made_again(tmp_path):
+    """Two saved programs swapped (each readable, neither for the arguments it is called with): the fit traces
+    them, gives the same numbers, and saves them again."""
+    path, cache = _session(tmp_path, "accel", 1500, 3)
+    first = _fit(path, cache)
+    batch = sorted((cache / "traced").glob("batch-*"))
+    assert len(batch) == 2  # the starts' and the PSIS check's shapes
+    a, b = (p.read_bytes() for p in batch)
+    batch[0].write_bytes(b)
+    batch[1].write_bytes(a)
+    again = _fit(path, cache)
+    np.testing.assert_array_equal(again["offset"], first["offset"])
+    np.testing.assert_array_equal(again["uncertainty"]["offset"], first["uncertainty"]["offset"])
+    assert batch[0].read_bytes() != b and batch[1].read_bytes() != a  # made again, each for its own shapes
+    stamps = [p.stat().st_mtime_ns for p in batch]
+    third = _fit(path, cache)  # and loaded as they are
+    assert [p.stat().st_mtime_ns for p in batch] == stamps
+    np.testing.assert_array_equal(third["offset"], first["offset"])

@@ -25,6 +25,7 @@ import lineax as lx
 import optimistix as optx
 
 from bayescal import model
+from bayescal.fitting import unrolled
 from bayescal.fitting.nlls import ATOL, MAX_STEPS, RTOL
 from bayescal.posterior import priors as _priors
 from bayescal.runtime import jax, jnp, to_device
@@ -102,7 +103,7 @@ def solve_map(theta0, readings, mask, shift, diag, prior, sigma, gauge: str, max
         return jnp.concatenate([data, sigma * _prior_residuals(th, shift, diag, prior, gauge)])
 
     rtol, atol = (RTOL, ATOL) if tol is None else (tol, tol)
-    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(unrolled.Cholesky()))
     sol = optx.least_squares(fn, solver, theta0, args=(readings, mask), max_steps=max_steps, throw=False)
     ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
     e = fn(sol.value, (readings, mask))

@@ -46,6 +46,7 @@ from typing import NamedTuple
 
 from bayescal import model
 from bayescal.fitting.nlls import ATOL, POLISH_MAX_STEP, POLISH_STEPS, RTOL
+from bayescal.fitting.unrolled import cholesky_solve
 from bayescal.runtime import jax, jnp
 
 HIGH_CUTOFF, LOW_CUTOFF = 0.99, 0.01  # ClassicalTrustRegion's defaults
@@ -130,24 +131,6 @@ def evaluate(theta, xyz, mask, gauge: str):
     return e.reshape(b, n), jtj.reshape(b, p, p), jte.reshape(b, p)
 
 
-def _cholesky_solve(a, b):
-    """``a⁻¹ b`` for a small SPD matrix ``a`` (p, p): a Cholesky unrolled into scalar operations, which
-    under ``vmap`` become a few fused loops over the batch instead of a LAPACK call per sensor."""
-    p = a.shape[-1]
-    low = [[None] * p for _ in range(p)]
-    for j in range(p):
-        low[j][j] = jnp.sqrt(jnp.maximum(a[j, j] - sum(low[j][k] * low[j][k] for k in range(j)), 0.0))
-        for i in range(j + 1, p):
-            low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) / low[j][j]
-    z = [None] * p
-    for i in range(p):
-        z[i] = (b[i] - sum(low[i][k] * z[k] for k in range(i))) / low[i][i]
-    x = [None] * p
-    for i in reversed(range(p)):
-        x[i] = (z[i] - sum(low[k][i] * x[k] for k in range(i + 1, p))) / low[i][i]
-    return jnp.stack(x)
-
-
 def _update(s: State, e_new, jtj_new, jte_new, rtol: float, atol: float) -> State:
     """One sensor's LM bookkeeping after its trial point ``s.y_eval`` was evaluated (see the module docstring)."""
     d = s.y_eval - s.y
@@ -163,7 +146,7 @@ def _update(s: State, e_new, jtj_new, jte_new, rtol: float, atol: float) -> Stat
     # the next trial point: y − (JᵀJ + λI)⁻¹ Jᵀe with λ = 1/Δ (optimistix: the largest float when Δ ≤ eps)
     eps = jnp.finfo(step_size.dtype).eps
     lam = jnp.where(step_size > eps, 1.0 / jnp.where(step_size > eps, step_size, 1.0), jnp.finfo(step_size.dtype).max)
-    y_eval = y - _cholesky_solve(jtj + lam * jnp.eye(len(y)), jte)
+    y_eval = y - cholesky_solve(jtj + lam * jnp.eye(len(y)), jte)
     new = State(y, e, jtj, jte, y_eval, step_size, s.steps + 1, accept & y_ok & f_ok, jnp.zeros_like(s.first))
     return jax.tree.map(lambda a, b: jnp.where(s.done, b, a), new, s)  # a finished sensor stays as it is
 
