@@ -119,7 +119,7 @@ def run_fit_many(args) -> int:
     else:
         records, note = _run(files, options, args, workers), ""
 
-    from bayescal.fleet.tray import csv_text, write_table
+    from bayescal.fleet.table_files import csv_text, write_table
 
     if args.out:
         write_table(records, args.out)
