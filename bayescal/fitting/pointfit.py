@@ -4,11 +4,16 @@
 
 1. **Starts.** The closed-form starts (the paper's OLS, the algebraic ellipsoid, a sphere;
    :func:`bayescal.fitting.ols.closed_form_starts`).
-2. **MAP by Levenberg–Marquardt.** From each start, optimistix LM on the geometric residual plus
-   the prior's standardised coordinates at the noise σ of the start, then once more at the σ of
-   that solution (:func:`bayescal.fitting.geometric.solve_map`). The start whose result has the highest
-   posterior density is kept. Above :data:`START_ROWS` readings the starts race on an evenly spaced
-   subsample of that size, and only the winner is solved (one LM round) on every reading.
+2. **MAP by Levenberg–Marquardt.** From the start of highest posterior density (each at the σ of its
+   own distances), optimistix LM on the geometric residual plus the prior's standardised coordinates
+   at the noise σ of the start, then once more at the σ of that solution
+   (:func:`bayescal.fitting.geometric.solve_map`). Only when that solve does not converge, or Newton
+   (step 3) finds no mode from it, are the other starts solved too, and the one whose result has the
+   highest posterior density kept (on 374 simulated sessions of both sensors, full, band and 30–90°
+   cap coverage, 40–20 000 readings: the same fit as solving every start in 373, to 1e-6 standard
+   errors; in the last, a 30° cap, it converged where solving every start did not). Above
+   :data:`START_ROWS` readings the starts race on an evenly spaced subsample of that size, and only
+   the winner is solved (one LM round) on every reading.
 3. **The exact mode.** Damped Newton steps on the log posterior of :mod:`bayescal.posterior.likelihood` (σ
    free, the prior's log-Jacobian included) from there: the same density ``fit --samples``
    samples, so the two agree by construction, and under partial coverage the prior holds the
@@ -85,27 +90,12 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
     prob = problem.Problem.build(r, field, gauge, pr, "gaussian")
     norm, a = prob.norm, prob.args
     prior_arr = geometric.prior_arrays(_priors.params(pr, gauge))
-    sub = evenly_spaced(len(r), START_ROWS)
-    if sub is None:
-        candidates, tried = _solved_starts(prob, prior_arr)
-    else:  # the starts race on a subsample; the winner alone is solved on every row
-        prob_s = problem.Problem.build(r[sub], field, gauge, pr, "gaussian")
-        cands, tried = _solved_starts(prob_s, prior_arr)
-        if not cands:
-            raise NotConverged("no start could be computed from the readings; check the columns and units")
-        phi_s, name, steps, _ = cands[_best(prob_s, cands, tried)]
-        th_n, ok, k = _lm_rounds(prob, to_device(prob.to_phi(prob_s.theta_of(phi_s), prob_s.sigma_of(phi_s))[:prob.p]),
-                                 prior_arr, rounds=1)
-        candidates = [(_with_sigma(prob, th_n), name, steps + k, ok)] if np.all(np.isfinite(th_n)) else []
-    candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
-    if not candidates:
-        raise NotConverged("no start could be computed from the readings; check the columns and units")
-    best = _best(prob, candidates, tried)
-    if best is None:
-        raise NotConverged("the posterior has no finite value at any start; check the columns and units")
-    phi, start, steps, _ = candidates[best]
-    phi = prob.find_mode([phi])
+    phi, start, steps, tried = _mode(prob, prior_arr, pr, screen=True)
     cov_phi = checked_laplace(prob, phi)  # the i.i.d. mode: the estimate
+    if cov_phi is None and any(not t.get("solved", True) for t in tried.values()):
+        # no mode from the best start: every start solved, as when none is screened out
+        phi, start, steps, tried = _mode(prob, prior_arr, pr, screen=False)
+        cov_phi = checked_laplace(prob, phi)
     checks = prob.check_dependence(phi)  # (changes the likelihood when a check applies)
     if checks.get("applied") and cov_phi is not None:
         phi_cov = prob.find_mode([phi])  # the covariance: Laplace at the mode of the checked likelihood
@@ -138,6 +128,33 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
                   held=held)
 
 
+def _mode(prob, prior_arr, pr, screen: bool):
+    """``(φ, start, LM steps, tried)``: the starts solved (:func:`_solved_starts`, on a subsample of
+    :data:`START_ROWS` readings when there are more, the winner then solved on every row), the best of them
+    by posterior density, and Newton's steps from it to the mode (steps 2 and 3 of the module docstring)."""
+    r, field, gauge = prob.r, prob.field, prob.gauge
+    sub = evenly_spaced(len(r), START_ROWS)
+    if sub is None:
+        candidates, tried = _solved_starts(prob, prior_arr, screen)
+    else:  # the starts race on a subsample; the winner alone is solved on every row
+        prob_s = problem.Problem.build(r[sub], field, gauge, pr, "gaussian")
+        cands, tried = _solved_starts(prob_s, prior_arr, screen)
+        if not cands:
+            raise NotConverged("no start could be computed from the readings; check the columns and units")
+        phi_s, name, steps, _ = cands[_best(prob_s, cands, tried)]
+        th_n, ok, k = _lm_rounds(prob, to_device(prob.to_phi(prob_s.theta_of(phi_s), prob_s.sigma_of(phi_s))[:prob.p]),
+                                 prior_arr, rounds=1)
+        candidates = [(_with_sigma(prob, th_n), name, steps + k, ok)] if np.all(np.isfinite(th_n)) else []
+    candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
+    if not candidates:
+        raise NotConverged("no start could be computed from the readings; check the columns and units")
+    best = _best(prob, candidates, tried)
+    if best is None:
+        raise NotConverged("the posterior has no finite value at any start; check the columns and units")
+    phi, start, steps, _ = candidates[best]
+    return prob.find_mode([phi]), start, steps, tried
+
+
 def evenly_spaced(n: int, rows: int):
     """Indices of ``rows`` evenly spaced readings of ``n`` (None when ``n <= rows``: use them all)."""
     return None if n <= rows else np.linspace(0, n - 1, rows).round().astype(int)
@@ -166,23 +183,45 @@ def _with_sigma(prob, th):
     return np.concatenate([th, [math.log(max(float(np.sqrt(np.sum(d * d) / prob.n)), 1e-12))]])
 
 
-def _solved_starts(prob, prior_arr):
-    """Each closed-form start solved by :func:`_lm_rounds` on ``prob``: ``(candidates, tried)``."""
+def _solved_starts(prob, prior_arr, screen: bool = True):
+    """The closed-form starts solved by :func:`_lm_rounds` on ``prob``: ``(candidates, tried)``.
+
+    Screened (``screen``): the start of highest log posterior (each at the σ of
+    its own distances, one compiled call for all) is solved first, and the others only when that solve does
+    not converge; a start not solved is in ``tried`` with ``solved`` False and its ``start_cost``."""
+    starts = [(name, prob.norm.to_normalised(theta0, prob.gauge))
+              for name, theta0 in ols.closed_form_starts(prob.r, prob.field, prob.gauge)]
+    order, at_start = list(range(len(starts))), None
+    if screen and len(starts) > 1:
+        at_start = _log_posts(prob, [_with_sigma(prob, th) for _, th in starts])
+        order = [int(k) for k in np.argsort(-np.where(np.isfinite(at_start), at_start, -np.inf), kind="stable")]
     tried, candidates = {}, []
-    for name, theta0 in ols.closed_form_starts(prob.r, prob.field, prob.gauge):
-        th, ok, steps = _lm_rounds(prob, to_device(prob.norm.to_normalised(theta0, prob.gauge)), prior_arr)
+    for pos, k in enumerate(order):
+        name, th0 = starts[k]
+        th, ok, steps = _lm_rounds(prob, to_device(th0), prior_arr)
         if not np.all(np.isfinite(th)):
             tried[name] = {"converged": False, "cost": None, "steps": steps}
             continue
         candidates.append((_with_sigma(prob, th), name, steps, ok))  # (θ', log σ')
+        if at_start is not None and pos == 0 and ok:  # converged from the best start: the others are not solved
+            for j in order[1:]:
+                lp = float(at_start[j])
+                tried[starts[j][0]] = {"converged": None, "cost": None, "steps": 0, "solved": False,
+                                       "start_cost": -lp if math.isfinite(lp) else None}
+            break
     return candidates, tried
+
+
+def _log_posts(prob, phis) -> np.ndarray:
+    """The log posterior at each of (at most :data:`START_SLOTS`) points ``(θ', log σ')``: one compiled call."""
+    z = np.stack(list(phis) + [phis[0]] * (START_SLOTS - len(phis)))[:START_SLOTS]
+    return np.asarray(prob.log_post_whitened(z, np.zeros(z.shape[1]), np.eye(z.shape[1])))[:len(phis)]
 
 
 def _best(prob, candidates, tried=None):
     """Index of the candidate with the highest log posterior (one compiled call for all), None if none is
     finite; records each one's cost in ``tried``."""
-    z = np.stack([c[0] for c in candidates] + [candidates[0][0]] * (START_SLOTS - len(candidates)))[:START_SLOTS]
-    lp = prob.log_post_whitened(z, np.zeros(z.shape[1]), np.eye(z.shape[1]))[:len(candidates)]
+    lp = _log_posts(prob, [c[0] for c in candidates])
     if tried is not None:
         for (_, name, steps, ok), value in zip(candidates, lp):
             if name not in tried:

@@ -66,3 +66,33 @@ def test_a_start_that_is_not_finite_costs_inf_and_comes_last():
     costs = nlls.start_costs(norm.readings(r)[None], th[None], "triangular")[0]
     assert costs[0] == np.inf and np.all(np.isfinite(costs[1:]))
     assert nlls.screened(costs)[-1] == 0
+
+
+MAP_GRID = [("accel", "full", {}, 0.01, 500), ("accel", "cap", {"cap_deg": 60}, 0.01, 300),
+            ("mag", "band", {}, 0.02, 800), ("mag", "cap", {"cap_deg": 45}, 0.06, 60), ("mag", "full", {}, 0.003, 20000)]
+
+
+@pytest.mark.parametrize("sensor,coverage,options,noise,n", MAP_GRID)
+def test_the_default_fit_screens_its_starts_and_keeps_the_mode_every_start_gives(monkeypatch, sensor, coverage,
+                                                                                options, noise, n):
+    from bayescal.fitting import pointfit
+
+    r = simulate(sensor, n=n, noise=noise, coverage=coverage, seed=5, noise_in="raw", **options).readings
+    screened = fit(r, sensor=sensor)
+    starts = screened.quality["starts"]
+    solved = [k for k, v in starts.items() if v.get("solved", True)]
+    if len(solved) == 1:  # the others screened out: each says so, with its cost at the start
+        assert all(v["solved"] is False and v["converged"] is None and v["start_cost"] is not None
+                   for k, v in starts.items() if k not in solved)
+    every = pointfit._solved_starts
+    monkeypatch.setattr(pointfit, "_solved_starts", lambda prob, prior_arr, screen=True: every(prob, prior_arr, False))
+    alone = fit(r, sensor=sensor)
+    assert all(v.get("solved", True) for v in alone.quality["starts"].values())
+    assert screened.converged == alone.converged
+    if alone.converged:
+        # the same mode, within Newton's own tolerance (gᵀH⁻¹g < 1e-6: 1e-3 standard errors), and its covariance
+        sd = np.sqrt(np.diag(alone.cov))
+        assert np.all(np.abs(screened.theta - alone.theta) <= 1e-3 * sd)
+        np.testing.assert_allclose(np.sqrt(np.diag(screened.cov)), sd, rtol=1e-3)
+    if coverage == "full":
+        assert solved and len(solved) == 1  # a well-covered session: one start solved
