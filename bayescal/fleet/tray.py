@@ -92,6 +92,7 @@ ROUNDS = (8, 16)  # after these many steps the solves still running are re-batch
 BATCH_SIZE = 64  # solves per batched call (measured in benchmarks/bench_fleet.py)
 MIN_ROWS_PADDED = 16
 THREADS = max(1, min(4, os.cpu_count() or 1))  # threads running batches (see _in_batches)
+NUMPY_CHUNK = 128  # sessions a thread's numpy batch holds (start costs, covariances: see _threaded)
 CHUNK_SESSIONS = 1024  # sessions prepared and fitted together (memory: their padded readings and Jacobians)
 
 
@@ -326,21 +327,24 @@ def _normalised(ready: list, field) -> list:
 
 def _add_starts(prepared: list) -> None:
     """Each session's sphere (for the sphere start and the quality report: fit computes it twice, the same) and
-    fit's closed-form starts, computed for the sessions of one gauge and length as one batch (a session's
-    numbers are the same as alone). Should a batch fail, its sessions are done one by one, so that one
-    session's error is its row's, not the run's."""
+    fit's closed-form starts, computed for the sessions of one gauge and length as batches of
+    :data:`NUMPY_CHUNK` on threads (a session's numbers are the same as alone). Should a batch fail, its
+    sessions are done one by one, so that one session's error is its row's, not the run's."""
     groups: dict = {}
     for p in prepared:
-        groups.setdefault((p.gauge, p.field), []).append(p)
-    for group in groups.values():
+        groups.setdefault((p.gauge, p.field, len(p.r)), []).append(p)
+
+    def starts_of(chunk):
         try:
-            _starts_of(group)
+            _starts_of(chunk[1])
         except Exception:  # noqa: BLE001
-            for p in group:
+            for p in chunk[1]:
                 try:
                     _starts_of([p])
                 except Exception as e:  # noqa: BLE001
                     p.row.error = error_message(e)
+
+    _threaded(starts_of, _chunks(groups))
     prepared[:] = [p for p in prepared if p.row.error is None]
 
 
@@ -387,7 +391,9 @@ def _start_costs(prepared: list) -> None:
     for p in prepared:
         if p.starts:
             groups.setdefault((p.gauge, len(p.r), len(p.starts)), []).append(p)
-    for (gauge, n, _), group in groups.items():
+
+    def costs_of(chunk):
+        (gauge, n, _), group = chunk
         shift = np.stack([p.norm.shift(gauge) for p in group])[:, None, :]
         diag = np.stack([p.norm.diag(gauge) for p in group])[:, None, :]
         thetas = (np.stack([[t for _, t in p.starts] for p in group]) - shift) / diag  # each norm.to_normalised
@@ -395,6 +401,27 @@ def _start_costs(prepared: list) -> None:
         for p, c, t in zip(group, costs, thetas):
             p.start_costs = {name: float(x) for (name, _), x in zip(p.starts, c)}
             p.starts_n = t
+
+    _threaded(costs_of, _chunks(groups))
+
+
+def _chunks(groups: dict) -> list:
+    """``[(key, items)]``: each group's items cut into chunks of :data:`NUMPY_CHUNK` (see :func:`_threaded`)."""
+    return [(key, items[lo:lo + NUMPY_CHUNK]) for key, items in groups.items()
+            for lo in range(0, len(items), NUMPY_CHUNK)]
+
+
+def _threaded(fn, chunks: list) -> None:
+    """``fn(chunk)`` for each chunk, on :data:`THREADS` threads: numpy lets go of the GIL in its array operations
+    (stacked products, eigendecompositions), and each session's numbers are the same in any chunk."""
+    if len(chunks) > 1 and THREADS > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(THREADS) as ex:
+            list(ex.map(fn, chunks))
+    else:
+        for chunk in chunks:
+            fn(chunk)
 
 
 def _finish(prepared: list, batch_size: int) -> None:
@@ -472,7 +499,9 @@ def _covariances(live, thetas_n, jacs) -> None:
     groups: dict = {}
     for k, p in enumerate(live):
         groups.setdefault((p.gauge, len(p.r)), []).append(k)
-    for (gauge, n), idx in groups.items():
+
+    def covariances_of(chunk):
+        (gauge, n), idx = chunk
         jac = np.stack([jacs[k][:n] for k in idx])
         jtj = np.swapaxes(jac, 1, 2) @ jac
         theta = np.stack([np.asarray(thetas_n[k], dtype=float) for k in idx])
@@ -484,6 +513,8 @@ def _covariances(live, thetas_n, jacs) -> None:
                                            gauge, np.stack([p.norm.diag(gauge) for p in group]))
         for p, c_, s_ in zip(group, cov, sigma):
             p.cov, p.sigma = c_, float(s_)
+
+    _threaded(covariances_of, _chunks(groups))
 
 
 def _uncertainties(live, grads) -> list:
