@@ -76,7 +76,7 @@ from bayescal.errors import BayescalError, InputError
 from bayescal.fitting import nlls, ols, quality
 from bayescal.fitting.nlls import Solve
 from bayescal.fitting.sensor import best_solve, calibration_from, uncertainties_from_jacobians
-from bayescal.fleet import batch_lm
+from bayescal.fleet import batch_lm, parallel
 from bayescal.fleet.limits import as_limits
 from bayescal.fleet.table_columns import COLUMNS, OFF_DIAGONAL
 from bayescal.fleet.table_files import csv_text, write_table  # noqa: F401 - tray's own names before the split
@@ -91,8 +91,8 @@ FIRST_PASS_STEPS = 32  # LM steps every solve gets before the stragglers are spl
 ROUNDS = (8, 16)  # after these many steps the solves still running are re-batched (see step 3)
 BATCH_SIZE = 64  # solves per batched call (measured in benchmarks/bench_fleet.py)
 MIN_ROWS_PADDED = 16
-THREADS = max(1, min(4, os.cpu_count() or 1))  # threads running batches (see _in_batches)
-NUMPY_CHUNK = 128  # sessions a thread's numpy batch holds (start costs, covariances: see _threaded)
+THREADS = max(1, min(4, os.cpu_count() or 1))  # threads running batches (fleet.parallel.in_batches)
+NUMPY_CHUNK = 128  # sessions a thread's numpy batch holds (start costs, covariances: fleet.parallel.threaded)
 CHUNK_SESSIONS = 1024  # sessions prepared and fitted together (memory: their padded readings and Jacobians)
 
 
@@ -328,8 +328,8 @@ def _normalised(ready: list, field) -> list:
 def _add_starts(prepared: list) -> None:
     """Each session's sphere (for the sphere start and the quality report: fit computes it twice, the same) and
     fit's closed-form starts, computed for the sessions of one gauge and length as batches of
-    :data:`NUMPY_CHUNK` on threads (a session's numbers are the same as alone). Should a batch fail, its
-    sessions are done one by one, so that one session's error is its row's, not the run's."""
+    :data:`NUMPY_CHUNK` on threads (``fleet.parallel.threaded``; a session's numbers are the same as alone).
+    Should a batch fail, its sessions are done one by one, so that one session's error is its row's."""
     groups: dict = {}
     for p in prepared:
         groups.setdefault((p.gauge, p.field, len(p.r)), []).append(p)
@@ -344,7 +344,7 @@ def _add_starts(prepared: list) -> None:
                 except Exception as e:  # noqa: BLE001
                     p.row.error = error_message(e)
 
-    _threaded(starts_of, _chunks(groups))
+    parallel.threaded(starts_of, parallel.chunks(groups, NUMPY_CHUNK), THREADS)
     prepared[:] = [p for p in prepared if p.row.error is None]
 
 
@@ -402,26 +402,7 @@ def _start_costs(prepared: list) -> None:
             p.start_costs = {name: float(x) for (name, _), x in zip(p.starts, c)}
             p.starts_n = t
 
-    _threaded(costs_of, _chunks(groups))
-
-
-def _chunks(groups: dict) -> list:
-    """``[(key, items)]``: each group's items cut into chunks of :data:`NUMPY_CHUNK` (see :func:`_threaded`)."""
-    return [(key, items[lo:lo + NUMPY_CHUNK]) for key, items in groups.items()
-            for lo in range(0, len(items), NUMPY_CHUNK)]
-
-
-def _threaded(fn, chunks: list) -> None:
-    """``fn(chunk)`` for each chunk, on :data:`THREADS` threads: numpy lets go of the GIL in its array operations
-    (stacked products, eigendecompositions), and each session's numbers are the same in any chunk."""
-    if len(chunks) > 1 and THREADS > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(THREADS) as ex:
-            list(ex.map(fn, chunks))
-    else:
-        for chunk in chunks:
-            fn(chunk)
+    parallel.threaded(costs_of, parallel.chunks(groups, NUMPY_CHUNK), THREADS)
 
 
 def _finish(prepared: list, batch_size: int) -> None:
@@ -514,7 +495,7 @@ def _covariances(live, thetas_n, jacs) -> None:
         for p, c_, s_ in zip(group, cov, sigma):
             p.cov, p.sigma = c_, float(s_)
 
-    _threaded(covariances_of, _chunks(groups))
+    parallel.threaded(covariances_of, parallel.chunks(groups, NUMPY_CHUNK), THREADS)
 
 
 def _uncertainties(live, grads) -> list:
@@ -582,7 +563,7 @@ def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
         masks = np.stack([jobs[k][0].mask for k in idx])
         for until in sorted({min(r, budget) for r in ROUNDS} | {budget}):
             live = np.flatnonzero(~state.done & (state.steps < until))
-            for chunk, res in _in_batches(live, batch_size, lambda take: batch_lm.run(
+            for chunk, res in parallel.in_batches(live, batch_size, THREADS, lambda take: batch_lm.run(
                     batch_lm.State(*(jnp.asarray(x[take]) for x in state)), batch_lm.soa(readings[take]),
                     jnp.asarray(masks[take]), gauge, until)):
                 for field_, value in zip(state, res):
@@ -598,41 +579,11 @@ def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
     return out
 
 
-def _in_batches(items, batch_size: int, fn) -> list:
-    """``fn(take)`` on ``items`` cut into batches of at most ``batch_size``, each padded to
-    :func:`_padded_batch` with copies of its first item (discarded): ``[(chunk, result)]``.
-
-    The batches run on :data:`THREADS` threads: XLA runs a call on the thread that makes it,
-    so two threads keep two cores busy (1.8× on the 2-core machine; one thread dispatching
-    asynchronously gained nothing). The first batch runs alone, so a new shape compiles once.
-    """
-    work = []
-    for lo in range(0, len(items), batch_size):
-        chunk = np.asarray(items[lo:lo + batch_size])
-        size = min(_padded_batch(len(chunk)), max(batch_size, len(chunk)))
-        work.append((chunk, np.concatenate([chunk, np.repeat(chunk[:1], size - len(chunk))])))
-    if not work:
-        return []
-
-    def call(take):
-        return jax.block_until_ready(fn(take))
-
-    first = call(work[0][1])
-    if len(work) == 1 or THREADS < 2:
-        results = [first] + [call(take) for _, take in work[1:]]
-    else:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(THREADS) as ex:
-            results = [first] + list(ex.map(call, [take for _, take in work[1:]]))
-    return [(chunk, res) for (chunk, _), res in zip(work, results)]
-
-
 def _polish_arrays(gauge, theta_n, readings, masks, batch_size):
     """``(theta_n, cost)`` after :func:`bayescal.fleet.batch_lm.polish`, in batches."""
 
     theta, cost = theta_n.copy(), np.empty(len(theta_n))
-    for chunk, res in _in_batches(np.arange(len(theta_n)), batch_size, lambda take: batch_lm.polish(
+    for chunk, res in parallel.in_batches(np.arange(len(theta_n)), batch_size, THREADS, lambda take: batch_lm.polish(
             jnp.asarray(theta_n[take]), batch_lm.soa(readings[take]), jnp.asarray(masks[take]), gauge)):
         theta[chunk] = np.asarray(res[0])[:len(chunk)]
         cost[chunk] = np.asarray(res[1])[:len(chunk)]
@@ -681,20 +632,11 @@ def _batched(prepared: list, args: list, make_fn, batch_size: int, with_readings
                 arrays += [np.stack([prepared[k].padded for k in ks]), np.stack([prepared[k].mask for k in ks])]
             return fn(*arrays)
 
-        for chunk, result in _in_batches(np.arange(len(idx)), batch_size, call):
+        for chunk, result in parallel.in_batches(np.arange(len(idx)), batch_size, THREADS, call):
             result = [np.asarray(x) for x in (result if isinstance(result, tuple) else (result,))]
             for pos, j in enumerate(chunk):
                 out[idx[j]] = tuple(x[pos] for x in result)
     return out
-
-
-def _padded_batch(n: int) -> int:
-    """Batches are padded to a power of 4 (1, 4, 16, 64, ...): few shapes to compile, at most 4× the work
-    for a small remainder, where the per-call overhead dominates anyway."""
-    size = 1
-    while size < n:
-        size *= 4
-    return size
 
 
 @lru_cache(maxsize=None)
