@@ -180,14 +180,16 @@ def markdown(res: dict) -> str:
         "",
         "| what | wall s | CPU s | sensors/s (wall) | note |",
         "|---|---:|---:|---:|---|",
-        line("`fit_many` (all of `fit`, batched)", "fit_many", "3 starts, Laplace, quality, Calibration objects"),
+        line("`fit_many` (all of `fit`, batched)", "fit_many",
+             "3 starts screened (the others solved only where the least-cost one does not converge), Laplace, "
+             "quality, Calibration objects"),
         line("— preparation (clean, normalise, 3 starts)", "prepare",
-             "numpy, per sensor (mostly LAPACK: 3 least squares, an SVD)"),
+             "numpy, batched per length, in chunks on threads (3 least squares, an eigendecomposition)"),
         line("— multi-start LM (batch_lm)", "multistart_lm",
-             f"{res['solves']} solves, mean {res['steps_mean']:.1f} steps, {res['stragglers']} past the "
+             f"the starts' costs, then {res['solves']} solves, mean {res['steps_mean']:.1f} steps, {res['stragglers']} past the "
              f"budget of {res['first_pass_steps']} (solved again by optimistix)"),
         line("— the rest (choice, polish, Laplace, delta method, quality)", "rest",
-             "batched Jacobians and session coverage, per-sensor numpy"),
+             "batched Jacobians, covariances and session coverage; per-sensor Calibration objects"),
         line("batched LM (batch_lm), one start per sensor", "batched_one_start",
              f"{res['one_start_converged']} of {n} converged; polished"),
         line("optimistix LM under `jax.vmap`, one start", "vmap_one_start",
