@@ -186,28 +186,31 @@ def _with_sigma(prob, th):
 def _solved_starts(prob, prior_arr, screen: bool = True):
     """The closed-form starts solved by :func:`_lm_rounds` on ``prob``: ``(candidates, tried)``.
 
-    Screened (``screen``): the start of highest log posterior (each at the σ of
-    its own distances, one compiled call for all) is solved first, and the others only when that solve does
-    not converge; a start not solved is in ``tried`` with ``solved`` False and its ``start_cost``."""
+    Screened (``screen``): the start of highest log posterior (each at the σ of its own distances, one
+    compiled call for all) is solved first, and the others only when that solve does not converge. Each
+    start's ``tried`` entry has its ``start_cost`` (minus that log posterior) and whether it was ``solved``."""
     starts = [(name, prob.norm.to_normalised(theta0, prob.gauge))
               for name, theta0 in ols.closed_form_starts(prob.r, prob.field, prob.gauge)]
-    order, at_start = list(range(len(starts))), None
-    if screen and len(starts) > 1:
-        at_start = _log_posts(prob, [_with_sigma(prob, th) for _, th in starts])
+    if not starts:
+        return [], {}
+    at_start = _log_posts(prob, [_with_sigma(prob, th) for _, th in starts])
+    cost = {name: -float(lp) if math.isfinite(lp) else None for (name, _), lp in zip(starts, at_start)}
+    order = list(range(len(starts)))
+    if screen:
         order = [int(k) for k in np.argsort(-np.where(np.isfinite(at_start), at_start, -np.inf), kind="stable")]
     tried, candidates = {}, []
     for pos, k in enumerate(order):
         name, th0 = starts[k]
         th, ok, steps = _lm_rounds(prob, to_device(th0), prior_arr)
         if not np.all(np.isfinite(th)):
-            tried[name] = {"converged": False, "cost": None, "steps": steps}
+            tried[name] = {"converged": False, "cost": None, "steps": steps, "start_cost": cost[name], "solved": True}
             continue
+        tried[name] = {"start_cost": cost[name], "solved": True}  # converged, cost and steps: by _best
         candidates.append((_with_sigma(prob, th), name, steps, ok))  # (θ', log σ')
-        if at_start is not None and pos == 0 and ok:  # converged from the best start: the others are not solved
+        if screen and pos == 0 and ok:  # converged from the best start: the others are not solved
             for j in order[1:]:
-                lp = float(at_start[j])
-                tried[starts[j][0]] = {"converged": None, "cost": None, "steps": 0, "solved": False,
-                                       "start_cost": -lp if math.isfinite(lp) else None}
+                tried[starts[j][0]] = {"converged": None, "cost": None, "steps": 0,
+                                       "start_cost": cost[starts[j][0]], "solved": False}
             break
     return candidates, tried
 
@@ -224,9 +227,9 @@ def _best(prob, candidates, tried=None):
     lp = _log_posts(prob, [c[0] for c in candidates])
     if tried is not None:
         for (_, name, steps, ok), value in zip(candidates, lp):
-            if name not in tried:
+            if "cost" not in tried.get(name, {}):  # the first candidate of each name (the sphere fallback: not)
                 tried[name] = {"converged": ok, "cost": float(-value) if math.isfinite(value) else None,
-                               "steps": steps}
+                               "steps": steps, **tried.get(name, {})}
     if not np.any(np.isfinite(lp)):
         return None
     return int(np.argmax(np.where(np.isfinite(lp), lp, -np.inf)))
