@@ -372,9 +372,9 @@ def _solve_starts(prepared: list, batch_size: int) -> None:
     _start_costs(prepared)
     first = [(p, nlls.screened(list(p.start_costs.values()))) for p in prepared if p.starts]
     solved = {id(p): {} for p, _ in first}
-    for rounds in ("first", "rest"):
-        picks = [(p, k) for p, order in first for k in (order[:1] if rounds == "first" else order[1:])
-                 if rounds == "first" or not nlls.enough(solved[id(p)][order[0]])]
+    for phase in ("first", "rest"):
+        picks = [(p, k) for p, order in first for k in (order[:1] if phase == "first" else order[1:])
+                 if phase == "first" or not nlls.enough(solved[id(p)][order[0]])]
         jobs = [(p, p.starts[k][0], p.starts_n[k]) for p, k in picks]
         for (p, k), (_, name, _), res in zip(picks, jobs, _solve(jobs, batch_size, polish=False)):
             solved[id(p)][k] = s = _as_solve(p, name, res)
