@@ -222,7 +222,8 @@ def solve(readings, field: float, gauge: str, theta0, start: str = "", norm: Nor
 def start_costs(readings_n, thetas_n, gauge: str) -> np.ndarray:
     """``Σe²`` of the radial residual at each start (inf where it is not finite): ``readings_n`` (S, n, 3)
     normalised readings of S sessions, ``thetas_n`` (S, k, p) k normalised starts of each → (S, k). Each
-    number is the same in any batch (the fleet fit computes all its sessions' starts at once)."""
+    number is the same in any batch (the fleet fit computes all its sessions' starts at once); :func:`laplace`
+    and the fleet's covariances take their ``Σe²`` at the solution from here too."""
     r = np.asarray(readings_n, dtype=float)
     th = np.asarray(thetas_n, dtype=float)
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # a start may be far off: inf, not a warning
@@ -274,8 +275,8 @@ def laplace(theta, readings, field: float, gauge: str, norm: Normaliser | None =
     th_n = norm.to_normalised(theta, gauge)
     mask = jnp.ones(len(r))
     jac = np.asarray(jacobian_normalised(jnp.asarray(th_n), r, mask, gauge))
-    e = np.asarray(model.residuals(th_n, np.asarray(r), 1.0, gauge))
-    return covariance_from(jac.T @ jac, float(e @ e), len(e), field, gauge, norm)
+    sum_e2 = start_costs(np.asarray(r)[None], np.asarray(th_n, dtype=float)[None, None], gauge)[0, 0]
+    return covariance_from(jac.T @ jac, float(sum_e2), len(jac), field, gauge, norm)
 
 
 def covariance_from(jtj, sum_e2: float, n: int, field: float, gauge: str, norm: Normaliser):

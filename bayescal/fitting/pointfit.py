@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bayescal.errors import NotConverged
-from bayescal.fitting import bootstrap, geometric, ols
+from bayescal.fitting import bootstrap, geometric, nlls, ols
 from bayescal.linalg import positive_definite_inverse
 from bayescal.model import derived_labels
 from bayescal.posterior import likelihood, problem, psis, summary
@@ -195,9 +195,7 @@ def _solved_starts(prob, prior_arr, screen: bool = True):
         return [], {}
     at_start = _log_posts(prob, [_with_sigma(prob, th) for _, th in starts])
     cost = {name: -float(lp) if math.isfinite(lp) else None for (name, _), lp in zip(starts, at_start)}
-    order = list(range(len(starts)))
-    if screen:
-        order = [int(k) for k in np.argsort(-np.where(np.isfinite(at_start), at_start, -np.inf), kind="stable")]
+    order = nlls.screened([np.inf if c is None else c for c in cost.values()]) if screen else list(range(len(starts)))
     tried, candidates = {}, []
     for pos, k in enumerate(order):
         name, th0 = starts[k]

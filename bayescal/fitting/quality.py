@@ -29,13 +29,14 @@ def report(raw, calibrated, field: float, sphere=None) -> dict:
     return reports([raw], [calibrated], field, [sphere])[0]
 
 
-def reports(raws, calibrateds, fields, spheres=None) -> list[dict]:
+def reports(raws, calibrateds, fields, spheres=None, threads: int = 1) -> list[dict]:
     """:func:`report` of many sessions at once (the fleet fit), each the same as :func:`report` of that one:
-    the coverage of all of them in one batched call (:func:`bayescal.readings.sphere_coverage.session_bins_many`).
-    ``fields``: one field for all, or one a session; ``spheres``: as for :func:`report`, one a session."""
+    the coverage of all of them in one batched call (:func:`bayescal.readings.sphere_coverage.session_bins_many`,
+    on ``threads`` threads). ``fields``: one field for all, or one a session; ``spheres``: as for :func:`report`,
+    one a session."""
     fields = np.broadcast_to(np.asarray(fields, dtype=float), (len(raws),))
     spheres = [None] * len(raws) if spheres is None else list(spheres)
-    hits = np.count_nonzero(session_bins_many(raws), axis=1) if len(raws) else []
+    hits = np.count_nonzero(session_bins_many(raws, threads=threads), axis=1) if len(raws) else []
     res, raw_res = [None] * len(raws), [None] * len(raws)
     groups: dict = {}
     for k, (r, c, sph) in enumerate(zip(raws, calibrateds, spheres)):

@@ -433,7 +433,7 @@ def _finish(prepared: list, batch_size: int) -> None:
                          if unc is not None])
     try:
         reports = quality.reports([p.r for p, *_ in ready], [c for *_, c in ready], [p.field for p, *_ in ready],
-                                  [p.sphere for p, *_ in ready])
+                                  [p.sphere for p, *_ in ready], threads=THREADS)
     except Exception:  # noqa: BLE001 - one session's report failed: each on its own, so the others keep theirs
         reports = [None] * len(ready)
     for (p, unc, values, calibrated), q in zip(ready, reports):
@@ -474,9 +474,9 @@ def _calibrated(items) -> list:
 
 def _covariances(live, thetas_n, jacs) -> None:
     """Each session's Laplace ``cov`` and ``sigma`` at its best solve, as ``nlls.laplace`` computes them: the
-    sessions of one gauge and length stacked, ``JᵀJ`` one batched product, the residuals one batched
-    ``model.residuals`` and the covariances one ``nlls.covariances_from`` (each slice the same LAPACK/BLAS
-    call as one session's alone), ``Σe²`` each its own dot."""
+    sessions of one gauge and length stacked, ``JᵀJ`` one batched product, ``Σe²`` one ``nlls.start_costs``
+    and the covariances one ``nlls.covariances_from`` (each slice the same LAPACK/BLAS call as one session's
+    alone)."""
     groups: dict = {}
     for k, p in enumerate(live):
         groups.setdefault((p.gauge, len(p.r)), []).append(k)
@@ -486,11 +486,9 @@ def _covariances(live, thetas_n, jacs) -> None:
         jac = np.stack([jacs[k][:n] for k in idx])
         jtj = np.swapaxes(jac, 1, 2) @ jac
         theta = np.stack([np.asarray(thetas_n[k], dtype=float) for k in idx])
-        a = np.stack([_model.matrix(t, gauge, np) for t in theta])
-        c = (np.stack([live[k].padded[:n] for k in idx]) - theta[:, None, :3]) @ np.swapaxes(a, 1, 2)
-        e = np.sqrt(np.sum(c * c, axis=-1)) - 1.0
+        sum_e2 = nlls.start_costs(np.stack([live[k].padded[:n] for k in idx]), theta[:, None], gauge)[:, 0]
         group = [live[k] for k in idx]
-        cov, sigma = nlls.covariances_from(jtj, [float(x @ x) for x in e], [n] * len(idx), [p.field for p in group],
+        cov, sigma = nlls.covariances_from(jtj, sum_e2, [n] * len(idx), [p.field for p in group],
                                            gauge, np.stack([p.norm.diag(gauge) for p in group]))
         for p, c_, s_ in zip(group, cov, sigma):
             p.cov, p.sigma = c_, float(s_)

@@ -67,8 +67,6 @@ row about a fixed centre instead; that is monotone too.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
 from bayescal.linalg import lstsq_many
@@ -388,14 +386,14 @@ def trusted_centres(sums, m) -> tuple[np.ndarray, np.ndarray]:
 
 
 MANY_CHUNK = 256  # sessions binned together by session_bins_many (memory, and work for each thread)
-MANY_THREADS = max(1, min(4, os.cpu_count() or 1))  # 1000 sessions × 500 rows: 0.16 s on one thread, 0.09 s on 2
 
 
-def session_bins_many(sessions, block: int = 256) -> np.ndarray:
+def session_bins_many(sessions, block: int = 256, threads: int = 1) -> np.ndarray:
     """:func:`session_bins` of each of many sessions: a bool array (sessions, 100), each row equal to
     ``session_bins(session, block)``. Sessions of one length are computed together: their prefix
     sums (:func:`segment_moments`), trust tests (:func:`trusted_centres`) and binning are each one
-    numpy call for all of them, instead of a Python loop of small calls per session."""
+    numpy call for all of them, instead of a Python loop of small calls per session; chunks of
+    :data:`MANY_CHUNK` sessions run on ``threads`` threads (the fleet's :data:`bayescal.fleet.tray.THREADS`)."""
     block = _checked_block(block)
     xs = []
     for s in sessions:
@@ -410,10 +408,10 @@ def session_bins_many(sessions, block: int = 256) -> np.ndarray:
     def bins(idx):
         return _bins_of_equal_length(np.stack([xs[k] for k in idx]), block)
 
-    if len(chunks) > 1 and MANY_THREADS > 1:  # numpy lets go of the GIL in these array operations
+    if len(chunks) > 1 and threads > 1:  # numpy lets go of the GIL: 1000 sessions × 500 rows 0.16 s on 1, 0.09 s on 2
         from concurrent.futures import ThreadPoolExecutor
 
-        with ThreadPoolExecutor(MANY_THREADS) as ex:
+        with ThreadPoolExecutor(threads) as ex:
             results = list(ex.map(bins, chunks))
     else:
         results = [bins(idx) for idx in chunks]

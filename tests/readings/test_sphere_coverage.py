@@ -269,5 +269,4 @@ def test_many_sessions_at_once_are_each_the_live_figure(monkeypatch):
         assert np.array_equal(many[k], live.hit), k
         assert np.array_equal(cv.session_bins_many([s])[0], many[k]), k  # alone or among others: the same
     monkeypatch.setattr(cv, "MANY_CHUNK", 2)  # the sessions of one length in chunks, binned on threads
-    monkeypatch.setattr(cv, "MANY_THREADS", 2)
-    assert np.array_equal(cv.session_bins_many(sessions + sessions[::-1]), np.concatenate([many, many[::-1]]))
+    assert np.array_equal(cv.session_bins_many(sessions + sessions[::-1], threads=2), np.concatenate([many, many[::-1]]))
