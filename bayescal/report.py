@@ -83,7 +83,10 @@ def summary(cal) -> str:
     lc = q.get("laplace_check")
     if lc and np.isfinite(lc.get("pareto_k", np.nan)):
         esc = lc.get("escalated")
-        on = f" (on {lc['rows']} evenly spaced readings)" if lc.get("rows") and lc["rows"] < cal.n else ""
+        on = ""
+        if lc.get("rows") and lc["rows"] < cal.n:  # files before the weighted subsample: its readings at their own weight
+            on = (f" (on {lc['rows']} evenly spaced readings standing for all {cal.n})" if lc.get("weighted")
+                  else f" (on {lc['rows']} evenly spaced readings)")
         lines.append(f"  Laplace check: Pareto k {lc['pareto_k']:.2f}{on}"
                      + (f" > {lc['threshold']:g}: {_escalation(esc)}; use --samples N for a full posterior" if esc else
                         f" <= {lc['threshold']:g}: the Laplace standard errors hold"))

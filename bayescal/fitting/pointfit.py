@@ -12,8 +12,9 @@
    highest posterior density kept (on 374 simulated sessions of both sensors, full, band and 30–90°
    cap coverage, 40–20 000 readings: the same fit as solving every start in 373, to 1e-6 standard
    errors; in the last, a 30° cap, it converged where solving every start did not). Above
-   :data:`START_ROWS` readings the starts race on an evenly spaced subsample of that size, and only
-   the winner is solved (one LM round) on every reading.
+   :data:`START_ROWS` readings the starts race on an evenly spaced subsample of that size, and the
+   winner's mode on that subsample (step 3 there) is where Newton starts on every reading: a few
+   Newton steps on 10⁵ readings cost less than one LM round on them.
 3. **The exact mode.** Damped Newton steps on the log posterior of :mod:`bayescal.posterior.likelihood` (σ
    free, the prior's log-Jacobian included) from there: the same density ``fit --samples``
    samples, so the two agree by construction, and under partial coverage the prior holds the
@@ -25,9 +26,9 @@
    a hand-held recording) is right for the width, but moving the estimate towards the prior by it
    cost up to 2.8× in field error on real caps (8.2 % against 2.9 % on the ckexplorer z cap).
 5. **Laplace, checked.** The covariance is the inverse Hessian at the mode. Pareto-smoothed
-   importance sampling from a multivariate t (5 degrees of freedom) on it gives k̂ (first on
-   :data:`PSIS_ROWS` evenly spaced readings when there are more: :func:`laplace_check`); above
-   :data:`PARETO_K_MAX` the Laplace intervals are not reported as they are: a parametric bootstrap
+   importance sampling from a multivariate t (5 degrees of freedom) on it gives k̂ (above
+   :data:`PSIS_ROWS` readings on an evenly spaced subsample of that size, its likelihood weighted to
+   stand for the whole: :func:`laplace_check`); above :data:`PARETO_K_MAX` the Laplace intervals are not reported as they are: a parametric bootstrap
    (:mod:`bayescal.fitting.bootstrap`, 100 refits of simulated sessions) widens them.
 6. **Prior share.** Each parameter's share of the posterior precision that comes from the prior;
    above one half the parameter is *held by the prior*, and is named.
@@ -49,6 +50,7 @@ from bayescal.linalg import positive_definite_inverse
 from bayescal.model import derived_labels
 from bayescal.posterior import likelihood, problem, psis, summary
 from bayescal.posterior import priors as _priors
+from bayescal.posterior.sampler import DECREMENT_TOL
 from bayescal.runtime import to_device, traced_once
 
 _solve_map = traced_once(geometric.solve_map, "solve_map")
@@ -58,8 +60,9 @@ PSIS_CHUNK = 250  # draws per compiled call
 PSIS_DF = 5.0
 GRADIENT_TOL = 1e-6  # gᵀ H⁻¹ g at a converged mode (half the squared Newton decrement)
 START_SLOTS = 4  # closed-form starts + the sampler's sphere start, padded to one compiled shape
+CHORD_STEPS = 8  # at most, on every reading from the subsample's mode (see chord)
 START_ROWS = 16384  # above this many readings the starts race on an evenly spaced subsample of this size
-PSIS_ROWS = 16384  # likewise the PSIS check, when the subsample passes it (see laplace_check)
+PSIS_ROWS = 4096  # above this many readings the PSIS check runs on a weighted subsample of this size (laplace_check)
 PRIOR_HELD = 0.5  # prior share of the precision above which a parameter is "held by the prior"
 
 
@@ -130,8 +133,8 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
 
 def _mode(prob, prior_arr, pr, screen: bool):
     """``(φ, start, LM steps, tried)``: the starts solved (:func:`_solved_starts`, on a subsample of
-    :data:`START_ROWS` readings when there are more, the winner then solved on every row), the best of them
-    by posterior density, and Newton's steps from it to the mode (steps 2 and 3 of the module docstring)."""
+    :data:`START_ROWS` readings when there are more, Newton then starting on every row from the winner's mode
+    there), the best of them by posterior density, and Newton's steps from it to the mode (steps 2 and 3 of the module docstring)."""
     r, field, gauge = prob.r, prob.field, prob.gauge
     sub = evenly_spaced(len(r), START_ROWS)
     if sub is None:
@@ -141,10 +144,12 @@ def _mode(prob, prior_arr, pr, screen: bool):
         cands, tried = _solved_starts(prob_s, prior_arr, screen)
         if not cands:
             raise NotConverged("no start could be computed from the readings; check the columns and units")
-        phi_s, name, steps, _ = cands[_best(prob_s, cands, tried)]
-        th_n, ok, k = _lm_rounds(prob, to_device(prob.to_phi(prob_s.theta_of(phi_s), prob_s.sigma_of(phi_s))[:prob.p]),
-                                 prior_arr, rounds=1)
-        candidates = [(_with_sigma(prob, th_n), name, steps + k, ok)] if np.all(np.isfinite(th_n)) else []
+        best_s = _best(prob_s, cands, tried)
+        if best_s is None:
+            raise NotConverged("the posterior has no finite value at any start; check the columns and units")
+        phi_s, name, steps, ok = cands[best_s]
+        phi_s = prob_s.find_mode([phi_s])  # the subsample's mode: Newton on every row starts from there
+        candidates = [(prob.to_phi(prob_s.theta_of(phi_s), float(prob_s.sigma_of(phi_s))), name, steps, ok)]
     candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
     if not candidates:
         raise NotConverged("no start could be computed from the readings; check the columns and units")
@@ -152,7 +157,30 @@ def _mode(prob, prior_arr, pr, screen: bool):
     if best is None:
         raise NotConverged("the posterior has no finite value at any start; check the columns and units")
     phi, start, steps, _ = candidates[best]
-    return prob.find_mode([phi]), start, steps, tried
+    return prob.find_mode([phi if sub is None else chord(prob, phi)]), start, steps, tried
+
+
+def chord(prob, phi, max_steps: int = CHORD_STEPS):
+    """Newton steps with the Hessian of the first point kept (the chord method): after that one, the value and
+    gradient alone on every reading each step. They stop when a step would not lower the value, or when the
+    decrement ``gᵀH₀⁻¹g`` is below a tenth of :data:`~bayescal.posterior.sampler.DECREMENT_TOL`;
+    :meth:`~bayescal.posterior.problem.Problem.find_mode` then confirms the mode with the exact Hessian (no step
+    when it is there). From the mode of 16 384 readings to that of 10⁵, four or five such steps."""
+    f, g, h = prob.neg_log_post(phi)
+    if not (np.isfinite(f) and np.all(np.isfinite(g)) and np.all(np.isfinite(h))):
+        return phi
+    for _ in range(max_steps):
+        try:
+            step = -np.linalg.solve(h, g)
+        except np.linalg.LinAlgError:
+            break
+        if not -g @ step >= 0 or -g @ step < 0.1 * DECREMENT_TOL:  # not a descent direction, or there already
+            break
+        f_new, g_new = prob.neg_log_post_grad(phi + step)
+        if not (np.isfinite(f_new) and f_new <= f and np.all(np.isfinite(g_new))):
+            break
+        phi, f, g = phi + step, f_new, g_new
+    return phi
 
 
 def evenly_spaced(n: int, rows: int):
@@ -245,22 +273,27 @@ def checked_laplace(prob, phi):
 
 
 def laplace_check(prob, phi, cov_phi, seed: int, applied: bool) -> tuple[float, int]:
-    """``(k̂, rows)``: :func:`laplace_pareto_k` on :data:`PSIS_ROWS` evenly spaced readings when there are
-    more and no real-data check changed the likelihood (the subsample's own mode and Laplace
-    approximation), else, or when the subsample fails, on every reading.
+    """``(k̂, rows)``: :func:`laplace_pareto_k` at the mode ``phi``, on every reading, or, above :data:`PSIS_ROWS`
+    readings and where no real-data check changed the likelihood, on an evenly spaced subsample of that many
+    whose likelihood is raised to the power ``n / PSIS_ROWS`` (its own mode and Laplace approximation).
 
-    The posterior of more readings of the same coverage is closer to Gaussian (Bernstein–von Mises),
-    so a subsample that passes speaks for the whole; one that fails is checked again on the whole.
+    Each reading of the subsample stands for ``n / PSIS_ROWS`` of the session's, so its posterior has the
+    session's width and shape, to the subsample's noise. A subsample at its own weight (the check before
+    this one) has a wider posterior, and under partial coverage a wider posterior is nearer a Gaussian, not
+    further: of 31 simulated band and cap sessions of 2·10⁴ and 6·10⁴ readings whose full check failed,
+    16 384 unweighted readings passed 5 and 4 096 passed 10. Weighted, 4 096 readings give the full check's
+    k̂ to a median 0.008 at the same draws (174 sessions, 6 000–60 000 readings, three seeds), where two
+    seeds of the full check differ by a median 0.114; pass or fail agrees with the full check at another
+    seed in 85 % of pairs, as the full check does with itself (84 %) (docs/verdict.md).
     """
     sub = evenly_spaced(prob.n, PSIS_ROWS)
     if sub is not None and not applied:
-        prob_s = problem.Problem.build(prob.r[sub], prob.field, prob.gauge, prob.prior, prob.kind)
+        prob_s = problem.Problem.build(prob.r[sub], prob.field, prob.gauge, prob.prior, prob.kind,
+                                       w=prob.n / len(sub))
         phi_s = prob_s.find_mode([prob_s.to_phi(prob.theta_of(phi), float(prob.sigma_of(phi)))])
         cov_s = checked_laplace(prob_s, phi_s)
         if cov_s is not None:
-            k = laplace_pareto_k(prob_s, phi_s, cov_s, seed)
-            if k <= PARETO_K_MAX:
-                return k, len(sub)
+            return laplace_pareto_k(prob_s, phi_s, cov_s, seed), len(sub)
     return laplace_pareto_k(prob, phi, cov_phi, seed), prob.n
 
 

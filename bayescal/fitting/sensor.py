@@ -174,7 +174,7 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
     q["start"] = m.start
     q.update(cleaning or {})
     q["laplace_check"] = {"pareto_k": m.pareto_k, "threshold": PARETO_K_MAX, "escalated": m.escalated,
-                          "rows": m.pareto_rows}
+                          "rows": m.pareto_rows, "weighted": m.pareto_rows < len(r)}
     q["prior_share"] = m.prior_share
     q["held_by_prior"] = m.held
     q["likelihood"] = {"weight": float(m.checks.get("weight", 1.0)), "n_eff": float(m.checks.get("weight", 1.0) * len(r)),

@@ -95,8 +95,9 @@ def distances(th_n, r, gauge, xp=None):
     return (norm - 1.0) * norm / xp.sqrt(g0 * g0 + g1 * g1 + g2 * g2)  # |Aᵀĉ| = |Aᵀc| / |c|
 
 
-def value_grad_hess(phi, a, gauge: str, kind: str):
-    """``(−log p, gradient, Hessian)`` of :func:`log_posterior` at ``phi``, the Hessian exact by the chain rule
+def likelihood_terms(phi, a, gauge: str, kind: str):
+    """``(wℓ, ∇(wℓ), ∇²(wℓ))``: the weighted log-likelihood of :func:`log_posterior` at ``phi`` with its gradient
+    and Hessian (:func:`value_grad_hess` adds the prior), the Hessian exact by the chain rule
     through the distances: at 10⁵ readings 0.06 s against 0.12–0.26 s by automatic differentiation (forward over
     reverse, which XLA's CPU backend runs at about 1 µs a reading), 3 ms against 25–31 ms at 10⁴.
 
@@ -157,16 +158,56 @@ def value_grad_hess(phi, a, gauge: str, kind: str):
     h_geo = (jax.hessian(moments)(th) + outer(grad_s, gm * phi_ss, grad_s) + outer(grad_q, gm * phi_qq, grad_q)
              + outer(grad_s, gm * phi_sq, grad_q) + outer(grad_q, gm * phi_sq, grad_s))
 
+    h = jnp.zeros((p + 1, p + 1))
+    h = h.at[:p, :p].set(w * (h_d[:p] @ jac + h_geo))
+    h = h.at[:p, p].set(w * h_s[:p]).at[p, :p].set(w * h_s[:p]).at[p, p].set(w * h_s[p])
+    return w * ll, jnp.concatenate([w * (jac.T @ g_d), (w * g_s)[None]]), h
+
+
+def _with_prior(th, like, a, gauge):
+    """``(−log p, gradient, Hessian)`` from the weighted log-likelihood's ``like = (ℓ, ∇ℓ, ∇²ℓ)`` and the prior."""
     def log_prior(t):
         return _priors.log_density(a["shift"] + a["diag"] * t, gauge, a["prior"])
 
+    p = th.shape[0]
+    ll, g, h = like
     lp, lp_g = jax.value_and_grad(log_prior)(th)
-    h = jnp.zeros((p + 1, p + 1))
-    h = h.at[:p, :p].set(jax.hessian(log_prior)(th) + w * (h_d[:p] @ jac + h_geo))
-    h = h.at[:p, p].set(w * h_s[:p]).at[p, :p].set(w * h_s[:p]).at[p, p].set(w * h_s[p])
-    value = -(lp + w * ll)
-    grad = -jnp.concatenate([lp_g + w * (jac.T @ g_d), (w * g_s)[None]])
+    h = h.at[:p, :p].add(jax.hessian(log_prior)(th))
+    value = -(lp + ll)
+    grad = -(g.at[:p].add(lp_g))
     return jnp.where(jnp.isfinite(value), value, jnp.inf), grad, -0.5 * (h + h.T)
+
+
+HESSIAN_CHUNK = 16384  # readings per block of value_grad_hess from CHUNKED_ROWS padded readings on
+CHUNKED_ROWS = 65536
+
+
+def value_grad_hess(phi, a, gauge: str, kind: str):
+    """``(−log p, gradient, Hessian)`` of :func:`log_posterior` at ``phi``: :func:`likelihood_terms` and the prior.
+
+    Where no discrepancy term couples the readings (Student-t, or ``s2d = 0``: chosen at run time) the likelihood
+    is a sum over readings: its basis is left out (zero columns), and at :data:`CHUNKED_ROWS` padded readings or
+    more, a multiple of :data:`HESSIAN_CHUNK`, the readings are taken a block at a time (at 10⁵ readings 34 ms
+    against 63 ms all at once, whose per-reading arrays leave the cache)."""
+    p = phi.shape[0] - 1
+    rows = a["r"].shape[0]
+    blocks = rows // HESSIAN_CHUNK if rows >= CHUNKED_ROWS and rows % HESSIAN_CHUNK == 0 else 1
+
+    def separable(_):
+        def one(r, m):
+            a_b = {**a, "r": r, "mask": m, "n": jnp.sum(m), "phi_v": jnp.zeros((r.shape[0], 0)), "g_eig": jnp.zeros(0)}
+            return likelihood_terms(phi, a_b, gauge, kind)
+
+        if blocks == 1:
+            return one(a["r"], a["mask"])
+        parts = jax.lax.map(lambda xs: one(*xs), (a["r"].reshape(blocks, -1, 3), a["mask"].reshape(blocks, -1)))
+        return jax.tree_util.tree_map(lambda x: jnp.sum(x, axis=0), parts)
+
+    def coupled(_):
+        return likelihood_terms(phi, a, gauge, kind)
+
+    like = separable(None) if kind != "gaussian" else jax.lax.cond(a["s2d"] > 0, coupled, separable, None)
+    return _with_prior(phi[:p], like, a, gauge)
 
 
 def pointwise_log_likelihood(phi, a, gauge, kind):
@@ -251,7 +292,7 @@ class FunctionCache:
 
 def _build():
     """The single-sensor functions: ``batch`` (:func:`density_functions` of :func:`log_posterior`, settings
-    ``(gauge, kind)``), ``vgh`` (:func:`value_grad_hess`), ``pointwise``, ``scores`` and ``prior_hess``, each
+    ``(gauge, kind)``), ``vgh`` (:func:`value_grad_hess`), ``vg`` (its value and gradient alone), ``pointwise``, ``scores`` and ``prior_hess``, each
     traced once per machine
     (:func:`~bayescal.runtime.traced_once`: static arguments by keyword)."""
     batch, _ = density_functions(log_posterior)
@@ -259,6 +300,10 @@ def _build():
     @partial(jax.jit, static_argnames=("settings",))
     def vgh(phi, a, settings):
         return value_grad_hess(phi, a, *settings)
+
+    @partial(jax.jit, static_argnames=("settings",))
+    def vg(phi, a, settings):
+        return jax.value_and_grad(lambda q: -log_posterior(q, a, *settings))(phi)
 
     @partial(jax.jit, static_argnames=("gauge", "kind"))
     def pointwise(phis, a, gauge, kind):
@@ -277,7 +322,7 @@ def _build():
     def prior_hess(th_n, shift, diag, prior, gauge):
         return -jax.hessian(lambda t: _priors.log_density(shift + diag * t, gauge, prior))(th_n)
 
-    return {"batch": traced_once(batch, "batch"), "vgh": traced_once(vgh, "vgh"),
+    return {"batch": traced_once(batch, "batch"), "vgh": traced_once(vgh, "vgh"), "vg": traced_once(vg, "vg"),
             "pointwise": traced_once(pointwise, "pointwise"), "scores": traced_once(scores, "scores"),
             "prior_hess": traced_once(prior_hess, "prior_hess")}
 

@@ -77,10 +77,13 @@ class Problem:
 
     def set_discrepancy(self, basis, s2d):
         """The discrepancy term ``s² Φ Φᵀ`` of the likelihood (``basis`` Φ, n × k; none when ``s2d`` is 0)."""
-        if basis is None or s2d <= 0:  # zeros of the harmonics' width: one compiled program with and without
-            basis, s2d = np.zeros((self.n, DISCREPANCY_TERMS)), 0.0
-        g, v = np.linalg.eigh(basis.T @ basis)
         size = int(self.args["mask"].shape[0])
+        if basis is None or s2d <= 0:  # zeros of the harmonics' width: one compiled program with and without
+            self.args["phi_v"] = to_device(np.zeros((size, DISCREPANCY_TERMS)))
+            self.args["g_eig"] = to_device(np.zeros(DISCREPANCY_TERMS))
+            self.args["s2d"] = to_device(0.0)
+            return
+        g, v = np.linalg.eigh(basis.T @ basis)
         self.args["phi_v"] = to_device(np.concatenate([basis @ v, np.zeros((size - self.n, basis.shape[1]))]))  # Φ V: columns orthogonal, squared norms g
         self.args["g_eig"] = to_device(np.clip(g, 0, None))
         self.args["s2d"] = to_device(float(s2d))
@@ -147,6 +150,12 @@ class Problem:
             f, g, h = compiled("vgh")(to_device(phi, dtype=float), self.args, settings=(self.gauge, self.kind))
             self._last = (key, (float(f), np.asarray(g), np.asarray(h)))
         return self._last[1]
+
+    def neg_log_post_grad(self, phi):
+        """``(−log p, gradient)`` at ``phi``, without the Hessian (a quarter of :meth:`neg_log_post`'s time at 10⁵
+        readings)."""
+        f, g = compiled("vg")(to_device(phi, dtype=float), self.args, settings=(self.gauge, self.kind))
+        return float(f), np.asarray(g)
 
     def find_mode(self, starts, max_iter: int = 200):
         """Damped Newton on the log posterior from each start; the best mode."""

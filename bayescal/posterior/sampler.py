@@ -296,8 +296,13 @@ def newton(fun, phi, max_iter):
 
 
 def padded_size(n: int) -> int:
-    """``n`` rounded up to 2^k or 1.5·2^k (at least 64): one compiled program serves many session sizes."""
-    return bucket(n, 64)
+    """``n`` rounded up to 2^k or 1.5·2^k (at least 64): one compiled program serves many session sizes. Above
+    2^16 readings, to a multiple of 2^(⌊log₂ n⌋ − 2) (four sizes an octave, all multiples of the Hessian's block,
+    :data:`~bayescal.posterior.likelihood.HESSIAN_CHUNK`): 10⁵ readings are padded to 114 688, not 131 072."""
+    if n <= 1 << 16:
+        return bucket(n, 64)
+    unit = 1 << (int(n).bit_length() - 3)
+    return -(-n // unit) * unit
 
 
 def laplace_covariance(h) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""Above 16 384 rows the starts race on a subsample and the PSIS check runs on one first: the same mode."""
+"""Above 16 384 rows the starts race on a subsample, Newton on every row starts from its mode; above 4 096 the
+PSIS check runs on a subsample weighted to stand for the whole."""
 
 import numpy as np
 
@@ -11,11 +12,62 @@ def test_subsampled_starts_and_psis_find_the_same_mode(monkeypatch):
     s = simulate("accel", n=20000, noise=0.01, seed=12, noise_in="raw")
     fast = bayescal.fit(s.readings, sensor="accel")
     assert fast.quality["laplace_check"]["rows"] == pointfit.PSIS_ROWS < fast.n
+    assert fast.quality["laplace_check"]["weighted"] is True
+    assert f"(on {pointfit.PSIS_ROWS} evenly spaced readings standing for all {fast.n})" in fast.summary()
     monkeypatch.setattr(pointfit, "START_ROWS", 10 ** 9)  # every start solved on every row
     monkeypatch.setattr(pointfit, "PSIS_ROWS", 10 ** 9)
     full = bayescal.fit(s.readings, sensor="accel")
-    assert full.quality["laplace_check"]["rows"] == full.n
+    assert full.quality["laplace_check"]["rows"] == full.n and full.quality["laplace_check"]["weighted"] is False
     se = np.asarray(full.uncertainty["offset"])
     assert np.max(np.abs(np.asarray(fast.offset) - full.offset) / se) < 1e-4  # the same mode, to 1e-4 sd
     np.testing.assert_allclose(fast.uncertainty["scale"], full.uncertainty["scale"], rtol=1e-4)
     assert fast.quality["verdict"] == full.quality["verdict"] == "good"
+
+
+def _mode(sensor, n, seed, **sim):
+    from bayescal.posterior import priors, problem
+
+    from bayescal.fitting import geometric
+
+    s = simulate(sensor, n=n, noise=0.01, seed=seed, noise_in="raw", **sim)
+    pr = priors.resolve(priors.prior_for(sensor, None), s.readings, s.field)
+    from bayescal.vocabulary import DEFAULT_MODEL
+
+    gauge = DEFAULT_MODEL[sensor]
+    prob = problem.Problem.build(s.readings, s.field, gauge, pr, "gaussian")
+    prior_arr = geometric.prior_arrays(priors.params(pr, gauge))
+    phi = pointfit._mode(prob, prior_arr, pr, screen=True)[0]  # fit's mode (under partial coverage not the sphere start's)
+    return prob, phi, pointfit.checked_laplace(prob, phi)
+
+
+def _subsample_k(prob, phi, rows, weighted):
+    from bayescal.posterior import problem
+
+    sub = pointfit.evenly_spaced(prob.n, rows)
+    prob_s = problem.Problem.build(prob.r[sub], prob.field, prob.gauge, prob.prior, "gaussian",
+                                   w=prob.n / rows if weighted else 1.0)
+    phi_s = prob_s.find_mode([prob_s.to_phi(prob.theta_of(phi), float(prob.sigma_of(phi)))])
+    return pointfit.laplace_pareto_k(prob_s, phi_s, pointfit.checked_laplace(prob_s, phi_s), 0)
+
+
+def test_psis_runs_on_a_weighted_subsample_unless_a_check_applied():
+    """Above PSIS_ROWS readings k̂ is that of a subsample whose likelihood is weighted to stand for the whole
+    (near the full check's on a near-Gaussian posterior); with a real-data check applied, every reading."""
+    prob, phi, cov = _mode("mag", 20000, 5)
+    k_all = pointfit.laplace_pareto_k(prob, phi, cov, 0)
+    k_sub = _subsample_k(prob, phi, pointfit.PSIS_ROWS, weighted=True)
+    assert pointfit.laplace_check(prob, phi, cov, 0, applied=False) == (k_sub, pointfit.PSIS_ROWS)
+    assert pointfit.laplace_check(prob, phi, cov, 0, applied=True) == (k_all, prob.n)
+    assert k_all < pointfit.PARETO_K_MAX and abs(k_sub - k_all) < 0.05
+
+
+def test_a_cap_the_unweighted_subsample_passed_fails_as_the_whole_does():
+    """A 45° cap of 20 000 magnetometer readings: the full check fails (k̂ 1.09), and so does the weighted
+    subsample; 4 096 readings at their own weight (the rule before) passed it (0.65): their posterior is wider,
+    and under partial coverage a wider posterior is nearer a Gaussian."""
+    prob, phi, cov = _mode("mag", 20000, 100, coverage="cap", cap_deg=45)
+    k_all = pointfit.laplace_pareto_k(prob, phi, cov, 0)
+    k, rows = pointfit.laplace_check(prob, phi, cov, 0, applied=False)
+    assert rows == pointfit.PSIS_ROWS < prob.n
+    assert k_all > pointfit.PARETO_K_MAX and k > pointfit.PARETO_K_MAX
+    assert _subsample_k(prob, phi, pointfit.PSIS_ROWS, weighted=False) <= pointfit.PARETO_K_MAX

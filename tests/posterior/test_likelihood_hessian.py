@@ -49,3 +49,33 @@ def test_chain_rule_hessian_is_jax_hessian(gauge, kind, checked):
         np.testing.assert_allclose(g, np.asarray(ref_g), rtol=1e-9, atol=1e-9 * np.max(np.abs(ref_g)))
         np.testing.assert_allclose(h, ref_h, rtol=1e-9, atol=1e-10 * np.max(np.abs(ref_h)))
         np.testing.assert_array_equal(h, h.T)
+
+
+@pytest.mark.parametrize(("gauge", "kind", "checked"), [("triangular", "gaussian", False),
+                                                       ("symmetric", "student-t", True),
+                                                       ("triangular", "gaussian", True)])
+def test_blocks_of_readings_sum_to_the_whole(monkeypatch, gauge, kind, checked):
+    """Above CHUNKED_ROWS the readings are taken HESSIAN_CHUNK at a time (the discrepancy term, which couples
+    them, all at once): the same value, gradient and Hessian as the whole array to rounding, padded rows included."""
+    from bayescal.posterior import likelihood
+
+    prob = _problem(gauge, kind, partial=checked)
+    assert prob.args["r"].shape[0] % 64 == 0 and prob.args["r"].shape[0] > prob.n  # padded rows in the last block
+    if checked:
+        u = prob.rn - prob.rn.mean(axis=0)
+        prob.set_discrepancy(np.column_stack([u, np.ones(prob.n)]), 0.02)
+        prob.args["w"] = to_device(0.3)
+    phi = to_device(np.asarray(prob.starts(None)[0]) + 0.01)
+
+    def vgh():
+        traced = jax.jit(lambda ph, a: likelihood.value_grad_hess(ph, a, gauge, kind))  # a new trace each time
+        return [np.asarray(x) for x in traced(phi, prob.args)]
+
+    whole = vgh()
+    monkeypatch.setattr(likelihood, "CHUNKED_ROWS", 64)
+    monkeypatch.setattr(likelihood, "HESSIAN_CHUNK", 32)
+    blocks = vgh()
+    for a, b in zip(blocks, whole):
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12 * np.max(np.abs(b)))
+    if not checked:  # the blocks are what ran: their sums are rounded differently from the whole's
+        assert not np.array_equal(blocks[2], whole[2])

@@ -195,3 +195,20 @@ def test_ardupilot_constants():
     assert c["fitness_default"] == 16.0 and c["radius_range"] == (150.0, 950.0)
     assert c["diag_range"] == (0.2, 5.0) and c["offdiag_max"] == 1.0
     assert a["fitness_tolerance"] == 0.1 and a["diag_range"] == (0.8, 1.2)
+
+
+@pytest.mark.parametrize("n", [0, 30, 120, 5000])
+def test_metrics_in_one_pass_are_the_four_figures(n):
+    """metrics() computes the rows, norms and regions once: the same figures as the four functions, with
+    non-finite rows and a row on the origin among the readings."""
+    rng = np.random.default_rng(n)
+    x = rng.normal(size=(n, 3)) * [1.0, 0.8, 0.5] + [0.1, 0.0, -0.2]
+    if n:
+        x[0] = np.nan
+        x[-1] = 0.0
+    got = mm.metrics(x, 1.2)
+    want = {"gaps": mm.gaps(x), "variance": mm.variance(x, 1.2), "wobble": mm.wobble(x, 1.2),
+            "fit_error": mm.fit_error(x, 1.2)}
+    assert got.keys() == want.keys()
+    for key in want:
+        np.testing.assert_allclose(got[key], want[key], rtol=1e-12, err_msg=key)
