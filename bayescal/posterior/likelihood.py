@@ -185,22 +185,24 @@ CHUNKED_ROWS = 65536
 def value_grad_hess(phi, a, gauge: str, kind: str):
     """``(−log p, gradient, Hessian)`` of :func:`log_posterior` at ``phi``: :func:`likelihood_terms` and the prior.
 
-    Where no discrepancy term couples the readings (Student-t, or ``s2d = 0``: chosen at run time) the likelihood
-    is a sum over readings: its basis is left out (zero columns), and at :data:`CHUNKED_ROWS` padded readings or
-    more, a multiple of :data:`HESSIAN_CHUNK`, the readings are taken a block at a time (at 10⁵ readings 34 ms
-    against 63 ms all at once, whose per-reading arrays leave the cache)."""
+    At :data:`CHUNKED_ROWS` padded readings or more, a multiple of :data:`HESSIAN_CHUNK`, and where no
+    discrepancy term couples the readings (Student-t, or ``s2d = 0``: chosen at run time), the likelihood is
+    summed a block of readings at a time, without the basis (zero columns): at 10⁵ readings 31 ms against 63 ms
+    all at once, whose per-reading arrays leave the cache. Below, all at once and no run-time choice: the
+    program with both branches is 1.6 times the size, and loading it from the cache took 75 ms against 36."""
     p = phi.shape[0] - 1
     rows = a["r"].shape[0]
-    blocks = rows // HESSIAN_CHUNK if rows >= CHUNKED_ROWS and rows % HESSIAN_CHUNK == 0 else 1
+    if rows < CHUNKED_ROWS or rows % HESSIAN_CHUNK:
+        return _with_prior(phi[:p], likelihood_terms(phi, a, gauge, kind), a, gauge)
+    blocks = rows // HESSIAN_CHUNK
 
     def separable(_):
-        def one(r, m):
+        def one(xs):
+            r, m = xs
             a_b = {**a, "r": r, "mask": m, "n": jnp.sum(m), "phi_v": jnp.zeros((r.shape[0], 0)), "g_eig": jnp.zeros(0)}
             return likelihood_terms(phi, a_b, gauge, kind)
 
-        if blocks == 1:
-            return one(a["r"], a["mask"])
-        parts = jax.lax.map(lambda xs: one(*xs), (a["r"].reshape(blocks, -1, 3), a["mask"].reshape(blocks, -1)))
+        parts = jax.lax.map(one, (a["r"].reshape(blocks, -1, 3), a["mask"].reshape(blocks, -1)))
         return jax.tree_util.tree_map(lambda x: jnp.sum(x, axis=0), parts)
 
     def coupled(_):
