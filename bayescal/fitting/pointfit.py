@@ -12,9 +12,10 @@
    highest posterior density kept (on 374 simulated sessions of both sensors, full, band and 30–90°
    cap coverage, 40–20 000 readings: the same fit as solving every start in 373, to 1e-6 standard
    errors; in the last, a 30° cap, it converged where solving every start did not). Above
-   :data:`START_ROWS` readings the starts race on an evenly spaced subsample of that size, and the
-   winner's mode on that subsample (step 3 there) is where Newton starts on every reading: a few
-   Newton steps on 10⁵ readings cost less than one LM round on them.
+   :data:`START_ROWS` readings the starts race on an evenly spaced subsample of that size, its
+   likelihood weighted to stand for every reading, and the winner's mode there (step 3 on the
+   subsample) is where Newton starts on every reading, its first steps with the subsample's Hessian
+   (:func:`chord`): a few gradients on 10⁵ readings cost less than one LM round on them.
 3. **The exact mode.** Damped Newton steps on the log posterior of :mod:`bayescal.posterior.likelihood` (σ
    free, the prior's log-Jacobian included) from there: the same density ``fit --samples``
    samples, so the two agree by construction, and under partial coverage the prior holds the
@@ -137,10 +138,11 @@ def _mode(prob, prior_arr, pr, screen: bool):
     there), the best of them by posterior density, and Newton's steps from it to the mode (steps 2 and 3 of the module docstring)."""
     r, field, gauge = prob.r, prob.field, prob.gauge
     sub = evenly_spaced(len(r), START_ROWS)
+    h_sub = None
     if sub is None:
         candidates, tried = _solved_starts(prob, prior_arr, screen)
-    else:  # the starts race on a subsample; the winner alone is solved on every row
-        prob_s = problem.Problem.build(r[sub], field, gauge, pr, "gaussian")
+    else:  # the starts race on a subsample, weighted to stand for every row and in the coordinates of prob
+        prob_s = problem.Problem.build(r[sub], field, gauge, pr, "gaussian", w=prob.n / len(sub), norm=prob.norm)
         cands, tried = _solved_starts(prob_s, prior_arr, screen)
         if not cands:
             raise NotConverged("no start could be computed from the readings; check the columns and units")
@@ -148,8 +150,9 @@ def _mode(prob, prior_arr, pr, screen: bool):
         if best_s is None:
             raise NotConverged("the posterior has no finite value at any start; check the columns and units")
         phi_s, name, steps, ok = cands[best_s]
-        phi_s = prob_s.find_mode([phi_s])  # the subsample's mode: Newton on every row starts from there
-        candidates = [(prob.to_phi(prob_s.theta_of(phi_s), float(prob_s.sigma_of(phi_s))), name, steps, ok)]
+        phi_s = prob_s.find_mode([phi_s])  # the subsample's mode: Newton on every row starts from there,
+        h_sub = prob_s.neg_log_post(phi_s)[2]  # with its Hessian (remembered from find_mode's last step)
+        candidates = [(phi_s, name, steps, ok)]
     candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
     if not candidates:
         raise NotConverged("no start could be computed from the readings; check the columns and units")
@@ -157,16 +160,22 @@ def _mode(prob, prior_arr, pr, screen: bool):
     if best is None:
         raise NotConverged("the posterior has no finite value at any start; check the columns and units")
     phi, start, steps, _ = candidates[best]
-    return prob.find_mode([phi if sub is None else chord(prob, phi)]), start, steps, tried
+    if sub is not None:
+        phi = chord(prob, phi, h_sub if best == 0 else None)
+    return prob.find_mode([phi]), start, steps, tried
 
 
-def chord(prob, phi, max_steps: int = CHORD_STEPS):
-    """Newton steps with the Hessian of the first point kept (the chord method): after that one, the value and
+def chord(prob, phi, h=None, max_steps: int = CHORD_STEPS):
+    """Newton steps with one Hessian kept (the chord method): ``h``, or the one at ``phi``, the value and
     gradient alone on every reading each step. They stop when a step would not lower the value, or when the
-    decrement ``gᵀH₀⁻¹g`` is below a tenth of :data:`~bayescal.posterior.sampler.DECREMENT_TOL`;
+    decrement ``gᵀH⁻¹g`` is below a tenth of :data:`~bayescal.posterior.sampler.DECREMENT_TOL`;
     :meth:`~bayescal.posterior.problem.Problem.find_mode` then confirms the mode with the exact Hessian (no step
-    when it is there). From the mode of 16 384 readings to that of 10⁵, four or five such steps."""
-    f, g, h = prob.neg_log_post(phi)
+    when it is there). From the mode of 16 384 readings weighted to stand for 10⁵, with its Hessian, four or
+    five such steps."""
+    if h is None:
+        f, g, h = prob.neg_log_post(phi)
+    else:
+        f, g = prob.neg_log_post_grad(phi)
     if not (np.isfinite(f) and np.all(np.isfinite(g)) and np.all(np.isfinite(h))):
         return phi
     for _ in range(max_steps):

@@ -53,10 +53,12 @@ class Problem:
     _last: tuple | None = dc_field(default=None, repr=False)
 
     @classmethod
-    def build(cls, readings, field, gauge, prior, kind, w=1.0, basis=None, s2d=0.0):
+    def build(cls, readings, field, gauge, prior, kind, w=1.0, basis=None, s2d=0.0, norm=None):
         """The problem of ``readings`` (sensor units) under ``prior`` (resolved) with likelihood ``kind``;
-        ``w`` the likelihood weight, ``basis`` and ``s2d`` the discrepancy term (none by default)."""
-        norm = nlls.Normaliser.of(readings, field)
+        ``w`` the likelihood weight, ``basis`` and ``s2d`` the discrepancy term (none by default); ``norm``
+        the normalisation (by default the readings' own: :class:`~bayescal.fitting.nlls.Normaliser`), another
+        problem's for a subsample in its coordinates."""
+        norm = norm or nlls.Normaliser.of(readings, field)
         rn = norm.readings(readings)
         n = len(rn)
         p = _model.n_params(gauge)
