@@ -42,10 +42,11 @@ def scipy_one_start(r) -> np.ndarray:
 # where the time goes: (label, module path suffix, function name), cumulative seconds under cProfile
 FIT_PARTS = (
     ("cleaning", "readings/clean.py", "clean"),
-    ("closed-form starts and their LM solves", "fitting/pointfit.py", "_solved_starts"),
+    ("closed-form starts and their LM solves (on 16 384 rows)", "fitting/pointfit.py", "_solved_starts"),
     ("LM rounds (all)", "fitting/pointfit.py", "_lm_rounds"),
-    ("Newton to the exact mode (Hessians)", "posterior/problem.py", "find_mode"),
-    ("PSIS check", "fitting/pointfit.py", "laplace_check"),
+    ("chord steps on every row (value and gradient)", "fitting/pointfit.py", "chord"),
+    ("Newton to the exact mode (Hessians; the subsamples' too)", "posterior/problem.py", "find_mode"),
+    ("PSIS check (its subsample's mode included)", "fitting/pointfit.py", "laplace_check"),
     ("real-data checks", "posterior/problem.py", "check_dependence"),
     ("prior share", "posterior/summary.py", "prior_share"),
     ("quality report (coverage, residuals)", "fitting/quality.py", "report"),
