@@ -164,3 +164,19 @@ def test_peers_run_in_their_own_venv_and_map_to_the_sphere():
             c = model.apply(s.readings, r["offset"], r["matrix"])
             assert abs(np.mean(np.linalg.norm(c, axis=1)) - 1) < 0.01
             assert np.max(np.abs(r["offset"] - s.truth["offset"])) < 0.05 * kbar_of(s.truth)
+
+
+def test_psis_subsample_summary_counts_agreement_and_the_old_rules_misses():
+    from benchmarks.psis_subsample import summary
+
+    sessions = [  # k̂ per draw seed; above 16 384 readings the unweighted subsamples too
+        {"all": [0.9, 0.8, 0.6], "4096w": [0.95, 0.5, 0.65], "4096": [0.5], "16384": [0.75]},
+        {"all": [0.2, 0.3, 0.1], "4096w": [0.2, 0.31, 0.1]},
+    ]
+    s = summary(sessions)
+    assert s["full check fails (seed 0)"] == 1 and s["full check fails above 16 384 readings"] == 1
+    assert s["of those, passed by 4 096 at their own weight"] == 1
+    assert s["of those, passed by 16 384 at their own weight"] == 0 and s["of those, passed by 4 096 weighted"] == 0
+    assert s["4096 weighted vs full, same seed"] == (5, 6)  # one pair apart: session 1 at seed 1 (0.5 vs 0.8)
+    assert s["full vs full, another seed (agree, pairs)"] == (4, 6)
+    assert abs(s["median |dk| full, seed 0 vs seed 1"] - 0.1) < 1e-12

@@ -142,6 +142,7 @@ def _mode(prob, prior_arr, pr, screen: bool):
     if sub is None:
         candidates, tried = _solved_starts(prob, prior_arr, screen)
     else:  # the starts race on a subsample, weighted to stand for every row and in the coordinates of prob
+        # (the LM rounds do not see the weight: its mode is found by Newton, from their answer)
         prob_s = problem.Problem.build(r[sub], field, gauge, pr, "gaussian", w=prob.n / len(sub), norm=prob.norm)
         cands, tried = _solved_starts(prob_s, prior_arr, screen)
         if not cands:
@@ -170,8 +171,8 @@ def chord(prob, phi, h=None, max_steps: int = CHORD_STEPS):
     gradient alone on every reading each step. They stop when a step would not lower the value, or when the
     decrement ``gᵀH⁻¹g`` is below a tenth of :data:`~bayescal.posterior.sampler.DECREMENT_TOL`;
     :meth:`~bayescal.posterior.problem.Problem.find_mode` then confirms the mode with the exact Hessian (no step
-    when it is there). From the mode of 16 384 readings weighted to stand for 10⁵, with its Hessian, four or
-    five such steps."""
+    when it is there). From the mode of 16 384 readings weighted to stand for 10⁵, with its Hessian: five steps
+    (full coverage), seven on a 60° cap of 6·10⁴ readings."""
     if h is None:
         f, g, h = prob.neg_log_post(phi)
     else:
@@ -293,17 +294,26 @@ def laplace_check(prob, phi, cov_phi, seed: int, applied: bool) -> tuple[float, 
     16 384 unweighted readings passed 5 and 4 096 passed 10. Weighted, 4 096 readings give the full check's
     k̂ to a median 0.008 at the same draws (174 sessions, 6 000–60 000 readings, three seeds), where two
     seeds of the full check differ by a median 0.114; pass or fail agrees with the full check at another
-    seed in 85 % of pairs, as the full check does with itself (84 %) (docs/verdict.md).
+    seed in 85 % of pairs, as the full check does with itself (84 %) (docs/verdict.md,
+    ``python -m benchmarks.psis_subsample``).
     """
-    sub = evenly_spaced(prob.n, PSIS_ROWS)
-    if sub is not None and not applied:
-        prob_s = problem.Problem.build(prob.r[sub], prob.field, prob.gauge, prob.prior, prob.kind,
-                                       w=prob.n / len(sub))
-        phi_s = prob_s.find_mode([prob_s.to_phi(prob.theta_of(phi), float(prob.sigma_of(phi)))])
-        cov_s = checked_laplace(prob_s, phi_s)
-        if cov_s is not None:
-            return laplace_pareto_k(prob_s, phi_s, cov_s, seed), len(sub)
+    if prob.n > PSIS_ROWS and not applied:
+        k = subsample_pareto_k(prob, phi, PSIS_ROWS, seed)
+        if k is not None:
+            return k, PSIS_ROWS
     return laplace_pareto_k(prob, phi, cov_phi, seed), prob.n
+
+
+def subsample_pareto_k(prob, phi, rows: int, seed: int = 0, weighted: bool = True):
+    """:func:`laplace_pareto_k` on ``rows`` evenly spaced readings of ``prob`` (fewer than it has), at that
+    subsample's own mode (Newton from ``phi``) and Laplace approximation, its likelihood raised to
+    ``n / rows`` when ``weighted``; None where the subsample's mode has no Laplace approximation."""
+    sub = evenly_spaced(prob.n, rows)
+    prob_s = problem.Problem.build(prob.r[sub], prob.field, prob.gauge, prob.prior, prob.kind,
+                                   w=prob.n / rows if weighted else 1.0)
+    phi_s = prob_s.find_mode([prob_s.to_phi(prob.theta_of(phi), float(prob.sigma_of(phi)))])
+    cov_s = checked_laplace(prob_s, phi_s)
+    return None if cov_s is None else laplace_pareto_k(prob_s, phi_s, cov_s, seed)
 
 
 def laplace_pareto_k(prob, phi, cov_phi, seed: int = 0) -> float:

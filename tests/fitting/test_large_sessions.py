@@ -4,8 +4,10 @@ PSIS check runs on a subsample weighted to stand for the whole."""
 import numpy as np
 
 import bayescal
-from bayescal.fitting import pointfit
+from bayescal.fitting import geometric, pointfit
+from bayescal.posterior import priors, problem
 from bayescal.sim.sensor import simulate
+from bayescal.vocabulary import DEFAULT_MODEL
 
 
 def test_subsampled_starts_and_psis_find_the_same_mode(monkeypatch):
@@ -25,14 +27,8 @@ def test_subsampled_starts_and_psis_find_the_same_mode(monkeypatch):
 
 
 def _mode(sensor, n, seed, **sim):
-    from bayescal.posterior import priors, problem
-
-    from bayescal.fitting import geometric
-
     s = simulate(sensor, n=n, noise=0.01, seed=seed, noise_in="raw", **sim)
     pr = priors.resolve(priors.prior_for(sensor, None), s.readings, s.field)
-    from bayescal.vocabulary import DEFAULT_MODEL
-
     gauge = DEFAULT_MODEL[sensor]
     prob = problem.Problem.build(s.readings, s.field, gauge, pr, "gaussian")
     prior_arr = geometric.prior_arrays(priors.params(pr, gauge))
@@ -40,22 +36,12 @@ def _mode(sensor, n, seed, **sim):
     return prob, phi, pointfit.checked_laplace(prob, phi)
 
 
-def _subsample_k(prob, phi, rows, weighted):
-    from bayescal.posterior import problem
-
-    sub = pointfit.evenly_spaced(prob.n, rows)
-    prob_s = problem.Problem.build(prob.r[sub], prob.field, prob.gauge, prob.prior, "gaussian",
-                                   w=prob.n / rows if weighted else 1.0)
-    phi_s = prob_s.find_mode([prob_s.to_phi(prob.theta_of(phi), float(prob.sigma_of(phi)))])
-    return pointfit.laplace_pareto_k(prob_s, phi_s, pointfit.checked_laplace(prob_s, phi_s), 0)
-
-
 def test_psis_runs_on_a_weighted_subsample_unless_a_check_applied():
     """Above PSIS_ROWS readings k̂ is that of a subsample whose likelihood is weighted to stand for the whole
     (near the full check's on a near-Gaussian posterior); with a real-data check applied, every reading."""
     prob, phi, cov = _mode("mag", 20000, 5)
     k_all = pointfit.laplace_pareto_k(prob, phi, cov, 0)
-    k_sub = _subsample_k(prob, phi, pointfit.PSIS_ROWS, weighted=True)
+    k_sub = pointfit.subsample_pareto_k(prob, phi, pointfit.PSIS_ROWS)
     assert pointfit.laplace_check(prob, phi, cov, 0, applied=False) == (k_sub, pointfit.PSIS_ROWS)
     assert pointfit.laplace_check(prob, phi, cov, 0, applied=True) == (k_all, prob.n)
     assert k_all < pointfit.PARETO_K_MAX and abs(k_sub - k_all) < 0.05
@@ -70,4 +56,4 @@ def test_a_cap_the_unweighted_subsample_passed_fails_as_the_whole_does():
     k, rows = pointfit.laplace_check(prob, phi, cov, 0, applied=False)
     assert rows == pointfit.PSIS_ROWS < prob.n
     assert k_all > pointfit.PARETO_K_MAX and k > pointfit.PARETO_K_MAX
-    assert _subsample_k(prob, phi, pointfit.PSIS_ROWS, weighted=False) <= pointfit.PARETO_K_MAX
+    assert pointfit.subsample_pareto_k(prob, phi, pointfit.PSIS_ROWS, weighted=False) <= pointfit.PARETO_K_MAX
