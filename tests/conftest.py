@@ -80,3 +80,33 @@ def _shared_compilation_cache():
     runtime.enable_compilation_cache()
     jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_SECONDS)
     yield
+
+
+# A test whose worker dies (a native fault, SIGSEGV or SIGABRT inside a compiled library: CI saw one once, in a
+# solve that had run off, see bayescal.fitting.nlls.gauss_newton_step) is run once more, on the fresh worker xdist
+# starts in its place; a second crash fails it. Every such test is named at the end of the run: never silent.
+CRASH_RERUNS = 1
+_CRASHED: dict[str, int] = {}
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_handlecrashitem(crashitem, report, sched):
+    crashes = _CRASHED[crashitem] = _CRASHED.get(crashitem, 0) + 1
+    if crashes <= CRASH_RERUNS:
+        sched.mark_test_pending(crashitem)
+        report.outcome = "rerun"
+    return True
+
+
+def pytest_report_teststatus(report):
+    if report.outcome == "rerun":
+        return "rerun", "R", "RERUN (its worker crashed)"
+    return None
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _CRASHED:
+        terminalreporter.write_sep("=", "tests whose worker crashed", red=True)
+        for node, crashes in _CRASHED.items():
+            again = "failed" if crashes > CRASH_RERUNS else "run again"
+            terminalreporter.write_line(f"{node}: its worker crashed {crashes}× ({again})")

@@ -185,11 +185,23 @@ def _polish(fn, theta, args, converged):
     def step(t, _):
         e = fn(t, args)
         jac = jax.jacfwd(lambda u: fn(u, args))(t)
-        return t - jnp.linalg.solve(jac.T @ jac, jac.T @ e), None
+        return gauss_newton_step(t, jac.T @ jac, jac.T @ e), None
 
     polished = jax.lax.scan(step, theta, None, length=POLISH_STEPS)[0]
     small = jnp.max(jnp.abs(polished - theta)) <= POLISH_MAX_STEP * (1.0 + jnp.max(jnp.abs(theta)))
     return jnp.where(converged & small & jnp.all(jnp.isfinite(polished)), polished, theta)
+
+
+def gauss_newton_step(theta, jtj, jte):
+    """``theta − (JᵀJ)⁻¹Jᵀe``, or NaN where ``JᵀJ`` or ``Jᵀe`` is not finite (a solve that ran off).
+
+    LAPACK is never handed a NaN or an infinity: on such a matrix OpenBLAS's pivot search is undefined, and
+    some of its kernels return a pivot outside the matrix (OpenBLAS issues 671, 723), which the LU then
+    follows out of bounds. The identity stands in, and the NaN result fails the polish's own checks."""
+    ok = jnp.all(jnp.isfinite(jtj)) & jnp.all(jnp.isfinite(jte))
+    a = jnp.where(ok, jtj, jnp.eye(jtj.shape[-1], dtype=jtj.dtype))
+    step = jnp.linalg.solve(a, jnp.where(ok, jte, 0.0))
+    return jnp.where(ok, theta - step, jnp.nan)
 
 
 @partial(jax.jit, static_argnames=("gauge",))

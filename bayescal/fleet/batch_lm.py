@@ -45,7 +45,7 @@ from functools import lru_cache
 from typing import NamedTuple
 
 from bayescal import model
-from bayescal.fitting.nlls import ATOL, POLISH_MAX_STEP, POLISH_STEPS, RTOL
+from bayescal.fitting.nlls import ATOL, POLISH_MAX_STEP, POLISH_STEPS, RTOL, gauss_newton_step
 from bayescal.fitting.unrolled import cholesky_solve
 from bayescal.runtime import jax, jnp
 
@@ -178,7 +178,7 @@ def _polisher(gauge: str):
     def polish(theta, xyz, mask):
         def step(t, _):
             _, jtj, jte = evaluate(t, xyz, mask, gauge)
-            return t - jax.vmap(jnp.linalg.solve)(jtj, jte), None
+            return jax.vmap(gauss_newton_step)(t, jtj, jte), None
 
         polished = jax.lax.scan(step, theta, None, length=POLISH_STEPS)[0]
 
