@@ -82,9 +82,10 @@ def _shared_compilation_cache():
     yield
 
 
-# A test whose worker dies (a native fault, SIGSEGV or SIGABRT inside a compiled library: CI saw one once, in a
-# solve that had run off, see bayescal.fitting.nlls.gauss_newton_step) is run once more, on the fresh worker xdist
-# starts in its place; a second crash fails it. Every such test is named at the end of the run: never silent.
+# A test whose worker dies (a native fault, SIGSEGV or SIGABRT inside a compiled library: CI saw one once, in
+# tests/test_benchmarks.py's solver comparison, which did not recur here; its cause is not known) is run once more,
+# on the fresh worker xdist starts in its place; a second crash fails it. Every such test is named at the end of the
+# run: never silent.
 CRASH_RERUNS = 1
 _CRASHED: dict[str, int] = {}
 
