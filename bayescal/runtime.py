@@ -21,9 +21,10 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 __all__ = ["jax", "jnp", "enable_compilation_cache", "disable_compilation_cache", "cache_folder", "traced_once",
-           "to_device", "bucket"]
+           "clear_compiled", "to_device", "bucket"]
 
 _EXPORTS: dict = {"folder": None}  # where traced functions are kept (set with the compilation cache)
+_MEMOS: list = []  # each traced_once function's executables, for clear_compiled
 
 
 def bucket(n: int, least: int) -> int:
@@ -92,6 +93,7 @@ def traced_once(fn, name: str):
     Without the cache, or for a call under another transformation, ``fn`` runs as it is.
     """
     memo: dict = {}
+    _MEMOS.append(memo)
 
     def call(*args, **static):
         folder = _EXPORTS["folder"]
@@ -111,6 +113,20 @@ def traced_once(fn, name: str):
 
 
 _MISSING = object()
+
+
+def clear_compiled() -> None:
+    """Let go of every program this process has compiled or loaded (jax's caches and :func:`traced_once`'s
+    executables): later calls load or compile again. Each executable holds a few memory maps of its machine
+    code (about three a program on the CPU), and a process may hold ``vm.max_map_count`` (65 530 by default)
+    in all; past that, compiling fails ("LLVM compilation error: Cannot allocate memory") and the process
+    aborts. A process that goes on compiling new programs for hours (a test run) calls this now and then."""
+    import gc
+
+    for memo in _MEMOS:
+        memo.clear()
+    jax.clear_caches()
+    gc.collect()
 
 
 def _signature(x) -> tuple:

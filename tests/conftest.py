@@ -80,6 +80,35 @@ def _shared_compilation_cache():
     runtime.enable_compilation_cache()
     jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_SECONDS)
     yield
+    if _memory_maps() > MAX_MAPS * MAPS_CLEAR_AT:
+        runtime.clear_compiled()
+
+
+# A worker that compiles program after program holds about three memory maps for each (its machine code), and a
+# process may hold vm.max_map_count of them (65 530 by default): past that, compiling fails with "LLVM compilation
+# error: Cannot allocate memory" and the worker aborts (a whole run here, and CI, crashed so near its end). Past
+# MAPS_CLEAR_AT of the limit, a test's end lets go of every compiled program (runtime.clear_compiled): later tests
+# load or compile theirs again.
+MAPS_CLEAR_AT = 0.4
+
+
+def _max_maps() -> int:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 65530
+
+
+MAX_MAPS = _max_maps()
+
+
+def _memory_maps() -> int:
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return f.read().count(b"\n")
+    except OSError:  # not Linux: no such limit to watch
+        return 0
 
 
 # A test whose worker dies (a native fault, SIGSEGV or SIGABRT inside a compiled library: CI saw one once, in

@@ -11,6 +11,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 import bayescal
 from bayescal import runtime
@@ -92,3 +93,29 @@ def test_a_saved_program_that_cannot_run_is_traced_and_made_again(tmp_path):
     third = _fit(path, cache)  # and loaded as they are
     assert [p.stat().st_mtime_ns for p in batch] == stamps
     np.testing.assert_array_equal(third["offset"], first["offset"])
+
+
+def _maps() -> int:
+    with open("/proc/self/maps", "rb") as f:
+        return f.read().count(b"\n")
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="memory maps are counted from Linux's /proc")
+def test_clear_compiled_lets_go_of_the_programs_memory_maps_and_calls_still_work():
+    """Each compiled program holds memory maps (a process may hold vm.max_map_count): 40 jitted programs and a
+    traced_once one (saved in the run's cache folder), then clear_compiled gives back what they held, and every
+    function still computes."""
+    jax, jnp = runtime.jax, runtime.jnp
+    runtime.clear_compiled()
+    before = _maps()
+    double = runtime.traced_once(jax.jit(lambda x: 2.0 * x + 1.0), "test_double")
+    fns = [jax.jit(lambda x, k=k: jnp.sin(x) * k) for k in range(40)]
+    for k, f in enumerate(fns):
+        f(jnp.ones(k + 1)).block_until_ready()
+    assert float(double(jnp.ones(3))[0]) == 3.0
+    grown = _maps()
+    assert grown - before > 80, (before, grown)  # about three a program
+    runtime.clear_compiled()
+    assert _maps() - before < 0.35 * (grown - before), (before, grown, _maps())  # measured: 60 of 300 stay
+    assert float(fns[7](jnp.ones(2))[1]) == pytest.approx(7 * np.sin(1.0))  # compiled again
+    assert float(double(jnp.ones(3))[0]) == 3.0  # loaded again from its saved executable
