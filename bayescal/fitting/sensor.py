@@ -169,7 +169,7 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
     unc = derived_uncertainty(theta, m.cov, gauge)
     undetermined = quality.undetermined(values, unc, gauge)
     calibrated = _model.apply(r, values["offset"], values["matrix"])
-    q = quality.report(r, calibrated, field, sphere=m.sphere)
+    q = quality.report(r, calibrated, field)
     q["starts"] = m.starts
     q["start"] = m.start
     q.update(cleaning or {})
@@ -186,14 +186,13 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
         field_unit=FIELD_UNITS.get(sensor, ""), **values,
     )
     cal.objective = {"residual": "geometric", "estimate": "posterior mode (MAP)", "prior": m.prior}
-    add_verdict(cal, r, dip_deg=dip_deg, calibrated=calibrated)
+    add_verdict(cal, r, dip_deg=dip_deg)
     return cal
 
 
-def add_verdict(cal: Calibration, r, dip_deg: float | None = None, calibrated=None) -> None:
+def add_verdict(cal: Calibration, r, dip_deg: float | None = None) -> None:
     """Fill ``quality`` with the predicted field error, the heading bound (magnetometer), MotionCal's
-    metrics, the sample-to-sample noise and the verdict with its reasons (:mod:`bayescal.fitting.verdict`);
-    ``calibrated``: ``cal.apply(r)`` when already computed."""
+    metrics, the sample-to-sample noise and the verdict with its reasons (:mod:`bayescal.fitting.verdict`)."""
 
     q = cal.quality
     post = cal.posterior if _draws.stored(cal) is not None else None  # sampled: the posterior's draws decide
@@ -222,7 +221,7 @@ def add_verdict(cal: Calibration, r, dip_deg: float | None = None, calibrated=No
             heading = heading_error_deg(theta, cov, cal.model, cal.field, dip)
         q["heading_error_deg"] = heading
         q["heading_dip_deg"] = dip
-    q["motioncal"] = metrics(cal.apply(r) if calibrated is None else calibrated, cal.field)
+    q["motioncal"] = metrics(cal.apply(r), cal.field)
     sigma = float(post["sigma"]["mean"]) if post else cal.sigma  # sampled (perhaps Student-t): its noise scale
     v, reasons = _verdict.judge(converged=cal.converged, sigma_fraction=sigma / cal.field,
                                 noise_fraction=noise_fraction, field_error=fe, held=held,
