@@ -89,7 +89,7 @@ def _shared_compilation_cache():
 # error: Cannot allocate memory" and the worker aborts (a whole run here, and CI, crashed so near its end). Past
 # MAPS_CLEAR_AT of the limit, a test's end lets go of every compiled program (runtime.clear_compiled): later tests
 # load or compile theirs again.
-MAPS_CLEAR_AT = 0.4
+MAPS_CLEAR_AT = 0.6
 
 
 def _max_maps() -> int:
