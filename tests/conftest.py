@@ -111,10 +111,9 @@ def _memory_maps() -> int:
         return 0
 
 
-# A test whose worker dies (a native fault, SIGSEGV or SIGABRT inside a compiled library: CI saw one once, in
-# tests/test_benchmarks.py's solver comparison, which did not recur here; its cause is not known) is run once more,
-# on the fresh worker xdist starts in its place; a second crash fails it. Every such test is named at the end of the
-# run: never silent.
+# A test whose worker dies (a native fault, SIGSEGV or SIGABRT inside a compiled library: CI saw one, the memory-map
+# limit that the fixture above now keeps the workers from) is run once more, on the fresh worker xdist starts in its
+# place; a second crash fails it. Every such test is named at the end of the run: never silent.
 CRASH_RERUNS = 1
 _CRASHED: dict[str, int] = {}
 
