@@ -118,7 +118,7 @@ _MISSING = object()
 def clear_compiled() -> None:
     """Let go of every program this process has compiled or loaded (jax's caches and :func:`traced_once`'s
     executables): later calls load or compile again. Each executable holds a few memory maps of its machine
-    code (about three a program on the CPU), and a process may hold ``vm.max_map_count`` (65 530 by default)
+    code (three to seven a program on the CPU, measured), and a process may hold ``vm.max_map_count`` (65 530 by default)
     in all; past that, compiling fails ("LLVM compilation error: Cannot allocate memory") and the process
     aborts. A process that goes on compiling new programs for hours (a test run) calls this now and then."""
     import gc
