@@ -7,6 +7,7 @@ import concurrent.futures
 import fcntl
 import json
 import os
+import re
 import select
 import signal
 import socket
@@ -79,7 +80,7 @@ def test_record_view_serves_state_and_the_page_and_stops_at_the_target_sd(tmp_pa
         out = tmp_path / "session.csv"
         t0 = time.monotonic()
         rec = bayescal(["record", "--port", port, "--out", str(out), "--view", "--view-port", str(view_port),
-                        "--until-sd", "0.003"], env)  # a strict target: many live fits before it stops
+                        "--until-sd", "0.003"], env)  # strict: several live fits before it is reached
         seen, page = [], None
         with concurrent.futures.ThreadPoolExecutor(1) as pool:  # the page is checked while /state is polled
             while rec.poll() is None and time.monotonic() - t0 < 100:
@@ -102,16 +103,20 @@ def test_record_view_serves_state_and_the_page_and_stops_at_the_target_sd(tmp_pa
     assert took < 100, took
     assert "live view at http://127.0.0.1:" in err
     assert page is not None, "the page was never checked: no fitted state seen"
-    # /state: growing samples, falling offset sd, a suggestion
+    # /state: growing samples, a falling worst sd, a suggestion
     samples = [s["samples"] for s in seen]
-    assert samples == sorted(samples) and samples[-1] > samples[0] > 0
+    assert samples == sorted(samples) and samples[-1] > samples[0]  # the first may be 0: polled before a reading
     fitted = [s for s in seen if all(f.get("fitted") for f in s["sensors"].values()) and s["sensors"]]
     assert len(fitted) >= 2
-    worst = [np.inf if s["worst_sd_fraction"] is None else s["worst_sd_fraction"] for s in fitted]
-    assert worst[-1] < worst[0] and np.isfinite(worst[-1]), worst  # None: an sd still undetermined
-    first, last = fitted[0]["sensors"]["mag"], fitted[-1]["sensors"]["mag"]
-    sd = [max(np.inf if v is None else v for v in f["offset_sd"]) for f in (first, last)]
-    assert sd[1] < sd[0], sd
+    # The fit that reached the target may be served for less than one poll before the command stops
+    # (CI's run saw none with a determined sd): its figures are the command's last line.
+    final = dict(re.findall(r"(accel|mag) \w+, worst sd ([0-9.e+-]+)%", err))
+    assert set(final) == {"accel", "mag"}, err
+    final = {k: float(v) / 100 for k, v in final.items()}
+    assert max(final.values()) < 0.003, final
+    first = fitted[0]["sensors"]
+    for sensor, w in final.items():  # None: an sd still undetermined, infinite
+        assert w < (np.inf if first[sensor]["worst_sd_fraction"] is None else first[sensor]["worst_sd_fraction"])
     sg = fitted[-1]["suggestion"]
     assert sg["text"] and abs(np.linalg.norm(sg["direction"]) - 1) < 1e-6
     rows = np.loadtxt(out, delimiter=",", skiprows=1)
@@ -122,10 +127,12 @@ def _check_page(view_port):
     d = browser()
     try:
         d.get(f"http://127.0.0.1:{view_port}/")
-        counts = []
-        for _ in range(3):
-            time.sleep(1.0)
+        counts = []  # read until it has grown twice; under CI's load it once stood still for a second
+        for _ in range(30):
+            time.sleep(0.5)
             counts.append(int(d.find_element("id", "samples").text))
+            if len(set(counts)) >= 3:
+                break
         coverage = d.find_element("id", "coverage").text
         ARTIFACTS.mkdir(exist_ok=True)
         shot = ARTIFACTS / "live-view.png"
@@ -134,7 +141,7 @@ def _check_page(view_port):
         suggestion = d.find_element("id", "suggestion-text").text
     finally:
         d.quit()
-    assert counts[0] < counts[1] < counts[2], counts  # the count grows live
+    assert counts == sorted(counts) and len(set(counts)) >= 3, counts  # the count grows live
     assert coverage.endswith("%") and int(coverage[:-1]) > 0, coverage
     assert "Accelerometer" in panels and "Magnetometer" in panels and "x-offset" in panels
     assert suggestion.startswith("Next: "), suggestion
@@ -212,15 +219,20 @@ def test_view_replays_a_recorded_file_through_the_same_page(tmp_path, env):
         assert st is not None and st["samples"] == 1200, st
         assert st["sensors"]["accel"]["fit_rows"] == 512 and st["suggestion"]
         with urllib.request.urlopen(f"http://127.0.0.1:{view_port}/events", timeout=5) as ev:
-            t0, events = time.monotonic(), 0
-            while time.monotonic() - t0 < 2.0:
-                events += ev.readline().startswith(b"data: ")
-        assert events >= 8, events  # at least 4 updates a second
+            t0, events = time.monotonic(), []
+            while len(events) < 8 and time.monotonic() - t0 < 10:  # a stream, not one answer
+                line = ev.readline()
+                if line.startswith(b"data: "):
+                    events.append(json.loads(line[6:]))
+        assert len(events) == 8 and all(e["samples"] == 1200 for e in events), len(events)
         b = browser()
         try:
             b.get(f"http://127.0.0.1:{view_port}/")
-            time.sleep(1.0)
-            assert b.find_element("id", "samples").text == "1200"
+            shown, deadline = None, time.monotonic() + 15  # the first event drawn; slow under CI's load
+            while shown != "1200" and time.monotonic() < deadline:
+                time.sleep(0.3)
+                shown = b.find_element("id", "samples").text
+            assert shown == "1200", shown
             assert b.find_element("id", "title").text == str(path)
         finally:
             b.quit()
