@@ -85,6 +85,7 @@ class MapFit:
     prior: dict
     prior_share: dict
     held: list
+    sphere: tuple | None = None  # the readings' best sphere (Problem.sphere), for the quality report
 
 
 def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0) -> MapFit:
@@ -129,7 +130,7 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
     return MapFit(theta=theta, cov=cov, sigma=sigma, converged=converged, steps=steps, start=start, starts=tried,
                   checks=checks, pareto_k=pareto_k, pareto_rows=pareto_rows, escalated=escalated, prior=pr.to_json(),
                   prior_share={k: np.asarray(v) for k, v in share.items() if k in ("offset", "scale", "misalignment")},
-                  held=held)
+                  held=held, sphere=prob.sphere)
 
 
 def _mode(prob, prior_arr, pr, screen: bool):

@@ -169,7 +169,7 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
     unc = derived_uncertainty(theta, m.cov, gauge)
     undetermined = quality.undetermined(values, unc, gauge)
     calibrated = _model.apply(r, values["offset"], values["matrix"])
-    q = quality.report(r, calibrated, field)
+    q = quality.report(r, calibrated, field, sphere=m.sphere)
     q["starts"] = m.starts
     q["start"] = m.start
     q.update(cleaning or {})
@@ -186,13 +186,14 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
         field_unit=FIELD_UNITS.get(sensor, ""), **values,
     )
     cal.objective = {"residual": "geometric", "estimate": "posterior mode (MAP)", "prior": m.prior}
-    add_verdict(cal, r, dip_deg=dip_deg)
+    add_verdict(cal, r, dip_deg=dip_deg, calibrated=calibrated)
     return cal
 
 
-def add_verdict(cal: Calibration, r, dip_deg: float | None = None) -> None:
+def add_verdict(cal: Calibration, r, dip_deg: float | None = None, calibrated=None) -> None:
     """Fill ``quality`` with the predicted field error, the heading bound (magnetometer), MotionCal's
-    metrics, the sample-to-sample noise and the verdict with its reasons (:mod:`bayescal.fitting.verdict`)."""
+    metrics, the sample-to-sample noise and the verdict with its reasons (:mod:`bayescal.fitting.verdict`);
+    ``calibrated``: ``cal.apply(r)`` when already computed."""
 
     q = cal.quality
     post = cal.posterior if _draws.stored(cal) is not None else None  # sampled: the posterior's draws decide
@@ -221,7 +222,7 @@ def add_verdict(cal: Calibration, r, dip_deg: float | None = None) -> None:
             heading = heading_error_deg(theta, cov, cal.model, cal.field, dip)
         q["heading_error_deg"] = heading
         q["heading_dip_deg"] = dip
-    q["motioncal"] = metrics(cal.apply(r), cal.field)
+    q["motioncal"] = metrics(cal.apply(r) if calibrated is None else calibrated, cal.field)
     sigma = float(post["sigma"]["mean"]) if post else cal.sigma  # sampled (perhaps Student-t): its noise scale
     v, reasons = _verdict.judge(converged=cal.converged, sigma_fraction=sigma / cal.field,
                                 noise_fraction=noise_fraction, field_error=fe, held=held,

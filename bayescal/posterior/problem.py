@@ -91,6 +91,15 @@ class Problem:
         self.args["s2d"] = to_device(float(s2d))
 
     @cached_property
+    def sphere(self) -> tuple | None:
+        """``(centre, radius)`` of the readings' best sphere (:func:`sphere_fit`), once a problem; None where there
+        is none. The sphere start and the quality report's raw residual both use it."""
+        try:
+            return sphere_fit(self.r)
+        except (ValueError, np.linalg.LinAlgError):
+            return None
+
+    @cached_property
     def rn(self) -> np.ndarray:
         """The normalised readings (n × 3, numpy, unpadded)."""
         return self.norm.readings(self.r)
@@ -127,11 +136,12 @@ class Problem:
         thetas = []
         if theta_ls is not None and np.all(np.isfinite(theta_ls)):
             thetas.append(np.asarray(theta_ls, dtype=float))
-        try:
-            c, radius = sphere_fit(self.r)
-            thetas.append(_model.theta_from(c, np.eye(3) * self.field / max(radius, 1e-300), self.gauge))
-        except (ValueError, np.linalg.LinAlgError):
-            pass
+        if self.sphere is not None:
+            c, radius = self.sphere
+            try:
+                thetas.append(_model.theta_from(c, np.eye(3) * self.field / max(radius, 1e-300), self.gauge))
+            except (ValueError, np.linalg.LinAlgError):
+                pass
         for th in thetas:
             e = _model.residuals(th, self.r, self.field, self.gauge, np)
             sigma = float(np.sqrt(np.mean(e * e))) if np.all(np.isfinite(e)) else self.field
