@@ -84,7 +84,7 @@ def _shared_compilation_cache():
         runtime.clear_compiled()
 
 
-# A worker that compiles program after program holds about three memory maps for each (its machine code), and a
+# A worker that compiles program after program holds three to seven memory maps for each (its machine code), and a
 # process may hold vm.max_map_count of them (65 530 by default): past that, compiling fails with "LLVM compilation
 # error: Cannot allocate memory" and the worker aborts (a whole run here, and CI, crashed so near its end). Past
 # MAPS_CLEAR_AT of the limit, a test's end lets go of every compiled program (runtime.clear_compiled): later tests

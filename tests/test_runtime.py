@@ -114,7 +114,7 @@ def test_clear_compiled_lets_go_of_the_programs_memory_maps_and_calls_still_work
         f(jnp.ones(k + 1)).block_until_ready()
     assert float(double(jnp.ones(3))[0]) == 3.0
     grown = _maps()
-    assert grown - before > 80, (before, grown)  # about three a program
+    assert grown - before > 80, (before, grown)  # three to seven a program
     runtime.clear_compiled()
     assert _maps() - before < 0.35 * (grown - before), (before, grown, _maps())  # measured: 60 of 300 stay
     assert float(fns[7](jnp.ones(2))[1]) == pytest.approx(7 * np.sin(1.0))  # compiled again

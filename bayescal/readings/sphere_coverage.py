@@ -398,7 +398,7 @@ def session_bins_many(sessions, block: int = 256, threads: int = 1) -> np.ndarra
     xs = []
     for s in sessions:
         x = np.asarray(s, dtype=float).reshape(-1, 3)
-        if not np.isfinite(x.sum()):  # a NaN or an infinity makes the sum one: only then drop rows (a copy)
+        if not np.isfinite(x.sum()):  # a NaN or an infinity makes the sum not finite: only then drop rows (a copy)
             x = x[np.all(np.isfinite(x), axis=1)]
         xs.append(x)
     hit = np.zeros((len(xs), N_BINS), dtype=bool)
