@@ -229,7 +229,7 @@ def _solved_starts(prob, prior_arr, screen: bool = True):
     compiled call for all) is solved first, and the others only when that solve does not converge. Each
     start's ``tried`` entry has its ``start_cost`` (minus that log posterior) and whether it was ``solved``."""
     starts = [(name, prob.norm.to_normalised(theta0, prob.gauge))
-              for name, theta0 in ols.closed_form_starts(prob.r, prob.field, prob.gauge)]
+              for name, theta0 in ols.closed_form_starts(prob.r, prob.field, prob.gauge, sphere=prob.sphere)]
     if not starts:
         return [], {}
     at_start = _log_posts(prob, [_with_sigma(prob, th) for _, th in starts])

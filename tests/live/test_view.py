@@ -3,7 +3,6 @@ pseudo-terminal, real HTTP), the page in headless Chromium, and bayescal view FI
 
 from __future__ import annotations
 
-import concurrent.futures
 import fcntl
 import json
 import os
@@ -71,27 +70,84 @@ def not_blank(png: Path):
     return img.std() > 0.05 and colours > 200, (img.std(), colours)
 
 
-def test_record_view_serves_state_and_the_page_and_stops_at_the_target_sd(tmp_path, env):
+def test_record_view_serves_state_and_the_page_live(tmp_path, env):
+    """record --view with no target: the page is read while the recording runs (it stops only when told),
+    so nothing here races the recording's end."""
     view_port = free_port()
     emu = bayescal(["emulate", "--seed", "3", "--duration", "150"], env)
+    rec, d = None, None
+    try:
+        port = emu.stdout.readline().strip()
+        out = tmp_path / "session.csv"
+        rec = bayescal(["record", "--port", port, "--out", str(out), "--view", "--view-port", str(view_port)], env)
+        d = browser()  # starts while the recorder does
+        deadline = time.monotonic() + 30
+        while state(view_port) is None and rec.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.2)
+        d.get(f"http://127.0.0.1:{view_port}/")
+        counts = []  # read until it has grown twice; under CI's load it once stood still for a second
+        for _ in range(30):
+            time.sleep(0.5)
+            counts.append(int(d.find_element("id", "samples").text))
+            if len(set(counts)) >= 3:
+                break
+        seen, deadline = [], time.monotonic() + 90  # the first fit compiles: slow under CI's load
+        while time.monotonic() < deadline and rec.poll() is None:
+            st = state(view_port)
+            if st is not None:
+                seen.append(st)
+                fits = st["sensors"].values()
+                if st["sensors"] and all(f.get("fitted") for f in fits) and st["suggestion"] and st["fits"] >= 2:
+                    break
+            time.sleep(0.3)
+        panels, suggestion = "", ""
+        while time.monotonic() < deadline and not (suggestion.startswith("Next: ") and "x-offset" in panels):
+            time.sleep(0.3)  # the page draws the state a few events later
+            panels = d.find_element("id", "panels").text
+            suggestion = d.find_element("id", "suggestion-text").text
+        coverage = d.find_element("id", "coverage").text
+        ARTIFACTS.mkdir(exist_ok=True)
+        shot = ARTIFACTS / "live-view.png"
+        d.save_screenshot(str(shot))
+    finally:
+        if d is not None:
+            d.quit()
+        _, err = stop(rec) if rec is not None else (None, "")
+        stop(emu)
+    assert rec.returncode == 0, err
+    assert "live view at http://127.0.0.1:" in err
+    assert counts == sorted(counts) and len(set(counts)) >= 3, counts  # the count grows live
+    samples = [s["samples"] for s in seen]
+    assert samples == sorted(samples) and samples[-1] > samples[0], samples
+    st = seen[-1]
+    assert st["sensors"] and all(f.get("fitted") for f in st["sensors"].values()), st["sensors"]
+    sg = st["suggestion"]
+    assert sg["text"] and abs(np.linalg.norm(sg["direction"]) - 1) < 1e-6
+    assert coverage.endswith("%") and int(coverage[:-1]) > 0, coverage
+    assert "Accelerometer" in panels and "Magnetometer" in panels and "x-offset" in panels, panels
+    assert suggestion.startswith("Next: "), suggestion
+    ok, why = not_blank(shot)
+    assert ok, why
+    rows = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert len(rows) >= st["samples"]
+
+
+def test_record_stops_at_the_target_sd(tmp_path, env):
+    view_port = free_port()
+    emu = bayescal(["emulate", "--seed", "3", "--duration", "200"], env)
     rec = None
     try:
         port = emu.stdout.readline().strip()
         out = tmp_path / "session.csv"
         t0 = time.monotonic()
         rec = bayescal(["record", "--port", port, "--out", str(out), "--view", "--view-port", str(view_port),
-                        "--until-sd", "0.003"], env)  # strict: several live fits before it is reached
-        seen, page = [], None
-        with concurrent.futures.ThreadPoolExecutor(1) as pool:  # the page is checked while /state is polled
-            while rec.poll() is None and time.monotonic() - t0 < 100:
-                st = state(view_port)
-                if st is not None:
-                    seen.append(st)
-                    fitted = [f for f in st["sensors"].values() if f.get("fitted")]
-                    if page is None and fitted and st["coverage"] > 0:
-                        page = pool.submit(_check_page, view_port)
-                time.sleep(0.3)
-            page = page and page.result()
+                        "--until-sd", "0.003"], env)  # strict: about 1 000 readings or more
+        seen = []
+        while rec.poll() is None and time.monotonic() - t0 < 150:  # ~15 s alone; a fit compiles 30 s under load
+            st = state(view_port)
+            if st is not None:
+                seen.append(st)
+            time.sleep(0.3)
         out_, err = rec.communicate(timeout=30)
         took = time.monotonic() - t0
     finally:
@@ -100,54 +156,24 @@ def test_record_view_serves_state_and_the_page_and_stops_at_the_target_sd(tmp_pa
         stop(emu)
     assert rec.returncode == 0, err
     assert "every offset and scale standard error below the --until-sd target" in err, err
-    assert took < 100, took
-    assert "live view at http://127.0.0.1:" in err
-    assert page is not None, "the page was never checked: no fitted state seen"
-    # /state: growing samples, a falling worst sd, a suggestion
+    assert took < 150, took
     samples = [s["samples"] for s in seen]
-    assert samples == sorted(samples) and samples[-1] > samples[0]  # the first may be 0: polled before a reading
-    fitted = [s for s in seen if all(f.get("fitted") for f in s["sensors"].values()) and s["sensors"]]
-    assert len(fitted) >= 2
+    assert samples and samples == sorted(samples), samples  # the first may be 0: polled before a reading
     # The fit that reached the target may be served for less than one poll before the command stops
-    # (CI's run saw none with a determined sd): its figures are the command's last line.
+    # (CI's runs saw none with a determined sd), and under load it can be the first fit: its figures
+    # are the command's last line.
     final = dict(re.findall(r"(accel|mag) \w+, worst sd ([0-9.e+-]+)%", err))
     assert set(final) == {"accel", "mag"}, err
     final = {k: float(v) / 100 for k, v in final.items()}
     assert max(final.values()) < 0.003, final
-    first = fitted[0]["sensors"]
-    for sensor, w in final.items():  # None: an sd still undetermined, infinite
-        assert w < (np.inf if first[sensor]["worst_sd_fraction"] is None else first[sensor]["worst_sd_fraction"])
-    sg = fitted[-1]["suggestion"]
-    assert sg["text"] and abs(np.linalg.norm(sg["direction"]) - 1) < 1e-6
+    for s in seen:  # each state's sd_reached is its figures against the target, and the recording went
+        fits = s["sensors"]  # on until one was reached (the final line may be the fit in flight then)
+        if fits and all(f.get("fitted") for f in fits.values()):
+            worst = max(np.inf if f["worst_sd_fraction"] is None else f["worst_sd_fraction"] for f in fits.values())
+            assert s["sd_reached"] == (worst < 0.003), s
+    assert not any(s["sd_reached"] for s in seen[:-1]) or seen[-1]["sd_reached"], [s["sd_reached"] for s in seen]
     rows = np.loadtxt(out, delimiter=",", skiprows=1)
-    assert len(rows) >= fitted[-1]["samples"]
-
-
-def _check_page(view_port):
-    d = browser()
-    try:
-        d.get(f"http://127.0.0.1:{view_port}/")
-        counts = []  # read until it has grown twice; under CI's load it once stood still for a second
-        for _ in range(30):
-            time.sleep(0.5)
-            counts.append(int(d.find_element("id", "samples").text))
-            if len(set(counts)) >= 3:
-                break
-        coverage = d.find_element("id", "coverage").text
-        ARTIFACTS.mkdir(exist_ok=True)
-        shot = ARTIFACTS / "live-view.png"
-        d.save_screenshot(str(shot))
-        panels = d.find_element("id", "panels").text
-        suggestion = d.find_element("id", "suggestion-text").text
-    finally:
-        d.quit()
-    assert counts == sorted(counts) and len(set(counts)) >= 3, counts  # the count grows live
-    assert coverage.endswith("%") and int(coverage[:-1]) > 0, coverage
-    assert "Accelerometer" in panels and "Magnetometer" in panels and "x-offset" in panels
-    assert suggestion.startswith("Next: "), suggestion
-    ok, why = not_blank(shot)
-    assert ok, why
-    return shot
+    assert len(rows) >= samples[-1]
 
 
 def test_no_line_is_lost_at_115200_baud_with_the_view_open(tmp_path, env):
