@@ -138,6 +138,8 @@ class LiveSession:
             self._wake.clear()
             if self._stop.is_set():
                 break
+            if self.sd_reached():  # the capture stops now: a fit started here would only delay its end
+                continue
             started = time.monotonic()
             try:
                 self.update()

@@ -59,6 +59,15 @@ def test_until_sd_is_reached_and_says_so():
     assert st["sd_reached"] and st["worst_sd_fraction"] < 0.01
     for f in st["sensors"].values():
         assert max(f["offset_sd_fraction"] + f["scale_sd_fraction"]) < 0.01
+    fits = s.fits  # reached: the capture stops, so the thread fits nothing more (that would delay its end)
+    s.start()
+    try:
+        for _ in range(4):
+            _feed(s, emu, 100)
+            time.sleep(2 * s.interval)
+    finally:
+        s.stop()
+    assert s.fits == fits and s.state()["samples"] == st["samples"] + 400
 
 
 def test_a_sensor_that_prints_zeros_is_not_fitted_and_too_few_rows_wait():

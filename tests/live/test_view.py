@@ -166,11 +166,13 @@ def test_record_stops_at_the_target_sd(tmp_path, env):
     assert set(final) == {"accel", "mag"}, err
     final = {k: float(v) / 100 for k, v in final.items()}
     assert max(final.values()) < 0.003, final
-    for s in seen:  # each state's sd_reached is its figures against the target, and the recording went
-        fits = s["sensors"]  # on until one was reached (the final line may be the fit in flight then)
+    for s in seen:  # each state's sd_reached is its figures against the target; once reached, no fit
+        fits = s["sensors"]  # follows: a state that reached it is the command's last line
         if fits and all(f.get("fitted") for f in fits.values()):
-            worst = max(np.inf if f["worst_sd_fraction"] is None else f["worst_sd_fraction"] for f in fits.values())
-            assert s["sd_reached"] == (worst < 0.003), s
+            worst = {k: np.inf if f["worst_sd_fraction"] is None else f["worst_sd_fraction"] for k, f in fits.items()}
+            assert s["sd_reached"] == (max(worst.values()) < 0.003), s
+            if s["sd_reached"]:
+                assert all(abs(worst[k] - final[k]) <= 0.051 * final[k] for k in final), (worst, final)  # 2 digits
     assert not any(s["sd_reached"] for s in seen[:-1]) or seen[-1]["sd_reached"], [s["sd_reached"] for s in seen]
     rows = np.loadtxt(out, delimiter=",", skiprows=1)
     assert len(rows) >= samples[-1]
