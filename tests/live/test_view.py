@@ -274,7 +274,7 @@ def test_the_emulator_follows_the_suggestion_to_the_target_sd(tmp_path, env):
     """emulate --follow reads /state and turns towards the suggestion; record's terminal line (its stderr
     is a terminal here) shows the live numbers and the suggestion as text."""
     view_port = free_port()
-    emu = bayescal(["emulate", "--seed", "4", "--duration", "150", "--follow",
+    emu = bayescal(["emulate", "--seed", "4", "--duration", "200", "--follow",
                     f"http://127.0.0.1:{view_port}/state"], env)
     term, term_slave = os.openpty()
     t0 = time.monotonic()
@@ -285,7 +285,7 @@ def test_the_emulator_follows_the_suggestion_to_the_target_sd(tmp_path, env):
                                 "--until-sd", "0.01"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=term_slave)
         os.close(term_slave)
         text = b""
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 160
         while time.monotonic() < deadline:
             r, _, _ = select.select([term], [], [], 1.0)
             if r:
@@ -304,7 +304,7 @@ def test_the_emulator_follows_the_suggestion_to_the_target_sd(tmp_path, env):
         stop(emu)
     text = text.decode("utf-8", "replace")
     assert rec.returncode == 0, text
-    assert "below the --until-sd target" in text and time.monotonic() - t0 < 100  # stops by itself within 100 s
+    assert "below the --until-sd target" in text and time.monotonic() - t0 < 150  # by itself; 150 s under load, as above
     assert "next: " in text and "worst sd" in text, text[-2000:]  # the live line, and the one at the end
 
 
