@@ -96,8 +96,7 @@ def test_record_view_serves_state_and_the_page_live(tmp_path, env):
             st = state(view_port)
             if st is not None:
                 seen.append(st)
-                fits = st["sensors"].values()
-                if st["sensors"] and all(f.get("fitted") for f in fits) and st["suggestion"] and st["fits"] >= 2:
+                if st["sensors"] and all(f.get("fitted") for f in st["sensors"].values()) and st["suggestion"]:
                     break
             time.sleep(0.3)
         panels, suggestion = "", ""
