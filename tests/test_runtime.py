@@ -38,7 +38,7 @@ def test_saved_programs_are_reused_and_agree_with_tracing(tmp_path):
     path, cache = _session(tmp_path, "accel", 3000, 4)
     first = _fit(path, cache)
     saved = sorted(p.name for p in (cache / "traced").iterdir())
-    assert {name.split("-")[0] for name in saved} >= {"solve_map", "vgh", "batch"}
+    assert {name.split("-")[0] for name in saved} >= {"solve_map", "vgh_rows", "prior_terms", "batch"}
     stamps = {p.name: p.stat().st_mtime_ns for p in (cache / "traced").iterdir()}
     second = _fit(path, cache)  # loads them: nothing is written again
     assert {p.name: p.stat().st_mtime_ns for p in (cache / "traced").iterdir()} == stamps

@@ -28,6 +28,8 @@ from __future__ import annotations
 
 from functools import partial
 
+import numpy as np
+
 from jax.scipy.special import gammaln
 
 from bayescal import model as _model
@@ -95,8 +97,16 @@ def distances(th_n, r, gauge, xp=None):
     return (norm - 1.0) * norm / xp.sqrt(g0 * g0 + g1 * g1 + g2 * g2)  # |Aᵀĉ| = |Aᵀc| / |c|
 
 
-def likelihood_terms(phi, a, gauge: str, kind: str):
-    """``(wℓ, ∇(wℓ), ∇²(wℓ))``: the weighted log-likelihood of :func:`log_posterior` at ``phi`` with its gradient
+def _forms(t, gauge: str):
+    """``M`` and ``M²`` (``M = AᵀA``), flattened: ``s_i = uu_i · M``, ``q_i = uu_i · M²`` (2, 9)."""
+    mat = _model.matrix(t, gauge, jnp)
+    mm = mat.T @ mat
+    return jnp.stack([mm.reshape(9), (mm @ mm).reshape(9)])
+
+
+def likelihood_rows(phi, a, gauge: str, kind: str):
+    """``(wℓ, ∇(wℓ), ∇²(wℓ) but its moments' part, the moments)``: the weighted log-likelihood of
+    :func:`log_posterior` at ``phi`` with its gradient
     and Hessian (:func:`value_grad_hess` adds the prior), the Hessian exact by the chain rule
     through the distances: at 10⁵ readings 0.06 s against 0.12–0.26 s by automatic differentiation (forward over
     reverse, which XLA's CPU backend runs at about 1 µs a reading), 3 ms against 25–31 ms at 10⁴.
@@ -111,8 +121,9 @@ def likelihood_terms(phi, a, gauge: str, kind: str):
     ``L_dd J`` are the tangents of ``∂L/∂d`` along J's columns (the discrepancy term's low rank stays
     implicit). The last two terms are summed over the readings before they are differentiated:
     ``Σ_i α_i s_i(θ')`` depends on the readings only through the α-weighted moments of ``u``, a function of
-    the nine parameters that jax differentiates twice. Equal to jax.hessian of :func:`log_posterior` to
-    rounding (tests/posterior/test_likelihood_hessian.py).
+    the nine parameters that jax differentiates twice (:func:`moments_hessian`, given the moments this returns,
+    compiled apart: it does not depend on the number of readings). With it and the prior added
+    (:func:`value_grad_hess`), equal to jax.hessian of :func:`log_posterior` to rounding (tests/posterior/test_likelihood_hessian.py).
     """
     p = phi.shape[0] - 1
     th, log_s = phi[:p], phi[p]
@@ -120,12 +131,7 @@ def likelihood_terms(phi, a, gauge: str, kind: str):
     u = a["r"] - th[None, :3]
     uu = (u[:, :, None] * u[:, None, :]).reshape(-1, 9)
 
-    def forms(t):  # M and M², flattened: s_i = uu_i · M, q_i = uu_i · M²
-        mat = _model.matrix(t, gauge, jnp)
-        mm = mat.T @ mat
-        return jnp.stack([mm.reshape(9), (mm @ mm).reshape(9)])
-
-    f0, df = forms(th), jax.jacfwd(forms)(th)  # (2, 9), (2, 9, p); A (so M) does not depend on b
+    f0, df = _forms(th, gauge), jax.jacfwd(lambda t: _forms(t, gauge))(th)  # (2, 9), (2, 9, p); M not of b
     s, q = uu @ f0[0], uu @ f0[1]
     grad_s = (uu @ df[0]).at[:, :3].add(-2 * u @ f0[0].reshape(3, 3))
     grad_q = (uu @ df[1]).at[:, :3].add(-2 * u @ f0[1].reshape(3, 3))
@@ -143,73 +149,100 @@ def likelihood_terms(phi, a, gauge: str, kind: str):
 
     gm = g_d * m
     alpha, beta = gm * phi_s, gm * phi_q
-    mom = [(uu.T @ c, u.T @ c, jnp.sum(c)) for c in (alpha, beta)]
-
-    def moments(t):  # Σ α_i s_i(t) + Σ β_i q_i(t), u_i − δ for u_i, δ the change of b
-        delta, out = t[:3] - th[:3], 0.0
-        for f, (t2, t1, t0) in zip(forms(t), mom):
-            mat = f.reshape(3, 3)
-            out = out + t2 @ f - 2 * delta @ mat @ t1 + t0 * delta @ mat @ delta
-        return out
+    mom = tuple((uu.T @ c, u.T @ c, jnp.sum(c)) for c in (alpha, beta))
 
     def outer(x, c, y):
         return x.T @ (c[:, None] * y)
 
-    h_geo = (jax.hessian(moments)(th) + outer(grad_s, gm * phi_ss, grad_s) + outer(grad_q, gm * phi_qq, grad_q)
+    h_geo = (outer(grad_s, gm * phi_ss, grad_s) + outer(grad_q, gm * phi_qq, grad_q)
              + outer(grad_s, gm * phi_sq, grad_q) + outer(grad_q, gm * phi_sq, grad_s))
 
     h = jnp.zeros((p + 1, p + 1))
     h = h.at[:p, :p].set(w * (h_d[:p] @ jac + h_geo))
     h = h.at[:p, p].set(w * h_s[:p]).at[p, :p].set(w * h_s[:p]).at[p, p].set(w * h_s[p])
-    return w * ll, jnp.concatenate([w * (jac.T @ g_d), (w * g_s)[None]]), h
+    return w * ll, jnp.concatenate([w * (jac.T @ g_d), (w * g_s)[None]]), h, mom
 
 
-def _with_prior(th, like, a, gauge):
-    """``(−log p, gradient, Hessian)`` from the weighted log-likelihood's ``like = (ℓ, ∇ℓ, ∇²ℓ)`` and the prior."""
+def moments_hessian(th, mom, gauge: str):
+    """``∇²`` at ``th`` of ``Σ_i α_i s_i(t) + Σ_i β_i q_i(t)`` from the α- and β-weighted moments ``mom`` of
+    :func:`likelihood_rows`: the last two terms of its Hessian's chain rule. It depends on the readings
+    only through ``mom`` (shapes 9, 3 and 1 each), so it is compiled once per gauge, not once per size."""
+    def moments(t):  # Σ α_i s_i(t) + Σ β_i q_i(t), u_i − δ for u_i, δ the change of b
+        delta, out = t[:3] - th[:3], 0.0
+        for f, (t2, t1, t0) in zip(_forms(t, gauge), mom):
+            mat = f.reshape(3, 3)
+            out = out + t2 @ f - 2 * delta @ mat @ t1 + t0 * delta @ mat @ delta
+        return out
+
+    return jax.hessian(moments)(th)
+
+
+def prior_terms(th, shift, diag, prior, gauge: str):
+    """``(log p(θ), ∇, ∇²)`` of the prior in normalised coordinates ``th``: compiled once per gauge, apart from
+    the programs of each data size (its derivatives, small as they are, made about half of their compile time)."""
     def log_prior(t):
-        return _priors.log_density(a["shift"] + a["diag"] * t, gauge, a["prior"])
+        return _priors.log_density(shift + diag * t, gauge, prior)
 
-    p = th.shape[0]
-    ll, g, h = like
     lp, lp_g = jax.value_and_grad(log_prior)(th)
-    h = h.at[:p, :p].add(jax.hessian(log_prior)(th))
-    value = -(lp + ll)
-    grad = -(g.at[:p].add(lp_g))
-    return jnp.where(jnp.isfinite(value), value, jnp.inf), grad, -0.5 * (h + h.T)
+    return lp, lp_g, jax.hessian(log_prior)(th)
+
+
+def assemble(like, prior_t, extra_h=None, xp=None):
+    """``(−log p, gradient[, Hessian])`` from the weighted log-likelihood's ``like = (ℓ, ∇ℓ[, ∇²ℓ])`` and the
+    prior's ``prior_t = (log p, ∇, ∇²)`` of :func:`prior_terms`, ``extra_h`` (the moments' part of ``∇²ℓ``, of
+    :func:`moments_hessian`, times the weight) added; without ``∇²ℓ`` (``like`` of two), the value and gradient
+    alone. ``xp``: jax.numpy (default) or numpy, the same operations."""
+    xp = xp or jnp
+    value = -(prior_t[0] + like[0])
+    value = xp.where(xp.isfinite(value), value, xp.inf)
+    grad = -(like[1] + xp.pad(prior_t[1], (0, 1)))
+    if len(like) < 3:
+        return value, grad
+    h_theta = prior_t[2] if extra_h is None else prior_t[2] + extra_h
+    h = like[2] + xp.pad(h_theta, ((0, 1), (0, 1)))
+    return value, grad, -0.5 * (h + h.T)
 
 
 HESSIAN_CHUNK = 16384  # readings per block of value_grad_hess from CHUNKED_ROWS padded readings on
 CHUNKED_ROWS = 65536
 
 
-def value_grad_hess(phi, a, gauge: str, kind: str):
-    """``(−log p, gradient, Hessian)`` of :func:`log_posterior` at ``phi``: :func:`likelihood_terms` and the prior.
+def likelihood_vgh(phi, a, gauge: str, kind: str):
+    """:func:`likelihood_rows` (``(wℓ, ∇, ∇² less the moments' part, moments)``) of every reading.
 
     At :data:`CHUNKED_ROWS` padded readings or more, a multiple of :data:`HESSIAN_CHUNK`, and where no
     discrepancy term couples the readings (Student-t, or ``s2d = 0``: chosen at run time), the likelihood is
     summed a block of readings at a time, without the basis (zero columns): at 10⁵ readings 31 ms against 63 ms
     all at once, whose per-reading arrays leave the cache. Below, all at once and no run-time choice: the
     program with both branches is 1.6 times the size, and loading it from the cache took 75 ms against 36."""
-    p = phi.shape[0] - 1
     rows = a["r"].shape[0]
     if rows < CHUNKED_ROWS or rows % HESSIAN_CHUNK:
-        return _with_prior(phi[:p], likelihood_terms(phi, a, gauge, kind), a, gauge)
+        return likelihood_rows(phi, a, gauge, kind)
     blocks = rows // HESSIAN_CHUNK
 
     def separable(_):
         def one(xs):
             r, m = xs
             a_b = {**a, "r": r, "mask": m, "n": jnp.sum(m), "phi_v": jnp.zeros((r.shape[0], 0)), "g_eig": jnp.zeros(0)}
-            return likelihood_terms(phi, a_b, gauge, kind)
+            return likelihood_rows(phi, a_b, gauge, kind)
 
         parts = jax.lax.map(one, (a["r"].reshape(blocks, -1, 3), a["mask"].reshape(blocks, -1)))
         return jax.tree_util.tree_map(lambda x: jnp.sum(x, axis=0), parts)
 
     def coupled(_):
-        return likelihood_terms(phi, a, gauge, kind)
+        return likelihood_rows(phi, a, gauge, kind)
 
-    like = separable(None) if kind != "gaussian" else jax.lax.cond(a["s2d"] > 0, coupled, separable, None)
-    return _with_prior(phi[:p], like, a, gauge)
+    return separable(None) if kind != "gaussian" else jax.lax.cond(a["s2d"] > 0, coupled, separable, None)
+
+
+def value_grad_hess(phi, a, gauge: str, kind: str):
+    """``(−log p, gradient, Hessian)`` of :func:`log_posterior` at ``phi``: :func:`likelihood_vgh`, the moments'
+    Hessian and the prior (:func:`assemble`), in one trace. The compiled ``vgh`` of :data:`compiled` runs the same
+    as two programs: the readings' part for each data size, the rest once per gauge."""
+    p = phi.shape[0] - 1
+    ll, g, h, mom = likelihood_vgh(phi, a, gauge, kind)
+    return assemble((ll, g, h), prior_terms(phi[:p], a["shift"], a["diag"], a["prior"], gauge),
+                    a["w"] * moments_hessian(phi[:p], mom, gauge))
 
 
 def pointwise_log_likelihood(phi, a, gauge, kind):
@@ -299,13 +332,47 @@ def _build():
     (:func:`~bayescal.runtime.traced_once`: static arguments by keyword)."""
     batch, _ = density_functions(log_posterior)
 
+    # vgh and vg: the readings' part, compiled for each data size, and the rest (the prior's terms, the moments'
+    # Hessian) once per gauge, put together in numpy: 2.1 s of the 2.8 s it took to lower and compile
+    # value_grad_hess whole at 8 000 readings was the part that does not depend on the readings
     @partial(jax.jit, static_argnames=("settings",))
-    def vgh(phi, a, settings):
-        return value_grad_hess(phi, a, *settings)
+    def vgh_rows(phi, a, settings):
+        return likelihood_vgh(phi, a, *settings)
 
     @partial(jax.jit, static_argnames=("settings",))
+    def vg_rows(phi, a, settings):
+        gauge, kind = settings
+        return jax.value_and_grad(lambda q: a["w"] * log_likelihood(q[:-1], q[-1], a, gauge, kind))(phi)
+
+    vgh_rows, vg_rows = traced_once(vgh_rows, "vgh_rows"), traced_once(vg_rows, "vg_rows")
+    @partial(jax.jit, static_argnames=("gauge",))
+    def prior_t(phi, shift, diag, prior, gauge):
+        return prior_terms(phi[:-1], shift, diag, prior, gauge)
+
+    @partial(jax.jit, static_argnames=("gauge",))
+    def mom_h(phi, mom, w, gauge):
+        return w * moments_hessian(phi[:-1], mom, gauge)
+
+    prior_t, mom_h = traced_once(prior_t, "prior_terms"), traced_once(mom_h, "moments_hessian")
+
+    def host(xs):
+        return tuple(np.asarray(x) for x in xs)
+
+    def vgh(phi, a, settings):
+        """:func:`value_grad_hess` by its programs: ``(−log p, gradient, Hessian)``, numpy."""
+        ll, g, h, mom = vgh_rows(phi, a, settings=settings)
+        pt = host(prior_t(phi, a["shift"], a["diag"], a["prior"], gauge=settings[0]))
+        return assemble(host((ll, g, h)), pt, np.asarray(mom_h(phi, mom, a["w"], gauge=settings[0])), xp=np)
+
     def vg(phi, a, settings):
-        return jax.value_and_grad(lambda q: -log_posterior(q, a, *settings))(phi)
+        """``(−log p, gradient)`` of :func:`log_posterior` by its programs, as :func:`vgh`."""
+        pt = host(prior_t(phi, a["shift"], a["diag"], a["prior"], gauge=settings[0]))
+        return assemble(host(vg_rows(phi, a, settings=settings)), pt, xp=np)
+
+    def prior_hess(th_n, shift, diag, prior, gauge):
+        """Minus the prior's Hessian at normalised ``th_n`` (numpy)."""
+        phi = np.append(np.asarray(th_n, dtype=float), 0.0)
+        return -np.asarray(prior_t(phi, shift, diag, prior, gauge=gauge)[2])
 
     @partial(jax.jit, static_argnames=("gauge", "kind"))
     def pointwise(phis, a, gauge, kind):
@@ -320,13 +387,9 @@ def _build():
 
         return jax.jacfwd(pw)(th_n)
 
-    @partial(jax.jit, static_argnames=("gauge",))
-    def prior_hess(th_n, shift, diag, prior, gauge):
-        return -jax.hessian(lambda t: _priors.log_density(shift + diag * t, gauge, prior))(th_n)
-
-    return {"batch": traced_once(batch, "batch"), "vgh": traced_once(vgh, "vgh"), "vg": traced_once(vg, "vg"),
+    return {"batch": traced_once(batch, "batch"), "vgh": vgh, "vg": vg,
             "pointwise": traced_once(pointwise, "pointwise"), "scores": traced_once(scores, "scores"),
-            "prior_hess": traced_once(prior_hess, "prior_hess")}
+            "prior_hess": prior_hess}
 
 
 compiled = FunctionCache(_build)  # compiled(name): the single-sensor functions of _build
