@@ -22,7 +22,7 @@ import optimistix as optx
 
 from bayescal import model
 from bayescal.linalg import inverse_psd_many
-from bayescal.runtime import jax, jnp
+from bayescal.runtime import jax, jnp, to_device
 
 RTOL = 1e-10
 # LM stops when |Δθ'_j| < ATOL + RTOL·|θ'_j| (and likewise for each residual). Normalised offsets and
@@ -33,6 +33,19 @@ ATOL = 1e-10
 MAX_STEPS = 256
 POLISH_STEPS = 3  # Gauss–Newton steps after a converged LM solve (see _polish)
 POLISH_MAX_STEP = 1e-6
+SOLVE_MIN_ROWS = 4096  # fewer readings are padded to this many (masked) for a solve: one compiled program serves
+# every session up to it, where each size compiled its own (0.9 s for the radial solve, 1.3-2.5 s for the MAP one)
+
+
+def padded_rows(rn) -> tuple:
+    """``(readings, mask)`` on the device for a solve: normalised readings ``rn`` padded to :data:`SOLVE_MIN_ROWS`
+    rows by copies of the first, masked out (0), where there are fewer; as they are where there are more."""
+    rn = np.asarray(rn, dtype=float)
+    n = len(rn)
+    if n >= SOLVE_MIN_ROWS:
+        return to_device(rn), to_device(np.ones(n))
+    return (to_device(np.concatenate([rn, np.repeat(rn[:1], SOLVE_MIN_ROWS - n, axis=0)])),
+            to_device(np.concatenate([np.ones(n), np.zeros(SOLVE_MIN_ROWS - n)])))
 
 
 @dataclass(frozen=True)
@@ -225,9 +238,9 @@ class Solve:
 def solve(readings, field: float, gauge: str, theta0, start: str = "", norm: Normaliser | None = None) -> Solve:
     """Fit ``theta`` (sensor units) from ``theta0`` (sensor units)."""
     norm = norm or Normaliser.of(readings, field)
-    r = jnp.asarray(norm.readings(readings))
+    r, mask = padded_rows(norm.readings(readings))
     th0 = jnp.asarray(norm.to_normalised(theta0, gauge))
-    th, ok, steps, cost = solve_normalised(th0, r, jnp.ones(len(r)), gauge)
+    th, ok, steps, cost = solve_normalised(th0, r, mask, gauge)
     return Solve(norm.from_normalised(np.asarray(th), gauge), bool(ok), int(steps), float(cost), start)
 
 
@@ -283,11 +296,11 @@ def laplace(theta, readings, field: float, gauge: str, norm: Normaliser | None =
     variance rather than an error; the caller reads it as "undetermined".
     """
     norm = norm or Normaliser.of(readings, field)
-    r = jnp.asarray(norm.readings(readings))
+    rn = norm.readings(readings)
     th_n = norm.to_normalised(theta, gauge)
-    mask = jnp.ones(len(r))
-    jac = np.asarray(jacobian_normalised(jnp.asarray(th_n), r, mask, gauge))
-    sum_e2 = start_costs(np.asarray(r)[None], np.asarray(th_n, dtype=float)[None, None], gauge)[0, 0]
+    r, mask = padded_rows(rn)
+    jac = np.asarray(jacobian_normalised(jnp.asarray(th_n), r, mask, gauge))[:len(rn)]
+    sum_e2 = start_costs(np.asarray(rn)[None], np.asarray(th_n, dtype=float)[None, None], gauge)[0, 0]
     return covariance_from(jac.T @ jac, float(sum_e2), len(jac), field, gauge, norm)
 
 

@@ -203,6 +203,7 @@ def _lm_rounds(prob, th_n, prior_arr, rounds: int = 2):
     """Levenberg–Marquardt on the MAP at fixed σ: σ of the start, then (``rounds=2``) σ of that solution.
     Returns ``(θ', converged, steps)``."""
     a = prob.args
+    r, mask = lm_rows(prob)
     steps, ok = 0, False
     for _ in range(rounds):
         d = likelihood.distances(np.asarray(th_n), prob.rn, prob.gauge, np)
@@ -210,10 +211,19 @@ def _lm_rounds(prob, th_n, prior_arr, rounds: int = 2):
         if not math.isfinite(sigma) or sigma <= 0:
             break
         # from the host: the last round's answer is committed to the device, which jit keys apart (compiled twice)
-        th_n, ok, k, _ = _solve_map(to_device(np.asarray(th_n)), a["r"], a["mask"], a["shift"], a["diag"], prior_arr,
+        th_n, ok, k, _ = _solve_map(to_device(np.asarray(th_n)), r, mask, a["shift"], a["diag"], prior_arr,
                                     to_device(sigma), gauge=prob.gauge)
         steps += int(k)
     return np.asarray(th_n), bool(ok), steps
+
+
+def lm_rows(prob) -> tuple:
+    """``(readings, mask)`` of ``prob`` on the device for the LM solve: its own padded arrays, or, under
+    :data:`~bayescal.fitting.nlls.SOLVE_MIN_ROWS` padded readings, the readings padded to that many
+    (:func:`~bayescal.fitting.nlls.padded_rows`): one compiled solve serves every session up to it, where each
+    padded size compiled its own (1.3–2.5 s; a live view passes through 13 of them up to 4 096 readings)."""
+    r, mask = prob.args["r"], prob.args["mask"]
+    return (r, mask) if int(mask.shape[0]) >= nlls.SOLVE_MIN_ROWS else nlls.padded_rows(prob.rn)
 
 
 def _with_sigma(prob, th):
