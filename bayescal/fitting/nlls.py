@@ -33,8 +33,10 @@ ATOL = 1e-10
 MAX_STEPS = 256
 POLISH_STEPS = 3  # Gauss–Newton steps after a converged LM solve (see _polish)
 POLISH_MAX_STEP = 1e-6
-SOLVE_MIN_ROWS = 4096  # fewer readings are padded to this many (masked) for a solve: one compiled program serves
-# every session up to it, where each size compiled its own (0.9 s for the radial solve, 1.3-2.5 s for the MAP one)
+SOLVE_MIN_ROWS = 2048  # fewer readings are padded to this many (masked) for a solve: one compiled program serves
+# every session up to it, where each size compiled its own (0.9 s for the radial solve, 1.3-2.5 s for the MAP one).
+# Its cost, warm: the magnetometer fit of 100 readings 29.5 -> 33.9 ms (median of 12), of 400 33.7 -> 35.4 ms;
+# 4096 cost twice that (38.8 ms at 100)
 
 
 def padded_rows(rn) -> tuple:

@@ -221,7 +221,7 @@ def lm_rows(prob) -> tuple:
     """``(readings, mask)`` of ``prob`` on the device for the LM solve: its own padded arrays, or, under
     :data:`~bayescal.fitting.nlls.SOLVE_MIN_ROWS` padded readings, the readings padded to that many
     (:func:`~bayescal.fitting.nlls.padded_rows`): one compiled solve serves every session up to it, where each
-    padded size compiled its own (1.3–2.5 s; a live view passes through 13 of them up to 4 096 readings)."""
+    padded size compiled its own (1.3–2.5 s; a live view passes through 10 of them up to 2 048 readings)."""
     r, mask = prob.args["r"], prob.args["mask"]
     return (r, mask) if int(mask.shape[0]) >= nlls.SOLVE_MIN_ROWS else nlls.padded_rows(prob.rn)
 
