@@ -39,15 +39,15 @@ SOLVE_MIN_ROWS = 2048  # fewer readings are padded to this many (masked) for a s
 # 4096 cost twice that (38.8 ms at 100)
 
 
-def padded_rows(rn) -> tuple:
-    """``(readings, mask)`` on the device for a solve: normalised readings ``rn`` padded to :data:`SOLVE_MIN_ROWS`
-    rows by copies of the first, masked out (0), where there are fewer; as they are where there are more."""
+def padded_rows(rn, size: int | None = None) -> tuple:
+    """``(readings, mask)`` on the device: normalised readings ``rn`` padded to ``size`` rows (by default
+    :data:`SOLVE_MIN_ROWS`, for a solve, or ``len(rn)`` where there are more) by copies of the first, masked
+    out (0)."""
     rn = np.asarray(rn, dtype=float)
     n = len(rn)
-    if n >= SOLVE_MIN_ROWS:
-        return to_device(rn), to_device(np.ones(n))
-    return (to_device(np.concatenate([rn, np.repeat(rn[:1], SOLVE_MIN_ROWS - n, axis=0)])),
-            to_device(np.concatenate([np.ones(n), np.zeros(SOLVE_MIN_ROWS - n)])))
+    size = max(n, SOLVE_MIN_ROWS) if size is None else size
+    return (to_device(np.concatenate([rn, np.repeat(rn[:1], size - n, axis=0)])),
+            to_device(np.concatenate([np.ones(n), np.zeros(size - n)])))
 
 
 @dataclass(frozen=True)

@@ -179,7 +179,8 @@ def moments_hessian(th, mom, gauge: str):
 
 def prior_terms(th, shift, diag, prior, gauge: str):
     """``(log p(θ), ∇, ∇²)`` of the prior in normalised coordinates ``th``: compiled once per gauge, apart from
-    the programs of each data size (its derivatives, small as they are, made about half of their compile time)."""
+    the programs of each data size (inside ``vgh`` at 8 000 readings its derivatives took 1.2 s of the 2.8 s to
+    lower and compile, small as they are)."""
     def log_prior(t):
         return _priors.log_density(shift + diag * t, gauge, prior)
 
@@ -187,19 +188,18 @@ def prior_terms(th, shift, diag, prior, gauge: str):
     return lp, lp_g, jax.hessian(log_prior)(th)
 
 
-def assemble(like, prior_t, extra_h=None, xp=None):
-    """``(−log p, gradient[, Hessian])`` from the weighted log-likelihood's ``like = (ℓ, ∇ℓ[, ∇²ℓ])`` and the
-    prior's ``prior_t = (log p, ∇, ∇²)`` of :func:`prior_terms`, ``extra_h`` (the moments' part of ``∇²ℓ``, of
-    :func:`moments_hessian`, times the weight) added; without ``∇²ℓ`` (``like`` of two), the value and gradient
-    alone. ``xp``: jax.numpy (default) or numpy, the same operations."""
+def assemble(like, prior_t, moments_h=None, xp=None):
+    """``(−log p, gradient[, Hessian])`` from the weighted log-likelihood's ``like = (ℓ, ∇ℓ[, ∇²ℓ])`` of
+    :func:`likelihood_vgh`, the prior's ``prior_t = (log p, ∇, ∇²)`` of :func:`prior_terms` and, with ``∇²ℓ``,
+    ``moments_h`` (the moments' part of ``∇²ℓ``, :func:`moments_hessian` times the weight); without ``∇²ℓ``
+    (``like`` of two), the value and gradient alone. ``xp``: jax.numpy (default) or numpy, the same operations."""
     xp = xp or jnp
     value = -(prior_t[0] + like[0])
     value = xp.where(xp.isfinite(value), value, xp.inf)
     grad = -(like[1] + xp.pad(prior_t[1], (0, 1)))
     if len(like) < 3:
         return value, grad
-    h_theta = prior_t[2] if extra_h is None else prior_t[2] + extra_h
-    h = like[2] + xp.pad(h_theta, ((0, 1), (0, 1)))
+    h = like[2] + xp.pad(prior_t[2] + moments_h, ((0, 1), (0, 1)))
     return value, grad, -0.5 * (h + h.T)
 
 
@@ -327,14 +327,14 @@ class FunctionCache:
 
 def _build():
     """The single-sensor functions: ``batch`` (:func:`density_functions` of :func:`log_posterior`, settings
-    ``(gauge, kind)``), ``vgh`` (:func:`value_grad_hess`), ``vg`` (its value and gradient alone), ``pointwise``, ``scores`` and ``prior_hess``, each
-    traced once per machine
-    (:func:`~bayescal.runtime.traced_once`: static arguments by keyword)."""
+    ``(gauge, kind)``), ``vgh`` (:func:`value_grad_hess`), ``vg`` (its value and gradient alone), ``pointwise``, ``scores`` and ``prior_hess``.
+    Each compiled program is traced once per machine (:func:`~bayescal.runtime.traced_once`: static arguments
+    by keyword); ``vgh``, ``vg`` and ``prior_hess`` put theirs together in numpy."""
     batch, _ = density_functions(log_posterior)
 
     # vgh and vg: the readings' part, compiled for each data size, and the rest (the prior's terms, the moments'
-    # Hessian) once per gauge, put together in numpy: 2.1 s of the 2.8 s it took to lower and compile
-    # value_grad_hess whole at 8 000 readings was the part that does not depend on the readings
+    # Hessian) once per gauge, put together in numpy: at 8 000 readings value_grad_hess took 2.8 s to lower and
+    # compile whole, its readings' part alone 0.9 s
     @partial(jax.jit, static_argnames=("settings",))
     def vgh_rows(phi, a, settings):
         return likelihood_vgh(phi, a, *settings)
@@ -345,6 +345,7 @@ def _build():
         return jax.value_and_grad(lambda q: a["w"] * log_likelihood(q[:-1], q[-1], a, gauge, kind))(phi)
 
     vgh_rows, vg_rows = traced_once(vgh_rows, "vgh_rows"), traced_once(vg_rows, "vg_rows")
+
     @partial(jax.jit, static_argnames=("gauge",))
     def prior_t(phi, shift, diag, prior, gauge):
         return prior_terms(phi[:-1], shift, diag, prior, gauge)

@@ -62,10 +62,10 @@ class Problem:
         rn = norm.readings(readings)
         n = len(rn)
         p = _model.n_params(gauge)
-        size = padded_size(n)
+        r, mask = nlls.padded_rows(rn, padded_size(n))
         a = {
-            "r": to_device(np.concatenate([rn, np.repeat(rn[:1], size - n, axis=0)])),
-            "mask": to_device(np.concatenate([np.ones(n), np.zeros(size - n)])),
+            "r": r,
+            "mask": mask,
             "n": to_device(float(n)),
             "shift": to_device(norm.shift(gauge)),
             "diag": to_device(norm.diag(gauge)),
