@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 PYTHON ?= $(shell for p in python3.12 python3.13 python3.14 python3; do \
   if command -v $$p >/dev/null 2>&1 && $$p -c 'import sys; sys.exit(0 if sys.version_info >= (3, 12) else 1)' 2>/dev/null; then command -v $$p; break; fi; done)
 
-.PHONY: demo test venv data bench bench-quick notebooks clean
+.PHONY: demo test test-slow test-all venv data bench bench-quick notebooks clean
 
 $(VENV)/.installed: pyproject.toml
 	@if [ -z "$(PYTHON)" ]; then echo "error: bayescal needs Python >= 3.12 (arviz 1.x); none found on PATH. Install one (e.g. 'pyenv install 3.12') and retry." >&2; exit 1; fi
@@ -25,6 +25,12 @@ demo: venv
 	@echo "  'pip install .' (or 'pipx install .') installs the bayescal command for your user."
 
 test: venv
+	$(PY) -m pytest -n 2 -m "not slow" tests
+
+test-slow: venv
+	$(PY) -m pytest -n 2 -m slow tests
+
+test-all: venv
 	$(PY) -m pytest -n 2 tests
 
 data: venv

@@ -20,16 +20,7 @@ from benchmarks import accuracy, crlb, peers, run, speed  # noqa: E402
 from benchmarks.common import Config, kbar_of, phi, session  # noqa: E402
 
 
-def test_tiny_grid_runs_every_section_and_writes_the_report(tmp_path):
-    config = Config.tiny(tmp_path, peers=False)
-    results = run.run(config)
-    text = (tmp_path / "RESULTS.md").read_text()
-    for heading in ("## 1. Accuracy", "## 2. The Cramér–Rao bound", "## 3. Credible", "## 4. Speed", "CPUs"):
-        assert heading in text
-    assert (tmp_path / "accuracy_efficiency.png").stat().st_size > 1000
-    assert (tmp_path / "speed.png").stat().st_size > 1000
-    assert (tmp_path / "results.json").exists()
-
+def _accuracy_asserts(results):
     cells = results["accuracy"]["cells"]
     full = cells["misaligned|full|0.01|60"]["estimators"]
     # least squares never fails on full coverage and is near the bound; the paper's diagonal OLS is not
@@ -41,6 +32,36 @@ def test_tiny_grid_runs_every_section_and_writes_the_report(tmp_path):
     assert cap["silent_failure_rate"] == 0
     mag = cells["soft_iron|full|0.01|60"]["estimators"]["ls"]
     assert mag["heading_rms_deg"] < 2.0
+
+
+def test_tiny_grid_accuracy_sections_and_the_solver_speed_points(tmp_path):
+    """The report's first three sections on the tiny grid, and the speed section's two parts that check answers
+    (the faster solver against scipy's LM, the batched solve against the loop); the whole section, its timed
+    commands included, is the slow test below."""
+    config = Config.tiny(tmp_path, peers=False)
+    results = run.run(config, sections=("accuracy", "crlb", "coverage"))
+    text = (tmp_path / "RESULTS.md").read_text()
+    for heading in ("## 1. Accuracy", "## 2. The Cramér–Rao bound", "## 3. Credible", "CPUs"):
+        assert heading in text
+    assert (tmp_path / "accuracy_efficiency.png").stat().st_size > 1000
+    _accuracy_asserts(results)
+    points, bat = speed.point_fits(config), speed.batch(config)
+    assert all(np.isfinite(r["speedup"]) and r["scipy_lm_maxrel"] < 1e-6 for r in points)
+    assert bat["converged"] == bat["sensors"]
+    assert bat["max_rel_batch_vs_loop"] < 1e-8
+
+
+@pytest.mark.slow
+def test_tiny_grid_runs_every_section_and_writes_the_report(tmp_path):
+    config = Config.tiny(tmp_path, peers=False)
+    results = run.run(config)
+    text = (tmp_path / "RESULTS.md").read_text()
+    for heading in ("## 1. Accuracy", "## 2. The Cramér–Rao bound", "## 3. Credible", "## 4. Speed", "CPUs"):
+        assert heading in text
+    assert (tmp_path / "accuracy_efficiency.png").stat().st_size > 1000
+    assert (tmp_path / "speed.png").stat().st_size > 1000
+    assert (tmp_path / "results.json").exists()
+    _accuracy_asserts(results)
 
     sp = results["speed"]
     assert all(np.isfinite(r["speedup"]) and r["scipy_lm_maxrel"] < 1e-6 for r in sp["points"])

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -26,17 +27,34 @@ def _fit(path, cache) -> dict:
     return json.loads(out.stdout)
 
 
-def _session(tmp_path, sensor, n, seed):
+def _session(folder, sensor, n, seed):
     s = simulate(sensor, n=n, noise=0.01, seed=seed, noise_in="raw")
-    path = tmp_path / f"{sensor}.csv"
+    path = folder / f"{sensor}.csv"
     header = "ax,ay,az" if sensor == "accel" else "mx,my,mz"
     np.savetxt(path, s.readings, delimiter=",", header=header, comments="", fmt="%.6f")
-    return path, tmp_path / "cache"
+    return path
 
 
-def test_saved_programs_are_reused_and_agree_with_tracing(tmp_path):
-    path, cache = _session(tmp_path, "accel", 3000, 4)
-    first = _fit(path, cache)
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    """One cold ``bayescal fit`` of 1 500 accelerometer readings with a cache folder of its own: ``(file, cache,
+    its output)``. Each test works on a copy of that cache (:func:`_cache_copy`), so the cold compile is paid once
+    a worker, not once a test."""
+    folder = tmp_path_factory.mktemp("first-run")
+    path = _session(folder, "accel", 1500, 3)
+    cache = folder / "cache"
+    return path, cache, _fit(path, cache)
+
+
+def _cache_copy(first_run, tmp_path):
+    path, cache, first = first_run
+    copy = tmp_path / "cache"
+    shutil.copytree(cache, copy)
+    return path, copy, first
+
+
+def test_saved_programs_are_reused_and_agree_with_tracing(first_run, tmp_path):
+    path, cache, first = _cache_copy(first_run, tmp_path)
     saved = sorted(p.name for p in (cache / "traced").iterdir())
     assert {name.split("-")[0] for name in saved} >= {"solve_map", "vgh_rows", "prior_terms", "batch"}
     stamps = {p.name: p.stat().st_mtime_ns for p in (cache / "traced").iterdir()}
@@ -50,9 +68,8 @@ def test_saved_programs_are_reused_and_agree_with_tracing(tmp_path):
         np.testing.assert_array_equal(doc["uncertainty"]["offset"], plain.uncertainty["offset"])
 
 
-def test_a_damaged_saved_program_is_made_again(tmp_path):
-    path, cache = _session(tmp_path, "mag", 800, 2)
-    first = _fit(path, cache)
+def test_a_damaged_saved_program_is_made_again(first_run, tmp_path):
+    path, cache, first = _cache_copy(first_run, tmp_path)
     for p in (cache / "traced").iterdir():
         p.write_bytes(b"not a program")
     again = _fit(path, cache)
@@ -60,11 +77,10 @@ def test_a_damaged_saved_program_is_made_again(tmp_path):
     assert all(p.read_bytes() != b"not a program" for p in (cache / "traced").iterdir())
 
 
-def test_a_program_already_in_jaxs_cache_is_saved_whole(tmp_path):
+def test_a_program_already_in_jaxs_cache_is_saved_whole(first_run, tmp_path):
     """The executables are compiled afresh, not taken from jax's persistent cache: one taken from it and
     serialised again lacks kernels, and the next process failed ("Function ... not found")."""
-    path, cache = _session(tmp_path, "accel", 2000, 7)
-    first = _fit(path, cache)
+    path, cache, first = _cache_copy(first_run, tmp_path)
     for p in (cache / "traced").iterdir():  # jax's own cache keeps every program; ours is gone
         p.unlink()
     second = _fit(path, cache)  # compiles again, with jax's cache holding each program
@@ -75,11 +91,10 @@ def test_a_program_already_in_jaxs_cache_is_saved_whole(tmp_path):
         np.testing.assert_array_equal(doc["matrix"], first["matrix"])
 
 
-def test_a_saved_program_that_cannot_run_is_traced_and_made_again(tmp_path):
+def test_a_saved_program_that_cannot_run_is_traced_and_made_again(first_run, tmp_path):
     """Two saved programs swapped (each readable, neither for the arguments it is called with): the fit traces
     them, gives the same numbers, and saves them again."""
-    path, cache = _session(tmp_path, "accel", 1500, 3)
-    first = _fit(path, cache)
+    path, cache, first = _cache_copy(first_run, tmp_path)
     batch = sorted((cache / "traced").glob("batch-*"))
     assert len(batch) == 2  # the starts' and the PSIS check's shapes
     a, b = (p.read_bytes() for p in batch)

@@ -608,14 +608,19 @@ def test_killed_during_apply_out_leaves_the_old_file_intact(million, good_cal, t
     """SIGKILL while ``apply --out`` is writing: the old file is intact, never half-written."""
     out = tmp_path / "calibrated.csv"
     out.write_text("the previous, complete output\n")
+    # at the lowest priority, so that this test's polling is not starved while the write runs (under a loaded run
+    # the whole write once came and went between two polls)
     proc = subprocess.Popen([sys.executable, "-m", "bayescal.cli.main", "apply", str(good_cal), str(million), "--out", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=lambda: os.nice(19))
     deadline = time.monotonic() + 60
     written = 0
     try:
         while time.monotonic() < deadline and proc.poll() is None:
             temps = list(tmp_path.glob(".calibrated.csv.*.tmp"))
-            written = temps[0].stat().st_size if temps else 0
+            try:
+                written = temps[0].stat().st_size if temps else 0
+            except FileNotFoundError:  # renamed into place between the two calls: the write is over
+                break
             if written > 1_000_000:  # well into the write, far from its end (about 30 MB)
                 break
             time.sleep(0.005)

@@ -31,6 +31,7 @@ def one_fit(truth):
     return bayescal.fit(simulate("mag", n=500, noise=0.01, coverage="full", seed=11, truth=truth).readings, sensor="mag")
 
 
+@pytest.mark.slow
 def test_bound_matches_spread_of_headings_over_noise_draws(truth):
     # Fit 150 noise draws of one magnetometer; compare each fit's headings with the TRUE ones (the true
     # raw reading at heading ψ is b + A⁻¹ h(ψ), whose true heading is ψ). The simulated bound is

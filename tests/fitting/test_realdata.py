@@ -108,6 +108,7 @@ def _field_error_against(offset, a, ref_offset, ref_a, m=3000):
     return 100 * np.sqrt(np.mean((np.linalg.norm((raw - offset) @ np.asarray(a).T, axis=1) - 1) ** 2))
 
 
+@pytest.mark.slow
 def test_real_caps_of_72_degrees_are_calibrated_not_refused():
     """A full magnetometer recording cut to the rows within 72° of an axis (through the full recording's own fit):
     a real cap. None is refused, and its field error (against the full recording's fit) is within 1.5× that of

@@ -172,6 +172,7 @@ def test_cli_level_board_with_samples_is_refused(tmp_path, capsys):
 # -- real data ------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not REAL.exists(), reason=f"real data not present at {REAL}")
 def test_real_paired_data_posterior(capsys):
     x = np.loadtxt(REAL, delimiter=",", skiprows=1)[::2]

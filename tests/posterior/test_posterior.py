@@ -209,6 +209,7 @@ def _coverage(sensor, sessions, n, steps, first_seed):
     return {k: float(np.mean(v)) for k, v in hits.items()}
 
 
+@pytest.mark.slow
 def test_coverage_of_90_percent_intervals_over_100_sessions():
     """100 accelerometer sessions, n = 150, 200 steps: each group (300 intervals) covers 90 % ± 6 %."""
     cov = _coverage("accel", 100, 150, 200, 1000)
@@ -247,6 +248,7 @@ def test_one_degree_misalignment_is_significant():
     assert any("misalignment terms are supported: elpd difference" in line for line in sig["sentences"])
 
 
+@pytest.mark.slow
 def test_zero_misalignment_is_not_significant_in_90_percent_of_seeds():
     verdicts = []
     for seed in range(10):
