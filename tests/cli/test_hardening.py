@@ -611,7 +611,8 @@ def test_killed_during_apply_out_leaves_the_old_file_intact(million, good_cal, t
     # at the lowest priority, so that this test's polling is not starved while the write runs (under a loaded run
     # the whole write once came and went between two polls)
     proc = subprocess.Popen([sys.executable, "-m", "bayescal.cli.main", "apply", str(good_cal), str(million), "--out", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=lambda: os.nice(19))
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    os.setpriority(os.PRIO_PROCESS, proc.pid, 19)  # (not preexec_fn: a fork of a process running jax's threads)
     deadline = time.monotonic() + 60
     written = 0
     try:

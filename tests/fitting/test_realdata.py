@@ -63,6 +63,7 @@ HALVES = [  # every recording, both sensors where there are two
 ]
 
 
+@pytest.mark.slow
 def test_point_fit_split_halves_agree_within_their_standard_errors():
     """The two halves of each recording, fitted alone: offsets differ by RMS z ≤ 1.5, none above 4.5, in the point
     fit's own standard errors (measured: RMS 1.48, max 3.91 over 27 offsets; the radial least squares with an i.i.d.
