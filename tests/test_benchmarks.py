@@ -34,6 +34,13 @@ def _accuracy_asserts(results):
     assert mag["heading_rms_deg"] < 2.0
 
 
+def _solver_asserts(points, bat):
+    """The faster solver lands where scipy's LM does; the batched solve is the loop's."""
+    assert all(np.isfinite(r["speedup"]) and r["scipy_lm_maxrel"] < 1e-6 for r in points)
+    assert bat["converged"] == bat["sensors"]
+    assert bat["max_rel_batch_vs_loop"] < 1e-8
+
+
 def test_tiny_grid_accuracy_sections_and_the_solver_speed_points(tmp_path):
     """The report's first three sections on the tiny grid, and the speed section's two parts that check answers
     (the faster solver against scipy's LM, the batched solve against the loop); the whole section, its timed
@@ -45,10 +52,7 @@ def test_tiny_grid_accuracy_sections_and_the_solver_speed_points(tmp_path):
         assert heading in text
     assert (tmp_path / "accuracy_efficiency.png").stat().st_size > 1000
     _accuracy_asserts(results)
-    points, bat = speed.point_fits(config), speed.batch(config)
-    assert all(np.isfinite(r["speedup"]) and r["scipy_lm_maxrel"] < 1e-6 for r in points)
-    assert bat["converged"] == bat["sensors"]
-    assert bat["max_rel_batch_vs_loop"] < 1e-8
+    _solver_asserts(speed.point_fits(config), speed.batch(config))
 
 
 @pytest.mark.slow
@@ -64,9 +68,7 @@ def test_tiny_grid_runs_every_section_and_writes_the_report(tmp_path):
     _accuracy_asserts(results)
 
     sp = results["speed"]
-    assert all(np.isfinite(r["speedup"]) and r["scipy_lm_maxrel"] < 1e-6 for r in sp["points"])
-    assert sp["batch"]["converged"] == sp["batch"]["sensors"]
-    assert sp["batch"]["max_rel_batch_vs_loop"] < 1e-8
+    _solver_asserts(sp["points"], sp["batch"])
     assert sp["end_to_end"]["rc"] == 0 and sp["end_to_end"]["warm_s"] > 0
 
 

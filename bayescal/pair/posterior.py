@@ -91,6 +91,7 @@ from jax.scipy.special import gammaln
 from bayescal import model as _model
 from bayescal.draws import Draws
 from bayescal.errors import InputError, NotConverged
+from bayescal.fitting import nlls
 from bayescal.pair.align import (
     MAX_DIP_SD_DEG,
     alignment_undetermined,
@@ -246,13 +247,11 @@ class PairProblem:
         qa = self.prob_a.norm.readings(pairs["accel"])
         qm = self.prob_m.norm.readings(pairs["mag"])
         n = len(qa)
-        size = padded_size(n)
-        pad = lambda q: np.concatenate([q, np.repeat(q[:1], size - n, axis=0)])  # noqa: E731
+        (qa, qmask), (qm, _) = (nlls.padded_rows(q, padded_size(n)) for q in (qa, qm))
         self.n_pairs = n
         self.args = {
             "acc": self.prob_a.args, "mag": self.prob_m.args,
-            "qa": jnp.asarray(pad(qa)), "qm": jnp.asarray(pad(qm)),
-            "qmask": jnp.asarray(np.concatenate([np.ones(n), np.zeros(size - n)])), "qn": jnp.asarray(float(n)),
+            "qa": qa, "qm": qm, "qmask": qmask, "qn": jnp.asarray(float(n)),
             "r0": jnp.asarray(np.asarray(al.rotation, dtype=float)), "wi": jnp.asarray(1.0),
             "nu": jnp.asarray(float(prior_a.nu)),
         }
