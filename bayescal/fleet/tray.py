@@ -64,6 +64,7 @@ what ``bayescal fit-many`` runs on each Dask worker.
 from __future__ import annotations
 
 import os
+import threading
 from collections.abc import Mapping
 from dataclasses import dataclass
 from dataclasses import field as dc_field
@@ -93,6 +94,7 @@ BATCH_SIZE = 64  # solves per batched call (measured in benchmarks/bench_fleet.p
 MIN_ROWS_PADDED = 16
 THREADS = max(1, min(4, os.cpu_count() or 1))  # threads running batches (fleet.parallel.in_batches)
 NUMPY_CHUNK = 128  # sessions a thread's numpy batch holds (start costs, covariances: fleet.parallel.threaded)
+PIPELINE_SESSIONS = 16  # sessions a pipeline gets at least (below twice this, one pipeline, its batches on threads)
 CHUNK_SESSIONS = 1024  # sessions prepared and fitted together (memory: their padded readings and Jacobians)
 
 
@@ -141,6 +143,13 @@ def _f(x):
     return None if x is None else float(x)
 
 
+_inner = threading.local()  # .threads: the threads a pipeline of fit_many runs its batches on
+
+
+def _threads() -> int:
+    return getattr(_inner, "threads", THREADS)
+
+
 # -- the Python entry point ----------------------------------------------------------------------
 
 def fit_many(sessions, sensor: str | None = None, model: str | None = None, field: float | None = None,
@@ -171,12 +180,15 @@ def fit_many(sessions, sensor: str | None = None, model: str | None = None, fiel
     limits = as_limits(limits)
 
     items = list(sessions.items()) if isinstance(sessions, Mapping) else [(None, s) for s in sessions]
-    rows = []
-    for lo in range(0, len(items), CHUNK_SESSIONS):  # bounded memory: a chunk of sessions at a time
+    rows = [FleetRow(str(key) if key is not None else _default_id(item, k)) for k, (key, item) in enumerate(items)]
+
+    pipelines = max(1, min(THREADS, len(items) // PIPELINE_SESSIONS))
+
+    def one_chunk(lo_hi):
+        _inner.threads = 1 if pipelines > 1 else THREADS  # the pipelines are the threads
+        lo, hi = lo_hi
         read = []
-        for k, (key, item) in enumerate(items[lo:lo + CHUNK_SESSIONS], lo):
-            row = FleetRow(str(key) if key is not None else _default_id(item, k))
-            rows.append(row)
+        for row, (_, item) in zip(rows[lo:hi], items[lo:hi]):
             try:
                 read.append((row, read_session(item, sensor, columns, skip_bad_rows, source=row.id)))
             except Exception as e:  # noqa: BLE001 - one bad session is a row, never the end of the run
@@ -190,6 +202,10 @@ def fit_many(sessions, sensor: str | None = None, model: str | None = None, fiel
                     p.row.failures = limits.check(p.row.calibration)
                 except Exception as e:  # noqa: BLE001
                     p.row.error = error_message(e)
+
+    # bounded memory: at most CHUNK_SESSIONS sessions in work at a time, cut into one chunk a pipeline or more
+    size = max(1, min(CHUNK_SESSIONS // pipelines, -(-len(items) // pipelines)))
+    parallel.threaded(one_chunk, [(lo, min(lo + size, len(items))) for lo in range(0, len(items), size)], pipelines)
     return rows
 
 
@@ -344,7 +360,7 @@ def _add_starts(prepared: list) -> None:
                 except Exception as e:  # noqa: BLE001
                     p.row.error = error_message(e)
 
-    parallel.threaded(starts_of, parallel.chunks(groups, NUMPY_CHUNK), THREADS)
+    parallel.threaded(starts_of, parallel.chunks(groups, NUMPY_CHUNK), _threads())
     prepared[:] = [p for p in prepared if p.row.error is None]
 
 
@@ -402,7 +418,7 @@ def _start_costs(prepared: list) -> None:
             p.start_costs = {name: float(x) for (name, _), x in zip(p.starts, c)}
             p.starts_n = t
 
-    parallel.threaded(costs_of, parallel.chunks(groups, NUMPY_CHUNK), THREADS)
+    parallel.threaded(costs_of, parallel.chunks(groups, NUMPY_CHUNK), _threads())
 
 
 def _finish(prepared: list, batch_size: int) -> None:
@@ -433,7 +449,7 @@ def _finish(prepared: list, batch_size: int) -> None:
                          if unc is not None])
     try:
         reports = quality.reports([p.r for p, *_ in ready], [c for *_, c in ready], [p.field for p, *_ in ready],
-                                  [p.sphere for p, *_ in ready], threads=THREADS)
+                                  [p.sphere for p, *_ in ready], threads=_threads())
     except Exception:  # noqa: BLE001 - one session's report failed: each on its own, so the others keep theirs
         reports = [None] * len(ready)
     for (p, unc, values, calibrated), q in zip(ready, reports):
@@ -493,7 +509,7 @@ def _covariances(live, thetas_n, jacs) -> None:
         for p, c_, s_ in zip(group, cov, sigma):
             p.cov, p.sigma = c_, float(s_)
 
-    parallel.threaded(covariances_of, parallel.chunks(groups, NUMPY_CHUNK), THREADS)
+    parallel.threaded(covariances_of, parallel.chunks(groups, NUMPY_CHUNK), _threads())
 
 
 def _uncertainties(live, grads) -> list:
@@ -561,7 +577,7 @@ def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
         masks = np.stack([jobs[k][0].mask for k in idx])
         for until in sorted({min(r, budget) for r in ROUNDS} | {budget}):
             live = np.flatnonzero(~state.done & (state.steps < until))
-            for chunk, res in parallel.in_batches(live, batch_size, THREADS, lambda take: batch_lm.run(
+            for chunk, res in parallel.in_batches(live, batch_size, _threads(), lambda take: batch_lm.run(
                     batch_lm.State(*(jnp.asarray(x[take]) for x in state)), batch_lm.soa(readings[take]),
                     jnp.asarray(masks[take]), gauge, until)):
                 for field_, value in zip(state, res):
@@ -581,7 +597,7 @@ def _polish_arrays(gauge, theta_n, readings, masks, batch_size):
     """``(theta_n, cost)`` after :func:`bayescal.fleet.batch_lm.polish`, in batches."""
 
     theta, cost = theta_n.copy(), np.empty(len(theta_n))
-    for chunk, res in parallel.in_batches(np.arange(len(theta_n)), batch_size, THREADS, lambda take: batch_lm.polish(
+    for chunk, res in parallel.in_batches(np.arange(len(theta_n)), batch_size, _threads(), lambda take: batch_lm.polish(
             jnp.asarray(theta_n[take]), batch_lm.soa(readings[take]), jnp.asarray(masks[take]), gauge)):
         theta[chunk] = np.asarray(res[0])[:len(chunk)]
         cost[chunk] = np.asarray(res[1])[:len(chunk)]
@@ -630,7 +646,7 @@ def _batched(prepared: list, args: list, make_fn, batch_size: int, with_readings
                 arrays += [np.stack([prepared[k].padded for k in ks]), np.stack([prepared[k].mask for k in ks])]
             return fn(*arrays)
 
-        for chunk, result in parallel.in_batches(np.arange(len(idx)), batch_size, THREADS, call):
+        for chunk, result in parallel.in_batches(np.arange(len(idx)), batch_size, _threads(), call):
             result = [np.asarray(x) for x in (result if isinstance(result, tuple) else (result,))]
             for pos, j in enumerate(chunk):
                 out[idx[j]] = tuple(x[pos] for x in result)

@@ -239,6 +239,36 @@ def test_a_straggler_does_not_change_the_others(tmp_path):
         assert row.passed and row.calibration.steps < 32
 
 
+def test_the_pipelines_change_no_row(monkeypatch):
+    """Cut into pipelines (one a thread, each its batches on one thread) or run as one (its batches on threads),
+    the same sessions give the same table: a converged session's row to the bit. A session that ran off (cap and
+    band coverage, 256 steps) is continued in batches of other sizes, so its last digits move: its values agree to
+    1e-9, its standard errors (an ill-conditioned covariance) are not compared."""
+    from bayescal.fleet import tray as tray_module
+
+    sessions = {f"s{k}": sim.simulate("accel", n=(120, 200)[k % 2], seed=40 + k, noise=0.01,
+                                      coverage=("full", "band", "cap")[k % 3]).readings for k in range(40)}
+    sessions["stuck"] = np.ones((60, 3))
+    tables = []
+    for threads, sessions_each in ((1, tray_module.PIPELINE_SESSIONS), (2, 16), (3, 8)):
+        monkeypatch.setattr(tray_module, "THREADS", threads)
+        monkeypatch.setattr(tray_module, "PIPELINE_SESSIONS", sessions_each)
+        tables.append(table(fit_many(sessions)))
+    assert len(tables[0]) == 41 and "identical" in tables[0][-1]["error"]
+    converged = [row["converged"] for row in tables[0]]
+    assert 10 < sum(bool(c) for c in converged) < 40  # both kinds are there
+    for other in tables[1:]:
+        for a, b, ok in zip(tables[0], other, converged):
+            if ok or a["error"]:
+                assert a == b, a["id"]
+                continue
+            assert {k: v for k, v in a.items() if not isinstance(v, float)} == \
+                   {k: v for k, v in b.items() if not isinstance(v, float)}, a["id"]
+            for k, v in a.items():
+                if isinstance(v, float) and not k.startswith("sd_"):
+                    assert math.isclose(v, b[k], rel_tol=1e-9, abs_tol=1e-12), (a["id"], k, v, b[k])
+
+
 # -- limits -----------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("text, message, line", [
