@@ -91,6 +91,19 @@ def profile(fn, parts) -> dict:
     return out
 
 
+def _one_thread(fn):
+    """``fn()`` with the tray on one thread (``tray.THREADS = 1``: one pipeline, its batches in turn): cProfile sees
+    only the thread that calls it, and fit_many's pipelines are threads."""
+    from bayescal.fleet import tray
+
+    threads = tray.THREADS
+    tray.THREADS = 1
+    try:
+        return fn()
+    finally:
+        tray.THREADS = threads
+
+
 def interleaved(fn, ref, repeats: int):
     """``((best s of fn, its result), (best s of ref, its result), median of the per-repeat ratios fn / ref)``,
     the two timed in turns: a change of the shared machine's load reaches both."""
@@ -156,7 +169,8 @@ def run(config: Config) -> dict:
                                                    max(1, min(config.speed_repeats, 3)))
     out["fleet"] = {"sessions": sessions, "rows": m, "bayescal_s": t_many, "scipy_loop_s": t_loop,
                     "paired_ratio": paired,
-                    "profile": profile(lambda: bayescal.fit_many(batch, sensor="accel"), FLEET_PARTS)}
+                    "profile": profile(lambda: _one_thread(lambda: bayescal.fit_many(batch, sensor="accel")),
+                                       FLEET_PARTS)}
     out["load"] = [round(x, 2) for x in os.getloadavg()]
     return out
 
@@ -199,7 +213,8 @@ def markdown(g: dict) -> str:
         f"- `bayescal.fit` on {f['rows']} rows: " + (prof(f["profile"]) if "profile" in f else "not measured"),
         f"- `bayescal.fit(..., samples={s['samples']})` on the {s['rows']}-row magnetometer session, in process "
         "(no imports, no start-up): " + (prof(s["profile"]) if "profile" in s else "not measured"),
-        f"- `bayescal.fit_many` of {fl['sessions']} sessions × {fl['rows']} rows: "
+        f"- `bayescal.fit_many` of {fl['sessions']} sessions × {fl['rows']} rows, on one thread (its pipelines are "
+        "threads, and cProfile sees one: this is the work they share): "
         + (prof(fl["profile"]) if "profile" in fl else "not measured"),
     ] + (["", f"Load average at the end of the run: {' / '.join(str(x) for x in g['load'])} (1 / 5 / 15 min; "
           "2 cores)."] if "load" in g else []))
