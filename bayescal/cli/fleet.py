@@ -28,13 +28,16 @@ from pathlib import Path
 
 SESSION_SUFFIXES = (".csv", ".txt", ".tsv", ".dat", ".log")
 # Without --workers, local processes are used from this many files on. Measured on the 2-core
-# machine with 500-row accelerometer files (`bayescal fit-many DIR --workers N`, wall s, two runs
-# each): 250 files 2.6/2.7 (one process) against 3.0/3.0 (two); 500 files 3.2/3.5 against
-# 3.0/3.0; 1000 files 4.7/5.0 against 3.5/3.6, the tables byte-identical. A worker process
-# costs about 2 s to start (importing JAX, loading the compiled batch shapes), about as much
-# as fitting 700 files. A process pool (spawn) is used rather than a LocalCluster: same work,
-# less overhead (earlier, 200 files: a 2-process LocalCluster took 6.9-8.3 s).
-LOCAL_PROCESSES_FROM = 500
+# machine with 500-row accelerometer files (`bayescal fit-many DIR --workers N`, wall s, turns
+# interleaved, after a first run that compiled): 1000 files 6.0/6.2 (one process) against 7.3/7.9
+# (two); 2000 files 7.9/8.5 against 8.6/10.3; 4000 files 13.7/15.1 against 12.1/12.7, the tables
+# byte-identical. One process runs a pipeline a core (fleet.tray), so it uses both cores too; a
+# worker process costs about 2 s to start (importing JAX, loading the compiled batch shapes), and
+# reading the files (0.8 s a thousand, holding the GIL) is what two processes do in parallel.
+# (Before the pipelines, with one process's batches alone on threads, two processes won from
+# 500 files.) A process pool (spawn) is used rather than a LocalCluster: same work, less overhead
+# (earlier, 200 files: a 2-process LocalCluster took 6.9-8.3 s).
+LOCAL_PROCESSES_FROM = 3000
 
 
 def register(sub) -> None:

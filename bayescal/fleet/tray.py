@@ -57,6 +57,17 @@ How the batch runs
    ``fitting.calibration_from`` builds each :class:`~bayescal.calibration.Calibration`.
 6. :mod:`bayescal.fleet.limits` turns each calibration into pass or fail with reasons.
 
+Steps 1–6 run as pipelines, one a thread (:data:`THREADS`): the sessions are cut into one chunk a pipeline
+(at most :data:`CHUNK_SESSIONS` in work at a time, for memory), and each chunk goes through every step with
+its batches on its own thread. numpy and XLA let go of the GIL, so the two cores stay busy through the
+steps that were serial before (cleaning, starts, choice, quality, Calibration objects): 1 000 × 500 rows
+1.34 → 1.12 s median of six turns, and 2.0–2.2 → 1.7–1.8 s of CPU, against one pipeline with its batches on
+two threads (benchmarks/RESULTS.md, §4). Fewer than twice :data:`PIPELINE_SESSIONS` sessions run as one
+pipeline, its batches on threads. A converged session's row is the same to the bit however the sessions are
+cut. One that ran off is continued in batches padded to another size, so its values move by about 1e-10
+and its ill-conditioned standard errors by up to 2e-5 relative, as they did before with the size of the tray
+(12 sessions against 41: the same figures).
+
 :func:`fit_batch` is the same for a list of paths, returning plain dicts: it is
 what ``bayescal fit-many`` runs on each Dask worker.
 """
@@ -92,9 +103,9 @@ FIRST_PASS_STEPS = 32  # LM steps every solve gets before the stragglers are spl
 ROUNDS = (8, 16)  # after these many steps the solves still running are re-batched (see step 3)
 BATCH_SIZE = 64  # solves per batched call (measured in benchmarks/bench_fleet.py)
 MIN_ROWS_PADDED = 16
-THREADS = max(1, min(4, os.cpu_count() or 1))  # threads running batches (fleet.parallel.in_batches)
+THREADS = max(1, min(4, os.cpu_count() or 1))  # fit_many's pipelines (or one pipeline's batches: see the docstring)
 NUMPY_CHUNK = 128  # sessions a thread's numpy batch holds (start costs, covariances: fleet.parallel.threaded)
-PIPELINE_SESSIONS = 16  # sessions a pipeline gets at least (below twice this, one pipeline, its batches on threads)
+PIPELINE_SESSIONS = 16  # sessions a pipeline gets at least (fewer than twice this: one pipeline, batches on threads)
 CHUNK_SESSIONS = 1024  # sessions prepared and fitted together (memory: their padded readings and Jacobians)
 
 
