@@ -5,11 +5,12 @@
 
 The problem: accelerometers, full coverage, 1 % noise, 500 points each, triangular gauge.
 Every figure is measured after a warm-up run of the same shapes (compilation excluded),
-once, in this process; CPU seconds are given beside wall seconds because the machine
-may be shared. The rows:
+once, in this process (the two ``fit_many`` rows: medians of :data:`PIPELINE_TURNS` turns, taken in
+turn); CPU seconds are given beside wall seconds because the machine may be shared. The rows:
 
 - ``fit_many`` — :func:`bayescal.fleet.tray.fit_many`: the whole of ``bayescal.fit`` for every
-  sensor (cleaning, three starts, batched LM, Laplace, quality, Calibration objects);
+  sensor (cleaning, three starts, batched LM, Laplace, quality, Calibration objects), in one pipeline a
+  thread; beside it the same as one pipeline whose batches run on threads (as it was before);
 - its parts: the per-sensor preparation (cleaning, normalising, the three closed-form
   starts), the batched multi-start LM (:mod:`bayescal.fleet.batch_lm`, re-batched after
   ``fleet.ROUNDS`` steps, stragglers by optimistix), and the rest (Laplace, delta method, quality);
@@ -34,6 +35,7 @@ import numpy as np
 
 MARK_BEGIN, MARK_END = "<!-- fleet -->", "<!-- /fleet -->"
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
+PIPELINE_TURNS = 4  # fit_many and fit_many as one pipeline, timed in turns (medians)
 
 
 def _clock(fn):
@@ -74,9 +76,26 @@ def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, 
            "cpus": os.cpu_count(), "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
            "jax": jax.__version__, "device": str(jax.devices()[0]), "first_pass_steps": fleet.FIRST_PASS_STEPS}
 
-    # fit_many, whole pipeline (warm-up run of the same shapes first)
-    fleet.fit_many(data, batch_size=batch_size)
-    out["fit_many"] = _clock(lambda: fleet.fit_many(data, batch_size=batch_size))[:2]
+    # fit_many, whole pipeline (warm-up run of the same shapes first), in turns with fit_many as one pipeline
+    # whose batches run on threads (what it was before the pipelines): medians of PIPELINE_TURNS turns each
+    def one_pipeline():
+        old = fleet.PIPELINE_SESSIONS
+        fleet.PIPELINE_SESSIONS = len(data) + 1  # fewer than twice this: one pipeline
+        try:
+            return fleet.fit_many(data, batch_size=batch_size)
+        finally:
+            fleet.PIPELINE_SESSIONS = old
+
+    tables = [fleet.table(fleet.fit_many(data, batch_size=batch_size)), fleet.table(one_pipeline())]
+    turns = {"fit_many": [], "fit_many_one_pipeline": []}
+    for _ in range(PIPELINE_TURNS):
+        turns["fit_many"].append(_clock(lambda: fleet.fit_many(data, batch_size=batch_size))[:2])
+        turns["fit_many_one_pipeline"].append(_clock(one_pipeline)[:2])
+    for key, runs in turns.items():
+        out[key] = tuple(float(np.median([r[k] for r in runs])) for k in (0, 1))
+    out["pipeline_turns"] = PIPELINE_TURNS
+    out["pipelines"] = max(1, min(fleet.THREADS, len(data) // fleet.PIPELINE_SESSIONS))
+    out["pipelines_same_rows"] = all(a == b for a, b in zip(*tables) if a["converged"] or a["error"])
 
     # its parts, with the same functions fit_many runs
     w, c, prepared = _clock(lambda: _prepared(data))
@@ -182,7 +201,10 @@ def markdown(res: dict) -> str:
         "|---|---:|---:|---:|---|",
         line("`fit_many` (all of `fit`, batched)", "fit_many",
              "3 starts screened (the others solved only where the least-cost one does not converge), Laplace, "
-             "quality, Calibration objects"),
+             f"quality, Calibration objects; {res['pipelines']} pipelines, one a thread; median of "
+             f"{res['pipeline_turns']} turns"),
+        line("`fit_many` as one pipeline, its batches on threads (before round 14)", "fit_many_one_pipeline",
+             f"in turns with the row above; converged rows {'the same' if res['pipelines_same_rows'] else 'NOT the same'}"),
         line("— preparation (clean, normalise, 3 starts)", "prepare",
              "numpy, batched per length, in chunks on threads (3 least squares, an eigendecomposition)"),
         line("— multi-start LM (batch_lm)", "multistart_lm",

@@ -62,11 +62,14 @@ Steps 1–6 run as pipelines, one a thread (:data:`THREADS`): the sessions are c
 its batches on its own thread. numpy and XLA let go of the GIL, so the two cores stay busy through the
 steps that were serial before (cleaning, starts, choice, quality, Calibration objects): 1 000 × 500 rows
 1.34 → 1.12 s median of six turns, and 2.0–2.2 → 1.7–1.8 s of CPU, against one pipeline with its batches on
-two threads (benchmarks/RESULTS.md, §4). Fewer than twice :data:`PIPELINE_SESSIONS` sessions run as one
-pipeline, its batches on threads. A converged session's row is the same to the bit however the sessions are
-cut. One that ran off is continued in batches padded to another size, so its values move by about 1e-10
-and its ill-conditioned standard errors by up to 2e-5 relative, as they did before with the size of the tray
-(12 sessions against 41: the same figures).
+two threads (benchmarks/RESULTS.md, §4). A chunk holds whole batches (``batch_size``: cut in the middle of
+one, both halves would be padded to a full batch), so a tray of one batch or less runs as one pipeline, its
+work on threads where there is more than one piece of it (:func:`pipeline_chunks`). How the sessions are cut changes no row beyond rounding: it can change the
+width a batch is padded to (1, 4, 16 or 64 solves), and that moves a converged session's last digits (a few
+units in the last place), as a tray of another size always did; 1 000 sessions in two pipelines of 500 give the same
+rows to the bit as in one. A session that ran off is continued in batches of other sizes, so its values move
+by about 1e-10 and its ill-conditioned standard errors by up to 2e-5 relative (also as before: a tray of 12
+sessions against 41 gives the same figures).
 
 :func:`fit_batch` is the same for a list of paths, returning plain dicts: it is
 what ``bayescal fit-many`` runs on each Dask worker.
@@ -105,7 +108,6 @@ BATCH_SIZE = 64  # solves per batched call (measured in benchmarks/bench_fleet.p
 MIN_ROWS_PADDED = 16
 THREADS = max(1, min(4, os.cpu_count() or 1))  # fit_many's pipelines (or one pipeline's batches: see the docstring)
 NUMPY_CHUNK = 128  # sessions a thread's numpy batch holds (start costs, covariances: fleet.parallel.threaded)
-PIPELINE_SESSIONS = 16  # sessions a pipeline gets at least (fewer than twice this: one pipeline, batches on threads)
 CHUNK_SESSIONS = 1024  # sessions prepared and fitted together (memory: their padded readings and Jacobians)
 
 
@@ -193,7 +195,8 @@ def fit_many(sessions, sensor: str | None = None, model: str | None = None, fiel
     items = list(sessions.items()) if isinstance(sessions, Mapping) else [(None, s) for s in sessions]
     rows = [FleetRow(str(key) if key is not None else _default_id(item, k)) for k, (key, item) in enumerate(items)]
 
-    pipelines = max(1, min(THREADS, len(items) // PIPELINE_SESSIONS))
+    bounds = pipeline_chunks(len(items), int(batch_size), THREADS)
+    pipelines = min(THREADS, len(bounds))
 
     def one_chunk(lo_hi):
         _inner.threads = 1 if pipelines > 1 else THREADS  # the pipelines are the threads
@@ -214,10 +217,20 @@ def fit_many(sessions, sensor: str | None = None, model: str | None = None, fiel
                 except Exception as e:  # noqa: BLE001
                     p.row.error = error_message(e)
 
-    # bounded memory: at most CHUNK_SESSIONS sessions in work at a time, cut into one chunk a pipeline or more
-    size = max(1, min(CHUNK_SESSIONS // pipelines, -(-len(items) // pipelines)))
-    parallel.threaded(one_chunk, [(lo, min(lo + size, len(items))) for lo in range(0, len(items), size)], pipelines)
+    parallel.threaded(one_chunk, bounds, pipelines)
     return rows
+
+
+def pipeline_chunks(n: int, batch_size: int, threads: int) -> list[tuple[int, int]]:
+    """``[(lo, hi)]``: ``n`` sessions cut into chunks for :func:`fit_many`'s pipelines, one chunk a thread where
+    there are at least that many batches of ``batch_size`` (a chunk of whole batches: cut in the middle of one,
+    each half would be padded to a full batch), never more than :data:`CHUNK_SESSIONS` sessions in work at once."""
+    threads = max(1, threads)
+    batches = -(-n // batch_size) if n else 0
+    per_chunk = max(1, -(-batches // threads)) * batch_size
+    most = max(1, CHUNK_SESSIONS // threads)
+    size = min(per_chunk, most // batch_size * batch_size or most)
+    return [(lo, min(lo + size, n)) for lo in range(0, n, size)]
 
 
 def table(rows) -> list[dict]:

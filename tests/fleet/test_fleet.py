@@ -241,32 +241,55 @@ def test_a_straggler_does_not_change_the_others(tmp_path):
 
 def test_the_pipelines_change_no_row(monkeypatch):
     """Cut into pipelines (one a thread, each its batches on one thread) or run as one (its batches on threads),
-    the same sessions give the same table: a converged session's row to the bit. A session that ran off (cap and
-    band coverage, 256 steps) is continued in batches of other sizes, so its last digits move: its values agree to
-    1e-9, its standard errors (an ill-conditioned covariance) are not compared."""
+    the same sessions give the same table to rounding: the batches are padded to other widths (4, 16 or 64
+    solves here), which moves the last digits, as a tray of another size does. A session that ran off (cap and band
+    coverage, 256 steps) is continued in batches of other sizes: its values agree to 1e-9, its standard errors
+    (an ill-conditioned covariance) are not compared."""
     from bayescal.fleet import tray as tray_module
 
-    sessions = {f"s{k}": sim.simulate("accel", n=(120, 200)[k % 2], seed=40 + k, noise=0.01,
-                                      coverage=("full", "band", "cap")[k % 3]).readings for k in range(40)}
-    sessions["stuck"] = np.ones((60, 3))
+    sessions = {f"s{k}": sim.simulate("accel", n=250, seed=40 + k, noise=0.01,
+                                      coverage=("full", "band", "cap")[k % 3]).readings for k in range(12)}
+    sessions["stuck"] = np.ones((50, 3))
     tables = []
-    for threads, sessions_each in ((1, tray_module.PIPELINE_SESSIONS), (2, 16), (3, 8)):
+    for threads, batch_size in ((1, 64), (2, 16), (3, 4)):  # one pipeline; one, batches on threads; two of 8 and 5
         monkeypatch.setattr(tray_module, "THREADS", threads)
-        monkeypatch.setattr(tray_module, "PIPELINE_SESSIONS", sessions_each)
-        tables.append(table(fit_many(sessions)))
-    assert len(tables[0]) == 41 and "identical" in tables[0][-1]["error"]
+        tables.append(table(fit_many(sessions, batch_size=batch_size)))
+    assert len(tables[0]) == 13 and "identical" in tables[0][-1]["error"]
+    assert [r["id"] for r in tables[0]] == list(sessions)
     converged = [row["converged"] for row in tables[0]]
-    assert 10 < sum(bool(c) for c in converged) < 40  # both kinds are there
+    assert 2 < sum(bool(c) for c in converged) < 12  # both kinds are there
     for other in tables[1:]:
+        assert [r["id"] for r in other] == list(sessions)
         for a, b, ok in zip(tables[0], other, converged):
-            if ok or a["error"]:
-                assert a == b, a["id"]
-                continue
             assert {k: v for k, v in a.items() if not isinstance(v, float)} == \
                    {k: v for k, v in b.items() if not isinstance(v, float)}, a["id"]
             for k, v in a.items():
-                if isinstance(v, float) and not k.startswith("sd_"):
+                if isinstance(v, float) and (ok or not k.startswith("sd_")):
                     assert math.isclose(v, b[k], rel_tol=1e-9, abs_tol=1e-12), (a["id"], k, v, b[k])
+
+
+def test_pipeline_chunks_are_whole_batches_one_a_thread_and_bounded():
+    from bayescal.fleet.tray import CHUNK_SESSIONS, pipeline_chunks
+
+    for n in (0, 1, 13, 64, 65, 100, 1000, 3000, 5000):
+        for batch_size in (1, 4, 64, 2000):
+            for threads in (1, 2, 3, 4):
+                chunks = pipeline_chunks(n, batch_size, threads)
+                if not n:
+                    assert chunks == []
+                    continue
+                assert [lo for lo, _ in chunks] == [0] + [hi for _, hi in chunks[:-1]] and chunks[-1][1] == n
+                most = max(1, CHUNK_SESSIONS // threads)  # in work at once: CHUNK_SESSIONS at most
+                assert all(hi - lo <= most for lo, hi in chunks)
+                if batch_size <= most:
+                    assert all((hi - lo) % batch_size == 0 for lo, hi in chunks[:-1])  # whole batches
+                batches = -(-n // batch_size)
+                if threads > 1 and batches > 1 and batch_size <= most:
+                    assert len(chunks) >= 2, (n, batch_size, threads, chunks)  # the threads share the work
+                if n <= most:
+                    assert len(chunks) <= threads, (n, batch_size, threads, chunks)  # no more than a thread each
+    assert pipeline_chunks(1000, 64, 2) == [(0, 512), (512, 1000)]
+    assert pipeline_chunks(64, 64, 2) == [(0, 64)]  # one batch: one pipeline (halves would each pad to 64)
 
 
 # -- limits -----------------------------------------------------------------------------------------
