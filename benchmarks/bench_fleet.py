@@ -79,12 +79,12 @@ def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, 
     # fit_many, whole pipeline (warm-up run of the same shapes first), in turns with fit_many as one pipeline
     # whose batches run on threads (what it was before the pipelines): medians of PIPELINE_TURNS turns each
     def one_pipeline():
-        old = fleet.PIPELINE_SESSIONS
-        fleet.PIPELINE_SESSIONS = len(data) + 1  # fewer than twice this: one pipeline
+        cut = fleet.pipeline_chunks
+        fleet.pipeline_chunks = lambda n, size, threads: [(0, n)]  # one chunk: one pipeline, batches on threads
         try:
             return fleet.fit_many(data, batch_size=batch_size)
         finally:
-            fleet.PIPELINE_SESSIONS = old
+            fleet.pipeline_chunks = cut
 
     tables = [fleet.table(fleet.fit_many(data, batch_size=batch_size)), fleet.table(one_pipeline())]
     turns = {"fit_many": [], "fit_many_one_pipeline": []}
@@ -94,7 +94,7 @@ def bench(n_sensors: int, n_points: int, loop_sensors: int, scipy_sensors: int, 
     for key, runs in turns.items():
         out[key] = tuple(float(np.median([r[k] for r in runs])) for k in (0, 1))
     out["pipeline_turns"] = PIPELINE_TURNS
-    out["pipelines"] = max(1, min(fleet.THREADS, len(data) // fleet.PIPELINE_SESSIONS))
+    out["pipelines"] = min(fleet.THREADS, len(fleet.pipeline_chunks(len(data), batch_size, fleet.THREADS)))
     out["pipelines_same_rows"] = all(a == b for a, b in zip(*tables) if a["converged"] or a["error"])
 
     # its parts, with the same functions fit_many runs
