@@ -204,7 +204,8 @@ def markdown(res: dict) -> str:
              f"quality, Calibration objects; {res['pipelines']} pipelines, one a thread; median of "
              f"{res['pipeline_turns']} turns"),
         line("`fit_many` as one pipeline, its batches on threads (before round 14)", "fit_many_one_pipeline",
-             f"in turns with the row above; converged rows {'the same' if res['pipelines_same_rows'] else 'NOT the same'}"),
+             "in turns with the row above; converged rows "
+             + ("the same" if res["pipelines_same_rows"] else "NOT the same")),
         line("— preparation (clean, normalise, 3 starts)", "prepare",
              "numpy, batched per length, in chunks on threads (3 least squares, an eigendecomposition)"),
         line("— multi-start LM (batch_lm)", "multistart_lm",

@@ -57,19 +57,20 @@ How the batch runs
    ``fitting.calibration_from`` builds each :class:`~bayescal.calibration.Calibration`.
 6. :mod:`bayescal.fleet.limits` turns each calibration into pass or fail with reasons.
 
-Steps 1–6 run as pipelines, one a thread (:data:`THREADS`): the sessions are cut into one chunk a pipeline
-(at most :data:`CHUNK_SESSIONS` in work at a time, for memory), and each chunk goes through every step with
-its batches on its own thread. numpy and XLA let go of the GIL, so the two cores stay busy through the
-steps that were serial before (cleaning, starts, choice, quality, Calibration objects): 1 000 × 500 rows
-1.34 → 1.12 s median of six turns, and 2.0–2.2 → 1.7–1.8 s of CPU, against one pipeline with its batches on
-two threads (benchmarks/RESULTS.md, §4). A chunk holds whole batches (``batch_size``: cut in the middle of
-one, both halves would be padded to a full batch), so a tray of one batch or less runs as one pipeline, its
-work on threads where there is more than one piece of it (:func:`pipeline_chunks`). How the sessions are cut changes no row beyond rounding: it can change the
-width a batch is padded to (1, 4, 16 or 64 solves), and that moves a converged session's last digits (a few
-units in the last place), as a tray of another size always did; 1 000 sessions in two pipelines of 500 give the same
-rows to the bit as in one. A session that ran off is continued in batches of other sizes, so its values move
-by about 1e-10 and its ill-conditioned standard errors by up to 2e-5 relative (also as before: a tray of 12
-sessions against 41 gives the same figures).
+Steps 1–6 run as pipelines, one a thread (:data:`THREADS`): the sessions are cut into chunks of whole batches
+(:func:`pipeline_chunks`: cut in the middle of a batch, both halves would be padded to a full one; at most
+:data:`CHUNK_SESSIONS` sessions in work at a time, for memory), and each chunk goes through every step on its
+own thread, its batches in turn. numpy and XLA let go of the GIL, so the two cores stay busy through the steps
+that were serial before (cleaning, starts, choice, quality, Calibration objects): 1 000 × 500 rows 0.96 → 0.84 s
+(medians of four turns, ``python -m benchmarks.bench_fleet``), against one pipeline with its batches on two
+threads. A tray of one batch or less is one pipeline, its pieces of work on threads.
+
+How the sessions are cut changes no row beyond rounding. It can change the width a batch is padded to (1, 4,
+16 or 64 solves), which moves a converged session's last digits by a few units in the last place, as a tray of
+another size always did; 1 000 sessions in two pipelines (512 and 488) give the same converged rows to the bit
+as in one. A session that ran off is continued in batches of other sizes, so its values move by about 1e-10
+and its ill-conditioned standard errors by up to 2e-5 relative (also as before: a tray of 12 sessions against
+41 gives the same figures).
 
 :func:`fit_batch` is the same for a list of paths, returning plain dicts: it is
 what ``bayescal fit-many`` runs on each Dask worker.
