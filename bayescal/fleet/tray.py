@@ -248,7 +248,7 @@ def fit_batch(paths, sensor=None, model=None, field=None, limits=None, columns=N
     shared folder); ``ids`` (default: the paths) name the rows. With ``cache`` JAX's
     persistent compilation cache is on (as for ``bayescal fit``), so a worker process
     does not compile a batch shape another process compiled before. ``threads``: the
-    threads this process runs batches on (:data:`THREADS`), for a worker that shares the
+    threads this process fits on (:data:`THREADS`: its pipelines), for a worker that shares the
     machine's cores with others.
     """
     global THREADS
