@@ -241,7 +241,7 @@ def test_a_straggler_does_not_change_the_others(tmp_path):
 
 def test_the_pipelines_change_no_row(monkeypatch):
     """Cut into pipelines (one a thread, each its batches on one thread) or run as one (its batches on threads),
-    the same sessions give the same table to rounding: the batches are padded to other widths (4, 16 or 64
+    the same sessions give the same table to rounding: the batches are padded to other widths (1, 4 or 16
     solves here), which moves the last digits, as a tray of another size does. A session that ran off (cap and band
     coverage, 256 steps) is continued in batches of other sizes: its values agree to 1e-9, its standard errors
     (an ill-conditioned covariance) are not compared."""
