@@ -33,7 +33,7 @@ SESSION_SUFFIXES = (".csv", ".txt", ".tsv", ".dat", ".log")
 # (two); 2000 files 7.9/8.5 against 8.6/10.3; 4000 files 13.7/15.1 against 12.1/12.7, the tables
 # byte-identical. One process runs a pipeline a core (fleet.tray), so it uses both cores too; a
 # worker process costs about 2 s to start (importing JAX, loading the compiled batch shapes), and
-# reading the files (0.8 s a thousand, holding the GIL) is what two processes do in parallel.
+# reading the files (0.6-0.8 s a thousand, mostly Python) is what two processes do in parallel.
 # (Before the pipelines, with one process's batches alone on threads, two processes won from
 # 500 files.) A process pool (spawn) is used rather than a LocalCluster: same work, less overhead
 # (earlier, 200 files: a 2-process LocalCluster took 6.9-8.3 s).

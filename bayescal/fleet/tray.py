@@ -157,7 +157,7 @@ def _f(x):
     return None if x is None else float(x)
 
 
-_inner = threading.local()  # .threads: the threads a pipeline of fit_many runs its batches on
+_inner = threading.local()  # .threads: set on a pipeline's thread of fit_many, the threads its batches run on (1)
 
 
 def _threads() -> int:
@@ -200,7 +200,8 @@ def fit_many(sessions, sensor: str | None = None, model: str | None = None, fiel
     pipelines = min(THREADS, len(bounds))
 
     def one_chunk(lo_hi):
-        _inner.threads = 1 if pipelines > 1 else THREADS  # the pipelines are the threads
+        if pipelines > 1:  # the pipelines are the threads (the executor's, discarded after: nothing stays set)
+            _inner.threads = 1
         lo, hi = lo_hi
         read = []
         for row, (_, item) in zip(rows[lo:hi], items[lo:hi]):
@@ -227,7 +228,7 @@ def pipeline_chunks(n: int, batch_size: int, threads: int) -> list[tuple[int, in
     there are at least that many batches of ``batch_size`` (a chunk of whole batches: cut in the middle of one,
     each half would be padded to a full batch), never more than :data:`CHUNK_SESSIONS` sessions in work at once."""
     threads = max(1, threads)
-    batches = -(-n // batch_size) if n else 0
+    batches = -(-n // batch_size)
     per_chunk = max(1, -(-batches // threads)) * batch_size
     most = max(1, CHUNK_SESSIONS // threads)
     size = min(per_chunk, most // batch_size * batch_size or most)

@@ -254,6 +254,7 @@ def test_the_pipelines_change_no_row(monkeypatch):
     for threads, batch_size in ((1, 64), (2, 16), (3, 4)):  # one pipeline; one, batches on threads; two of 8 and 5
         monkeypatch.setattr(tray_module, "THREADS", threads)
         tables.append(table(fit_many(sessions, batch_size=batch_size)))
+    assert tray_module._threads() == tray_module.THREADS  # no pipeline's setting is left on the calling thread
     assert len(tables[0]) == 13 and "identical" in tables[0][-1]["error"]
     assert [r["id"] for r in tables[0]] == list(sessions)
     converged = [row["converged"] for row in tables[0]]
