@@ -69,16 +69,28 @@ def test_widened_is_at_least_both_covariances_and_no_more():
 ESCALATED = (3, 9, 10)
 
 
-def test_band_fits_that_fail_the_laplace_check_get_intervals_that_hold(monkeypatch):
-    widened, escalations, cals = coverage(ESCALATED)
+def _escalated_and_never_narrower(monkeypatch, seeds) -> float:
+    """Each of ``seeds`` escalates to the bootstrap, which converges, and widens the Laplace intervals of the same
+    fit, never narrows them; returns the pooled 90 % coverage."""
+    widened, escalations, cals = coverage(seeds)
     assert all(e and e["method"] == "parametric bootstrap" and e["converged"] >= 80 for e in escalations)
-    assert widened >= 0.85
     monkeypatch.setattr(pointfit, "PARETO_K_MAX", float("inf"))  # the same fits with the Laplace intervals as they are
-    _, plain, laplace = coverage(ESCALATED)
-    assert plain == [None] * len(ESCALATED)
+    _, plain, laplace = coverage(seeds)
+    assert plain == [None] * len(seeds)
     for w, lap in zip(cals, laplace):  # never narrower than the Laplace intervals
         np.testing.assert_array_equal(w.theta, lap.theta)
         assert np.all(np.diag(w.cov) >= np.diag(lap.cov) * (1 - 1e-9))
+    return widened
+
+
+def test_a_band_fit_that_fails_the_laplace_check_gets_the_bootstrap_and_wider_intervals(monkeypatch):
+    """The mechanism on one session (the fast suite); the coverage over the three is the slow test below."""
+    _escalated_and_never_narrower(monkeypatch, ESCALATED[:1])
+
+
+@pytest.mark.slow
+def test_band_fits_that_fail_the_laplace_check_get_intervals_that_hold(monkeypatch):
+    assert _escalated_and_never_narrower(monkeypatch, ESCALATED) >= 0.85
 
 
 @pytest.mark.slow

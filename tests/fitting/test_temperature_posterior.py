@@ -41,6 +41,7 @@ def test_bayescal_fit_takes_the_temperature():
         bayescal.fit(w.readings, sensor="mag", temperature=w.temperature, temperature_model="cubic")
 
 
+@pytest.mark.slow  # a statistic of a sampled chain (CI runs it: make test-slow)
 def test_the_slopes_posterior_agrees_with_laplace_and_decides_significance():
     w = _session("mag", 2, 0.002)
     cal = bayescal.fit(w.readings, sensor="mag", temperature=w.temperature, samples=1000, seed=1)
@@ -107,6 +108,7 @@ def test_the_cli_samples_the_slopes(tmp_path, capsys):
     assert bayescal.load(path).temperature == t
 
 
+@pytest.mark.slow  # a statistic of a sampled chain (CI runs it: make test-slow)
 def test_a_chain_that_did_not_mix_leaves_the_decision_to_the_likelihood_ratio():
     """A band of directions (a board kept level): the flat prior lets θ wander along the weak directions, and
     200 steps do not mix (measured at 2000 steps: r_hat 1.3-1.4, posterior sd 1.5-1.9 times the Laplace one)."""

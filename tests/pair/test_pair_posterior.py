@@ -193,6 +193,7 @@ def test_real_paired_data_posterior(capsys):
     assert abs(dip["mean"] - al.dip_deg) <= 4 * dip["sd"]
 
 
+@pytest.mark.slow  # a statistic of a sampled chain: sd ratios at 400 steps (CI runs it: make test-slow)
 def test_robust_on_static_poses_is_not_degenerate():
     """A timed session of 14 pauses with --robust: the invariant on averaged poses stays Gaussian (a Student-t
     invariant on 14 poses collapsed: sd 1e-8 deg, invariant sigma 3e-16), and the posterior sds are Laplace-sized.
