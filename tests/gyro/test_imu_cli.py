@@ -113,10 +113,26 @@ def test_the_emulator_streams_an_imu_session_with_its_truth(tmp_path):
 
 
 def test_samples_give_the_gyro_posterior_beside_the_laplace_errors(fitted, tmp_path, capsys):
+    """The command's sampled gyro posterior, in the file beside the Laplace errors; --robust is refused (exit 2).
+    Its statistics at 600 steps are the slow test below."""
+    d, session, _ = fitted
+    out = tmp_path / "post.json"
+    assert main(["fit", str(session), "--sensor", "imu", "--samples", "150", "--out", str(out)]) == 0
+    assert "posterior (emcee" in capsys.readouterr().out
+    g = bayescal.load(out).gyro
+    post = g.posterior
+    assert post["sampled"] and post["steps"] == 150 and post["walkers"] == 22
+    for key in ("mean", "sd", "hdi_low", "hdi_high", "ess_bulk", "r_hat"):
+        assert np.shape(post["scale"][key]) == (3,) and np.all(np.isfinite(post["scale"][key])), key
+    assert np.shape(g.uncertainty["scale"]) == (3,)
+    assert main(["fit", str(session), "--sensor", "imu", "--samples", "150", "--robust"]) == 2
+
+
+@pytest.mark.slow
+def test_the_gyro_posterior_at_600_steps_is_laplace_sized_and_mixed(fitted, tmp_path, capsys):
     d, session, _ = fitted
     out = tmp_path / "post.json"
     assert main(["fit", str(session), "--sensor", "imu", "--samples", "600", "--out", str(out)]) == 0
-    assert "posterior (emcee" in capsys.readouterr().out
     g = bayescal.load(out).gyro
     post = g.posterior
     assert post["sampled"] and post["steps"] == 600 and post["walkers"] == 22
@@ -125,7 +141,6 @@ def test_samples_give_the_gyro_posterior_beside_the_laplace_errors(fitted, tmp_p
     assert np.all(np.asarray(post["scale"]["ess_bulk"]) > 200) and np.all(np.asarray(post["scale"]["r_hat"]) < 1.05)
     lo, hi = np.asarray(post["scale"]["hdi_low"]), np.asarray(post["scale"]["hdi_high"])
     assert np.all((lo < g.scale) & (g.scale < hi))
-    assert main(["fit", str(session), "--sensor", "imu", "--samples", "600", "--robust"]) == 2
 
 
 def test_sensor_all_adds_the_magnetometer_through_the_pair_fit(tmp_path, capsys):

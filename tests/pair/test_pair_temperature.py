@@ -23,6 +23,7 @@ def _rms_deg(h, truth):
     return float(np.sqrt(np.mean(d * d)))
 
 
+@pytest.mark.slow  # statistics of one seed: slope z-scores, the heading's gain (CI runs it: make test-slow)
 def test_a_warming_pair_gets_both_sensors_slopes_and_a_better_heading():
     s = simulate_pair(n=3000, seed=2)
     w = warm_pair(s, 20.0, 45.0, 0.002, seed=2)

@@ -144,11 +144,26 @@ COLUMNS = st.sampled_from([None, None, None, "0,1,2", "1,2,3", "ax,ay,az", "x,y,
                            "a,b,c", "-1,0,1"])
 
 
-@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+BLOCKS = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@settings(max_examples=150, **BLOCKS)
 @given(text=table_text(), columns=COLUMNS, skip=st.booleans())
 def test_reader_on_generated_tables_is_the_same_in_any_block_size(folder, text, columns, skip):
     """Arrays or InputError; and reading in blocks of 256 bytes (numpy's fast path on some blocks, the
-    line-by-line parser on others) gives exactly the same rows, line numbers and errors."""
+    line-by-line parser on others) gives exactly the same rows, line numbers and errors (150 tables; the slow
+    test below draws 1 000)."""
+    _same_in_any_block_size(folder, text, columns, skip)
+
+
+@pytest.mark.slow
+@settings(max_examples=1000, **BLOCKS)
+@given(text=table_text(), columns=COLUMNS, skip=st.booleans())
+def test_reader_on_1000_generated_tables_is_the_same_in_any_block_size(folder, text, columns, skip):
+    _same_in_any_block_size(folder, text, columns, skip)
+
+
+def _same_in_any_block_size(folder, text, columns, skip):
     p = folder / "table.csv"
     p.write_text(text, encoding="utf-8")
     whole = read_or_error(p, columns=columns, skip_bad_rows=skip)
