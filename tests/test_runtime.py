@@ -69,12 +69,18 @@ def test_saved_programs_are_reused_and_agree_with_tracing(first_run, tmp_path):
 
 
 def test_a_damaged_saved_program_is_made_again(first_run, tmp_path):
+    """The MAP solve's saved programs damaged (one path for every program: compiling all of them again cost this
+    test 12 s more): the fit makes them again, the others are loaded as they are."""
     path, cache, first = _cache_copy(first_run, tmp_path)
-    for p in (cache / "traced").iterdir():
+    damaged = sorted((cache / "traced").glob("solve_map-*"))
+    assert damaged
+    for p in damaged:
         p.write_bytes(b"not a program")
+    stamps = {p.name: p.stat().st_mtime_ns for p in (cache / "traced").iterdir() if p not in damaged}
     again = _fit(path, cache)
     np.testing.assert_array_equal(again["offset"], first["offset"])
-    assert all(p.read_bytes() != b"not a program" for p in (cache / "traced").iterdir())
+    assert all(p.read_bytes() != b"not a program" for p in damaged)
+    assert {p.name: p.stat().st_mtime_ns for p in (cache / "traced").iterdir() if p not in damaged} == stamps
 
 
 def test_a_program_already_in_jaxs_cache_is_saved_whole(first_run, tmp_path):

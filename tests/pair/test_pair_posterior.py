@@ -31,16 +31,22 @@ def session():
     return simulate_pair(n=N, seed=11, rotation_deg=3.0, dip_deg=62.0)
 
 
-@pytest.fixture(scope="module")
-def sampled(session):
+def _sampled(session, steps):
     cal = fit_pair(session.accel, session.mag)
     t0 = time.perf_counter()
-    sample_pair(cal, 800, seed=1, progress=False)
+    sample_pair(cal, steps, seed=1, progress=False)
     return cal, time.perf_counter() - t0
 
 
-def test_posterior_recovers_rotation_and_dip_with_laplace_sized_sd(session, sampled, capsys):
-    cal, wall = sampled
+@pytest.fixture(scope="module")
+def sampled(session):
+    """300 steps: the file's keys and values (the posterior's statistics at 800 steps are the slow test)."""
+    return _sampled(session, 300)
+
+
+@pytest.mark.slow  # a statistic of a sampled chain: z-scores and sd ratios at 800 steps (CI runs it: make test-slow)
+def test_posterior_recovers_rotation_and_dip_with_laplace_sized_sd(session, capsys):
+    cal, wall = _sampled(session, 800)
     al, post = cal.alignment, cal.posterior
     # the truth as a left perturbation of the least-squares R (what the Laplace rotation_sd_deg is the sd of)
     truth = np.degrees(rotation_vector(session.truth["rotation"] @ al.rotation.T))
