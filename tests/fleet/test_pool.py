@@ -85,6 +85,7 @@ def test_the_defective_board_is_the_only_outlier_and_keeps_its_own_fit(lot):
     assert max(full) < min(cap)  # the cap boards borrow more from the lot
 
 
+@pytest.mark.slow  # a statistic: the new cap boards' offset errors with and without the lot's prior (CI runs it: make test-slow)
 def test_prior_from_helps_new_cap_boards_of_the_same_lot(lot, tmp_path):
     _, _, pops, _ = lot
     path = tmp_path / "pop.json"

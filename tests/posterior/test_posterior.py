@@ -297,6 +297,7 @@ def test_band_session_stays_finite_and_names_what_the_prior_decides():
     assert 0.5 < float(np.mean(post["scale"]["mean"])) / 16384 < 2  # not run off
 
 
+@pytest.mark.slow  # a statistic of sampled chains: the posterior's shape error against least squares', two seeds (CI runs it: make test-slow)
 def test_cap_session_posterior_no_worse_than_least_squares_from_the_truth():
     """The issue's check: magnetometer-like cap session with 8 % soft iron (a prior that conflicts with the data
     would move the estimate far along the direction the cap does not determine)."""
