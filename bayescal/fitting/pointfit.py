@@ -13,9 +13,11 @@
    cap coverage, 40–20 000 readings: the same fit as solving every start in 373, to 1e-6 standard
    errors; in the last, a 30° cap, it converged where solving every start did not). Above
    :data:`START_ROWS` readings the starts race on an evenly spaced subsample of that size, its
-   likelihood weighted to stand for every reading, and the winner's mode there (step 3 on the
-   subsample) is where Newton starts on every reading, its first steps with the subsample's Hessian
-   (:func:`chord`): a few gradients on 10⁵ readings cost less than one LM round on them.
+   likelihood weighted to stand for every reading, and the winner's LM answer there (its mode there, step 3
+   on the subsample, only when that LM did not converge) is where Newton starts on every reading, its first
+   steps with the subsample's Hessian at that point (:func:`chord`): a few gradients on 10⁵ readings cost less
+   than one LM round on them, and Newton to the subsample's own mode first took two more Hessians on it for
+   no fewer steps on every row.
 3. **The exact mode.** Damped Newton steps on the log posterior of :mod:`bayescal.posterior.likelihood` (σ
    free, the prior's log-Jacobian included) from there: the same density ``fit --samples``
    samples, so the two agree by construction, and under partial coverage the prior holds the
@@ -61,7 +63,7 @@ PSIS_CHUNK = 250  # draws per compiled call
 PSIS_DF = 5.0
 GRADIENT_TOL = 1e-6  # gᵀ H⁻¹ g at a converged mode (half the squared Newton decrement)
 START_SLOTS = 4  # closed-form starts + the sampler's sphere start, padded to one compiled shape
-CHORD_STEPS = 8  # at most, on every reading from the subsample's mode (see chord)
+CHORD_STEPS = 8  # at most, on every reading from the subsample's answer (see chord)
 START_ROWS = 16384  # above this many readings the starts race on an evenly spaced subsample of this size
 PSIS_ROWS = 4096  # above this many readings the PSIS check runs on a weighted subsample of this size (laplace_check)
 PRIOR_HELD = 0.5  # prior share of the precision above which a parameter is "held by the prior"
@@ -135,8 +137,9 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
 
 def _mode(prob, prior_arr, pr, screen: bool):
     """``(φ, start, LM steps, tried)``: the starts solved (:func:`_solved_starts`, on a subsample of
-    :data:`START_ROWS` readings when there are more, Newton then starting on every row from the winner's mode
-    there), the best of them by posterior density, and Newton's steps from it to the mode (steps 2 and 3 of the module docstring)."""
+    :data:`START_ROWS` readings when there are more, chosen there by the subsample's density, Newton then starting
+    on every row from the winner's answer there), the best of them by posterior density, and Newton's steps from
+    it to the mode (steps 2 and 3 of the module docstring)."""
     r, field, gauge = prob.r, prob.field, prob.gauge
     sub = evenly_spaced(len(r), START_ROWS)
     h_sub = None
@@ -152,34 +155,44 @@ def _mode(prob, prior_arr, pr, screen: bool):
         if best_s is None:
             raise NotConverged("the posterior has no finite value at any start; check the columns and units")
         phi_s, name, steps, ok = cands[best_s]
-        phi_s = prob_s.find_mode([phi_s])  # the subsample's mode: Newton on every row starts from there,
-        h_sub = prob_s.neg_log_post(phi_s)[2]  # with its Hessian (remembered from find_mode's last step)
+        if not ok:  # a solve that did not converge: the subsample's mode first, Newton from it on every row
+            phi_s = prob_s.find_mode([phi_s])
+        h_sub = prob_s.neg_log_post(phi_s)[2]  # the subsample's Hessian there (find_mode's last, where it ran)
         candidates = [(phi_s, name, steps, ok)]
     candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
     if not candidates:
         raise NotConverged("no start could be computed from the readings; check the columns and units")
-    best = _best(prob, candidates, tried)
+    best = _best(prob if sub is None else prob_s, candidates, tried)  # the subsample's density stands for the whole
     if best is None:
         raise NotConverged("the posterior has no finite value at any start; check the columns and units")
     phi, start, steps, _ = candidates[best]
     if sub is not None:
-        phi = chord(prob, phi, h_sub if best == 0 else None)
+        phi, finite = chord(prob, phi, h_sub if best == 0 else None)
+        if not finite:  # not finite on every row where it was on the subsample: choose on every row
+            best = _best(prob, candidates)
+            if best is None:
+                raise NotConverged("the posterior has no finite value at any start; check the columns and units")
+            phi, start, steps, _ = candidates[best]
     return prob.find_mode([phi]), start, steps, tried
 
 
 def chord(prob, phi, h=None, max_steps: int = CHORD_STEPS):
-    """Newton steps with one Hessian kept (the chord method): ``h``, or the one at ``phi``, the value and
-    gradient alone on every reading each step. They stop when a step would not lower the value, or when the
+    """``(φ, finite)``: Newton steps with one Hessian kept (the chord method): ``h``, or the one at ``phi``, the
+    value and gradient alone on every reading each step; ``finite`` is False (and ``φ`` the start) where the
+    value or gradient at the start is not finite. They stop when a step would not lower the value, or when the
     decrement ``gᵀH⁻¹g`` is below a tenth of :data:`~bayescal.posterior.sampler.DECREMENT_TOL`;
     :meth:`~bayescal.posterior.problem.Problem.find_mode` then confirms the mode with the exact Hessian (no step
-    when it is there). From the mode of 16 384 readings weighted to stand for 10⁵, with its Hessian: five steps
-    (full coverage), seven on a 60° cap of 6·10⁴ readings."""
+    when it is there). From the LM answer on 16 384 readings weighted to stand for 10⁵, with the Hessian there:
+    five steps (full coverage, accelerometer), six (magnetometer), two on a 60° cap of 6·10⁴ readings (then
+    Newton)."""
     if h is None:
         f, g, h = prob.neg_log_post(phi)
     else:
         f, g = prob.neg_log_post_grad(phi)
-    if not (np.isfinite(f) and np.all(np.isfinite(g)) and np.all(np.isfinite(h))):
-        return phi
+    if not (np.isfinite(f) and np.all(np.isfinite(g))):
+        return phi, False
+    if not np.all(np.isfinite(h)):
+        return phi, True
     for _ in range(max_steps):
         try:
             step = -np.linalg.solve(h, g)
@@ -191,7 +204,7 @@ def chord(prob, phi, h=None, max_steps: int = CHORD_STEPS):
         if not (np.isfinite(f_new) and f_new <= f and np.all(np.isfinite(g_new))):
             break
         phi, f, g = phi + step, f_new, g_new
-    return phi
+    return phi, True
 
 
 def evenly_spaced(n: int, rows: int):

@@ -54,7 +54,7 @@ def ellipsoid_structure(readings) -> float:
     """
     r = np.asarray(readings, dtype=float)
     x = r - r.mean(axis=0)
-    w, v = np.linalg.eigh(np.cov(x, rowvar=False) + 1e-300 * np.eye(3))
+    w, v = np.linalg.eigh(x.T @ x / max(len(x) - 1, 1) + 1e-300 * np.eye(3))  # np.cov's, as one product
     if not w.max() > 0:
         return math.inf
     y = (x @ v) / np.sqrt(np.maximum(w, w.max() * 1e-12))  # whitened: every direction of unit variance
@@ -74,7 +74,8 @@ def sample_noise(readings) -> tuple[float, bool]:
     diff = np.diff(r, axis=0)
     mad = np.median(np.abs(diff - np.median(diff, axis=0)), axis=0) / 0.6745 / math.sqrt(2)
     noise = float(np.median(mad))
-    spread = float(np.sqrt(np.mean(np.var(r, axis=0))))
+    c = r - r.mean(axis=0)
+    spread = float(np.sqrt(np.einsum("ij,ij->", c, c) / r.size))  # RMS over the axes of their variances
     return noise, bool(spread > 0 and noise * math.sqrt(2) < TIME_ORDERED * spread)
 
 

@@ -81,24 +81,28 @@ def discrepancy_ml(e, basis) -> tuple[float, float]:
     g = np.clip(g, 0, None)
     bt = v.T @ (basis.T @ e)
     ee = float(e @ e)
-
-    def profile(s2d):
-        sig2 = ee / n
-        for _ in range(50):
-            sig2_new = (ee - np.sum(bt ** 2 * s2d / (sig2 + s2d * g))) / n
-            if abs(sig2_new - sig2) < 1e-13 * sig2:
-                sig2 = sig2_new
-                break
-            sig2 = max(sig2_new, 1e-300)
-        quad = (ee - np.sum(bt ** 2 * s2d / (sig2 + s2d * g))) / sig2
-        return -0.5 * (n * math.log(sig2) + np.sum(np.log1p(s2d * g / sig2)) + quad)
-
-    ll0 = profile(0.0)
     scale = ee / n
     grid = scale * np.exp(np.linspace(math.log(1e-8), math.log(10.0), 121))
-    lls = np.array([profile(s) for s in grid])
-    i = int(np.argmax(lls))
-    return float(grid[i]), float(max(0.0, 2 * (lls[i] - ll0)))
+    lls = _profiles(np.concatenate([[0.0], grid]), bt ** 2, g, ee, n)  # s = 0 first, then the grid
+    i = int(np.argmax(lls[1:]))
+    return float(grid[i]), float(max(0.0, 2 * (lls[1 + i] - lls[0])))
+
+
+def _profiles(s2d, b2, g, ee: float, n: int) -> np.ndarray:
+    """The profile log marginal likelihood at each discrepancy variance of ``s2d``, σ² by its fixed-point
+    iteration (each point stops when its own σ² moves by less than 1e-13 of itself): all points at once."""
+    s = s2d[:, None]
+    sig2 = np.full(len(s2d), ee / n)
+    done = np.zeros(len(s2d), dtype=bool)
+    for _ in range(50):
+        new = (ee - np.sum(b2 * s / (sig2[:, None] + s * g), axis=1)) / n
+        now = ~done & (np.abs(new - sig2) < 1e-13 * sig2)
+        sig2 = np.where(done, sig2, np.where(now, new, np.maximum(new, 1e-300)))
+        done |= now
+        if done.all():
+            break
+    quad = (ee - np.sum(b2 * s / (sig2[:, None] + s * g), axis=1)) / sig2
+    return -0.5 * (n * np.log(sig2) + np.sum(np.log1p(s * g / sig2[:, None]), axis=1) + quad)
 
 
 def chi2_sf(q: float, k: int) -> float:

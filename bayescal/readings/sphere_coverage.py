@@ -104,9 +104,18 @@ def bin_counts(readings_or_directions, center=None) -> np.ndarray:
     return np.bincount(bin_index(d), minlength=N_BINS)
 
 
+BIN_CHUNK = 16384  # directions binned at a time: the temporaries of a piece stay in the cache (10⁵: 0.8× the time)
+
+
 def bin_index(directions_) -> np.ndarray:
     """The region (0 to 99) of each direction in an (n, 3) array (need not be unit length)."""
     d = np.asarray(directions_, dtype=float).reshape(-1, 3)
+    if len(d) > BIN_CHUNK:
+        return np.concatenate([_bin_index(d[lo:lo + BIN_CHUNK]) for lo in range(0, len(d), BIN_CHUNK)])
+    return _bin_index(d)
+
+
+def _bin_index(d) -> np.ndarray:
     x, y, z = d[:, 0], d[:, 1], d[:, 2]
     norm = np.sqrt(x * x + y * y + z * z)  # np.linalg.norm's sum, in its order: the same bits, without its copy
     with np.errstate(invalid="ignore", divide="ignore"):
