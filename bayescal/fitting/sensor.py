@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from bayescal import draws as _draws
@@ -300,13 +302,16 @@ def calibration_from(r, sensor: str, gauge: str, field: float, tried: list, best
 def starts_record(tried: list, start_costs: dict | None = None) -> dict:
     """``quality["starts"]``: each solve's ``converged``, ``cost`` and ``steps``; with ``start_costs``, every
     start's ``start_cost`` and whether it was ``solved`` (one screened out has ``converged`` and ``cost`` None)."""
-    solved = {s.start: {"converged": s.converged, "cost": s.cost, "steps": s.steps} for s in tried}
+    solved = {s.start: s for s in tried}
     if start_costs is None:
-        return solved
+        return {name: {"converged": s.converged, "cost": s.cost, "steps": s.steps} for name, s in solved.items()}
     out = {}
-    for name, c in start_costs.items():
-        out[name] = {**solved.get(name, {"converged": None, "cost": None, "steps": 0}),
-                     "start_cost": float(c) if np.isfinite(c) else None, "solved": name in solved}
+    for name, c in start_costs.items():  # Python floats (math.isfinite: the fleet builds 1 000 of these a tray)
+        s = solved.get(name)
+        c = float(c)
+        out[name] = {"converged": None if s is None else s.converged, "cost": None if s is None else s.cost,
+                     "steps": 0 if s is None else s.steps, "start_cost": c if math.isfinite(c) else None,
+                     "solved": s is not None}
     return out
 
 

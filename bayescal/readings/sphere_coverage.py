@@ -482,12 +482,22 @@ def _bins_of_equal_length(x, block: int) -> np.ndarray:
         return np.stack([SessionCoverage(block).add(s).hit for s in x])
     padded = np.concatenate([centres, np.full((n_s, 1, 3), np.nan)], axis=1)  # index k_n (and -1): NaN, none
     rows = np.arange(n_s)
+    spans = list(zip(starts + [bounds[-1]], bounds + [n]))
     vecs = []
-    for k, (lo, hi) in enumerate(zip(starts + [bounds[-1]], bounds + [n])):
-        if hi > lo:
-            for j in (before[:, k], after[:, k]):
-                if np.any((j >= 0) & (j < k_n)):
-                    vecs.append(y[:, lo:hi] - padded[rows, j][:, None, :])  # NaN rows: no centre
+    for j in (before, after):  # each segment's rows about its centre (NaN rows: none), where some session has one
+        used = np.any((j >= 0) & (j < k_n), axis=0)
+        c = padded[rows[:, None], j]  # (S, k_n + 1, 3)
+        for k in first + [k_n]:  # the short segments and the one still open, one by one
+            lo, hi = spans[k]
+            if hi > lo and used[k]:
+                vecs.append(y[:, lo:hi] - c[:, k, None, :])
+        ks = [k for k in full if used[k]]  # the segments of ``block`` rows, all at once
+        if ks:
+            lo = starts[full[0]]
+            segs = y[:, lo:lo + len(full) * block].reshape(n_s, len(full), block, 3)
+            if len(ks) < len(full):
+                segs = segs[:, np.asarray(ks) - full[0]]
+            vecs.append((segs - c[:, ks, None, :]).reshape(n_s, -1, 3))
     hit = np.zeros((n_s, N_BINS), dtype=bool)
     if vecs:
         v = np.concatenate(vecs, axis=1)  # (S, rows × centres, 3)
