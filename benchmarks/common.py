@@ -193,7 +193,7 @@ def environment() -> dict:
         load = (float("nan"),) * 3
     return {
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "machine": f"{platform.node()} · {platform.machine()} · {_cpu_model()}",
+        "machine": f"{platform.node()} · {platform.machine()} · {cpu_model()}",
         "os": platform.platform(),
         "python": platform.python_version(),
         "cpus": os.cpu_count(),
@@ -203,7 +203,7 @@ def environment() -> dict:
     }
 
 
-def _cpu_model() -> str:
+def cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import Config
+from .common import Config, cpu_model
 from .speed import _cli, _time_cmd, scipy_fit
 
 
@@ -172,6 +172,7 @@ def run(config: Config) -> dict:
                     "profile": profile(lambda: _one_thread(lambda: bayescal.fit_many(batch, sensor="accel")),
                                        FLEET_PARTS)}
     out["load"] = [round(x, 2) for x in os.getloadavg()]
+    out["cpu"] = f"{cpu_model()}, {os.cpu_count()} cores"  # the ratios differ between the shared machine's CPUs
     return out
 
 
@@ -217,7 +218,7 @@ def markdown(g: dict) -> str:
         "threads, and cProfile sees one: this is the work they share): "
         + (prof(fl["profile"]) if "profile" in fl else "not measured"),
     ] + (["", f"Load average at the end of the run: {' / '.join(str(x) for x in g['load'])} (1 / 5 / 15 min; "
-          "2 cores)."] if "load" in g else []))
+          "2 cores)." + (f" CPU: {g['cpu']}." if "cpu" in g else "")] if "load" in g else []))
 
 
 GOALS_BEGIN = "Issue 16's four ratios"
