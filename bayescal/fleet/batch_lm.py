@@ -44,6 +44,8 @@ from __future__ import annotations
 from functools import lru_cache
 from typing import NamedTuple
 
+import numpy as np
+
 from bayescal import model
 from bayescal.fitting.nlls import ATOL, POLISH_MAX_STEP, POLISH_STEPS, RTOL, gauss_newton_step
 from bayescal.fitting.unrolled import cholesky_solve
@@ -204,6 +206,7 @@ def polish(theta, xyz, mask, gauge: str):
     return _polisher(gauge)(theta, xyz, mask)
 
 
-def soa(readings):
-    """(B, n, 3) readings as the (B, 3, n) array the functions here take."""
-    return jnp.swapaxes(jnp.asarray(readings), 1, 2)
+def soa(readings) -> np.ndarray:
+    """(B, n, 3) readings as the (B, 3, n) array the functions here take, on the host (numpy: the tray moves it to
+    the device with the batch's other arrays, in one transfer)."""
+    return np.ascontiguousarray(np.swapaxes(np.asarray(readings), 1, 2))
