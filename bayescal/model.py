@@ -19,6 +19,8 @@ Whatever the gauge, :func:`derived` reports the same four quantities: ``offset``
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from bayescal.vocabulary import AXES
@@ -253,13 +255,15 @@ def derived_label(key: str, index) -> str:
     return f"{AXES[i]}-{key}"
 
 
-def derived_labels(gauge: str) -> list[tuple[str, tuple, str]]:
+@lru_cache(maxsize=None)
+def derived_labels(gauge: str) -> tuple[tuple[str, tuple, str], ...]:
     """``(key, index, label)`` of every free derived parameter in the report's order: offsets, scales,
-    then the free misalignment entries (a symmetric gauge's couplings once, as the lower entry)."""
+    then the free misalignment entries (a symmetric gauge's couplings once, as the lower entry). Made once a
+    gauge (the fleet asks once a session)."""
     out = [("offset", (i,), derived_label("offset", i)) for i in range(3)]
     out += [("scale", (i,), derived_label("scale", i)) for i in range(3)]
     for i, j in FREE_MISALIGNMENT[gauge]:
         if gauge == "symmetric" and i < j:
             continue
         out.append(("misalignment", (i, j), derived_label("misalignment", (i, j))))
-    return out
+    return tuple(out)

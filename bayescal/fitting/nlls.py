@@ -12,6 +12,7 @@ Importing this module imports jax (with float64 on); import it lazily.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from dataclasses import field as dc_field
 from functools import partial
@@ -263,7 +264,8 @@ def start_costs(readings_n, thetas_n, gauge: str) -> np.ndarray:
 def screened(costs) -> list[int]:
     """The order the starts are solved in: least start cost first (ties in the order given). Only the first
     is solved when it converges (:func:`enough`); the others only when it does not."""
-    return [int(k) for k in np.argsort(np.asarray(costs, dtype=float), kind="stable")]
+    c = [float(x) for x in costs]  # a few numbers (one a start): Python's stable sort, NaN last as numpy puts it
+    return sorted(range(len(c)), key=lambda k: (math.isnan(c[k]), 0.0 if math.isnan(c[k]) else c[k]))
 
 
 def enough(first: Solve) -> bool:
@@ -271,7 +273,7 @@ def enough(first: Solve) -> bool:
     point. Measured on 648 simulated sessions (both sensors; full, band and 30–90° cap coverage; noise 0.3–6 %;
     40–1000 readings): wherever that solve converged, no other start converged to a lower cost (the
     others converged to the same point, to 1e-9 in cost, or ran off)."""
-    return bool(first.converged and np.all(np.isfinite(first.theta)))
+    return bool(first.converged and np.isfinite(first.theta).all())
 
 
 def solve_starts(readings, field: float, gauge: str, starts, norm: Normaliser | None = None):

@@ -124,7 +124,7 @@ def closed_form_starts_many(rs, field, gauge, spheres=None, norms=None) -> list:
         groups.setdefault(r.shape, []).append(k)
     for idx in groups.values():
         mu = np.stack([rs[k].mean(axis=0) if norms[k] is None else norms[k].mu for k in idx])
-        x = np.stack([rs[k] - m for k, m in zip(idx, mu)])
+        x = np.stack([rs[k] for k in idx]) - mu[:, None, :]
         s = np.array([(float(np.sqrt(np.mean(np.sum(xk * xk, axis=1)))) or 1.0) if norms[k] is None else norms[k].s
                       for k, xk in zip(idx, x)])
         paper = _paper(x, mu, field)
@@ -132,8 +132,8 @@ def closed_form_starts_many(rs, field, gauge, spheres=None, norms=None) -> list:
         need = [k for k in idx if spheres[k] is None]
         fitted = dict(zip(need, sphere_fit_many([rs[k] for k in need])))
         sphere = [spheres[k] if spheres[k] is not None else fitted[k] for k in idx]
-        sphere = [(c, field * np.eye(3) / max(radius, 1e-300)) if c is not None else (None, None)
-                  for c, radius in sphere]
+        eye = np.eye(3)
+        sphere = [(c, field * eye / max(radius, 1e-300)) if c is not None else (None, None) for c, radius in sphere]
         found = [(name, pos, b, a) for pos in range(len(idx))
                  for name, (b, a) in zip(STARTS, (paper[pos], algebraic[pos], sphere[pos])) if a is not None]
         thetas = theta_from_many(np.array([f[2] for f in found]).reshape(-1, 3),

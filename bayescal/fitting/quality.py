@@ -71,9 +71,8 @@ def undetermined(values: dict, unc: dict, gauge: str, drift: dict | None = None)
     """
 
     # Python floats, not numpy scalars: the fleet calls this once a session (47 → 26 µs a call)
-    k = np.abs(np.asarray(values["scale"], dtype=float))
-    k_mean = float(np.mean(k))
-    k = k.tolist()
+    k = np.abs(np.asarray(values["scale"], dtype=float)).tolist()
+    k_mean = (k[0] + k[1] + k[2]) / 3  # np.mean's bits (not sum(), which compensates since Python 3.12)
     sd = {key: np.asarray(v, dtype=float).tolist() for key, v in unc.items()}
     moved = {key: np.asarray(v, dtype=float).tolist() for key, v in drift.items()} if drift else None
     names = []

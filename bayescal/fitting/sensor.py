@@ -254,13 +254,14 @@ def best_solve(tried: list, source=None):
     Raises :class:`~bayescal.errors.NotConverged` when no start gave a finite answer. Shared by
     :func:`fit` and the batched :func:`bayescal.fleet.tray.fit_many`.
     """
-    converged = [s for s in tried if s.converged and np.all(np.isfinite(s.theta))]
-    if not any(np.all(np.isfinite(s.theta)) for s in tried):  # nothing finite to report: say so, never NaN
+    finite = [s for s in tried if np.isfinite(s.theta).all()]
+    converged = [s for s in finite if s.converged]
+    if not finite:  # nothing finite to report: say so, never NaN
         where = f"{source}: " if source is not None else ""
         raise NotConverged(f"{where}the fit failed numerically from every start "
                            f"({', '.join(s.start for s in tried) or 'none could be computed'}); "
                            "check the columns and units, and record more orientations")
-    return min(converged or [s for s in tried if np.all(np.isfinite(s.theta))] or tried, key=lambda s: s.cost)
+    return min(converged or finite, key=lambda s: s.cost)
 
 
 def calibration_from(r, sensor: str, gauge: str, field: float, tried: list, best, cov, sigma: float, *,

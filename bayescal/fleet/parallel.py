@@ -65,3 +65,9 @@ def padded_batch(n: int) -> int:
     while size < n:
         size *= 4
     return size
+
+
+def on_device(*arrays):
+    """The host arrays (a pytree) on the device in one transfer: one dispatch, not one an array (each ~20 µs
+    holding the GIL, which the tray's pipelines share)."""
+    return jax.device_put(arrays)

@@ -604,7 +604,7 @@ def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
         for until in sorted({min(r, budget) for r in ROUNDS} | {budget}):
             live = np.flatnonzero(~state.done & (state.steps < until))
             for chunk, res in parallel.in_batches(live, batch_size, _threads(), lambda take: batch_lm.run(
-                    *_on_device(batch_lm.State(*(x[take] for x in state)), batch_lm.soa(readings[take]), masks[take]),
+                    *parallel.on_device(batch_lm.State(*(x[take] for x in state)), batch_lm.soa(readings[take]), masks[take]),
                     gauge, until)):
                 for field_, value in zip(state, res):
                     field_[chunk] = np.asarray(value)[:len(chunk)]
@@ -619,18 +619,12 @@ def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
     return out
 
 
-def _on_device(*arrays):
-    """The host arrays (a pytree) on the device in one transfer: one dispatch, not one an array (each ~20 µs
-    holding the GIL, which the tray's pipelines share)."""
-    return jax.device_put(arrays)
-
-
 def _polish_arrays(gauge, theta_n, readings, masks, batch_size):
     """``(theta_n, cost)`` after :func:`bayescal.fleet.batch_lm.polish`, in batches."""
 
     theta, cost = theta_n.copy(), np.empty(len(theta_n))
     for chunk, res in parallel.in_batches(np.arange(len(theta_n)), batch_size, _threads(), lambda take: batch_lm.polish(
-            *_on_device(theta_n[take], batch_lm.soa(readings[take]), masks[take]), gauge)):
+            *parallel.on_device(theta_n[take], batch_lm.soa(readings[take]), masks[take]), gauge)):
         theta[chunk] = np.asarray(res[0])[:len(chunk)]
         cost[chunk] = np.asarray(res[1])[:len(chunk)]
     return theta, cost

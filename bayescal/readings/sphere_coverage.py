@@ -535,14 +535,15 @@ def sphere_fit_many(readings) -> list:
             for k in idx:
                 out[k] = (None, float("nan"))
             continue
-        mu = np.stack([rs[k].mean(axis=0) for k in idx])
-        x = np.stack([rs[k] - m for k, m in zip(idx, mu)])
+        stack = np.stack([rs[k] for k in idx])
+        mu = stack.mean(axis=1)  # each session's mean, the same bits as its own .mean(axis=0)
+        x = stack - mu[:, None, :]
         design = np.concatenate([2 * x, np.ones(x.shape[:2] + (1,))], axis=2)
         sol = lstsq_many(design, np.sum(x * x, axis=2))
+        finite = np.isfinite(sol).all(axis=1)
+        centres = mu + sol[:, :3]
         for pos, k in enumerate(idx):
-            c = sol[pos, :3]
-            if not np.all(np.isfinite(sol[pos])):
-                out[k] = (None, float("nan"))
-                continue
-            out[k] = (mu[pos] + c, float(np.sqrt(max(sol[pos, 3] + c @ c, 0.0))))
+            c = sol[pos, :3]  # c @ c one session at a time: a batched sum of squares can round its last bit otherwise
+            radius = float(np.sqrt(max(sol[pos, 3] + c @ c, 0.0))) if finite[pos] else float("nan")
+            out[k] = (centres[pos] if finite[pos] else None, radius)
     return out
