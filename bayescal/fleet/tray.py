@@ -604,8 +604,8 @@ def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
         for until in sorted({min(r, budget) for r in ROUNDS} | {budget}):
             live = np.flatnonzero(~state.done & (state.steps < until))
             for chunk, res in parallel.in_batches(live, batch_size, _threads(), lambda take: batch_lm.run(
-                    *parallel.on_device(batch_lm.State(*(x[take] for x in state)), batch_lm.soa(readings[take]), masks[take]),
-                    gauge, until)):
+                    *parallel.on_device(batch_lm.State(*(x[take] for x in state)), batch_lm.soa(readings[take]),
+                                        masks[take]), gauge, until)):
                 for field_, value in zip(state, res):
                     field_[chunk] = np.asarray(value)[:len(chunk)]
         done = np.flatnonzero(state.done)
