@@ -142,37 +142,25 @@ def _mode(prob, prior_arr, pr, screen: bool):
     it to the mode (steps 2 and 3 of the module docstring)."""
     r, field, gauge = prob.r, prob.field, prob.gauge
     sub = evenly_spaced(len(r), START_ROWS)
-    h_sub = None
     if sub is None:
         candidates, tried = _solved_starts(prob, prior_arr, screen)
     else:  # the starts race on a subsample, weighted to stand for every row and in the coordinates of prob
-        # (the LM rounds do not see the weight: its mode is found by Newton, from their answer)
+        # (the LM rounds do not see the weight: the mode is found by Newton on every row, from their answer)
         prob_s = problem.Problem.build(r[sub], field, gauge, pr, "gaussian", w=prob.n / len(sub), norm=prob.norm)
         cands, tried = _solved_starts(prob_s, prior_arr, screen)
-        if not cands:
-            raise NotConverged("no start could be computed from the readings; check the columns and units")
-        best_s = _best(prob_s, cands, tried)
-        if best_s is None:
-            raise NotConverged("the posterior has no finite value at any start; check the columns and units")
-        phi_s, name, steps, ok = cands[best_s]
+        phi_s, name, steps, ok = cands[_best(prob_s, cands, tried)]
         if not ok:  # a solve that did not converge: the subsample's mode first, Newton from it on every row
             phi_s = prob_s.find_mode([phi_s])
-        h_sub = prob_s.neg_log_post(phi_s)[2]  # the subsample's Hessian there (find_mode's last, where it ran)
         candidates = [(phi_s, name, steps, ok)]
     candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
-    if not candidates:
-        raise NotConverged("no start could be computed from the readings; check the columns and units")
     best = _best(prob if sub is None else prob_s, candidates, tried)  # the subsample's density stands for the whole
-    if best is None:
-        raise NotConverged("the posterior has no finite value at any start; check the columns and units")
     phi, start, steps, _ = candidates[best]
     if sub is not None:
-        phi, finite = chord(prob, phi, h_sub if best == 0 else None)
+        # the winner's first steps with the subsample's Hessian there (find_mode's last, where it ran); the sphere's
+        # with its own
+        phi, finite = chord(prob, phi, prob_s.neg_log_post(phi)[2] if best == 0 else None)
         if not finite:  # not finite on every row where it was on the subsample: choose on every row
-            best = _best(prob, candidates)
-            if best is None:
-                raise NotConverged("the posterior has no finite value at any start; check the columns and units")
-            phi, start, steps, _ = candidates[best]
+            phi, start, steps, _ = candidates[_best(prob, candidates)]
     return prob.find_mode([phi]), start, steps, tried
 
 
@@ -281,9 +269,11 @@ def _log_posts(prob, phis) -> np.ndarray:
     return np.asarray(prob.log_post_whitened(z, np.zeros(z.shape[1]), np.eye(z.shape[1])))[:len(phis)]
 
 
-def _best(prob, candidates, tried=None):
-    """Index of the candidate with the highest log posterior (one compiled call for all), None if none is
-    finite; records each one's cost in ``tried``."""
+def _best(prob, candidates, tried=None) -> int:
+    """Index of the candidate with the highest log posterior (one compiled call for all); records each one's cost
+    in ``tried``. Raises :class:`~bayescal.errors.NotConverged` when there is no candidate, or none is finite."""
+    if not candidates:
+        raise NotConverged("no start could be computed from the readings; check the columns and units")
     lp = _log_posts(prob, [c[0] for c in candidates])
     if tried is not None:
         for (_, name, steps, ok), value in zip(candidates, lp):
@@ -291,7 +281,7 @@ def _best(prob, candidates, tried=None):
                 tried[name] = {"converged": ok, "cost": float(-value) if math.isfinite(value) else None,
                                "steps": steps, **tried.get(name, {})}
     if not np.any(np.isfinite(lp)):
-        return None
+        raise NotConverged("the posterior has no finite value at any start; check the columns and units")
     return int(np.argmax(np.where(np.isfinite(lp), lp, -np.inf)))
 
 

@@ -96,3 +96,13 @@ def test_the_default_fit_screens_its_starts_and_keeps_the_mode_every_start_gives
         np.testing.assert_allclose(np.sqrt(np.diag(screened.cov)), sd, rtol=1e-3)
     if coverage == "full":
         assert solved and len(solved) == 1  # a well-covered session: one start solved
+
+
+def test_the_screening_order_is_numpys_stable_argsort():
+    """``nlls.screened`` sorts a few start costs in Python: the order numpy's stable argsort gives, ties in the order
+    given, infinities in place and NaN last, on 5 000 drawn lists."""
+    rng = np.random.default_rng(4)
+    values = [0.0, 1.0, 2.5, 2.5, np.inf, -np.inf, np.nan, 1e-300]
+    for _ in range(5000):
+        costs = list(rng.choice(values, int(rng.integers(0, 6))))
+        assert nlls.screened(costs) == np.argsort(np.asarray(costs, dtype=float), kind="stable").tolist(), costs

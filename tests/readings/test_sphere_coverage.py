@@ -270,3 +270,19 @@ def test_many_sessions_at_once_are_each_the_live_figure(monkeypatch):
         assert np.array_equal(cv.session_bins_many([s])[0], many[k]), k  # alone or among others: the same
     monkeypatch.setattr(cv, "MANY_CHUNK", 2)  # the sessions of one length in chunks, binned on threads
     assert np.array_equal(cv.session_bins_many(sessions + sessions[::-1], threads=2), np.concatenate([many, many[::-1]]))
+
+
+def test_bin_index_does_not_depend_on_its_pieces(monkeypatch):
+    """``bin_index`` bins more than ``BIN_CHUNK`` directions a piece at a time: the regions are those of one pass,
+    row for row, with non-finite rows and rows of zero length among them."""
+    rng = np.random.default_rng(8)
+    d = rng.normal(size=(40_003, 3))
+    d[::97] = np.nan
+    d[5::101] = 0.0
+    with np.errstate(invalid="ignore"):
+        pieces = cv.bin_index(d)
+        monkeypatch.setattr(cv, "BIN_CHUNK", 10 ** 9)
+        whole = cv.bin_index(d)
+        monkeypatch.setattr(cv, "BIN_CHUNK", 7)
+        small = cv.bin_index(d)
+    assert pieces.shape == (len(d),) and np.array_equal(pieces, whole) and np.array_equal(small, whole)
