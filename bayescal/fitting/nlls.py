@@ -220,11 +220,16 @@ def gauss_newton_step(theta, jtj, jte):
     return jnp.where(ok, theta - step, jnp.nan)
 
 
-@partial(jax.jit, static_argnames=("gauge",))
-def jacobian_normalised(theta, readings, mask, gauge: str):
-    """``J = ∂e/∂theta'`` (n×p) at ``theta`` in normalised coordinates."""
-    fn = _residual_fn(gauge)
-    return jax.jacfwd(lambda t: fn(t, (readings, mask)))(theta)
+def normal_equations(theta, readings, mask, gauge: str):
+    """``(JᵀJ, Σe²)`` of the masked radial residual at ``theta`` (normalised), ``J = ∂e/∂theta'``: what the Laplace
+    covariance needs (:func:`laplace`; the fleet's, vmapped), without the n × p Jacobian leaving the device (at
+    1 000 sessions of 512 padded rows that is 37 MB, copied and multiplied on the host)."""
+    e, jac, _ = residuals_and_jacobian(theta, readings, gauge)
+    e, jac = e * mask, jac * mask[:, None]
+    return jac.T @ jac, e @ e
+
+
+_normal_equations = jax.jit(normal_equations, static_argnames=("gauge",))
 
 
 @dataclass
@@ -303,9 +308,9 @@ def laplace(theta, readings, field: float, gauge: str, norm: Normaliser | None =
     rn = norm.readings(readings)
     th_n = norm.to_normalised(theta, gauge)
     r, mask = padded_rows(rn)
-    jac = np.asarray(jacobian_normalised(jnp.asarray(th_n), r, mask, gauge))[:len(rn)]
-    sum_e2 = start_costs(np.asarray(rn)[None], np.asarray(th_n, dtype=float)[None, None], gauge)[0, 0]
-    return covariance_from(jac.T @ jac, float(sum_e2), len(jac), field, gauge, norm)
+    jtj, sum_e2 = _normal_equations(to_device(th_n), r, mask, gauge=gauge)
+    sum_e2 = float(sum_e2)
+    return covariance_from(np.asarray(jtj), sum_e2 if math.isfinite(sum_e2) else math.inf, len(rn), field, gauge, norm)
 
 
 def covariance_from(jtj, sum_e2: float, n: int, field: float, gauge: str, norm: Normaliser):

@@ -47,10 +47,9 @@ How the batch runs
    LM's, unpolished).
 4. ``fitting.best_solve`` picks the start as ``fit`` does; a best solve that did
    not converge is continued once (batched, as in 3) to see what runs off.
-5. The Laplace covariance: the masked Jacobian at every best solve is computed
-   batched (``vmap`` of ``nlls.jacobian_normalised``), the padded rows are cut off
-   and ``nlls.covariances_from`` finishes the sensors of one gauge and length together, each as
-   ``nlls.laplace`` does; the delta-method Jacobian of the derived quantities and the standard errors
+5. The Laplace covariance: ``JᵀJ`` and ``Σe²`` of the masked residual at every best solve are
+   computed batched on the device (``vmap`` of ``nlls.normal_equations``, as ``nlls.laplace`` computes
+   them) and ``nlls.covariances_from`` finishes the sensors of one gauge and length together; the delta-method Jacobian of the derived quantities and the standard errors
    (``fitting.uncertainties_from_jacobians``) are batched as well, and so is the quality
    report (``quality.reports``: the session coverage of every session in one batched call,
    ``sphere_coverage.session_bins_many``, the raw sphere fit kept from the sphere start);
@@ -467,8 +466,8 @@ def _finish(prepared: list, batch_size: int) -> None:
         p.continued = _as_solve(p, name, res)
     # Laplace covariance: batched masked Jacobians and covariances, each as nlls.laplace computes it
     thetas_n = [p.norm.to_normalised(p.best.theta, p.gauge) for p in live]
-    jacs = _batched(live, [(t,) for t in thetas_n], lambda g, n: _jacobian_fn(g), batch_size, with_readings=True)
-    _covariances(live, thetas_n, [j for (j,) in jacs])
+    _covariances(live, _batched(live, [(t,) for t in thetas_n], lambda g, n: _normal_equations_fn(g), batch_size,
+                                with_readings=True))
     # delta-method Jacobians of the derived quantities, batched; the quality reports batched; then each Calibration
     grads = _batched(live, [(p.best.theta,) for p in live], lambda g, n: _derived_jacobian_fn(g), batch_size)
     ready = _calibrated([(p, unc) for p, unc in zip(live, _uncertainties(live, [g for (g,) in grads]))
@@ -514,21 +513,19 @@ def _calibrated(items) -> list:
     return out
 
 
-def _covariances(live, thetas_n, jacs) -> None:
-    """Each session's Laplace ``cov`` and ``sigma`` at its best solve, as ``nlls.laplace`` computes them: the
-    sessions of one gauge and length stacked, ``JᵀJ`` one batched product, ``Σe²`` one ``nlls.start_costs``
-    and the covariances one ``nlls.covariances_from`` (each slice the same LAPACK/BLAS call as one session's
-    alone)."""
+def _covariances(live, normal) -> None:
+    """Each session's Laplace ``cov`` and ``sigma`` at its best solve, as ``nlls.laplace`` computes them from
+    ``normal`` (each session's ``(JᵀJ, Σe²)``, ``nlls.normal_equations`` batched): the sessions of one gauge and
+    length as one ``nlls.covariances_from`` (each slice the same LAPACK call as one session's alone)."""
     groups: dict = {}
     for k, p in enumerate(live):
         groups.setdefault((p.gauge, len(p.r)), []).append(k)
 
     def covariances_of(chunk):
         (gauge, n), idx = chunk
-        jac = np.stack([jacs[k][:n] for k in idx])
-        jtj = np.swapaxes(jac, 1, 2) @ jac
-        theta = np.stack([np.asarray(thetas_n[k], dtype=float) for k in idx])
-        sum_e2 = nlls.start_costs(np.stack([live[k].padded[:n] for k in idx]), theta[:, None], gauge)[:, 0]
+        jtj = np.stack([normal[k][0] for k in idx])
+        sum_e2 = np.array([normal[k][1] for k in idx])
+        sum_e2 = np.where(np.isfinite(sum_e2), sum_e2, np.inf)
         group = [live[k] for k in idx]
         cov, sigma = nlls.covariances_from(jtj, sum_e2, [n] * len(idx), [p.field for p in group],
                                            gauge, np.stack([p.norm.diag(gauge) for p in group]))
@@ -686,9 +683,9 @@ def _solver_fn(gauge: str, max_steps: int):
 
 
 @lru_cache(maxsize=None)
-def _jacobian_fn(gauge: str):
+def _normal_equations_fn(gauge: str):
 
-    return jax.jit(jax.vmap(partial(nlls.jacobian_normalised, gauge=gauge)))
+    return jax.jit(jax.vmap(partial(nlls.normal_equations, gauge=gauge)))
 
 
 @lru_cache(maxsize=None)
