@@ -71,8 +71,8 @@ def sample_noise(readings) -> tuple[float, bool]:
     r = np.asarray(readings, dtype=float)
     if len(r) < 20:
         return math.nan, False
-    diff = np.diff(r, axis=0)
-    mad = np.median(np.abs(diff - np.median(diff, axis=0)), axis=0) / 0.6745 / math.sqrt(2)
+    diff = np.ascontiguousarray(np.diff(r, axis=0).T)  # each axis's differences contiguous: the medians select in cache
+    mad = np.median(np.abs(diff - np.median(diff, axis=1)[:, None]), axis=1) / 0.6745 / math.sqrt(2)
     noise = float(np.median(mad))
     c = r - r.mean(axis=0)
     spread = float(np.sqrt(np.einsum("ij,ij->", c, c) / r.size))  # RMS over the axes of their variances
