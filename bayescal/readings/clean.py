@@ -112,18 +112,33 @@ def _pass_as_stack(stack, n: int, rails: tuple, idx: list) -> list:
     """The indices in ``idx`` of the sessions of ``stack`` (k, n, 3) that :func:`clean` would return unchanged
     with no repeated row: its tests, each in one call for the whole stack."""
     ok = np.isfinite(stack).all(axis=(1, 2))
-    big = np.where(ok, np.abs(np.where(ok[:, None, None], stack, 0.0)).max(axis=(1, 2)), np.inf)
+    big = np.where(ok, np.maximum(stack.max(axis=(1, 2)), -stack.min(axis=(1, 2))), np.inf)  # max |r|
     ok &= big <= MAX_ABS  # _check_values
     for v in rails:  # saturated
         ok &= ~np.any(stack == v, axis=(1, 2))
     h = row_hash((stack + 0.0).view(np.uint64))  # distinct_rows; + 0.0 turns −0.0 into 0.0
     h.sort(axis=1)
     ok &= ~np.any(h[:, 1:] == h[:, :-1], axis=1)  # a tie (a repeated row, or a collision): clean counts it
-    good = stack[ok]
-    sv = np.linalg.svd((good - good.mean(axis=1, keepdims=True)) / np.sqrt(n), compute_uv=False)  # check_readings
-    span = np.maximum(big[ok], 1e-300)
-    ok[ok] = (sv[:, 0] > 1e-9 * span) & (sv[:, 1] >= 0.05 * sv[:, 0]) & (sv[:, 2] >= 0.05 * sv[:, 0])
+    ok[ok] = _clearly_spread(stack[ok], big[ok])
     return [i for i, passed in zip(idx, ok) if passed]
+
+
+def _clearly_spread(stack, big) -> np.ndarray:
+    """Whether each session of ``stack`` (k, n, 3 finite) passes :func:`check_readings`' tests on its singular
+    values with room to spare: ``σ² = eig(ΣuuᵀI/n − ū ūᵀ)`` (``u = [r, 1]``, one product for all, three times faster
+    than a batched SVD), each eigenvalue taken at the worst end of a bound on its rounding (n·10⁻¹⁴ of the
+    second moment, a hundred times the product's); a session near a threshold is False and goes to :func:`clean`,
+    whose SVD decides it exactly."""
+    n = stack.shape[1]
+    u = np.concatenate([stack, np.ones(stack.shape[:2] + (1,))], axis=2)
+    m = np.swapaxes(u, 1, 2) @ u / n  # the moments: [[Σrrᵀ, Σr], [Σrᵀ, n]] / n
+    mean = m[:, :3, 3]
+    w = np.linalg.eigvalsh(m[:, :3, :3] - mean[:, :, None] * mean[:, None, :])  # ascending
+    err = n * 1e-14 * np.trace(m[:, :3, :3], axis1=1, axis2=2)
+    lo, top = w - err[:, None], w[:, 2] + err
+    span = np.maximum(big, 1e-300)
+    return (lo[:, 2] > (1e-9 * span) ** 2 * (1 + 1e-6)) & (lo[:, 1] >= 0.05 ** 2 * top * (1 + 1e-6)) & (
+        lo[:, 0] >= 0.05 ** 2 * top * (1 + 1e-6))
 
 
 def distinct_rows(r: np.ndarray) -> int:

@@ -64,3 +64,50 @@ def test_clean_many_stack_path_is_taken(monkeypatch):
     clean.clean_many(sessions)
     assert not any(s.startswith("good") for s in calls)  # the six good sessions passed as one stack
     assert {"dup.csv", "rail.csv", "nan.csv", "stuck.csv", "short.csv"} <= set(calls)
+
+
+def _near_thresholds(count=600):
+    """Sessions around check_readings' thresholds (flattened to a plane or a line near the 0.05 ratio, nearly
+    stuck (a spread near 10⁻⁹ of the largest value), rounded counts, two alternating rows) at scales from 10⁻³ to 10⁴ and offsets to 10⁶."""
+    rng = np.random.default_rng(5)
+    out = []
+    for k in range(count):
+        n = int(rng.choice([30, 64, 500]))
+        x = rng.normal(size=(n, 3))
+        x /= np.linalg.norm(x, axis=1, keepdims=True)
+        if k % 6 == 1:
+            x[:, 2] *= rng.uniform(0.03, 0.08) * np.sqrt(3)
+        if k % 6 == 2:
+            x[:, 1:] *= rng.uniform(0.03, 0.08) * np.sqrt(3)
+        off = rng.normal(size=3) * 10 ** rng.uniform(-2, 6)
+        r = x * 10 ** rng.uniform(-3, 4) + off
+        if k % 6 == 3:  # a spread of about 10⁻⁹ of the largest value: check_readings' "stuck"
+            r = x * 10 ** rng.uniform(-9.6, -8.4) * np.abs(off).max() + off
+        if k % 6 == 4:
+            r = np.round(r)
+        if k % 6 == 5:
+            r = np.repeat(r[:1], n, axis=0) + (rng.uniform(size=(n, 1)) < 0.5) * 1e-3
+        out.append((r, f"s{k}.csv", None, None))
+    return out
+
+
+def test_the_stack_path_decides_as_clean_near_its_thresholds(monkeypatch):
+    """The stack path's spread test (eigenvalues of the moments, with a bound on their rounding) passes no
+    session that clean's SVD refuses: near the line, plane and stuck thresholds every result is clean's."""
+    sessions = _near_thresholds()
+    calls = []
+    real = clean.clean
+    monkeypatch.setattr(clean, "clean", lambda r, **kw: calls.append(kw.get("source")) or real(r, **kw))
+    got = clean.clean_many(sessions)
+    monkeypatch.setattr(clean, "clean", real)
+    refused = 0
+    for (readings, source, _, _), res in zip(sessions, got):
+        try:
+            want = clean.clean(readings, source=source)
+        except Exception as e:  # noqa: BLE001
+            refused += 1
+            assert type(res) is type(e) and str(res) == str(e), source
+            continue
+        np.testing.assert_array_equal(res[0], want[0])
+        assert res[1] == want[1], source
+    assert refused > 100 and len(sessions) - len(calls) > 200  # both outcomes, and the stack path taken
