@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from dataclasses import field as dc_field
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -34,6 +34,13 @@ from bayescal.posterior.likelihood import compiled, distances
 from bayescal.posterior.sampler import Run, laplace_covariance, newton, padded_size, run_ensemble
 from bayescal.readings.sphere_coverage import sphere_fit
 from bayescal.runtime import to_device
+
+
+@lru_cache(maxsize=8)
+def _no_discrepancy(size: int) -> tuple:
+    """``(Φ V, g)`` of no discrepancy term for ``size`` padded readings: zeros on the device, made once a size and
+    shared (jax arrays cannot be changed), not copied from the host each problem (6.4 MB at 10⁵ readings)."""
+    return to_device(np.zeros((size, DISCREPANCY_TERMS))), to_device(np.zeros(DISCREPANCY_TERMS))
 
 
 @dataclass
@@ -81,8 +88,7 @@ class Problem:
         """The discrepancy term ``s² Φ Φᵀ`` of the likelihood (``basis`` Φ, n × k; none when ``s2d`` is 0)."""
         size = int(self.args["mask"].shape[0])
         if basis is None or s2d <= 0:  # zeros of the harmonics' width: one compiled program with and without
-            self.args["phi_v"] = to_device(np.zeros((size, DISCREPANCY_TERMS)))
-            self.args["g_eig"] = to_device(np.zeros(DISCREPANCY_TERMS))
+            self.args["phi_v"], self.args["g_eig"] = _no_discrepancy(size)
             self.args["s2d"] = to_device(0.0)
             return
         g, v = np.linalg.eigh(basis.T @ basis)
