@@ -93,14 +93,14 @@ from bayescal.fitting.nlls import Solve
 from bayescal.fitting.sensor import best_solve, calibration_from, uncertainties_from_jacobians
 from bayescal.fleet import batch_lm, parallel
 from bayescal.fleet.limits import as_limits
-from bayescal.fleet.table_columns import COLUMNS, OFF_DIAGONAL
+from bayescal.fleet.table_columns import COLUMNS, FleetRow  # noqa: F401 - COLUMNS: tray's own name before the split
 from bayescal.fleet.table_files import csv_text, write_table  # noqa: F401 - tray's own names before the split
 from bayescal.readings.clean import clean_many
 from bayescal.readings.formats import Readings, read_readings
 from bayescal.readings.infer import infer_sensor
 from bayescal.readings.sphere_coverage import sphere_fit_many
 from bayescal.runtime import enable_compilation_cache, jax, jnp
-from bayescal.vocabulary import AXES, DEFAULT_MODEL, PAIR, SENSORS
+from bayescal.vocabulary import DEFAULT_MODEL, PAIR, SENSORS
 
 FIRST_PASS_STEPS = 32  # LM steps every solve gets before the stragglers are split off (see step 3)
 ROUNDS = (8, 16)  # after these many steps the solves still running are re-batched (see step 3)
@@ -109,51 +109,6 @@ MIN_ROWS_PADDED = 16
 THREADS = max(1, min(4, os.cpu_count() or 1))  # fit_many's pipelines (or one pipeline's batches: see the docstring)
 NUMPY_CHUNK = 128  # sessions a thread's numpy batch holds (start costs, covariances: fleet.parallel.threaded)
 CHUNK_SESSIONS = 1024  # sessions prepared and fitted together (memory: their padded readings and Jacobians)
-
-
-@dataclass
-class FleetRow:
-    """One session's outcome: its calibration, or the error that stopped it; and the verdict."""
-
-    id: str
-    calibration: object | None = None  # a Calibration
-    error: str | None = None
-    failures: list = dc_field(default_factory=list)  # reasons, from bayescal.fleet.limits
-
-    @property
-    def passed(self) -> bool:
-        return self.error is None and not self.failures
-
-    def record(self) -> dict:
-        """The table row: plain str / int / float / bool / None (see :data:`COLUMNS`).
-
-        The LM step count is left out on purpose: where LM stops inside its tolerance depends on
-        rounding (hence on how the sensors were batched), so it would make equal tables differ;
-        it is in ``calibration.steps``.
-        """
-        out = dict.fromkeys(COLUMNS)
-        out.update({"id": self.id, "pass": self.passed, "reasons": "; ".join(self.failures), "error": self.error})
-        cal = self.calibration
-        if cal is None:
-            return out
-        unc = cal.uncertainty
-        out.update({"sensor": cal.sensor, "model": cal.model, "n": int(cal.n), "converged": bool(cal.converged),
-                    "residual_percent": _f(cal.quality.get("residual_percent")),
-                    "coverage": _f(cal.quality.get("coverage")), "undetermined": "; ".join(cal.undetermined)})
-        for k, a in enumerate(AXES):
-            out[f"offset_{a}"] = _f(cal.offset[k])
-            out[f"scale_{a}"] = _f(cal.scale[k])
-            out[f"sd_offset_{a}"] = _f(unc["offset"][k])
-            out[f"sd_scale_{a}"] = _f(unc["scale"][k])
-        for i, j in OFF_DIAGONAL:
-            name = f"{AXES[i]}{AXES[j]}"
-            out[f"misalignment_{name}"] = _f(cal.misalignment[i, j])
-            out[f"sd_misalignment_{name}"] = _f(unc["misalignment"][i, j])
-        return out
-
-
-def _f(x):
-    return None if x is None else float(x)
 
 
 _inner = threading.local()  # .threads: set on a pipeline's thread of fit_many, the threads its batches run on (1)
@@ -274,8 +229,10 @@ class _Prepared:
     field: float
     cleaning: dict
     norm: object  # nlls.Normaliser
-    padded: np.ndarray  # normalised readings padded to a power of two
-    mask: np.ndarray
+    padded: np.ndarray  # normalised readings padded to a power of two (a row of ``group``, read-only)
+    mask: np.ndarray  # one array for every session of this length (read-only)
+    group: np.ndarray | None = None  # the padded readings of the sessions normalised with this one (_normalised)
+    slot: int = 0  # this session's row of ``group``
     starts: list = dc_field(default_factory=list)  # [(name, theta0 in sensor units)], by _add_starts
     start_costs: dict = dc_field(default_factory=dict)  # {name: Σe² at the start}, by _start_costs
     starts_n: np.ndarray | None = None  # the starts normalised (k, p), by _start_costs
@@ -353,6 +310,7 @@ def _normalised(ready: list, field) -> list:
             padded = np.empty((len(idx), size, 3))
             padded[:, :n] = (r - np.stack([x.mu for x in norms])[:, None, :]) / np.array([x.s for x in norms])[:, None, None]
             padded[:, n:] = padded[:, :1]  # a real reading: its residual is finite, and the mask makes it 0
+            padded.flags.writeable = False  # shared by the sessions' views (_readings_of)
             mask = np.zeros(size)
             mask[:n] = 1.0
             mask.flags.writeable = False  # one mask for the sessions of this length
@@ -362,7 +320,7 @@ def _normalised(ready: list, field) -> list:
             continue
         for pos, k in enumerate(idx):
             row, rk, sensor, gauge, cleaning = ready[k]
-            out[k] = _Prepared(row, rk, sensor, gauge, field, cleaning, norms[pos], padded[pos], mask)
+            out[k] = _Prepared(row, rk, sensor, gauge, field, cleaning, norms[pos], padded[pos], mask, padded, pos)
     return [p for p in out if p is not None]
 
 
@@ -438,7 +396,7 @@ def _start_costs(prepared: list) -> None:
         shift = np.stack([p.norm.shift(gauge) for p in group])[:, None, :]
         diag = np.stack([p.norm.diag(gauge) for p in group])[:, None, :]
         thetas = (np.stack([[t for _, t in p.starts] for p in group]) - shift) / diag  # each norm.to_normalised
-        costs = nlls.start_costs(np.stack([p.padded[:n] for p in group]), thetas, gauge)
+        costs = nlls.start_costs(_readings_of(group)[:, :n], thetas, gauge)
         for p, c, t in zip(group, costs, thetas):
             p.start_costs = {name: float(x) for (name, _), x in zip(p.starts, c)}
             p.starts_n = t
@@ -501,8 +459,8 @@ def _calibrated(items) -> list:
             values = _model.derived_many(np.stack([p.best.theta for p, _ in group]), gauge)
             calibrated = ((np.stack([p.r for p, _ in group]) - values["offset"][:, None, :])
                           @ np.swapaxes(values["matrix"], 1, 2))
-            out += [(p, unc, {k: v[pos] for k, v in values.items()}, calibrated[pos])
-                    for pos, (p, unc) in enumerate(group)]
+            keys, rows = list(values), zip(*(list(v) for v in values.values()))
+            out += [(p, unc, dict(zip(keys, row)), c) for (p, unc), row, c in zip(group, rows, calibrated)]
         except Exception:  # noqa: BLE001
             for p, unc in group:
                 try:
@@ -559,6 +517,26 @@ def _uncertainties(live, grads) -> list:
     return out
 
 
+def _readings_of(ps: list) -> np.ndarray:
+    """The padded readings of the sessions ``ps`` (k, size, 3), as ``np.stack`` of them, without the Python stack of
+    k arrays where they are rows of one array (:func:`_normalised`'s): a slice of it for consecutive rows, else one
+    gather. Read-only either way where it is not a copy."""
+    group = ps[0].group
+    if group is None or any(p.group is not group for p in ps):
+        return np.stack([p.padded for p in ps])
+    slots = [p.slot for p in ps]
+    lo = slots[0]
+    return group[lo:lo + len(ps)] if slots == list(range(lo, lo + len(ps))) else group[slots]
+
+
+def _masks_of(ps: list) -> np.ndarray:
+    """The masks of the sessions ``ps``, as ``np.stack`` of them: one (read-only) row broadcast where they share one."""
+    first = ps[0].mask
+    if all(p.mask is first for p in ps):
+        return np.broadcast_to(first, (len(ps),) + first.shape)
+    return np.stack([p.mask for p in ps])
+
+
 def _as_solve(p, name, res):
     theta_n, ok, steps, cost, _ = res
     return Solve(p.norm.from_normalised(theta_n, p.gauge), bool(ok), int(steps), float(cost), name)
@@ -596,8 +574,7 @@ def _solve_batch_lm(jobs, budget: int, batch_size: int, polish: bool) -> list:
     for (gauge, n), idx in groups.items():
         state = batch_lm.init(jnp.asarray(np.stack([jobs[k][2] for k in idx])), n)
         state = batch_lm.State(*(np.array(x) for x in state))
-        readings = np.stack([jobs[k][0].padded for k in idx])
-        masks = np.stack([jobs[k][0].mask for k in idx])
+        readings, masks = _readings_of([jobs[k][0] for k in idx]), _masks_of([jobs[k][0] for k in idx])
         for until in sorted({min(r, budget) for r in ROUNDS} | {budget}):
             live = np.flatnonzero(~state.done & (state.steps < until))
             for chunk, res in parallel.in_batches(live, batch_size, _threads(), lambda take: batch_lm.run(
@@ -635,8 +612,8 @@ def _polish(solves: list, batch_size: int) -> None:
         groups.setdefault(p.key, []).append((p, s))
     for (gauge, _), items in groups.items():
         th = np.stack([p.norm.to_normalised(s.theta, gauge) for p, s in items])
-        theta, cost = _polish_arrays(gauge, th, np.stack([p.padded for p, _ in items]),
-                                     np.stack([p.mask for p, _ in items]), batch_size)
+        theta, cost = _polish_arrays(gauge, th, _readings_of([p for p, _ in items]), _masks_of([p for p, _ in items]),
+                                     batch_size)
         for (p, s), t, c in zip(items, theta, cost):
             polished = Solve(p.norm.from_normalised(t, gauge), s.converged, s.steps, float(c), s.start)
             p.tried = [polished if t is s else t for t in p.tried]
@@ -666,13 +643,13 @@ def _batched(prepared: list, args: list, make_fn, batch_size: int, with_readings
             ks = idx[take]
             arrays = [np.stack([args[k][a] for k in ks]) for a in range(len(args[ks[0]]))]
             if with_readings:
-                arrays += [np.stack([prepared[k].padded for k in ks]), np.stack([prepared[k].mask for k in ks])]
+                arrays += [_readings_of([prepared[k] for k in ks]), _masks_of([prepared[k] for k in ks])]
             return fn(*arrays)
 
         for chunk, result in parallel.in_batches(np.arange(len(idx)), batch_size, _threads(), call):
-            result = [np.asarray(x) for x in (result if isinstance(result, tuple) else (result,))]
-            for pos, j in enumerate(chunk):
-                out[idx[j]] = tuple(x[pos] for x in result)
+            rows = zip(*(list(np.asarray(x)) for x in (result if isinstance(result, tuple) else (result,))))
+            for j, row in zip(chunk, rows):  # each item's tuple of its rows (views), made in C
+                out[idx[j]] = row
     return out
 
 
