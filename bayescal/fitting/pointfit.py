@@ -64,6 +64,7 @@ PSIS_DF = 5.0
 GRADIENT_TOL = 1e-6  # gᵀ H⁻¹ g at a converged mode (half the squared Newton decrement)
 START_SLOTS = 4  # closed-form starts + the sampler's sphere start, padded to one compiled shape
 CHORD_STEPS = 8  # at most, on every reading from the subsample's answer (see chord)
+CHORD_NOISE = 1e-8  # the decrement under which chord judges a step by the decrement, not by the value
 START_ROWS = 16384  # above this many readings the starts race on an evenly spaced subsample of this size
 PSIS_ROWS = 4096  # above this many readings the PSIS check runs on a weighted subsample of this size (laplace_check)
 PRIOR_HELD = 0.5  # prior share of the precision above which a parameter is "held by the prior"
@@ -167,8 +168,9 @@ def _mode(prob, prior_arr, pr, screen: bool):
 def chord(prob, phi, h=None, max_steps: int = CHORD_STEPS):
     """``(φ, finite)``: Newton steps with one Hessian kept (the chord method): ``h``, or the one at ``phi``, the
     value and gradient alone on every reading each step; ``finite`` is False (and ``φ`` the start) where the
-    value or gradient at the start is not finite. They stop when a step would not lower the value, or when the
-    decrement ``gᵀH⁻¹g`` is below a tenth of :data:`~bayescal.posterior.sampler.DECREMENT_TOL`;
+    value or gradient at the start is not finite. They stop when a step would not lower the value (below a decrement of
+    :data:`CHORD_NOISE`, where the value's rounding exceeds its fall: when it would not lower the decrement tenfold), or
+    when the decrement ``gᵀH⁻¹g`` is below a tenth of :data:`~bayescal.posterior.sampler.DECREMENT_TOL`;
     :meth:`~bayescal.posterior.problem.Problem.find_mode` then confirms the mode with the exact Hessian (no step
     when it is there). From the LM answer on 16 384 readings weighted to stand for 10⁵, with the Hessian there:
     five steps (full coverage, accelerometer), six (magnetometer), two on a 60° cap of 6·10⁴ readings (then
@@ -181,17 +183,23 @@ def chord(prob, phi, h=None, max_steps: int = CHORD_STEPS):
         return phi, False
     if not np.all(np.isfinite(h)):
         return phi, True
+    try:
+        step = -np.linalg.solve(h, g)
+    except np.linalg.LinAlgError:
+        return phi, True
     for _ in range(max_steps):
-        try:
-            step = -np.linalg.solve(h, g)
-        except np.linalg.LinAlgError:
-            break
-        if not -g @ step >= 0 or -g @ step < 0.1 * DECREMENT_TOL:  # not a descent direction, or there already
+        dec = -g @ step
+        if not dec >= 0 or dec < 0.1 * DECREMENT_TOL:  # not a descent direction, or there already
             break
         f_new, g_new = prob.neg_log_post_grad(phi + step)
-        if not (np.isfinite(f_new) and f_new <= f and np.all(np.isfinite(g_new))):
+        if not (np.isfinite(f_new) and np.all(np.isfinite(g_new))):
             break
-        phi, f, g = phi + step, f_new, g_new
+        step_new = -np.linalg.solve(h, g_new)
+        # the value falls; or, within CHORD_NOISE of the mode in decrement, where the value's rounding (10⁻¹¹ of
+        # 10⁵ readings' sum) exceeds the fall, the decrement does, tenfold
+        if not (f_new <= f or (dec < CHORD_NOISE and 0 <= -g_new @ step_new < 0.1 * dec)):
+            break
+        phi, f, g, step = phi + step, f_new, g_new, step_new
     return phi, True
 
 

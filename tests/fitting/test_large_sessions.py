@@ -57,3 +57,20 @@ def test_a_cap_the_unweighted_subsample_passed_fails_as_the_whole_does():
     assert rows == pointfit.PSIS_ROWS < prob.n
     assert k_all > pointfit.PARETO_K_MAX and k > pointfit.PARETO_K_MAX
     assert pointfit.subsample_pareto_k(prob, phi, pointfit.PSIS_ROWS, weighted=False) <= pointfit.PARETO_K_MAX
+
+
+def test_chord_reaches_the_mode_where_the_value_stops_falling(monkeypatch):
+    """A 90° cap of 5·10⁴ readings: near the mode the sum of 5·10⁴ log densities rounds by more than a chord step
+    lowers it, so the steps are judged by the decrement there; Newton on every row then confirms the mode with the
+    one Hessian its Laplace covariance needs (judged by the value alone, it took two more Newton steps)."""
+    from bayescal.posterior import likelihood
+
+    s = simulate("accel", n=50000, noise=0.01, seed=5, noise_in="raw", coverage="cap", cap_deg=90)
+    likelihood.compiled("vgh")
+    real = likelihood.compiled._funcs["vgh"]
+    rows = []
+    monkeypatch.setitem(likelihood.compiled._funcs, "vgh", lambda phi, a, settings: rows.append(a["r"].shape[0])
+                        or real(phi, a, settings))
+    cal = bayescal.fit(s.readings, sensor="accel")
+    assert cal.converged and cal.quality["verdict"] == "good"
+    assert rows.count(problem.padded_size(len(s.readings))) == 1
