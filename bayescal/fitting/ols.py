@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bayescal.linalg import lstsq_many
+from bayescal.linalg import lstsq_many, row_norms
 from bayescal.model import theta_from_many
 from bayescal.readings.sphere_coverage import sphere_fit, sphere_fit_many
 
@@ -98,7 +98,7 @@ def sphere_residual_percent(readings, sphere=None) -> float:
     """The raw cloud's spread about its best sphere, ``100 · std(|r − c| − R) / R`` (``sphere``: its
     ``(centre, radius)`` from :func:`bayescal.readings.sphere_coverage.sphere_fit`, when already fitted)."""
     centre, radius = sphere_fit(readings) if sphere is None else sphere
-    d = np.linalg.norm(np.asarray(readings, dtype=float) - centre, axis=1)
+    d = row_norms(np.asarray(readings, dtype=float) - centre)
     return float(100.0 * np.std(d - radius) / radius) if radius > 0 else float("nan")
 
 

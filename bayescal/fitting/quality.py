@@ -6,6 +6,7 @@ import numpy as np
 
 from bayescal import model as _model
 from bayescal.fitting.ols import sphere_residual_percent
+from bayescal.linalg import row_norms
 from bayescal.readings.sphere_coverage import N_BINS, session_bins_many
 
 # Relative standard errors above these mean "the data does not determine it".
@@ -16,7 +17,7 @@ UNDETERMINED_COUPLING = 0.05  # misalignment sd (dimensionless, ≈ radians)
 
 def residual_percent(calibrated, field: float) -> float:
     """The paper's headline figure: ``100 · std(|c| − F) / F``."""
-    norms = np.linalg.norm(np.asarray(calibrated, dtype=float), axis=1)
+    norms = row_norms(calibrated)
     return float(100.0 * np.std(norms - field) / field)
 
 
@@ -46,11 +47,11 @@ def reports(raws, calibrateds, fields, spheres=None, threads: int = 1) -> list[d
             groups.setdefault(len(r), []).append(k)
     for idx in groups.values():  # sessions of one length: the same reductions, row by row, in one call each
         f = fields[idx]
-        norms = np.linalg.norm(np.stack([np.asarray(calibrateds[k], dtype=float) for k in idx]), axis=2)
+        norms = row_norms(np.stack([np.asarray(calibrateds[k], dtype=float) for k in idx]))
         spread = 100.0 * np.std(norms - f[:, None], axis=1) / f
         centre = np.stack([np.asarray(spheres[k][0], dtype=float) for k in idx])
         radius = np.array([float(spheres[k][1]) for k in idx])
-        d = np.linalg.norm(np.stack([np.asarray(raws[k], dtype=float) for k in idx]) - centre[:, None, :], axis=2)
+        d = row_norms(np.stack([np.asarray(raws[k], dtype=float) for k in idx]) - centre[:, None, :])
         with np.errstate(invalid="ignore", divide="ignore"):
             raw_spread = 100.0 * np.std(d - radius[:, None], axis=1) / radius
         for pos, k in enumerate(idx):

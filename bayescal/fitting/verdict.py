@@ -30,7 +30,7 @@ import math
 import numpy as np
 
 from bayescal import model as _model
-from bayescal.linalg import lstsq_many
+from bayescal.linalg import lstsq_many, row_norms
 from bayescal.posterior.summary import derived_batch
 
 RESIDUAL_MAX = 0.05  # σ as a fraction of the field
@@ -105,7 +105,7 @@ def predicted_field_error(theta, cov, gauge: str, field: float = 1.0, draws=None
 
         mats = derived_batch(t, gauge)["matrix"]
         c = (raw[None, :, :] - t[:, None, :3]) @ np.swapaxes(mats, 1, 2)
-        norms = np.linalg.norm(c, axis=-1)
+        norms = row_norms(c)
         return float(100 * math.sqrt(np.mean(np.var(norms, axis=0))) / field)
     cov = np.asarray(cov, dtype=float)
     if not np.all(np.isfinite(cov)):

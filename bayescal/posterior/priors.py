@@ -56,6 +56,7 @@ from pathlib import Path
 import numpy as np
 
 from bayescal.errors import InputError
+from bayescal.linalg import row_norms
 
 DEFAULTS = {
     "accel": {"scale_sd": 0.05, "coupling_sd": 0.05, "offset_sd": 1.0, "gain_sd": 1.0, "nu": 4.0},
@@ -157,7 +158,7 @@ def resolve(prior: Prior, readings, field: float) -> Prior:
     if prior.nominal_scale is not None:
         k = np.broadcast_to(np.asarray(prior.nominal_scale, dtype=float), (3,))
         return replace(prior, log_k_mean=tuple(np.log(k)), gain_source="nominal_scale")
-    norms = np.linalg.norm(np.asarray(readings, dtype=float), axis=1)
+    norms = row_norms(readings)
     gain = float(np.median(norms)) / float(field)
     if not gain > 0:
         gain = 1.0

@@ -18,6 +18,7 @@ import numpy as np
 from bayescal import model as _model
 from bayescal.errors import InputError
 from bayescal.fitting import nlls
+from bayescal.linalg import row_norms
 from bayescal.posterior import priors as _priors
 from bayescal.posterior.checks import (
     ALPHA,
@@ -201,7 +202,7 @@ class Problem:
         basis, s2d = None, 0.0
         if self.kind == "gaussian":
             c = _model.apply(self.r, theta[:3], _model.matrix(theta, self.gauge, np))
-            u = c / np.linalg.norm(c, axis=1, keepdims=True)
+            u = c / row_norms(c)[:, None]
             basis = harmonics3(u)
             s2d, lr = discrepancy_ml(e, basis)
             out["discrepancy_lr"] = lr

@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from bayescal.linalg import row_norms
 from bayescal.readings.sphere_coverage import N_BINS, bin_counts, bin_index, gap_error
 
 __all__ = ["THRESHOLDS", "GAPS_MAX", "VARIANCE_MAX", "WOBBLE_MAX", "FIT_ERROR_MAX", "DISABLE_ABOVE",
@@ -178,7 +179,7 @@ def metrics(calibrated, field: float) -> dict:
     if len(x) == 0:
         return {"gaps": gap_error(np.zeros(N_BINS, dtype=int)), "variance": 100.0, "wobble": 100.0,
                 "fit_error": fit_error(x, f)}
-    m = np.linalg.norm(x, axis=1)
+    m = row_norms(x)
     idx = bin_index(x)
     on = m > 0  # gaps: directions about the origin (a row on it has none)
     counts = np.bincount(idx, minlength=N_BINS)
