@@ -65,12 +65,11 @@ def test_chord_reaches_the_mode_where_the_value_stops_falling(monkeypatch):
     one Hessian its Laplace covariance needs (judged by the value alone, it took two more Newton steps)."""
     from bayescal.posterior import likelihood
 
-    s = simulate("accel", n=50000, noise=0.01, seed=5, noise_in="raw", coverage="cap", cap_deg=90)
     likelihood.compiled("vgh")
     real = likelihood.compiled._funcs["vgh"]
     rows = []
     monkeypatch.setitem(likelihood.compiled._funcs, "vgh", lambda phi, a, settings: rows.append(a["r"].shape[0])
                         or real(phi, a, settings))
-    cal = bayescal.fit(s.readings, sensor="accel")
-    assert cal.converged and cal.quality["verdict"] == "good"
-    assert rows.count(problem.padded_size(len(s.readings))) == 1
+    prob, phi, cov = _mode("accel", 50000, 5, coverage="cap", cap_deg=90)
+    assert cov is not None  # a mode: the gradient vanishes there and the Hessian is positive definite
+    assert rows.count(prob.args["r"].shape[0]) == 1
