@@ -49,7 +49,8 @@ How the batch runs
    not converge is continued once (batched, as in 3) to see what runs off.
 5. The Laplace covariance: ``JᵀJ`` and ``Σe²`` of the masked residual at every best solve are
    computed batched on the device (``vmap`` of ``nlls.normal_equations``, as ``nlls.laplace`` computes
-   them) and ``nlls.covariances_from`` finishes the sensors of one gauge and length together; the delta-method Jacobian of the derived quantities and the standard errors
+   them) and ``nlls.covariances_from`` finishes the sensors of one gauge and length together; the
+   delta-method Jacobian of the derived quantities and the standard errors
    (``fitting.uncertainties_from_jacobians``) are batched as well, and so is the quality
    report (``quality.reports``: the session coverage of every session in one batched call,
    ``sphere_coverage.session_bins_many``, the raw sphere fit kept from the sphere start);
@@ -422,7 +423,7 @@ def _finish(prepared: list, batch_size: int) -> None:
     jobs = [(p, "continued", p.norm.to_normalised(p.best.theta, p.gauge)) for p in stuck]
     for (p, name, _), res in zip(jobs, _solve(jobs, batch_size)):
         p.continued = _as_solve(p, name, res)
-    # Laplace covariance: batched masked Jacobians and covariances, each as nlls.laplace computes it
+    # Laplace covariance: JᵀJ and Σe² batched on the device, then the covariances, each as nlls.laplace computes it
     thetas_n = [p.norm.to_normalised(p.best.theta, p.gauge) for p in live]
     _covariances(live, _batched(live, [(t,) for t in thetas_n], lambda g, n: _normal_equations_fn(g), batch_size,
                                 with_readings=True))

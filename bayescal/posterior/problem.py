@@ -37,10 +37,11 @@ from bayescal.readings.sphere_coverage import sphere_fit
 from bayescal.runtime import to_device
 
 
-@lru_cache(maxsize=8)
+@lru_cache(maxsize=4)
 def _no_discrepancy(size: int) -> tuple:
     """``(Φ V, g)`` of no discrepancy term for ``size`` padded readings: zeros on the device, made once a size and
-    shared (jax arrays cannot be changed), not copied from the host each problem (6.4 MB at 10⁵ readings)."""
+    shared (jax arrays cannot be changed), not copied from the host each problem (6.4 MB at 10⁵ readings). Four
+    sizes kept: a fit's problem, its start subsample and its PSIS subsample (at most 13 MB each, at 2·10⁵ rows)."""
     return to_device(np.zeros((size, DISCREPANCY_TERMS))), to_device(np.zeros(DISCREPANCY_TERMS))
 
 
