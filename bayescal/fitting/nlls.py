@@ -221,12 +221,14 @@ def gauss_newton_step(theta, jtj, jte):
 
 
 def normal_equations(theta, readings, mask, gauge: str):
-    """``(JᵀJ, Σe²)`` of the masked radial residual at ``theta`` (normalised), ``J = ∂e/∂theta'``: what the Laplace
-    covariance needs (:func:`laplace`; the fleet's, vmapped), without the n × p Jacobian leaving the device (at
-    1 000 sessions of 512 padded rows that is 37 MB, copied and multiplied on the host)."""
+    """``(JᵀJ, Σe²)`` of the masked radial residual at ``theta`` (normalised), ``J = ∂e/∂theta'``, ``Σe²`` inf where
+    it is not finite (as :func:`start_costs`): what the Laplace covariance needs (:func:`laplace`; the fleet's,
+    vmapped), without the n × p Jacobian leaving the device (at 1 000 sessions of 512 padded rows that is 37 MB,
+    copied and multiplied on the host)."""
     e, jac, _ = residuals_and_jacobian(theta, readings, gauge)
     e, jac = e * mask, jac * mask[:, None]
-    return jac.T @ jac, e @ e
+    sum_e2 = e @ e
+    return jac.T @ jac, jnp.where(jnp.isfinite(sum_e2), sum_e2, jnp.inf)
 
 
 _normal_equations = jax.jit(normal_equations, static_argnames=("gauge",))
@@ -255,8 +257,7 @@ def solve(readings, field: float, gauge: str, theta0, start: str = "", norm: Nor
 def start_costs(readings_n, thetas_n, gauge: str) -> np.ndarray:
     """``Σe²`` of the radial residual at each start (inf where it is not finite): ``readings_n`` (S, n, 3)
     normalised readings of S sessions, ``thetas_n`` (S, k, p) k normalised starts of each → (S, k). Each
-    number is the same in any batch (the fleet fit computes all its sessions' starts at once); :func:`laplace`
-    and the fleet's covariances take their ``Σe²`` at the solution from here too."""
+    number is the same in any batch (the fleet fit computes all its sessions' starts at once)."""
     r = np.asarray(readings_n, dtype=float)
     th = np.asarray(thetas_n, dtype=float)
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):  # a start may be far off: inf, not a warning
@@ -309,8 +310,7 @@ def laplace(theta, readings, field: float, gauge: str, norm: Normaliser | None =
     th_n = norm.to_normalised(theta, gauge)
     r, mask = padded_rows(rn)
     jtj, sum_e2 = _normal_equations(to_device(th_n), r, mask, gauge=gauge)
-    sum_e2 = float(sum_e2)
-    return covariance_from(np.asarray(jtj), sum_e2 if math.isfinite(sum_e2) else math.inf, len(rn), field, gauge, norm)
+    return covariance_from(np.asarray(jtj), float(sum_e2), len(rn), field, gauge, norm)
 
 
 def covariance_from(jtj, sum_e2: float, n: int, field: float, gauge: str, norm: Normaliser):

@@ -230,10 +230,9 @@ class _Prepared:
     field: float
     cleaning: dict
     norm: object  # nlls.Normaliser
-    padded: np.ndarray  # normalised readings padded to a power of two (a row of ``group``, read-only)
     mask: np.ndarray  # one array for every session of this length (read-only)
-    group: np.ndarray | None = None  # the padded readings of the sessions normalised with this one (_normalised)
-    slot: int = 0  # this session's row of ``group``
+    group: np.ndarray  # the padded readings of the sessions normalised with this one (_normalised; read-only)
+    slot: int  # this session's row of ``group``
     starts: list = dc_field(default_factory=list)  # [(name, theta0 in sensor units)], by _add_starts
     start_costs: dict = dc_field(default_factory=dict)  # {name: Σe² at the start}, by _start_costs
     starts_n: np.ndarray | None = None  # the starts normalised (k, p), by _start_costs
@@ -244,6 +243,11 @@ class _Prepared:
     continued: object = None
     cov: np.ndarray | None = None
     sigma: float = float("nan")
+
+    @property
+    def padded(self) -> np.ndarray:
+        """The normalised readings padded to a power of two (a view)."""
+        return self.group[self.slot]
 
     @property
     def key(self):
@@ -321,7 +325,7 @@ def _normalised(ready: list, field) -> list:
             continue
         for pos, k in enumerate(idx):
             row, rk, sensor, gauge, cleaning = ready[k]
-            out[k] = _Prepared(row, rk, sensor, gauge, field, cleaning, norms[pos], padded[pos], mask, padded, pos)
+            out[k] = _Prepared(row, rk, sensor, gauge, field, cleaning, norms[pos], mask, padded, pos)
     return [p for p in out if p is not None]
 
 
@@ -484,7 +488,6 @@ def _covariances(live, normal) -> None:
         (gauge, n), idx = chunk
         jtj = np.stack([normal[k][0] for k in idx])
         sum_e2 = np.array([normal[k][1] for k in idx])
-        sum_e2 = np.where(np.isfinite(sum_e2), sum_e2, np.inf)
         group = [live[k] for k in idx]
         cov, sigma = nlls.covariances_from(jtj, sum_e2, [n] * len(idx), [p.field for p in group],
                                            gauge, np.stack([p.norm.diag(gauge) for p in group]))
@@ -523,7 +526,7 @@ def _readings_of(ps: list) -> np.ndarray:
     k arrays where they are rows of one array (:func:`_normalised`'s): a slice of it for consecutive rows, else one
     gather. Read-only either way where it is not a copy."""
     group = ps[0].group
-    if group is None or any(p.group is not group for p in ps):
+    if any(p.group is not group for p in ps):  # one padded length, normalised in more than one group
         return np.stack([p.padded for p in ps])
     slots = [p.slot for p in ps]
     lo = slots[0]
