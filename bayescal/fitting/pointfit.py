@@ -91,8 +91,10 @@ class MapFit:
     sphere: tuple | None = None  # the readings' best sphere (Problem.sphere), for the quality report
 
 
-def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0) -> MapFit:
-    """The MAP point fit of cleaned readings ``r`` (see the module docstring)."""
+def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0, on_mode=None) -> MapFit:
+    """The MAP point fit of cleaned readings ``r`` (see the module docstring). ``on_mode(theta, sphere)``, where
+    given, is called once the estimate is known (the mode, before its covariance, checks and PSIS): what depends on
+    the estimate alone can start then (:func:`bayescal.fitting.sensor.fit` computes its quality figures beside)."""
 
     pr = _priors.resolve(_priors.prior_for(sensor, prior), r, field)
     prob = problem.Problem.build(r, field, gauge, pr, "gaussian")
@@ -104,6 +106,8 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0)
         # no mode from the best start: every start solved, as when none is screened out
         phi, start, steps, tried = _mode(prob, prior_arr, pr, screen=False)
         cov_phi = checked_laplace(prob, phi)
+    if on_mode is not None:  # phi is the estimate from here on
+        on_mode(prob.theta_of(phi), prob.sphere)
     checks = prob.check_dependence(phi)  # (changes the likelihood when a check applies)
     if checks.get("applied") and cov_phi is not None:
         phi_cov = prob.find_mode([phi])  # the covariance: Laplace at the mode of the checked likelihood

@@ -164,14 +164,26 @@ def check_structure(r, source=None) -> None:
                  "a prior (--prior with nominal_scale) or the paper's diagonal model (--model diagonal)")
 
 
+OVERLAP_ROWS = 20_000  # from this many readings the estimate's own figures are computed beside the fit's last steps
+
+
 def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, source) -> Calibration:
-    m = fit_map(r, field, gauge, sensor, prior=prior, seed=seed)
+    pending = {}
+
+    def on_mode(theta, sphere):  # the figures that need the estimate alone, beside the checks and PSIS
+        if len(r) >= OVERLAP_ROWS:
+            pending["figures"] = _beside().submit(estimate_figures, r, theta, gauge, field, sphere)
+        else:
+            pending["figures"] = estimate_figures(r, theta, gauge, field, sphere)
+
+    m = fit_map(r, field, gauge, sensor, prior=prior, seed=seed, on_mode=on_mode)
+    figures = pending["figures"]
+    figures = figures if isinstance(figures, dict) else figures.result()
     theta = m.theta
-    values = {k: np.asarray(v) for k, v in _model.derived(theta, gauge, np).items()}
+    values = figures["values"]
     unc = derived_uncertainty(theta, m.cov, gauge)
     undetermined = quality.undetermined(values, unc, gauge)
-    calibrated = _model.apply(r, values["offset"], values["matrix"])
-    q = quality.report(r, calibrated, field, sphere=m.sphere)
+    q = figures["quality"]
     q["starts"] = m.starts
     q["start"] = m.start
     q.update(cleaning or {})
@@ -188,14 +200,40 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
         field_unit=FIELD_UNITS.get(sensor, ""), **values,
     )
     cal.objective = {"residual": "geometric", "estimate": "posterior mode (MAP)", "prior": m.prior}
-    add_verdict(cal, r, dip_deg=dip_deg, calibrated=calibrated)
+    add_verdict(cal, r, dip_deg=dip_deg, calibrated=figures["calibrated"], noise=figures["noise"],
+                motioncal=figures["motioncal"])
     return cal
 
 
-def add_verdict(cal: Calibration, r, dip_deg: float | None = None, calibrated=None) -> None:
+def estimate_figures(r, theta, gauge: str, field: float, sphere) -> dict:
+    """What the calibration reports that depends on the estimate ``theta`` alone, not on its covariance: the
+    derived values, the calibrated readings, the quality report (coverage, residuals), the sample-to-sample noise
+    and MotionCal's figures."""
+    values = {k: np.asarray(v) for k, v in _model.derived(theta, gauge, np).items()}
+    calibrated = _model.apply(r, values["offset"], values["matrix"])
+    return {"values": values, "calibrated": calibrated, "quality": quality.report(r, calibrated, field, sphere=sphere),
+            "noise": _verdict.sample_noise(r), "motioncal": metrics(calibrated, field)}
+
+
+_BESIDE: list = []  # one worker thread, made on first use
+
+
+def _beside():
+    """The worker thread :func:`estimate_figures` runs on beside a large fit's covariance, checks and PSIS (numpy
+    and XLA leave the interpreter lock while they compute; the fit's BLAS is on one thread, bayescal.blas_threads)."""
+    if not _BESIDE:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _BESIDE.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="bayescal-figures"))
+    return _BESIDE[0]
+
+
+def add_verdict(cal: Calibration, r, dip_deg: float | None = None, calibrated=None, noise=None,
+                motioncal=None) -> None:
     """Fill ``quality`` with the predicted field error, the heading bound (magnetometer), MotionCal's
     metrics, the sample-to-sample noise and the verdict with its reasons (:mod:`bayescal.fitting.verdict`);
-    ``calibrated``: ``cal.apply(r)`` when already computed."""
+    ``calibrated`` (``cal.apply(r)``), ``noise`` (``sample_noise(r)``) and ``motioncal`` (``metrics`` of the
+    calibrated readings) when already computed (:func:`estimate_figures`)."""
 
     q = cal.quality
     post = cal.posterior if _draws.stored(cal) is not None else None  # sampled: the posterior's draws decide
@@ -211,7 +249,7 @@ def add_verdict(cal: Calibration, r, dip_deg: float | None = None, calibrated=No
     else:
         fe = _verdict.predicted_field_error(theta, cov, cal.model, cal.field) if cov is not None else float("inf")
     q["field_error_percent"] = fe
-    noise, ordered = _verdict.sample_noise(r)
+    noise, ordered = _verdict.sample_noise(r) if noise is None else noise
     k = float(np.mean(np.abs(cal.scale)))
     noise_fraction = noise / k / cal.field if ordered and k > 0 else None
     q["sample_noise_percent"] = None if noise_fraction is None else 100 * noise_fraction
@@ -224,7 +262,9 @@ def add_verdict(cal: Calibration, r, dip_deg: float | None = None, calibrated=No
             heading = heading_error_deg(theta, cov, cal.model, cal.field, dip)
         q["heading_error_deg"] = heading
         q["heading_dip_deg"] = dip
-    q["motioncal"] = metrics(cal.apply(r) if calibrated is None else calibrated, cal.field)
+    if motioncal is None:
+        motioncal = metrics(cal.apply(r) if calibrated is None else calibrated, cal.field)
+    q["motioncal"] = motioncal
     sigma = float(post["sigma"]["mean"]) if post else cal.sigma  # sampled (perhaps Student-t): its noise scale
     v, reasons = _verdict.judge(converged=cal.converged, sigma_fraction=sigma / cal.field,
                                 noise_fraction=noise_fraction, field_error=fe, held=held,

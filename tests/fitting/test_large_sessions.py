@@ -73,3 +73,29 @@ def test_chord_reaches_the_mode_where_the_value_stops_falling(monkeypatch):
     prob, phi, cov = _mode("accel", 50000, 5, coverage="cap", cap_deg=90)
     assert cov is not None  # a mode: the gradient vanishes there and the Hessian is positive definite
     assert rows.count(prob.args["r"].shape[0]) == 1
+
+
+def test_figures_computed_beside_the_fit_are_the_ones_computed_after_it(monkeypatch):
+    """From OVERLAP_ROWS readings the estimate's figures (quality report, noise, MotionCal's) run on a worker
+    thread while the fit finishes its covariance, checks and PSIS: the same calibration file, to the bit, and
+    the figures did run on the worker."""
+    import json
+    import threading
+
+    from bayescal.fitting import sensor
+
+    r = simulate("mag", n=600, noise=0.01, seed=21).readings
+    r = r[r[:, 2] > np.median(r[:, 2])]  # a cap: the prior holds directions, the checks have work
+    monkeypatch.setattr(sensor, "OVERLAP_ROWS", 10**9)
+    inline = json.dumps(bayescal.fit(r, sensor="mag").to_json(), default=str)
+    where, real = [], sensor.estimate_figures
+
+    def recorded(*args):
+        where.append(threading.current_thread().name)
+        return real(*args)
+
+    monkeypatch.setattr(sensor, "OVERLAP_ROWS", 100)
+    monkeypatch.setattr(sensor, "estimate_figures", recorded)
+    beside = json.dumps(bayescal.fit(r, sensor="mag").to_json(), default=str)
+    assert len(where) == 1 and where[0].startswith("bayescal-figures")
+    assert beside == inline
