@@ -167,14 +167,58 @@ def moments_hessian(th, mom, gauge: str):
     """``∇²`` at ``th`` of ``Σ_i α_i s_i(t) + Σ_i β_i q_i(t)`` from the α- and β-weighted moments ``mom`` of
     :func:`likelihood_rows`: the last two terms of its Hessian's chain rule. It depends on the readings
     only through ``mom`` (shapes 9, 3 and 1 each), so it is compiled once per gauge, not once per size."""
-    def moments(t):  # Σ α_i s_i(t) + Σ β_i q_i(t), u_i − δ for u_i, δ the change of b
-        delta, out = t[:3] - th[:3], 0.0
-        for f, (t2, t1, t0) in zip(_forms(t, gauge), mom):
-            mat = f.reshape(3, 3)
-            out = out + t2 @ f - 2 * delta @ mat @ t1 + t0 * delta @ mat @ delta
-        return out
+    return jax.hessian(lambda t: _moments_value(th, t, mom, gauge))(th)
 
-    return jax.hessian(moments)(th)
+
+def _moments_value(th, t, mom, gauge: str):
+    """``Σ α_i s_i(t) + Σ β_i q_i(t)`` from the weighted moments ``mom`` of ``u_i = r_i − b`` at ``th``:
+    ``u_i − δ`` for ``u_i`` at ``t``, δ the change of ``b``."""
+    delta, out = t[:3] - th[:3], 0.0
+    for f, (t2, t1, t0) in zip(_forms(t, gauge), mom):
+        mat = f.reshape(3, 3)
+        out = out + t2 @ f - 2 * delta @ mat @ t1 + t0 * delta @ mat @ delta
+    return out
+
+
+def _weighted_moments(x, y, z, c):
+    """``(Σ c u uᵀ flattened, Σ c u, Σ c)`` of the rows ``u = (x, y, z)``: each a sum of its own (XLA's CPU backend
+    sums one product a reading about four times as fast as it multiplies a 9 × n array by the weights)."""
+    xx, xy, xz, yy, yz, zz = (jnp.sum(v * c) for v in (x * x, x * y, x * z, y * y, y * z, z * z))
+    return (jnp.stack([xx, xy, xz, xy, yy, yz, xz, yz, zz]), jnp.stack([jnp.sum(x * c), jnp.sum(y * c), jnp.sum(z * c)]),
+            jnp.sum(c))
+
+
+def likelihood_vg(phi, a, gauge: str, kind: str):
+    """``(wℓ, ∇(wℓ))``: the weighted log-likelihood of :func:`log_posterior` and its gradient by the chain rule of
+    :func:`likelihood_rows`: ``∇ℓ = Σ_i g_i (φ_s ∇s_i + φ_q ∇q_i)``, the gradient of :func:`_moments_value` at the
+    moments weighted by ``g φ_s`` and ``g φ_q``. The per-reading values are kept apart from the sums over them
+    (``optimization_barrier``): a sum fused with the arithmetic before it ran about 40 times slower on XLA's CPU
+    backend. At 10⁵ readings 2.2–2.8 ms a call against 3.2–4.2 ms by reverse-mode differentiation; equal to it
+    to rounding (tests/posterior/test_likelihood_hessian.py)."""
+    p = phi.shape[0] - 1
+    th, log_s = phi[:p], phi[p]
+    m, r = a["mask"], a["r"]
+    mat = _model.matrix(th, gauge, jnp)
+    x, y, z = r[:, 0] - th[0], r[:, 1] - th[1], r[:, 2] - th[2]
+    c0 = mat[0, 0] * x + mat[0, 1] * y + mat[0, 2] * z
+    c1 = mat[1, 0] * x + mat[1, 1] * y + mat[1, 2] * z
+    c2 = mat[2, 0] * x + mat[2, 1] * y + mat[2, 2] * z
+    s = c0 * c0 + c1 * c1 + c2 * c2
+    norm = jnp.sqrt(s)
+    g0 = c0 * mat[0, 0] + c1 * mat[1, 0] + c2 * mat[2, 0]
+    g1 = c0 * mat[0, 1] + c1 * mat[1, 1] + c2 * mat[2, 1]
+    g2 = c0 * mat[0, 2] + c1 * mat[1, 2] + c2 * mat[2, 2]
+    q = g0 * g0 + g1 * g1 + g2 * g2
+    rq = jnp.sqrt(q)
+    d = (norm - 1.0) * norm / rq * m  # distances' own expression: the value exactly as log_posterior has it
+    phi_s, phi_q = (1 - 0.5 / norm) / rq, -0.5 * (s - norm) / (rq * q)
+    d, phi_s, phi_q, x, y, z = jax.lax.optimization_barrier((d, phi_s, phi_q, x, y, z))
+    ll, (g_d, g_s) = jax.value_and_grad(log_likelihood_of_distances, argnums=(0, 1))(d, log_s, a, kind)
+    gm = jax.lax.optimization_barrier(g_d * m)
+    mom = (_weighted_moments(x, y, z, gm * phi_s), _weighted_moments(x, y, z, gm * phi_q))
+    grad = jax.grad(lambda t: _moments_value(th, t, mom, gauge))(th)
+    w = a["w"]
+    return w * ll, jnp.concatenate([w * grad, (w * g_s)[None]])
 
 
 def prior_terms(th, shift, diag, prior, gauge: str):
@@ -341,8 +385,7 @@ def _build():
 
     @partial(jax.jit, static_argnames=("settings",))
     def vg_rows(phi, a, settings):
-        gauge, kind = settings
-        return jax.value_and_grad(lambda q: a["w"] * log_likelihood(q[:-1], q[-1], a, gauge, kind))(phi)
+        return likelihood_vg(phi, a, *settings)
 
     vgh_rows, vg_rows = traced_once(vgh_rows, "vgh_rows"), traced_once(vg_rows, "vg_rows")
 

@@ -1,5 +1,5 @@
-"""The single-sensor density's value, gradient and chain-rule Hessian (``compiled("vgh")``) against jax's own
-differentiation of :func:`log_posterior`: every gauge, both likelihoods, with the discrepancy term and a weight."""
+"""The single-sensor density's value, gradient and chain-rule Hessian (``compiled("vgh")``), and the value and
+gradient alone (``compiled("vg")``), against jax's own differentiation of :func:`log_posterior`: every gauge, both likelihoods, with the discrepancy term and a weight."""
 
 import jax
 import numpy as np
@@ -49,6 +49,9 @@ def test_chain_rule_hessian_is_jax_hessian(gauge, kind, checked):
         np.testing.assert_allclose(g, np.asarray(ref_g), rtol=1e-9, atol=1e-9 * np.max(np.abs(ref_g)))
         np.testing.assert_allclose(h, ref_h, rtol=1e-9, atol=1e-10 * np.max(np.abs(ref_h)))
         np.testing.assert_array_equal(h, h.T)
+        f_vg, g_vg = (np.asarray(x) for x in compiled("vg")(to_device(phi), prob.args, settings=settings))
+        np.testing.assert_allclose(f_vg, float(ref_f), rtol=1e-13)  # the chord's value and gradient, the same
+        np.testing.assert_allclose(g_vg, np.asarray(ref_g), rtol=1e-9, atol=1e-11 * np.max(np.abs(ref_g)))
 
 
 @pytest.mark.parametrize(("gauge", "kind", "checked"), [("triangular", "gaussian", False),
