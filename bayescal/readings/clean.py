@@ -232,7 +232,9 @@ def notes(quality: dict, n: int | None = None, warnings_only: bool = False) -> l
 
 
 def check_readings(readings, source=None) -> np.ndarray:
-    """An (n, 3) float array of usable readings, or an :class:`InputError` saying what is wrong."""
+    """An (n, 3) float array of usable readings, or an :class:`InputError` saying what is wrong. The line, plane
+    and stuck tests are on the centred readings' singular values; readings clear of all three by the moments'
+    eigenvalues and their rounding bound (:func:`_clearly_spread`) pass without the SVD, which decides the rest."""
     r = np.asarray(readings, dtype=float)
     if r.ndim != 2 or r.shape[1] != 3:
         raise InputError(f"expected readings of shape (n, 3), got {r.shape}", path=source)
@@ -242,9 +244,12 @@ def check_readings(readings, source=None) -> np.ndarray:
     if len(r) < MIN_ROWS:
         raise InputError(f"only {len(r)} usable readings; at least {MIN_ROWS} are needed", path=source,
                          hint="record more samples while turning the sensor")
+    big = max(float(r.max()), -float(r.min()))  # max |r|
+    if _clearly_spread(r[None], np.array([big]))[0]:  # clear of every threshold below (1 ms against the SVD's 6 at 10⁵)
+        return r
     centred = r - r.mean(axis=0)
     sv = np.linalg.svd(centred / np.sqrt(len(r)), compute_uv=False)
-    span = max(np.abs(r).max(), 1e-300)
+    span = max(big, 1e-300)
     if sv[0] <= 1e-9 * span:
         raise CannotCalibrate("all readings are identical: the sensor is stuck or not being read", path=source,
                          hint="check the wiring and that the sketch prints live values")

@@ -4,6 +4,7 @@ path (sessions of one length that need no repair) and through ``clean`` for ever
 import numpy as np
 import pytest
 
+from bayescal.errors import BayescalError
 from bayescal.readings import clean
 from bayescal.sim import sensor as simulate
 
@@ -111,3 +112,31 @@ def test_the_stack_path_decides_as_clean_near_its_thresholds(monkeypatch):
         np.testing.assert_array_equal(res[0], want[0])
         assert res[1] == want[1], source
     assert refused > 100 and len(sessions) - len(calls) > 200  # both outcomes, and the stack path taken
+
+
+def _svd_decision(r):
+    """check_readings' line, plane and stuck tests by the SVD alone (as it decided before the moments' shortcut)."""
+    sv = np.linalg.svd((r - r.mean(axis=0)) / np.sqrt(len(r)), compute_uv=False)
+    span = max(np.abs(r).max(), 1e-300)
+    if sv[0] <= 1e-9 * span:
+        return "stuck"
+    if sv[1] < 0.05 * sv[0]:
+        return "line"
+    return "plane" if sv[2] < 0.05 * sv[0] else "ok"
+
+
+def test_check_readings_decides_as_the_svd_near_its_thresholds():
+    """check_readings passes readings clear of its thresholds by the moments' eigenvalues, without the SVD: on
+    600 sessions around the line, plane and stuck thresholds, from 10⁻³ to 10⁴ and offsets to 10⁶, every decision
+    is the SVD's, and both the shortcut and the SVD decided some."""
+    words = {"stuck": "identical", "line": "on a line", "plane": "on a plane"}
+    shortcut = 0
+    for r, source, _, _ in _near_thresholds():
+        want = _svd_decision(r)
+        shortcut += bool(clean._clearly_spread(r[None], np.array([np.abs(r).max()]))[0])
+        if want == "ok":
+            assert clean.check_readings(r, source) is not None
+        else:
+            with pytest.raises(BayescalError, match=words[want]):
+                clean.check_readings(r, source)
+    assert 100 < shortcut < 550
