@@ -247,7 +247,8 @@ def assemble(like, prior_t, moments_h=None, xp=None):
     return value, grad, -0.5 * (h + h.T)
 
 
-HESSIAN_CHUNK = 16384  # readings per block of value_grad_hess from CHUNKED_ROWS padded readings on
+HESSIAN_CHUNK = 8192  # readings per block of value_grad_hess from CHUNKED_ROWS padded readings on (10⁵ readings:
+# 10–11 ms a Hessian in blocks of 8 192, 12–14 ms in blocks of 16 384, 17 ms in four blocks)
 CHUNKED_ROWS = 65536
 
 
@@ -256,8 +257,8 @@ def likelihood_vgh(phi, a, gauge: str, kind: str):
 
     At :data:`CHUNKED_ROWS` padded readings or more, a multiple of :data:`HESSIAN_CHUNK`, and where no
     discrepancy term couples the readings (Student-t, or ``s2d = 0``: chosen at run time), the likelihood is
-    summed a block of readings at a time, without the basis (zero columns): at 10⁵ readings 31 ms against 63 ms
-    all at once, whose per-reading arrays leave the cache. Below, all at once and no run-time choice: the
+    summed a block of readings at a time, without the basis (zero columns): at 10⁵ readings 10–11 ms against 38 ms
+    in two blocks, whose per-reading arrays leave the cache. Below, all at once and no run-time choice: the
     program with both branches is 1.6 times the size, and loading it from the cache took 75 ms against 36."""
     rows = a["r"].shape[0]
     if rows < CHUNKED_ROWS or rows % HESSIAN_CHUNK:
