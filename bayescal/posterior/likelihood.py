@@ -250,6 +250,7 @@ def assemble(like, prior_t, moments_h=None, xp=None):
 HESSIAN_CHUNK = 8192  # readings per block of value_grad_hess from CHUNKED_ROWS padded readings on (10⁵ readings:
 # 10–11 ms a Hessian in blocks of 8 192, 12–14 ms in blocks of 16 384, 17 ms in four blocks)
 CHUNKED_ROWS = 65536
+VG_CHUNK = 16384  # readings per block of the chord's value and gradient (likelihood_vg_blocks), from CHUNKED_ROWS on
 
 
 def likelihood_vgh(phi, a, gauge: str, kind: str):
@@ -260,22 +261,33 @@ def likelihood_vgh(phi, a, gauge: str, kind: str):
     summed a block of readings at a time, without the basis (zero columns): at 10⁵ readings 10–11 ms against 38 ms
     in two blocks, whose per-reading arrays leave the cache. Below, all at once and no run-time choice: the
     program with both branches is 1.6 times the size, and loading it from the cache took 75 ms against 36."""
+    return _summed_in_blocks(lambda ph, a_b: likelihood_rows(ph, a_b, gauge, kind), phi, a, kind, HESSIAN_CHUNK)
+
+
+def likelihood_vg_blocks(phi, a, gauge: str, kind: str):
+    """:func:`likelihood_vg` of every reading, in blocks of :data:`VG_CHUNK` as :func:`likelihood_vgh` takes its
+    own: at 10⁵ readings 1.8–1.9 ms against 2.7–4.2 ms all at once."""
+    return _summed_in_blocks(lambda ph, a_b: likelihood_vg(ph, a_b, gauge, kind), phi, a, kind, VG_CHUNK)
+
+
+def _summed_in_blocks(rows_fn, phi, a, kind: str, chunk: int):
+    """``rows_fn(phi, a)``, or its sum over blocks of ``chunk`` readings (see :func:`likelihood_vgh`)."""
     rows = a["r"].shape[0]
-    if rows < CHUNKED_ROWS or rows % HESSIAN_CHUNK:
-        return likelihood_rows(phi, a, gauge, kind)
-    blocks = rows // HESSIAN_CHUNK
+    if rows < CHUNKED_ROWS or rows % chunk:
+        return rows_fn(phi, a)
+    blocks = rows // chunk
 
     def separable(_):
         def one(xs):
             r, m = xs
             a_b = {**a, "r": r, "mask": m, "n": jnp.sum(m), "phi_v": jnp.zeros((r.shape[0], 0)), "g_eig": jnp.zeros(0)}
-            return likelihood_rows(phi, a_b, gauge, kind)
+            return rows_fn(phi, a_b)
 
         parts = jax.lax.map(one, (a["r"].reshape(blocks, -1, 3), a["mask"].reshape(blocks, -1)))
         return jax.tree_util.tree_map(lambda x: jnp.sum(x, axis=0), parts)
 
     def coupled(_):
-        return likelihood_rows(phi, a, gauge, kind)
+        return rows_fn(phi, a)
 
     return separable(None) if kind != "gaussian" else jax.lax.cond(a["s2d"] > 0, coupled, separable, None)
 
@@ -386,7 +398,7 @@ def _build():
 
     @partial(jax.jit, static_argnames=("settings",))
     def vg_rows(phi, a, settings):
-        return likelihood_vg(phi, a, *settings)
+        return likelihood_vg_blocks(phi, a, *settings)
 
     vgh_rows, vg_rows = traced_once(vgh_rows, "vgh_rows"), traced_once(vg_rows, "vg_rows")
 

@@ -74,11 +74,17 @@ def test_blocks_of_readings_sum_to_the_whole(monkeypatch, gauge, kind, checked):
         traced = jax.jit(lambda ph, a: likelihood.value_grad_hess(ph, a, gauge, kind))  # a new trace each time
         return [np.asarray(x) for x in traced(phi, prob.args)]
 
-    whole = vgh()
+    def vg():  # the chord's value and gradient, in blocks of VG_CHUNK
+        traced = jax.jit(lambda ph, a: likelihood.likelihood_vg_blocks(ph, a, gauge, kind))
+        return [np.asarray(x) for x in traced(phi, prob.args)]
+
+    whole, whole_vg = vgh(), vg()
     monkeypatch.setattr(likelihood, "CHUNKED_ROWS", 64)
     monkeypatch.setattr(likelihood, "HESSIAN_CHUNK", 32)
-    blocks = vgh()
-    for a, b in zip(blocks, whole):
+    monkeypatch.setattr(likelihood, "VG_CHUNK", 64)
+    blocks, blocks_vg = vgh(), vg()
+    for a, b in zip(blocks + blocks_vg, whole + whole_vg):
         np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-12 * np.max(np.abs(b)))
     if not checked:  # the blocks are what ran: their sums are rounded differently from the whole's
         assert not np.array_equal(blocks[2], whole[2])
+        assert not np.array_equal(blocks_vg[1], whole_vg[1])
