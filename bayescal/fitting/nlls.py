@@ -22,7 +22,7 @@ import numpy as np
 import optimistix as optx
 
 from bayescal import model
-from bayescal.linalg import inverse_psd_many
+from bayescal.linalg import inverse_psd_many, row_squares
 from bayescal.runtime import jax, jnp, to_device
 
 RTOL = 1e-10
@@ -69,7 +69,7 @@ class Normaliser:
         """:meth:`of` of each session of a stack (S, n, 3), each the same in any batch."""
         r = np.asarray(readings, dtype=float)
         mu = r.mean(axis=1)
-        s = np.sqrt(np.mean(np.sum((r - mu[:, None, :]) ** 2, axis=2), axis=1))
+        s = np.sqrt(np.mean(row_squares(r - mu[:, None, :]), axis=1))
         return [cls(m, float(x) if x > 0 else 1.0, float(field)) for m, x in zip(mu, s)]
 
     def readings(self, readings) -> np.ndarray:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bayescal.linalg import lstsq_many, row_norms
+from bayescal.linalg import lstsq_many, row_norms, row_squares
 from bayescal.model import theta_from_many
 from bayescal.readings.sphere_coverage import sphere_fit, sphere_fit_many
 
@@ -64,7 +64,7 @@ def algebraic_fit(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]
     r = np.asarray(readings, dtype=float)
     mu = r.mean(axis=0)
     x = r - mu
-    s = float(np.sqrt(np.mean(np.sum(x * x, axis=1)))) or 1.0
+    s = float(np.sqrt(np.mean(row_squares(x)))) or 1.0
     (b, a), = _algebraic((x / s)[None], mu[None], np.array([s]), field)
     if a is None:
         raise ValueError("the algebraic fit is not an ellipsoid (the data may cover too little of the sphere)")
@@ -125,7 +125,7 @@ def closed_form_starts_many(rs, field, gauge, spheres=None, norms=None) -> list:
     for idx in groups.values():
         mu = np.stack([rs[k].mean(axis=0) if norms[k] is None else norms[k].mu for k in idx])
         x = np.stack([rs[k] for k in idx]) - mu[:, None, :]
-        s = np.array([(float(np.sqrt(np.mean(np.sum(xk * xk, axis=1)))) or 1.0) if norms[k] is None else norms[k].s
+        s = np.array([(float(np.sqrt(np.mean(row_squares(xk)))) or 1.0) if norms[k] is None else norms[k].s
                       for k, xk in zip(idx, x)])
         paper = _paper(x, mu, field)
         algebraic = _algebraic(x / s[:, None, None], mu, s, field)

@@ -69,7 +69,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bayescal.linalg import lstsq_many
+from bayescal.linalg import lstsq_many, row_squares
 
 N_BINS = 100
 
@@ -539,7 +539,7 @@ def sphere_fit_many(readings) -> list:
         mu = stack.mean(axis=1)  # each session's mean, the same bits as its own .mean(axis=0)
         x = stack - mu[:, None, :]
         design = np.concatenate([2 * x, np.ones(x.shape[:2] + (1,))], axis=2)
-        sol = lstsq_many(design, np.sum(x * x, axis=2))
+        sol = lstsq_many(design, row_squares(x))
         finite = np.isfinite(sol).all(axis=1)
         centres = mu + sol[:, :3]
         for pos, k in enumerate(idx):
