@@ -54,7 +54,10 @@ def log_likelihood(th_n, log_s, a, gauge, kind):
     ``kind`` ``"gaussian"`` (with the discrepancy term of ``a``, if any, marginalised) or
     ``"student-t"`` (``a["nu"]`` degrees of freedom), on :func:`distances`; padded rows are masked out.
     """
-    return log_likelihood_of_distances(distances(th_n, a["r"], gauge) * a["mask"], log_s, a, kind)
+    # the distances apart from the sums over them (optimization_barrier): fused, XLA's CPU backend ran them slower
+    # (under vmap, 250 walkers at 4 096 readings: 1.9 against 2.2–2.3 ms; the same values)
+    return log_likelihood_of_distances(jax.lax.optimization_barrier(distances(th_n, a["r"], gauge) * a["mask"]),
+                                       log_s, a, kind)
 
 
 def log_likelihood_of_distances(d, log_s, a, kind):
