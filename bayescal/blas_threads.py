@@ -2,9 +2,10 @@
 
 numpy's OpenBLAS splits a product over its threads once the product is large (10⁵ readings and up), and those
 threads then spin, waiting for the next product, on the cores XLA's own threads compute on. A 10⁵-reading
-``bayescal.fit`` on the 2-core machine of benchmarks/RESULTS.md took 0.26 s with OpenBLAS's default of two
-threads and 0.20 s with one, the difference in the compiled Newton and chord steps (49 → 27 ms and 45 → 32 ms
-under cProfile); 10⁴ readings, 1 000 sessions of 500 and ``samples=2000`` on 2 000 were unchanged.
+``bayescal.fit`` on the 2-core machine of benchmarks/RESULTS.md took 154 / 178 ms (best / median, fits in turns in
+one process) with OpenBLAS's default of two threads and 135 / 155 ms with one, the difference in the compiled Newton
+and chord steps (49 → 27 ms and 45 → 32 ms under cProfile); 10⁴ readings, 1 000 sessions of 500 and
+``samples=2000`` on 2 000 were unchanged.
 
 The limit is threadpoolctl's (``ThreadpoolController.limit``), taken and given back around each call, and only on
 the main thread: OpenBLAS has one thread count for the whole process, and limits that overlap on several threads

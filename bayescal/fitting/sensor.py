@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
@@ -216,16 +217,18 @@ def estimate_figures(r, theta, gauge: str, field: float, sphere) -> dict:
 
 
 _BESIDE: list = []  # one worker thread, made on first use
+_BESIDE_LOCK = threading.Lock()
 
 
 def _beside():
     """The worker thread :func:`estimate_figures` runs on beside a large fit's covariance, checks and PSIS (numpy
     and XLA leave the interpreter lock while they compute; the fit's BLAS is on one thread, bayescal.blas_threads)."""
-    if not _BESIDE:
-        from concurrent.futures import ThreadPoolExecutor
+    with _BESIDE_LOCK:  # fits on several threads share the one worker
+        if not _BESIDE:
+            from concurrent.futures import ThreadPoolExecutor
 
-        _BESIDE.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="bayescal-figures"))
-    return _BESIDE[0]
+            _BESIDE.append(ThreadPoolExecutor(max_workers=1, thread_name_prefix="bayescal-figures"))
+        return _BESIDE[0]
 
 
 def add_verdict(cal: Calibration, r, dip_deg: float | None = None, calibrated=None, noise=None,
