@@ -7,7 +7,7 @@ import pytest
 
 threadpoolctl = pytest.importorskip("threadpoolctl")
 
-from bayescal.blas_threads import one_blas_thread, with_one_blas_thread  # noqa: E402
+from bayescal.blas_threads import FROM_ROWS, one_blas_thread, with_one_blas_thread  # noqa: E402
 
 
 def _blas_threads() -> set:
@@ -69,27 +69,33 @@ def test_a_fit_on_another_thread_leaves_the_count_alone(three_threads):
 
 def test_an_exception_inside_restores_the_count(three_threads):
     @with_one_blas_thread
-    def fails():
+    def fails(readings):
         assert _blas_threads() == {1}
         raise ValueError("inside")
 
     with pytest.raises(ValueError, match="inside"):
-        fails()
+        fails(np.zeros((FROM_ROWS, 3)))  # as many readings as limit
     assert _blas_threads() == {3}
 
 
 def test_fit_runs_on_one_thread_and_gives_it_back(three_threads, monkeypatch):
+    """``sensor.fit`` (which bayescal.fit, the CLI and the pair, pooled and live fits call) limits from FROM_ROWS
+    readings on, and leaves a smaller session's threads alone."""
     import bayescal
-    from bayescal.fitting import entry
+    from bayescal import blas_threads
+    from bayescal.fitting import sensor
 
-    seen, real = [], entry.fit_sensor
+    seen, real = [], sensor.clean
 
-    def recorded(*args, **kwargs):  # the real fit, with the thread count it ran under kept
+    def recorded(*args, **kwargs):  # the real cleaning, with the thread count the fit ran under kept
         seen.append(_blas_threads())
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(entry, "fit_sensor", recorded)
-    cal = bayescal.fit(bayescal.simulate.simulate("accel", n=400, noise=0.01, seed=2).readings, sensor="accel")
-    assert seen == [{1}]
+    monkeypatch.setattr(sensor, "clean", recorded)
+    r = bayescal.simulate.simulate("accel", n=400, noise=0.01, seed=2).readings
+    bayescal.fit(r, sensor="accel")  # 400 < FROM_ROWS: not limited
+    monkeypatch.setattr(blas_threads, "FROM_ROWS", 100)
+    cal = bayescal.fit(r, sensor="accel")
+    assert seen == [{3}, {1}]
     assert np.all(np.isfinite(cal.offset))
     assert _blas_threads() == {3}

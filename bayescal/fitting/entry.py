@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from bayescal.blas_threads import with_one_blas_thread
 from bayescal.errors import InputError
 from bayescal.fitting.sensor import fit as fit_sensor
 from bayescal.fitting.temperature import MODELS, corrected, solve_slopes
@@ -26,7 +25,6 @@ from bayescal.vocabulary import ESS_DEFAULT, INT16_RAILS
 POSTERIOR_KEYS = ("walkers", "robust", "progress", "chain", "dependence", "compare", "ess")
 
 
-@with_one_blas_thread  # numpy's BLAS threads spin on the cores XLA computes on (bayescal.blas_threads)
 def fit(readings, sensor: str = "accel", model: str | None = None, field: float | None = None, *,
         temperature=None, temperature_model: str = "linear", **options):
     """Calibrate one sensor from raw ``readings`` (n×3); the options are

@@ -9,6 +9,7 @@ import numpy as np
 
 from bayescal import draws as _draws
 from bayescal import model as _model
+from bayescal.blas_threads import with_one_blas_thread
 from bayescal.calibration import Calibration
 from bayescal.errors import CannotCalibrate, InputError, NotConverged
 from bayescal.fitting import nlls, ols, quality
@@ -35,6 +36,7 @@ from bayescal.vocabulary import DEFAULT_MODEL, FIELD_UNITS, INT16_RAILS, SENSORS
 RESIDUALS = ("geometric", "radial")
 
 
+@with_one_blas_thread  # large sessions: numpy's idle BLAS threads spun on the cores XLA computes on
 def fit(readings, sensor: str = "accel", model: str | None = None, field: float | None = None, *,
         source=None, raise_on_failure: bool = False, samples: int | None = None, lines=None,
         rails=INT16_RAILS, max_rows: int | None = FIT_MAX_ROWS, residual: str = "geometric", prior=None,

@@ -85,19 +85,24 @@ def distances(th_n, r, gauge, xp=None):
     covered direction, and it runs off under partial coverage exactly like least squares. Where ``A``
     is close to a multiple of a rotation the two agree up to the constant factor.
     """
-    if xp is None:
-        xp = jnp
+    xp = jnp if xp is None else xp
+    _, s, q = _radial_forms(th_n, r, gauge, xp)
+    norm = xp.sqrt(s)
+    return (norm - 1.0) * norm / xp.sqrt(q)  # |Aᵀĉ| = |Aᵀc| / |c|
+
+
+def _radial_forms(th_n, r, gauge, xp):
+    """``((x, y, z), s, q)`` of each reading: ``u = r − b`` by axis, ``s = |A u|²`` and ``q = |Aᵀ A u|²``, written out
+    element by element (about twice as fast under vmap as small matrix products)."""
     a = _model.matrix(th_n, gauge, xp)
-    # written out element by element: about twice as fast under vmap as small matrix products
     x, y, z = r[:, 0] - th_n[0], r[:, 1] - th_n[1], r[:, 2] - th_n[2]
     c0 = a[0, 0] * x + a[0, 1] * y + a[0, 2] * z
     c1 = a[1, 0] * x + a[1, 1] * y + a[1, 2] * z
     c2 = a[2, 0] * x + a[2, 1] * y + a[2, 2] * z
-    norm = xp.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
     g0 = c0 * a[0, 0] + c1 * a[1, 0] + c2 * a[2, 0]
     g1 = c0 * a[0, 1] + c1 * a[1, 1] + c2 * a[2, 1]
     g2 = c0 * a[0, 2] + c1 * a[1, 2] + c2 * a[2, 2]
-    return (norm - 1.0) * norm / xp.sqrt(g0 * g0 + g1 * g1 + g2 * g2)  # |Aᵀĉ| = |Aᵀc| / |c|
+    return (x, y, z), c0 * c0 + c1 * c1 + c2 * c2, g0 * g0 + g1 * g1 + g2 * g2
 
 
 def _forms(t, gauge: str):
@@ -200,19 +205,9 @@ def likelihood_vg(phi, a, gauge: str, kind: str):
     to rounding (tests/posterior/test_likelihood_hessian.py)."""
     p = phi.shape[0] - 1
     th, log_s = phi[:p], phi[p]
-    m, r = a["mask"], a["r"]
-    mat = _model.matrix(th, gauge, jnp)
-    x, y, z = r[:, 0] - th[0], r[:, 1] - th[1], r[:, 2] - th[2]
-    c0 = mat[0, 0] * x + mat[0, 1] * y + mat[0, 2] * z
-    c1 = mat[1, 0] * x + mat[1, 1] * y + mat[1, 2] * z
-    c2 = mat[2, 0] * x + mat[2, 1] * y + mat[2, 2] * z
-    s = c0 * c0 + c1 * c1 + c2 * c2
-    norm = jnp.sqrt(s)
-    g0 = c0 * mat[0, 0] + c1 * mat[1, 0] + c2 * mat[2, 0]
-    g1 = c0 * mat[0, 1] + c1 * mat[1, 1] + c2 * mat[2, 1]
-    g2 = c0 * mat[0, 2] + c1 * mat[1, 2] + c2 * mat[2, 2]
-    q = g0 * g0 + g1 * g1 + g2 * g2
-    rq = jnp.sqrt(q)
+    m = a["mask"]
+    (x, y, z), s, q = _radial_forms(th, a["r"], gauge, jnp)
+    norm, rq = jnp.sqrt(s), jnp.sqrt(q)
     d = (norm - 1.0) * norm / rq * m  # distances' own expression: the value exactly as log_posterior has it
     phi_s, phi_q = (1 - 0.5 / norm) / rq, -0.5 * (s - norm) / (rq * q)
     d, phi_s, phi_q, x, y, z = jax.lax.optimization_barrier((d, phi_s, phi_q, x, y, z))

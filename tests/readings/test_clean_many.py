@@ -94,7 +94,8 @@ def _near_thresholds(count=600):
 
 def test_the_stack_path_decides_as_clean_near_its_thresholds(monkeypatch):
     """The stack path's spread test (eigenvalues of the moments, with a bound on their rounding) passes no
-    session that clean's SVD refuses: near the line, plane and stuck thresholds every result is clean's."""
+    session that clean refuses: near the line, plane and stuck thresholds every result is clean's (which shares the
+    shortcut since round 18: test_check_readings_decides_as_the_svd_near_its_thresholds holds both to the SVD)."""
     sessions = _near_thresholds()
     calls = []
     real = clean.clean
