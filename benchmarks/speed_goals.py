@@ -50,7 +50,9 @@ FIT_PARTS = (
     ("real-data checks", "posterior/problem.py", "check_dependence"),
     ("prior share", "posterior/summary.py", "prior_share"),
     ("quality report (coverage, residuals)", "fitting/quality.py", "report"),
-    ("verdict, heading bound, MotionCal figures", "fitting/sensor.py", "add_verdict"),
+    ("sample-to-sample noise", "fitting/verdict.py", "sample_noise"),
+    ("MotionCal's figures", "readings/motioncal_metrics.py", "metrics"),
+    ("verdict, heading bound", "fitting/sensor.py", "add_verdict"),
 )
 FLEET_PARTS = (
     ("preparation (clean, normalise)", "fleet/tray.py", "_prepare"),
@@ -104,6 +106,20 @@ def _one_thread(fn):
         tray.THREADS = threads
 
 
+def _figures_in_line(fn):
+    """``fn()`` with a fit's figures computed in line (``sensor.OVERLAP_ROWS`` above any session), not on the worker
+    thread beside its last steps: cProfile charges a thread's time to whatever the other is in (under it the
+    10⁵-row fit showed its prior share at 0.05 s, 2 ms without), so the profile is of the work, in one thread."""
+    from bayescal.fitting import sensor
+
+    rows = sensor.OVERLAP_ROWS
+    sensor.OVERLAP_ROWS = 1 << 62
+    try:
+        return fn()
+    finally:
+        sensor.OVERLAP_ROWS = rows
+
+
 def interleaved(fn, ref, repeats: int):
     """``((best s of fn, its result), (best s of ref, its result), median of the per-repeat ratios fn / ref)``,
     the two timed in turns: a change of the shared machine's load reaches both."""
@@ -154,7 +170,7 @@ def run(config: Config) -> dict:
                                                    config.speed_repeats)
     out["fit"] = {"rows": config.goal_rows, "bayescal_s": t_fit, "scipy_s": t_sp, "paired_ratio": paired,
                   "offset_diff": float(np.max(np.abs(np.asarray(cal.offset) - th[:3]))),
-                  "profile": profile(lambda: bayescal.fit(r, sensor="accel"), FIT_PARTS)}
+                  "profile": profile(lambda: _figures_in_line(lambda: bayescal.fit(r, sensor="accel")), FIT_PARTS)}
     m = simulate.simulate("mag", n=config.goal_mag_rows, noise=0.01, seed=11).readings
     bayescal.fit(m, sensor="mag", samples=config.goal_samples, progress=False)
     out["samples"]["profile"] = profile(
@@ -211,7 +227,9 @@ def markdown(g: dict) -> str:
         "",
         "Where the time goes (cProfile, one warm call in this process; parts overlap where one calls another):",
         "",
-        f"- `bayescal.fit` on {f['rows']} rows: " + (prof(f["profile"]) if "profile" in f else "not measured"),
+        f"- `bayescal.fit` on {f['rows']} rows, its figures in line (beside its last steps on a worker thread "
+        "otherwise, whose time cProfile charges to the main thread's calls): "
+        + (prof(f["profile"]) if "profile" in f else "not measured"),
         f"- `bayescal.fit(..., samples={s['samples']})` on the {s['rows']}-row magnetometer session, in process "
         "(no imports, no start-up): " + (prof(s["profile"]) if "profile" in s else "not measured"),
         f"- `bayescal.fit_many` of {fl['sessions']} sessions × {fl['rows']} rows, on one thread (its pipelines are "

@@ -172,10 +172,13 @@ OVERLAP_ROWS = 20_000  # from this many readings the estimate's own figures are 
 
 def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, source) -> Calibration:
     pending = {}
+    beside = len(r) >= OVERLAP_ROWS
+    # the sample noise needs the readings alone: beside the whole fit (the worker runs it before the figures)
+    noise = _beside().submit(_verdict.sample_noise, r) if beside else None
 
     def on_mode(theta, sphere):  # the figures that need the estimate alone, beside the checks and PSIS
-        if len(r) >= OVERLAP_ROWS:
-            pending["figures"] = _beside().submit(estimate_figures, r, theta, gauge, field, sphere)
+        if beside:
+            pending["figures"] = _beside().submit(estimate_figures, r, theta, gauge, field, sphere, noise)
         else:
             pending["figures"] = estimate_figures(r, theta, gauge, field, sphere)
 
@@ -208,14 +211,15 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
     return cal
 
 
-def estimate_figures(r, theta, gauge: str, field: float, sphere) -> dict:
+def estimate_figures(r, theta, gauge: str, field: float, sphere, noise=None) -> dict:
     """What the calibration reports that depends on the estimate ``theta`` alone, not on its covariance: the
     derived values, the calibrated readings, the quality report (coverage, residuals), the sample-to-sample noise
-    and MotionCal's figures."""
+    (``noise``: its future, where it was started before) and MotionCal's figures."""
     values = {k: np.asarray(v) for k, v in _model.derived(theta, gauge, np).items()}
     calibrated = _model.apply(r, values["offset"], values["matrix"])
     return {"values": values, "calibrated": calibrated, "quality": quality.report(r, calibrated, field, sphere=sphere),
-            "noise": _verdict.sample_noise(r), "motioncal": metrics(calibrated, field)}
+            "noise": _verdict.sample_noise(r) if noise is None else noise.result(),
+            "motioncal": metrics(calibrated, field)}
 
 
 _BESIDE: list = []  # one worker thread, made on first use

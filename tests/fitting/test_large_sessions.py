@@ -76,13 +76,14 @@ def test_chord_reaches_the_mode_where_the_value_stops_falling(monkeypatch):
 
 
 def test_figures_computed_beside_the_fit_are_the_ones_computed_after_it(monkeypatch):
-    """From OVERLAP_ROWS readings the estimate's figures (quality report, noise, MotionCal's) run on a worker
-    thread while the fit finishes its covariance, checks and PSIS: the same calibration file, to the bit, and
-    the figures did run on the worker."""
+    """From OVERLAP_ROWS readings the estimate's figures (quality report, MotionCal's) run on a worker thread while
+    the fit finishes its covariance, checks and PSIS, and the sample noise there from the fit's start: the same
+    calibration file, to the bit, and both did run on the worker."""
     import json
     import threading
 
     from bayescal.fitting import sensor
+    from bayescal.fitting import verdict as _verdict
 
     r = simulate("mag", n=600, noise=0.01, seed=21).readings
     r = r[r[:, 2] > np.median(r[:, 2])]  # a cap: the prior holds directions, the checks have work
@@ -94,8 +95,16 @@ def test_figures_computed_beside_the_fit_are_the_ones_computed_after_it(monkeypa
         where.append(threading.current_thread().name)
         return real(*args)
 
+    noise_where, real_noise = [], _verdict.sample_noise
+
+    def noise_recorded(rows):
+        noise_where.append(threading.current_thread().name)
+        return real_noise(rows)
+
     monkeypatch.setattr(sensor, "OVERLAP_ROWS", 100)
     monkeypatch.setattr(sensor, "estimate_figures", recorded)
+    monkeypatch.setattr(_verdict, "sample_noise", noise_recorded)
     beside = json.dumps(bayescal.fit(r, sensor="mag").to_json(), default=str)
     assert len(where) == 1 and where[0].startswith("bayescal-figures")
+    assert len(noise_where) == 1 and noise_where[0].startswith("bayescal-figures")  # once: not again in add_verdict
     assert beside == inline
