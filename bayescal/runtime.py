@@ -10,7 +10,10 @@ modules that need it only on first use.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
+import threading
+from concurrent.futures import Future
 from functools import partial
 from pathlib import Path
 
@@ -21,10 +24,15 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 __all__ = ["jax", "jnp", "enable_compilation_cache", "disable_compilation_cache", "cache_folder", "traced_once",
-           "clear_compiled", "to_device", "bucket"]
+           "clear_compiled", "to_device", "bucket", "preload", "remember"]
 
 _EXPORTS: dict = {"folder": None}  # where traced functions are kept (set with the compilation cache)
 _MEMOS: list = []  # each traced_once function's executables, for clear_compiled
+_USED: list = []  # the saved executables this process loaded or saved, in order (paths): for remember
+_MARKS: dict = {}  # command key -> len(_USED) when its preload began
+_HELD: set = set()  # the paths of the executables traced_once functions hold now (until clear_compiled)
+_PRELOADS: dict = {}  # path -> Future of the executable preload() is loading (None where it could not)
+_PRELOAD_THREADS: list = []
 
 
 def bucket(n: int, least: int) -> int:
@@ -123,6 +131,9 @@ def clear_compiled() -> None:
     aborts. A process that goes on compiling new programs for hours (a test run) calls this now and then."""
     import gc
 
+    _join_preloads()
+    _PRELOADS.clear()
+    _HELD.clear()
     for memo in _MEMOS:
         memo.clear()
     jax.clear_caches()
@@ -175,26 +186,39 @@ def _compile(fn, static, args, path: Path):
     except Exception:  # noqa: BLE001 - e.g. serialisation support missing: trace as usual
         return None
     _save(path, blob)
+    _USED.append(str(path))
+    _HELD.add(str(path))
     return compiled
 
 
-def _load_executable(path: Path, fn, static):
-    """The executable saved at ``path`` (None if there is none, or it cannot be read: then it is removed),
-    wrapped so that should its first call fail, it is compiled and saved again (:func:`_compile`)."""
+def _deserialised(path: Path):
+    """The executable saved at ``path``, loaded (raises where it cannot be read or loaded)."""
     import pickle
 
     from jax.experimental import serialize_executable
 
+    payload, in_tree, out_tree, lapack = pickle.loads(path.read_bytes())
+    if lapack:
+        _lapack_ready()
+    return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+
+
+def _load_executable(path: Path, fn, static):
+    """The executable saved at ``path`` (None if there is none, or it cannot be read: then it is removed),
+    wrapped so that should its first call fail, it is compiled and saved again (:func:`_compile`). One that
+    :func:`preload` is loading is waited for, not loaded twice."""
+    pending = _PRELOADS.pop(str(path), None)
     try:
-        payload, in_tree, out_tree, lapack = pickle.loads(path.read_bytes())
-        if lapack:
-            _lapack_ready()
-        loaded = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+        loaded = pending.result() if pending is not None else None
+        if loaded is None:  # not preloaded, or the preload could not: as ever, and its error decides
+            loaded = _deserialised(path)
     except FileNotFoundError:
         return None
     except Exception:  # noqa: BLE001 - damaged, or from another jax: compiled again
         _remove(path)
         return None
+    _USED.append(str(path))
+    _HELD.add(str(path))
     state = {"use": None}  # after the first call: what runs (the loaded executable, or what replaced it)
 
     def run(*args):
@@ -210,6 +234,74 @@ def _load_executable(path: Path, fn, static):
         return out
 
     return run
+
+
+MANIFESTS = "manifests"  # in the traced folder: each command key's executables (preload, remember)
+
+
+def preload(key: str) -> None:
+    """Begin loading, on a thread of its own, the saved executables the last run under ``key`` used (its manifest,
+    written by :func:`remember`). A command knows its key (its options and its data's size) before it imports
+    what it computes with, and deserialising runs beside those imports (a 10 000-row ``bayescal fit`` loads eight,
+    about 0.2 s, while optimistix, lineax and equinox import in 0.35 s): :func:`traced_once`'s first call of
+    each waits for it instead of loading it. Nothing happens without the cache or a manifest; a listed file that is
+    gone, damaged or from another jax is left to the first call, which loads, compiles or saves it as ever."""
+    folder = _EXPORTS["folder"]
+    if folder is None:
+        return
+    _MARKS[key] = len(_USED)
+    try:
+        names = json.loads((folder / MANIFESTS / _manifest_name(key)).read_text())["executables"]
+        paths = [folder / str(name) for name in names]
+    except (OSError, ValueError, KeyError, TypeError):  # none yet, or not one we wrote: nothing to preload
+        return
+    pending = {str(p): Future() for p in paths if str(p) not in _PRELOADS and str(p) not in _HELD and p.is_file()}
+    if not pending:
+        return
+    _PRELOADS.update(pending)
+    thread = threading.Thread(target=_preload_all, args=(pending,), name="bayescal-preload", daemon=True)
+    if not _PRELOAD_THREADS:
+        import atexit
+
+        atexit.register(_join_preloads)  # never exit while a thread is inside XLA's loader
+    _PRELOAD_THREADS.append(thread)
+    thread.start()
+
+
+def _preload_all(pending: dict) -> None:
+    for path, future in pending.items():
+        try:
+            future.set_result(_deserialised(Path(path)))
+        except Exception:  # noqa: BLE001 - the first call loads it itself, and deals with what is wrong
+            future.set_result(None)
+
+
+def _join_preloads() -> None:
+    while _PRELOAD_THREADS:
+        _PRELOAD_THREADS.pop().join()
+
+
+def remember(key: str) -> None:
+    """Write ``key``'s manifest for :func:`preload`: the saved executables loaded or made since ``preload(key)``,
+    where they differ from the manifest's (a folder that cannot be written: no manifest, not wrong). What the
+    preload loaded and nothing called for is let go."""
+    _join_preloads()
+    _PRELOADS.clear()
+    folder, start = _EXPORTS["folder"], _MARKS.pop(key, None)
+    names = list(dict.fromkeys(Path(p).name for p in _USED[start or 0:]))
+    if folder is None or start is None or not names:
+        return
+    path = folder / MANIFESTS / _manifest_name(key)
+    try:
+        if json.loads(path.read_text()).get("executables") == names:
+            return
+    except (OSError, ValueError, AttributeError):
+        pass
+    _save(path, json.dumps({"key": key, "executables": names}, indent=1).encode())
+
+
+def _manifest_name(key: str) -> str:
+    return hashlib.sha256(key.encode()).hexdigest()[:24] + ".json"
 
 
 def _remove(path: Path) -> None:

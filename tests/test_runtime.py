@@ -87,11 +87,12 @@ def test_a_program_already_in_jaxs_cache_is_saved_whole(first_run, tmp_path):
     """The executables are compiled afresh, not taken from jax's persistent cache: one taken from it and
     serialised again lacks kernels, and the next process failed ("Function ... not found")."""
     path, cache, first = _cache_copy(first_run, tmp_path)
-    for p in (cache / "traced").iterdir():  # jax's own cache keeps every program; ours is gone
+    for p in (cache / "traced").glob("*.xla"):  # jax's own cache keeps every program; ours is gone
         p.unlink()
     second = _fit(path, cache)  # compiles again, with jax's cache holding each program
     third = _fit(path, cache)  # loads what the second saved
-    assert sorted(p.suffix for p in (cache / "traced").iterdir()) == [".xla"] * len(list((cache / "traced").iterdir()))
+    saved = [p for p in (cache / "traced").iterdir() if p.is_file()]  # (and the folder of preload's manifests)
+    assert saved and [p.suffix for p in saved] == [".xla"] * len(saved)
     for doc in (second, third):
         np.testing.assert_array_equal(doc["offset"], first["offset"])
         np.testing.assert_array_equal(doc["matrix"], first["matrix"])
@@ -114,6 +115,61 @@ def test_a_saved_program_that_cannot_run_is_traced_and_made_again(first_run, tmp
     third = _fit(path, cache)  # and loaded as they are
     assert [p.stat().st_mtime_ns for p in batch] == stamps
     np.testing.assert_array_equal(third["offset"], first["offset"])
+
+
+def _manifests(cache) -> list:
+    return sorted((cache / "traced" / runtime.MANIFESTS).glob("*.json"))
+
+
+def test_the_next_run_loads_its_programs_on_a_thread_beside_its_imports(first_run, tmp_path, monkeypatch, capsys):
+    """The first run wrote its manifest, naming the programs it loaded or saved; the next run of the same command
+    loads every one of them on the preload thread (none on the main one) and gives the same calibration."""
+    import threading
+
+    from bayescal.cli.main import main
+
+    path, cache, first = _cache_copy(first_run, tmp_path)
+    (manifest,) = _manifests(cache)
+    names = json.loads(manifest.read_text())["executables"]
+    assert {n.split("-")[0] for n in names} >= {"solve_map", "vgh_rows", "prior_terms", "batch"}
+    assert all((cache / "traced" / n).is_file() for n in names)
+    monkeypatch.setenv("BAYESCAL_CACHE_DIR", str(cache))
+    runtime.clear_compiled()  # this process loads again, from the copy
+    where, real = [], runtime._deserialised
+
+    def recorded(p):
+        where.append((p.name, threading.current_thread().name))
+        return real(p)
+
+    monkeypatch.setattr(runtime, "_deserialised", recorded)
+    capsys.readouterr()
+    assert main(["fit", str(path), "--json"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    runtime.clear_compiled()  # the next test loads from the run's own folder
+    assert sorted(n for n, _ in where) == sorted(names)  # each once
+    assert {t for _, t in where} == {"bayescal-preload"}
+    for key in ("offset", "matrix"):
+        np.testing.assert_array_equal(again[key], first[key])
+    np.testing.assert_array_equal(again["uncertainty"]["offset"], first["uncertainty"]["offset"])
+
+
+def test_a_manifest_that_cannot_be_read_or_names_what_is_gone_changes_nothing(first_run, tmp_path):
+    """A manifest that is not JSON is written anew; one that names a program that is gone, or one that is damaged,
+    leaves that program to the fit, which loads or makes it as ever: the same calibration each time."""
+    path, cache, first = _cache_copy(first_run, tmp_path)
+    (manifest,) = _manifests(cache)
+    names = json.loads(manifest.read_text())["executables"]
+    manifest.write_text("not a manifest")
+    np.testing.assert_array_equal(_fit(path, cache)["offset"], first["offset"])
+    assert json.loads(manifest.read_text())["executables"] == names
+    manifest.write_text(json.dumps({"executables": ["gone-0123.xla"] + names}))
+    (cache / "traced" / names[0]).unlink()
+    (cache / "traced" / names[1]).write_bytes(b"not a program")
+    again = _fit(path, cache)
+    np.testing.assert_array_equal(again["offset"], first["offset"])
+    np.testing.assert_array_equal(again["uncertainty"]["offset"], first["uncertainty"]["offset"])
+    assert json.loads(manifest.read_text())["executables"] == names  # what this run used, in its order
+    assert (cache / "traced" / names[0]).is_file() and (cache / "traced" / names[1]).read_bytes() != b"not a program"
 
 
 def _maps() -> int:

@@ -171,6 +171,8 @@ def run_fit(args) -> int:
     from bayescal import runtime
 
     runtime.enable_compilation_cache()
+    key = _preload_key(args, sensor, len(data), readings)
+    runtime.preload(key)  # the executables the last such fit used, loaded beside the imports below
     from bayescal.fitting.sensor import fit
 
     if posterior_options and args.residual == "radial":
@@ -191,6 +193,7 @@ def run_fit(args) -> int:
             assumed.append(reason)
     else:
         cal = fit(data, rails=readings.rails(sensor), **options)
+    runtime.remember(key)
     if readings.skipped:
         cal.quality["skipped_rows"] = readings.skipped
     refused = cal.quality.get("verdict") == "redo" or not cal.converged
@@ -238,6 +241,21 @@ def run_fit(args) -> int:
               f"{advice(cal.undetermined, cal.quality.get('held_by_prior', []), cal.quality.get('coverage'))}",
               file=sys.stderr)
     return 0
+
+
+_NOT_IN_KEY = ("file", "out", "plot", "json", "quiet", "debug")  # what is written or said, not computed
+
+
+def _preload_key(args, sensor: str, rows: int, readings) -> str:
+    """What decides which compiled programs a ``fit`` runs (:func:`bayescal.runtime.preload`): the sensor, the
+    readings padded as the fit pads them, whether there are temperatures and times, and the options (the file's
+    name and where the results go aside)."""
+    from bayescal.posterior.sampler import padded_size
+
+    options = sorted((k, v) for k, v in vars(args).items()
+                     if k not in _NOT_IN_KEY and (v is None or isinstance(v, (str, int, float, bool))))
+    return repr(("fit", sensor, padded_size(rows), readings.temperature is not None, readings.time is not None,
+                 options))
 
 
 def run_apply(args) -> int:
