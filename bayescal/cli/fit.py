@@ -171,7 +171,7 @@ def run_fit(args) -> int:
     from bayescal import runtime
 
     runtime.enable_compilation_cache()
-    key = _preload_key(args, sensor, len(data), readings)
+    key = preload_key(args, sensor, len(data), readings)
     runtime.preload(key)  # the executables the last such fit used, loaded beside the imports below
     from bayescal.fitting.sensor import fit
 
@@ -246,8 +246,9 @@ def run_fit(args) -> int:
 _NOT_IN_KEY = ("file", "out", "plot", "json", "quiet", "debug")  # what is written or said, not computed
 
 
-def _preload_key(args, sensor: str, rows: int, readings) -> str:
-    """What decides which compiled programs a ``fit`` runs (:func:`bayescal.runtime.preload`): the sensor, the
+def preload_key(args, sensor: str, rows: int, readings) -> str:
+    """What decides which compiled programs a ``fit`` runs (:func:`bayescal.runtime.preload`): the sensor (``both``
+    for the pair), the
     readings padded as the fit pads them, whether there are temperatures and times, and the options (the file's
     name and where the results go aside)."""
     from bayescal.posterior.sampler import padded_size

@@ -89,6 +89,11 @@ def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int
         raise InputError(f"--sensor both needs accelerometer and magnetometer columns (found {', '.join(readings.columns)})",
                          path=args.file, hint="a CSV header ax,ay,az,mx,my,mz (optionally t), or MotionCal Raw: lines")
     enable_compilation_cache()
+    from bayescal import runtime
+    from bayescal.cli.fit import preload_key
+
+    key = preload_key(args, "both", len(readings.arrays["accel"]), readings)
+    runtime.preload(key)  # the programs the last such fit used, loaded beside the imports of the fit's modules
     options = dict(static=mode, accel_model=args.accel_model, mag_model=args.mag_model, location=location_of(args),
                    source=args.file, rails={k: readings.rails(k) for k in ("accel", "mag")}, lines=readings.lines)
     if readings.temperature is not None and not getattr(args, "no_temperature", False):
@@ -103,6 +108,7 @@ def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int
         from bayescal.pair.joint import fit_pair
 
         cal = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, **options)
+    runtime.remember(key)
     from bayescal.readings.clean import notes
 
     acc, mag = cal.accel, cal.mag
