@@ -171,6 +171,8 @@ def run_fit(args) -> int:
     from bayescal import runtime
 
     runtime.enable_compilation_cache()
+    from bayescal.cli.preloading import preload_key
+
     key = preload_key(args, sensor, len(data), readings)
     runtime.preload(key)  # the executables the last such fit used, loaded beside the imports below
     from bayescal.fitting.sensor import fit
@@ -241,22 +243,6 @@ def run_fit(args) -> int:
               f"{advice(cal.undetermined, cal.quality.get('held_by_prior', []), cal.quality.get('coverage'))}",
               file=sys.stderr)
     return 0
-
-
-_NOT_IN_KEY = ("file", "out", "plot", "json", "quiet", "debug")  # what is written or said, not computed
-
-
-def preload_key(args, sensor: str, rows: int, readings) -> str:
-    """What decides which compiled programs a ``fit`` runs (:func:`bayescal.runtime.preload`): the sensor (``both``
-    for the pair), the
-    readings padded as the fit pads them, whether there are temperatures and times, and the options (the file's
-    name and where the results go aside)."""
-    from bayescal.posterior.sampler import padded_size
-
-    options = sorted((k, v) for k, v in vars(args).items()
-                     if k not in _NOT_IN_KEY and (v is None or isinstance(v, (str, int, float, bool))))
-    return repr(("fit", sensor, padded_size(rows), readings.temperature is not None, readings.time is not None,
-                 options))
 
 
 def run_apply(args) -> int:
