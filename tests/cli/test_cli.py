@@ -119,3 +119,28 @@ def test_simulate_paired_session(tmp_path, capsys):
     assert timed.read_text().splitlines()[0] == "t,ax,ay,az,mx,my,mz"
     assert main(["simulate", "--sensor", "mag", "--pauses", "12", "--out", str(timed)]) == 2
     assert "--pauses needs --sensor both" in capsys.readouterr().err
+
+
+def test_the_command_exits_with_mains_code_after_freezing_the_heap(accel_csv, tmp_path, monkeypatch, capsys):
+    """``bayescal`` (the script, ``python -m bayescal.cli.main``) is ``entry``: main's exit code, and ``gc.freeze`` first,
+    so that the interpreter's exit skips collecting what the imports made; an exit of argparse's own is left as it is."""
+    import gc
+    import tomllib
+    from pathlib import Path
+
+    from bayescal.cli import main as cli_main
+
+    scripts = tomllib.loads((Path(__file__).parents[2] / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["bayescal"] == "bayescal.cli.main:entry"
+    frozen = []
+    monkeypatch.setattr(gc, "freeze", lambda: frozen.append(True))
+    out = tmp_path / "cal.json"
+    for argv, code in ((["fit", str(accel_csv), "--out", str(out)], 0), (["fit", str(tmp_path / "missing.csv")], 2)):
+        with pytest.raises(SystemExit) as e:
+            cli_main.entry(argv)
+        assert e.value.code == code
+    assert len(frozen) == 2 and json.loads(out.read_text())["format"] == "bayescal.calibration"
+    with pytest.raises(SystemExit) as e:
+        cli_main.entry(["--help"])
+    assert e.value.code == 0 and len(frozen) == 2
+    capsys.readouterr()
