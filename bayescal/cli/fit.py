@@ -166,16 +166,16 @@ def run_fit(args) -> int:
         return run_fit_both(args, posterior_options, readings, assumed)
     data = readings.data(sensor)
     from bayescal.cli.pair import location_of
+    from bayescal.cli.startup import collector_paused, preload_key
 
     location = location_of(args)
-    from bayescal import runtime
+    with collector_paused():
+        from bayescal import runtime
 
-    runtime.enable_compilation_cache()
-    from bayescal.cli.preloading import preload_key
-
-    key = preload_key(args, sensor, len(data), readings)
-    runtime.preload(key)  # the executables the last such fit used, loaded beside the imports below
-    from bayescal.fitting.sensor import fit
+        runtime.enable_compilation_cache()
+        key = preload_key(args, sensor, len(data), readings)
+        runtime.preload(key)  # the executables the last such fit used, loaded beside the imports below
+        from bayescal.fitting.sensor import fit
 
     if posterior_options and args.residual == "radial":
         from bayescal.errors import InputError

@@ -90,7 +90,7 @@ def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int
                          path=args.file, hint="a CSV header ax,ay,az,mx,my,mz (optionally t), or MotionCal Raw: lines")
     enable_compilation_cache()
     from bayescal import runtime
-    from bayescal.cli.preloading import preload_key
+    from bayescal.cli.startup import preload_key
 
     key = preload_key(args, "both", len(readings.arrays["accel"]), readings)
     runtime.preload(key)  # the programs the last such fit used, loaded beside the imports of the fit's modules

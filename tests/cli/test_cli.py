@@ -144,3 +144,29 @@ def test_the_command_exits_with_mains_code_after_freezing_the_heap(accel_csv, tm
         cli_main.entry(["--help"])
     assert e.value.code == 0 and len(frozen) == 2
     capsys.readouterr()
+
+
+def test_the_fits_imports_run_without_the_collector_and_leave_it_as_it_was(accel_csv, capsys):
+    """``collector_paused`` turns the cyclic collector off inside (even where it raises) and back to what it was
+    after; a fit through ``main`` leaves it on."""
+    import gc
+
+    from bayescal.cli.startup import collector_paused
+
+    assert gc.isenabled()
+    with collector_paused():
+        assert not gc.isenabled()
+    assert gc.isenabled()
+    with pytest.raises(ValueError):
+        with collector_paused():
+            raise ValueError("inside")
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        with collector_paused():
+            pass
+        assert not gc.isenabled()  # it was off: it stays off
+    finally:
+        gc.enable()
+    assert main(["fit", str(accel_csv), "--json"]) == 0 and gc.isenabled()
+    capsys.readouterr()

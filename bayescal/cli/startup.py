@@ -1,6 +1,10 @@
-"""The key under which a fit command's compiled programs are remembered and preloaded (`runtime.preload`)."""
+"""What a fit command does to start quickly: the key its compiled programs are remembered and preloaded under
+(`runtime.preload`), and its heavy imports without the garbage collector."""
 
 from __future__ import annotations
+
+import gc
+from contextlib import contextmanager
 
 _NOT_IN_KEY = ("file", "out", "plot", "json", "quiet", "debug")  # what is written or said, not computed
 
@@ -15,3 +19,18 @@ def preload_key(args, sensor: str, rows: int, readings) -> str:
                      if k not in _NOT_IN_KEY and (v is None or isinstance(v, (str, int, float, bool))))
     return repr(("fit", sensor, padded_size(rows), readings.temperature is not None, readings.time is not None,
                  options))
+
+
+@contextmanager
+def collector_paused():
+    """Python's cyclic garbage collector off while the block runs (the fit's imports: jax, optimistix, lineax,
+    equinox), as it was after. Importing them makes a few million objects that live as long as the process, and the
+    collections the allocations set off traverse them again and again: 0.20–0.25 s of a 10 000-row ``bayescal fit``
+    (about 240 young, 21 middle and 2 full collections, measured with ``gc.callbacks``), for nothing to collect."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
