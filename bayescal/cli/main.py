@@ -105,8 +105,8 @@ def main(argv=None) -> int:
 def entry(argv=None) -> None:
     """The ``bayescal`` command (``pyproject.toml``'s script, ``python -m bayescal.cli.main``): :func:`main`, then exit
     without the interpreter's last garbage collections over the millions of objects jax, optimistix and equinox made
-    at import (``gc.freeze``): 0.25 s of a 10 000-row ``bayescal fit``'s 1.5 s, measured, and about as much of
-    ``python -c "import jax, optimistix"``'s own exit. Everything bayescal writes is closed by then; atexit handlers
+    at import (``gc.freeze``): 0.27 s of a 10 000-row ``bayescal fit``'s 1.3–1.6 s (paired median), and about as much
+    of ``python -c "import jax, optimistix"``'s own exit. Everything bayescal writes is closed by then; atexit handlers
     and the flushing of stdout and stderr run as ever. :func:`main` itself (tests, notebooks) leaves the heap alone."""
     code = main(argv)
     import gc

@@ -25,8 +25,9 @@ def preload_key(args, sensor: str, rows: int, readings) -> str:
 def collector_paused():
     """Python's cyclic garbage collector off while the block runs (the fit's imports: jax, optimistix, lineax,
     equinox), as it was after. Importing them makes a few million objects that live as long as the process, and the
-    collections the allocations set off traverse them again and again: 0.20–0.25 s of a 10 000-row ``bayescal fit``
-    (about 240 young, 21 middle and 2 full collections, measured with ``gc.callbacks``), for nothing to collect."""
+    collections the allocations set off traverse them again and again: 0.20–0.25 s during a 10 000-row ``bayescal
+    fit``'s imports (about 240 young, 21 middle and 2 full collections, counted with ``gc.callbacks``), for nothing to
+    collect; 0.10 s of the command's wall time (paired median)."""
     was = gc.isenabled()
     gc.disable()
     try:
