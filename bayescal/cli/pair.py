@@ -73,7 +73,7 @@ def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int
     """
     from bayescal.errors import InputError
     from bayescal.readings.formats import read_readings
-    from bayescal.runtime import enable_compilation_cache
+    from bayescal import runtime
 
     if args.columns is not None:
         raise InputError("--columns picks one sensor's three columns; --sensor both reads ax..az and mx..mz",
@@ -88,8 +88,7 @@ def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int
     if not {"accel", "mag"} <= set(readings.arrays):
         raise InputError(f"--sensor both needs accelerometer and magnetometer columns (found {', '.join(readings.columns)})",
                          path=args.file, hint="a CSV header ax,ay,az,mx,my,mz (optionally t), or MotionCal Raw: lines")
-    enable_compilation_cache()
-    from bayescal import runtime
+    runtime.enable_compilation_cache()
     from bayescal.cli.startup import preload_key
 
     key = preload_key(args, "both", len(readings.arrays["accel"]), readings)
