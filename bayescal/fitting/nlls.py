@@ -22,7 +22,7 @@ import numpy as np
 import optimistix as optx
 
 from bayescal import model
-from bayescal.linalg import inverse_psd_many, row_squares
+from bayescal.linalg import column_means, inverse_psd_many, row_squares
 from bayescal.runtime import jax, jnp, to_device
 
 RTOL = 1e-10
@@ -68,7 +68,7 @@ class Normaliser:
     def of_many(cls, readings, field: float) -> list["Normaliser"]:
         """:meth:`of` of each session of a stack (S, n, 3), each the same in any batch."""
         r = np.asarray(readings, dtype=float)
-        mu = r.mean(axis=1)
+        mu = column_means(r)
         s = np.sqrt(np.mean(row_squares(r - mu[:, None, :]), axis=1))
         return [cls(m, float(x) if x > 0 else 1.0, float(field)) for m, x in zip(mu, s)]
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bayescal.linalg import lstsq_many, row_norms, row_squares
+from bayescal.linalg import column_means, lstsq_many, row_norms, row_squares
 from bayescal.model import theta_from_many
 from bayescal.readings.sphere_coverage import sphere_fit, sphere_fit_many
 
@@ -38,7 +38,7 @@ def paper_ols(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     an axis-aligned ellipsoid around its mean).
     """
     r = np.asarray(readings, dtype=float)
-    b = r.mean(axis=0)
+    b = column_means(r)
     (b, a), = _paper((r - b)[None], b[None], field)
     if a is None:
         raise ValueError("the paper's OLS found a non-positive 1/a²: the cloud is not an axis-aligned ellipsoid around its mean")
@@ -62,7 +62,7 @@ def algebraic_fit(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]
     ellipsoid (Q not positive definite), as with very partial coverage.
     """
     r = np.asarray(readings, dtype=float)
-    mu = r.mean(axis=0)
+    mu = column_means(r)
     x = r - mu
     s = float(np.sqrt(np.mean(row_squares(x)))) or 1.0
     (b, a), = _algebraic((x / s)[None], mu[None], np.array([s]), field)
@@ -123,7 +123,7 @@ def closed_form_starts_many(rs, field, gauge, spheres=None, norms=None) -> list:
     for k, r in enumerate(rs):
         groups.setdefault(r.shape, []).append(k)
     for idx in groups.values():
-        mu = np.stack([rs[k].mean(axis=0) if norms[k] is None else norms[k].mu for k in idx])
+        mu = np.stack([column_means(rs[k]) if norms[k] is None else norms[k].mu for k in idx])
         x = np.stack([rs[k] for k in idx]) - mu[:, None, :]
         s = np.array([(float(np.sqrt(np.mean(row_squares(xk)))) or 1.0) if norms[k] is None else norms[k].s
                       for k, xk in zip(idx, x)])

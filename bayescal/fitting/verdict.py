@@ -30,7 +30,8 @@ import math
 import numpy as np
 
 from bayescal import model as _model
-from bayescal.linalg import lstsq_many, row_norms
+from bayescal.linalg import column_means, lstsq_many, row_norms
+from bayescal.medians import median
 from bayescal.posterior.summary import derived_batch
 
 RESIDUAL_MAX = 0.05  # σ as a fraction of the field
@@ -53,7 +54,7 @@ def ellipsoid_structure(readings) -> float:
     because noise has no quadric structure. It does not depend on a fit or on the readings' order.
     """
     r = np.asarray(readings, dtype=float)
-    x = r - r.mean(axis=0)
+    x = r - column_means(r)
     w, v = np.linalg.eigh(x.T @ x / max(len(x) - 1, 1) + 1e-300 * np.eye(3))  # np.cov's, as one product
     if not w.max() > 0:
         return math.inf
@@ -72,9 +73,9 @@ def sample_noise(readings) -> tuple[float, bool]:
     if len(r) < 20:
         return math.nan, False
     diff = np.ascontiguousarray(np.diff(r, axis=0).T)  # each axis's differences contiguous: the medians select in cache
-    mad = np.median(np.abs(diff - np.median(diff, axis=1)[:, None]), axis=1) / 0.6745 / math.sqrt(2)
+    mad = median(np.abs(diff - median(diff, axis=1)[:, None]), axis=1) / 0.6745 / math.sqrt(2)
     noise = float(np.median(mad))
-    c = r - r.mean(axis=0)
+    c = r - column_means(r)
     spread = float(np.sqrt(np.einsum("ij,ij->", c, c) / r.size))  # RMS over the axes of their variances
     return noise, bool(spread > 0 and noise * math.sqrt(2) < TIME_ORDERED * spread)
 

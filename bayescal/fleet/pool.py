@@ -54,6 +54,7 @@ from bayescal.fitting.sensor import fit
 from bayescal.fleet.limits import as_limits
 from bayescal.fleet.table_columns import POOL_COLUMNS, VALUE_COLUMNS
 from bayescal.fleet.tray import FleetRow, error_message, read_session
+from bayescal.medians import median
 from bayescal.posterior import priors as _priors
 from bayescal.posterior.summary import prior_derived
 from bayescal.runtime import enable_compilation_cache, jax, jnp
@@ -244,8 +245,8 @@ def learn(summaries: list[dict], seed: int = 0) -> dict:
     own = np.array([s["u"] for s in summaries])
     n, q = own.shape
     own_cov = np.array([s["post_cov"] for s in summaries])
-    med = np.median(own, axis=0)
-    mad = 1.4826 * np.median(np.abs(own - med), axis=0)
+    med = median(own, axis=0)
+    mad = 1.4826 * median(np.abs(own - med), axis=0)
     p = predictive_p(own, own_cov, med, np.diag(mad ** 2 + VAR_FLOOR), n)  # a robust start: median and MAD
     included = _plausible(p)
     mu = np.mean(own[included], axis=0)

@@ -16,6 +16,8 @@ import math
 
 import numpy as np
 
+from bayescal.medians import median
+
 __all__ = ["ndtri", "z_scale", "ess_bulk", "ess_mean", "rhat", "diagnose", "hdi", "summary", "autocorr_time"]
 
 
@@ -182,7 +184,7 @@ def diagnose(x) -> tuple[np.ndarray, np.ndarray]:
         z, split = _bulk(slabs[valid])
         ess[valid] = _ess_rows(z)
         k, c, d = split.shape
-        folded = np.abs(split - np.median(split.reshape(k, -1), axis=1)[:, None, None])
+        folded = np.abs(split - median(split.reshape(k, -1), axis=1)[:, None, None])
         zf = _z_rows(folded.reshape(k, c * d)).reshape(k, c, d)
         rh[valid] = np.where(slabs.shape[1] >= 2, np.maximum(_rhat_rows(z), _rhat_rows(zf)), np.nan)
     return ess.reshape(lead), rh.reshape(lead)

@@ -57,6 +57,7 @@ import numpy as np
 
 from bayescal.errors import InputError
 from bayescal.linalg import row_norms
+from bayescal.medians import median
 
 DEFAULTS = {
     "accel": {"scale_sd": 0.05, "coupling_sd": 0.05, "offset_sd": 1.0, "gain_sd": 1.0, "nu": 4.0},
@@ -159,7 +160,7 @@ def resolve(prior: Prior, readings, field: float) -> Prior:
         k = np.broadcast_to(np.asarray(prior.nominal_scale, dtype=float), (3,))
         return replace(prior, log_k_mean=tuple(np.log(k)), gain_source="nominal_scale")
     norms = row_norms(readings)
-    gain = float(np.median(norms)) / float(field)
+    gain = float(median(norms)) / float(field)
     if not gain > 0:
         gain = 1.0
     return replace(prior, log_k_mean=(math.log(gain),) * 3, gain_source="median |r| / F")

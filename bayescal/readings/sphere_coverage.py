@@ -69,7 +69,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bayescal.linalg import lstsq_many, row_squares
+from bayescal.linalg import column_means, lstsq_many, row_squares
 
 N_BINS = 100
 
@@ -536,7 +536,7 @@ def sphere_fit_many(readings) -> list:
                 out[k] = (None, float("nan"))
             continue
         stack = np.stack([rs[k] for k in idx])
-        mu = stack.mean(axis=1)  # each session's mean, the same bits as its own .mean(axis=0)
+        mu = column_means(stack)  # each session's mean, the same bits as its own .mean(axis=0)
         x = stack - mu[:, None, :]
         design = np.concatenate([2 * x, np.ones(x.shape[:2] + (1,))], axis=2)
         sol = lstsq_many(design, row_squares(x))

@@ -41,6 +41,7 @@ from typing import NamedTuple
 import numpy as np
 
 from bayescal.errors import InputError
+from bayescal.medians import median
 from bayescal.readings.clean import saturated
 from bayescal.vocabulary import MIN_ROWS, STATIC_MODES
 
@@ -119,9 +120,9 @@ def noise_variance_from_differences(x) -> float:
     total = 0.0
     for k in range(3):  # one axis at a time: temporaries of one column
         d = np.diff(x[:, k]) if isinstance(i, slice) else x[i + 1, k] - x[i, k]
-        d -= np.median(d)
+        d -= median(d)
         np.abs(d, out=d)
-        total += (1.4826 * float(np.median(d))) ** 2 / 2.0
+        total += (1.4826 * float(median(d))) ** 2 / 2.0
     return total
 
 
