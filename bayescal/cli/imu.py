@@ -8,10 +8,9 @@ import sys
 
 
 def run_fit_imu(args, posterior_options) -> int:
-    from bayescal import runtime
     from bayescal.cli.pair import print_notes
+    from bayescal.cli.startup import collector_paused, preload_key
     from bayescal.errors import InputError
-    from bayescal.gyro.imu import fit_imu
     from bayescal.readings.formats import read_readings
 
     unsupported = [f"--{k}" for k in ("robust", "prior") if posterior_options.get(k)]
@@ -25,9 +24,20 @@ def run_fit_imu(args, posterior_options) -> int:
         raise InputError(f"no {' or '.join(missing)} columns (found {', '.join(readings.columns)})", path=args.file,
                          hint="name them ax,ay,az, gx,gy,gz" + (", mx,my,mz" if args.sensor == "all" else "")
                               + " (or record Raw: lines), with a time column")
-    runtime.enable_compilation_cache()
     unit = getattr(args, "gyro_unit", None) or readings.units.get("gyro")
     temperature = None if getattr(args, "no_temperature", False) else readings.temperature
+    with collector_paused():  # as the single sensor's fit (cli.fit.run_fit)
+        from bayescal import runtime
+
+        runtime.enable_compilation_cache()
+        key = preload_key(args, args.sensor, len(readings.arrays["accel"]), readings)
+        runtime.preload(key)  # the programs the last such fit used, loaded beside the imports below
+        from bayescal.gyro.imu import fit_imu
+
+        if args.sensor == "all" and temperature is not None:
+            from bayescal.pair.temperature import fit_pair_with_temperature
+        elif args.sensor == "all":
+            from bayescal.pair.joint import fit_pair
     cal = fit_imu(readings.arrays["accel"], readings.arrays["gyro"], readings.time, unit=unit,
                   accel_model=args.model, source=args.file, lines=readings.lines, rails=readings.rails("accel"),
                   samples=posterior_options.get("samples"), walkers=posterior_options.get("walkers"),
@@ -37,15 +47,12 @@ def run_fit_imu(args, posterior_options) -> int:
         options = dict(static="time", accel_model=args.accel_model, mag_model=args.mag_model, source=args.file,
                        rails={k: readings.rails(k) for k in ("accel", "mag")}, lines=readings.lines)
         if temperature is not None:
-            from bayescal.pair.temperature import fit_pair_with_temperature
-
             cal.pair = fit_pair_with_temperature(readings.arrays["accel"], readings.arrays["mag"], temperature,
                                                  readings.time, temperature_model=getattr(args, "temperature", None)
                                                  or "linear", **options)
         else:
-            from bayescal.pair.joint import fit_pair
-
             cal.pair = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, **options)
+    runtime.remember(key)
     refused = not cal.converged or cal.accel.quality.get("verdict") == "redo" or (
         cal.pair is not None and not cal.pair.converged)
     notes = [] if unit else [f"gyro rates taken as {cal.gyro.unit} (from their size); --gyro-unit sets it"]

@@ -71,9 +71,9 @@ def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int
     When a sensor's fit ran off, the alignment is undetermined and no posterior is sampled: the
     least-squares report is printed, then one error line, exit code 1 (as without ``--samples``).
     """
+    from bayescal.cli.startup import collector_paused, preload_key
     from bayescal.errors import InputError
     from bayescal.readings.formats import read_readings
-    from bayescal import runtime
 
     if args.columns is not None:
         raise InputError("--columns picks one sensor's three columns; --sensor both reads ax..az and mx..mz",
@@ -88,24 +88,26 @@ def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int
     if not {"accel", "mag"} <= set(readings.arrays):
         raise InputError(f"--sensor both needs accelerometer and magnetometer columns (found {', '.join(readings.columns)})",
                          path=args.file, hint="a CSV header ax,ay,az,mx,my,mz (optionally t), or MotionCal Raw: lines")
-    runtime.enable_compilation_cache()
-    from bayescal.cli.startup import preload_key
+    temperature = readings.temperature is not None and not getattr(args, "no_temperature", False)
+    with collector_paused():  # as the single sensor's fit (cli.fit.run_fit)
+        from bayescal import runtime
 
-    key = preload_key(args, "both", len(readings.arrays["accel"]), readings)
-    runtime.preload(key)  # the programs the last such fit used, loaded beside the imports of the fit's modules
+        runtime.enable_compilation_cache()
+        key = preload_key(args, "both", len(readings.arrays["accel"]), readings)
+        runtime.preload(key)  # the programs the last such fit used, loaded beside the imports of the fit's modules
+        if temperature:
+            from bayescal.pair.temperature import fit_pair_with_temperature
+        else:
+            from bayescal.pair.joint import fit_pair
     options = dict(static=mode, accel_model=args.accel_model, mag_model=args.mag_model, location=location_of(args),
                    source=args.file, rails={k: readings.rails(k) for k in ("accel", "mag")}, lines=readings.lines)
-    if readings.temperature is not None and not getattr(args, "no_temperature", False):
-        from bayescal.pair.temperature import fit_pair_with_temperature
-
+    if temperature:
         cal = fit_pair_with_temperature(readings.arrays["accel"], readings.arrays["mag"], readings.temperature,
                                         readings.time, temperature_model=getattr(args, "temperature", None) or "linear",
                                         **options)
         assumed = list(assumed) + [f"{name}: {u}" for name, c in (("accel", cal.accel), ("mag", cal.mag))
                                    for u in c.temperature["undetermined"]]
     else:
-        from bayescal.pair.joint import fit_pair
-
         cal = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, **options)
     runtime.remember(key)
     from bayescal.readings.clean import notes

@@ -170,3 +170,34 @@ def test_the_fits_imports_run_without_the_collector_and_leave_it_as_it_was(accel
         gc.enable()
     assert main(["fit", str(accel_csv), "--json"]) == 0 and gc.isenabled()
     capsys.readouterr()
+
+
+_IMPORT_PROBE = """
+import gc, importlib.abc, os, sys
+
+class Probe(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "jax":  # the first heavy import: say whether the collector runs, and stop there
+            sys.stdout.write("collector enabled: %s\\n" % gc.isenabled())
+            sys.stdout.flush()
+            os._exit(0)
+        return None
+
+sys.meta_path.insert(0, Probe())
+from bayescal.cli.main import main
+main(sys.argv[1:])
+"""
+
+
+@pytest.mark.parametrize("sensor", ["accel", "both", "imu"])
+def test_every_fit_command_imports_jax_with_the_collector_paused(sensor, tmp_path):
+    """The single sensor's, the pair's and the IMU's fit each import jax (and what follows it) with the cyclic
+    collector off (:func:`bayescal.cli.startup.collector_paused`): a fresh process, stopped at that import."""
+    import subprocess
+    import sys
+
+    session = tmp_path / "s.csv"
+    assert main(["simulate", "--sensor", sensor, "--seed", "2", "--out", str(session)]) == 0
+    done = subprocess.run([sys.executable, "-c", _IMPORT_PROBE, "fit", str(session), "--sensor", sensor],
+                          capture_output=True, text=True, timeout=120)
+    assert done.stdout.strip() == "collector enabled: False", done.stdout + done.stderr
