@@ -130,7 +130,8 @@ def likelihood_rows(phi, a, gauge: str, kind: str, separable: bool = False):
     implicit). With ``separable`` (no discrepancy term: each reading's likelihood depends on its own distance
     alone, as in :func:`likelihood_vgh`'s blocks) ``L_dd`` is diagonal: two tangents give it and ``L_d,logσ``, and
     ``Jᵀ L_dd J`` joins the first three terms in two products over ``∇s`` and ``∇q`` (10⁵ readings, in one process
-    in turns: 14.7 → 11.8 ms a Hessian at the median, accelerometer; 15.1 → 12.0 ms, magnetometer). The last two terms are summed over the readings before they are differentiated:
+    in turns: 14.7 → 11.8 ms a Hessian at the median, accelerometer; 15.1 → 12.0 ms, magnetometer). The last two
+    terms are summed over the readings before they are differentiated:
     ``Σ_i α_i s_i(θ')`` depends on the readings only through the α-weighted moments of ``u``, a function of
     the nine parameters that jax differentiates twice (:func:`moments_hessian`, given the moments this returns,
     compiled apart: it does not depend on the number of readings). With it and the prior added
@@ -158,7 +159,6 @@ def likelihood_rows(phi, a, gauge: str, kind: str, separable: bool = False):
     gm = g_d * m
     alpha, beta = gm * phi_s, gm * phi_q
     mom = tuple((uu.T @ c, u.T @ c, jnp.sum(c)) for c in (alpha, beta))
-    h = jnp.zeros((p + 1, p + 1))
     if separable:  # L_dd diagonal: its diagonal and L_d,logσ in two tangents, and with h_geo in two products
         n = d.shape[0]
         (l_dd, _), (l_ds, l_ss) = (jax.jvp(lambda x, y: dlike(x, y, a, kind)[1], (d, log_s), t)[1]
@@ -166,23 +166,22 @@ def likelihood_rows(phi, a, gauge: str, kind: str, separable: bool = False):
         l_dd = l_dd * m  # jacᵀ diag(L_dd) jac, jac = (φ_s ∇s + φ_q ∇q) m, by ∇s and ∇q as h_geo's terms
         c_ss, c_sq, c_qq = (gm * phi_ss + l_dd * phi_s * phi_s, gm * phi_sq + l_dd * phi_s * phi_q,
                             gm * phi_qq + l_dd * phi_q * phi_q)
-        h_like = (grad_s.T @ (c_ss[:, None] * grad_s + c_sq[:, None] * grad_q)
-                  + grad_q.T @ (c_sq[:, None] * grad_s + c_qq[:, None] * grad_q))
-        h_s = jac.T @ l_ds
-        h = h.at[:p, :p].set(w * h_like)
-        return w * ll, jnp.concatenate([w * (jac.T @ g_d), (w * g_s)[None]]), \
-            h.at[:p, p].set(w * h_s).at[p, :p].set(w * h_s).at[p, p].set(w * l_ss), mom
-    tangents = (jnp.concatenate([jac.T, jnp.zeros((1, d.shape[0]))]), jnp.zeros(p + 1).at[p].set(1.0))
-    h_d, h_s = jax.vmap(lambda td, ts: jax.jvp(lambda x, y: dlike(x, y, a, kind)[1], (d, log_s), (td, ts))[1])(
-        *tangents)  # (p+1, n): L_dd J_k (and L_d,logσ); (p+1,): L_logσ,d J_k (and L_logσ,logσ)
+        h_pp = (grad_s.T @ (c_ss[:, None] * grad_s + c_sq[:, None] * grad_q)
+                + grad_q.T @ (c_sq[:, None] * grad_s + c_qq[:, None] * grad_q))
+        h_ps, h_ss = jac.T @ l_ds, l_ss
+    else:
+        tangents = (jnp.concatenate([jac.T, jnp.zeros((1, d.shape[0]))]), jnp.zeros(p + 1).at[p].set(1.0))
+        h_d, h_s = jax.vmap(lambda td, ts: jax.jvp(lambda x, y: dlike(x, y, a, kind)[1], (d, log_s), (td, ts))[1])(
+            *tangents)  # (p+1, n): L_dd J_k (and L_d,logσ); (p+1,): L_logσ,d J_k (and L_logσ,logσ)
 
-    def outer(x, c, y):
-        return x.T @ (c[:, None] * y)
+        def outer(x, c, y):
+            return x.T @ (c[:, None] * y)
 
-    h_geo = (outer(grad_s, gm * phi_ss, grad_s) + outer(grad_q, gm * phi_qq, grad_q)
-             + outer(grad_s, gm * phi_sq, grad_q) + outer(grad_q, gm * phi_sq, grad_s))
-    h = h.at[:p, :p].set(w * (h_d[:p] @ jac + h_geo))
-    h = h.at[:p, p].set(w * h_s[:p]).at[p, :p].set(w * h_s[:p]).at[p, p].set(w * h_s[p])
+        h_geo = (outer(grad_s, gm * phi_ss, grad_s) + outer(grad_q, gm * phi_qq, grad_q)
+                 + outer(grad_s, gm * phi_sq, grad_q) + outer(grad_q, gm * phi_sq, grad_s))
+        h_pp, h_ps, h_ss = h_d[:p] @ jac + h_geo, h_s[:p], h_s[p]
+    h = jnp.zeros((p + 1, p + 1)).at[:p, :p].set(w * h_pp)
+    h = h.at[:p, p].set(w * h_ps).at[p, :p].set(w * h_ps).at[p, p].set(w * h_ss)
     return w * ll, jnp.concatenate([w * (jac.T @ g_d), (w * g_s)[None]]), h, mom
 
 
@@ -274,14 +273,15 @@ def likelihood_vgh(phi, a, gauge: str, kind: str):
     summed a block of readings at a time, without the basis (zero columns): at 10⁵ readings 10–11 ms against 38 ms
     in two blocks, whose per-reading arrays leave the cache. Below, all at once and no run-time choice: the
     program with both branches is 1.6 times the size, and loading it from the cache took 75 ms against 36."""
-    return _summed_in_blocks(lambda ph, a_b, sep=False: likelihood_rows(ph, a_b, gauge, kind, sep), phi, a, kind,
-                             HESSIAN_CHUNK)
+    return _summed_in_blocks(lambda ph, a_b, separable=False: likelihood_rows(ph, a_b, gauge, kind, separable), phi,
+                             a, kind, HESSIAN_CHUNK)
 
 
 def likelihood_vg_blocks(phi, a, gauge: str, kind: str):
     """:func:`likelihood_vg` of every reading, in blocks of :data:`VG_CHUNK` as :func:`likelihood_vgh` takes its
     own: at 10⁵ readings 1.8–1.9 ms against 2.7–4.2 ms all at once."""
-    return _summed_in_blocks(lambda ph, a_b, sep=False: likelihood_vg(ph, a_b, gauge, kind), phi, a, kind, VG_CHUNK)
+    return _summed_in_blocks(lambda ph, a_b, separable=False: likelihood_vg(ph, a_b, gauge, kind), phi, a, kind,
+                             VG_CHUNK)  # (the gradient has no second derivative to simplify)
 
 
 def _summed_in_blocks(rows_fn, phi, a, kind: str, chunk: int):
@@ -295,7 +295,7 @@ def _summed_in_blocks(rows_fn, phi, a, kind: str, chunk: int):
         def one(xs):
             r, m = xs
             a_b = {**a, "r": r, "mask": m, "n": jnp.sum(m), "phi_v": jnp.zeros((r.shape[0], 0)), "g_eig": jnp.zeros(0)}
-            return rows_fn(phi, a_b, True)  # no basis: each reading's likelihood its own
+            return rows_fn(phi, a_b, separable=True)  # no basis: each reading's likelihood its own
 
         parts = jax.lax.map(one, (a["r"].reshape(blocks, -1, 3), a["mask"].reshape(blocks, -1)))
         return jax.tree_util.tree_map(lambda x: jnp.sum(x, axis=0), parts)
