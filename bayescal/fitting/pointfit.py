@@ -151,7 +151,8 @@ def _mode(prob, prior_arr, pr, screen: bool):
         candidates, tried = _solved_starts(prob, prior_arr, screen)
     else:  # the starts race on a subsample, weighted to stand for every row and in the coordinates of prob
         # (the LM rounds do not see the weight: the mode is found by Newton on every row, from their answer)
-        prob_s = problem.Problem.build(r[sub], field, gauge, pr, "gaussian", w=prob.n / len(sub), norm=prob.norm)
+        prob_s = problem.Problem.build(r[sub], field, gauge, pr, "gaussian", w=prob.n / len(sub), norm=prob.norm,
+                                       discrepancy=False)
         cands, tried = _solved_starts(prob_s, prior_arr, screen)
         phi_s, name, steps, ok = cands[_best(prob_s, cands, tried)]
         if not ok:  # a solve that did not converge: the subsample's mode first, Newton from it on every row
@@ -336,7 +337,7 @@ def subsample_pareto_k(prob, phi, rows: int, seed: int = 0, weighted: bool = Tru
     ``n / rows`` when ``weighted``; None where the subsample's mode has no Laplace approximation."""
     sub = evenly_spaced(prob.n, rows)
     prob_s = problem.Problem.build(prob.r[sub], prob.field, prob.gauge, prob.prior, prob.kind,
-                                   w=prob.n / rows if weighted else 1.0)
+                                   w=prob.n / rows if weighted else 1.0, discrepancy=False)
     phi_s = prob_s.find_mode([prob_s.to_phi(prob.theta_of(phi), float(prob.sigma_of(phi)))])
     cov_s = checked_laplace(prob_s, phi_s)
     return None if cov_s is None else laplace_pareto_k(prob_s, phi_s, cov_s, seed)

@@ -287,8 +287,8 @@ def likelihood_vg_blocks(phi, a, gauge: str, kind: str):
 def _summed_in_blocks(rows_fn, phi, a, kind: str, chunk: int):
     """``rows_fn(phi, a)``, or its sum over blocks of ``chunk`` readings (see :func:`likelihood_vgh`)."""
     rows = a["r"].shape[0]
-    if rows < CHUNKED_ROWS or rows % chunk:
-        return rows_fn(phi, a)
+    if rows < CHUNKED_ROWS or rows % chunk:  # a problem made without a discrepancy term has a basis of no columns
+        return rows_fn(phi, a, separable=a["phi_v"].shape[1] == 0)
     blocks = rows // chunk
 
     def separable(_):

@@ -37,12 +37,16 @@ from bayescal.readings.sphere_coverage import sphere_fit
 from bayescal.runtime import to_device
 
 
-@lru_cache(maxsize=4)
-def _no_discrepancy(size: int) -> tuple:
-    """``(Φ V, g)`` of no discrepancy term for ``size`` padded readings: zeros on the device, made once a size and
-    shared (jax arrays cannot be changed), not copied from the host each problem (6.4 MB at 10⁵ readings). Four
-    sizes kept: a fit's problem, its start subsample and its PSIS subsample (at most 13 MB each, at 2·10⁵ rows)."""
-    return to_device(np.zeros((size, DISCREPANCY_TERMS))), to_device(np.zeros(DISCREPANCY_TERMS))
+@lru_cache(maxsize=8)
+def _no_discrepancy(size: int, terms: int = DISCREPANCY_TERMS) -> tuple:
+    """``(Φ V, g[, s²])`` of no discrepancy term for ``size`` padded readings: zeros on the device, made once a size
+    and shared (jax arrays cannot be changed), not copied from the host each problem (6.4 MB at 10⁵ readings), of the
+    harmonics' width (``terms``) for a problem that may get one (one compiled program with and without), or of no
+    columns (with its ``s² = 0``) for one that never will. Eight kept: a fit's problem and the sizes of its subsamples
+    (at most 13 MB each, at 2·10⁵ rows)."""
+    if terms == 0:
+        return to_device(np.zeros((size, 0))), to_device(np.zeros(0)), to_device(0.0)
+    return to_device(np.zeros((size, terms))), to_device(np.zeros(terms))
 
 
 @dataclass
@@ -62,11 +66,14 @@ class Problem:
     _last: tuple | None = dc_field(default=None, repr=False)
 
     @classmethod
-    def build(cls, readings, field, gauge, prior, kind, w=1.0, basis=None, s2d=0.0, norm=None):
+    def build(cls, readings, field, gauge, prior, kind, w=1.0, basis=None, s2d=0.0, norm=None,
+              discrepancy: bool = True):
         """The problem of ``readings`` (sensor units) under ``prior`` (resolved) with likelihood ``kind``;
         ``w`` the likelihood weight, ``basis`` and ``s2d`` the discrepancy term (none by default); ``norm``
         the normalisation (by default the readings' own: :class:`~bayescal.fitting.nlls.Normaliser`), another
-        problem's for a subsample in its coordinates."""
+        problem's for a subsample in its coordinates. ``discrepancy=False``: a problem that will never have the term
+        (a fit's subsamples), its basis of no columns, so its programs carry no Woodbury terms and its Hessian
+        takes the separable chain rule (:func:`~bayescal.posterior.likelihood.likelihood_rows`)."""
         norm = norm or nlls.Normaliser.of(readings, field)
         rn = norm.readings(readings)
         n = len(rn)
@@ -83,11 +90,21 @@ class Problem:
             "nu": to_device(float(prior.nu)),
         }
         prob = cls(np.asarray(readings, dtype=float), float(field), gauge, prior, kind, norm, a, n, p)
-        prob.set_discrepancy(basis, s2d)
+        if discrepancy:
+            prob.set_discrepancy(basis, s2d)
+        elif basis is not None:
+            raise ValueError("a problem made without a discrepancy term cannot have a basis")
+        else:
+            a["phi_v"], a["g_eig"], a["s2d"] = _no_discrepancy(int(r.shape[0]), 0)
         return prob
 
     def set_discrepancy(self, basis, s2d):
         """The discrepancy term ``s² Φ Φᵀ`` of the likelihood (``basis`` Φ, n × k; none when ``s2d`` is 0)."""
+        narrow = "phi_v" in self.args and int(self.args["phi_v"].shape[1]) == 0  # made without: stays without
+        if basis is not None and s2d > 0 and narrow:
+            raise ValueError("this problem was made without a discrepancy term (Problem.build(discrepancy=False))")
+        if narrow:
+            return
         size = int(self.args["mask"].shape[0])
         if basis is None or s2d <= 0:  # zeros of the harmonics' width: one compiled program with and without
             self.args["phi_v"], self.args["g_eig"] = _no_discrepancy(size)

@@ -88,3 +88,27 @@ def test_blocks_of_readings_sum_to_the_whole(monkeypatch, gauge, kind, checked):
     if not checked:  # the blocks are what ran: their sums are rounded differently from the whole's
         assert not np.array_equal(blocks[2], whole[2])
         assert not np.array_equal(blocks_vg[1], whole_vg[1])
+
+
+@pytest.mark.parametrize(("gauge", "kind"), [("triangular", "gaussian"), ("symmetric", "student-t")])
+def test_a_problem_made_without_the_discrepancy_term_has_the_same_density(gauge, kind):
+    """``Problem.build(discrepancy=False)`` (a fit's subsamples): a basis of no columns, so no Woodbury terms and the
+    separable chain rule for the Hessian; the same value, gradient, Hessian and batched density as the problem with
+    the harmonics' zero columns, to rounding; and no basis can be set on it."""
+    with_term, without = _problem(gauge, kind, partial=True), None
+    pr = with_term.prior
+    without = Problem.build(with_term.r, with_term.field, gauge, pr, kind, discrepancy=False)
+    assert without.args["phi_v"].shape[1] == 0 and with_term.args["phi_v"].shape[1] > 0
+    settings = (gauge, kind)
+    phi = to_device(np.asarray(with_term.starts(None)[0]) + 0.01)
+    for name in ("vgh", "vg"):
+        for a, b in zip(compiled(name)(phi, without.args, settings=settings),
+                        compiled(name)(phi, with_term.args, settings=settings)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-11, atol=1e-12 * np.max(np.abs(b)))
+    z = np.random.default_rng(2).normal(scale=0.01, size=(4, len(phi)))
+    np.testing.assert_allclose(without.log_post_whitened(z, np.asarray(phi), np.eye(len(phi))),
+                               with_term.log_post_whitened(z, np.asarray(phi), np.eye(len(phi))), rtol=1e-12)
+    with pytest.raises(ValueError):
+        without.set_discrepancy(np.ones((without.n, 2)), 0.02)
+    without.set_discrepancy(None, 0.0)  # none: allowed, nothing changes
+    assert without.args["phi_v"].shape[1] == 0
