@@ -1,4 +1,4 @@
-"""``median``: numpy's median, bit for bit, in a tenth of its time on long arrays.
+"""``median``: numpy's median, bit for bit, in about a fifth of its time on long arrays (10⁵ values: 1.2 → 0.25 ms).
 
 ``np.median`` partitions at the middle and at the last position (``kth=[..., -1]``, to find NaNs, which
 sort last), and numpy's partition at more than one position is about ten times slower than at one (numpy

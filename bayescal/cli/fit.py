@@ -166,15 +166,10 @@ def run_fit(args) -> int:
         return run_fit_both(args, posterior_options, readings, assumed)
     data = readings.data(sensor)
     from bayescal.cli.pair import location_of
-    from bayescal.cli.startup import collector_paused, preload_key
+    from bayescal.cli.startup import fit_imports
 
     location = location_of(args)
-    with collector_paused():
-        from bayescal import runtime
-
-        runtime.enable_compilation_cache()
-        key = preload_key(args, sensor, len(data), readings)
-        runtime.preload(key)  # the executables the last such fit used, loaded beside the imports below
+    with fit_imports(args, sensor, len(data), readings) as remember:
         from bayescal.fitting.sensor import fit
 
     if posterior_options and args.residual == "radial":
@@ -195,7 +190,7 @@ def run_fit(args) -> int:
             assumed.append(reason)
     else:
         cal = fit(data, rails=readings.rails(sensor), **options)
-    runtime.remember(key)
+    remember()
     if readings.skipped:
         cal.quality["skipped_rows"] = readings.skipped
     refused = cal.quality.get("verdict") == "redo" or not cal.converged

@@ -9,7 +9,7 @@ import sys
 
 def run_fit_imu(args, posterior_options) -> int:
     from bayescal.cli.pair import print_notes
-    from bayescal.cli.startup import collector_paused, preload_key
+    from bayescal.cli.startup import fit_imports
     from bayescal.errors import InputError
     from bayescal.readings.formats import read_readings
 
@@ -26,12 +26,7 @@ def run_fit_imu(args, posterior_options) -> int:
                               + " (or record Raw: lines), with a time column")
     unit = getattr(args, "gyro_unit", None) or readings.units.get("gyro")
     temperature = None if getattr(args, "no_temperature", False) else readings.temperature
-    with collector_paused():  # as the single sensor's fit (cli.fit.run_fit)
-        from bayescal import runtime
-
-        runtime.enable_compilation_cache()
-        key = preload_key(args, args.sensor, len(readings.arrays["accel"]), readings)
-        runtime.preload(key)  # the programs the last such fit used, loaded beside the imports below
+    with fit_imports(args, args.sensor, len(readings.arrays["accel"]), readings) as remember:
         from bayescal.gyro.imu import fit_imu
 
         if args.sensor == "all" and temperature is not None:
@@ -52,7 +47,7 @@ def run_fit_imu(args, posterior_options) -> int:
                                                  or "linear", **options)
         else:
             cal.pair = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, **options)
-    runtime.remember(key)
+    remember()
     refused = not cal.converged or cal.accel.quality.get("verdict") == "redo" or (
         cal.pair is not None and not cal.pair.converged)
     notes = [] if unit else [f"gyro rates taken as {cal.gyro.unit} (from their size); --gyro-unit sets it"]

@@ -71,7 +71,7 @@ def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int
     When a sensor's fit ran off, the alignment is undetermined and no posterior is sampled: the
     least-squares report is printed, then one error line, exit code 1 (as without ``--samples``).
     """
-    from bayescal.cli.startup import collector_paused, preload_key
+    from bayescal.cli.startup import fit_imports
     from bayescal.errors import InputError
     from bayescal.readings.formats import read_readings
 
@@ -89,12 +89,7 @@ def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int
         raise InputError(f"--sensor both needs accelerometer and magnetometer columns (found {', '.join(readings.columns)})",
                          path=args.file, hint="a CSV header ax,ay,az,mx,my,mz (optionally t), or MotionCal Raw: lines")
     temperature = readings.temperature is not None and not getattr(args, "no_temperature", False)
-    with collector_paused():  # as the single sensor's fit (cli.fit.run_fit)
-        from bayescal import runtime
-
-        runtime.enable_compilation_cache()
-        key = preload_key(args, "both", len(readings.arrays["accel"]), readings)
-        runtime.preload(key)  # the programs the last such fit used, loaded beside the imports of the fit's modules
+    with fit_imports(args, "both", len(readings.arrays["accel"]), readings) as remember:
         if temperature:
             from bayescal.pair.temperature import fit_pair_with_temperature
         else:
@@ -109,7 +104,7 @@ def run_fit_both(args, posterior_options=None, readings=None, assumed=()) -> int
                                    for u in c.temperature["undetermined"]]
     else:
         cal = fit_pair(readings.arrays["accel"], readings.arrays["mag"], readings.time, **options)
-    runtime.remember(key)
+    remember()
     from bayescal.readings.clean import notes
 
     acc, mag = cal.accel, cal.mag

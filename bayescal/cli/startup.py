@@ -1,5 +1,5 @@
 """What a fit command does to start quickly: the key its compiled programs are remembered and preloaded under
-(`runtime.preload`), and its heavy imports without the garbage collector."""
+(`runtime.preload`), and its heavy imports without the garbage collector (:func:`fit_imports`, for every fit command)."""
 
 from __future__ import annotations
 
@@ -35,3 +35,17 @@ def collector_paused():
     finally:
         if was:
             gc.enable()
+
+
+@contextmanager
+def fit_imports(args, sensor: str, rows: int, readings):
+    """The block a fit command imports its fit in: the collector paused (:func:`collector_paused`), the compilation
+    cache on, and the programs the last such fit used loading beside the imports (:func:`bayescal.runtime.preload`).
+    Yields the function to call once the fit is done (:func:`bayescal.runtime.remember` of this fit's key)."""
+    with collector_paused():
+        from bayescal import runtime
+
+        runtime.enable_compilation_cache()
+        key = preload_key(args, sensor, rows, readings)
+        runtime.preload(key)
+        yield lambda: runtime.remember(key)
