@@ -3,8 +3,9 @@
 
 from __future__ import annotations
 
-import gc
 from contextlib import contextmanager
+
+from bayescal import collector
 
 _NOT_IN_KEY = ("file", "out", "plot", "json", "quiet", "debug")  # what is written or said, not computed
 
@@ -21,20 +22,11 @@ def preload_key(args, sensor: str, rows: int, readings) -> str:
                  options))
 
 
-@contextmanager
-def collector_paused():
-    """Python's cyclic garbage collector off while the block runs (the fit's imports: jax, optimistix, lineax,
-    equinox), as it was after. Importing them makes a few million objects that live as long as the process, and the
-    collections the allocations set off traverse them again and again: 0.20–0.25 s during a 10 000-row ``bayescal
-    fit``'s imports (about 240 young, 21 middle and 2 full collections, counted with ``gc.callbacks``), for nothing to
-    collect; 0.10 s of the command's wall time (paired median)."""
-    was = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if was:
-            gc.enable()
+collector_paused = collector.paused  # looked up when a fit command starts (benchmarks.startup turns it off)
+"""The collector off during a fit command's imports (jax, optimistix, lineax, equinox): importing them makes a few
+million objects that live as long as the process, and the collections the allocations set off traverse them again and
+again: 0.20–0.25 s during a 10 000-row ``bayescal fit``'s imports (about 240 young, 21 middle and 2 full collections,
+counted with ``gc.callbacks``), for nothing to collect; 0.10 s of the command's wall time (paired median)."""
 
 
 @contextmanager

@@ -87,6 +87,7 @@ from functools import lru_cache, partial
 
 import numpy as np
 
+from bayescal import collector
 from bayescal import model as _model
 from bayescal.errors import BayescalError, InputError
 from bayescal.fitting import nlls, ols, quality
@@ -174,7 +175,8 @@ def fit_many(sessions, sensor: str | None = None, model: str | None = None, fiel
                 except Exception as e:  # noqa: BLE001
                     p.row.error = error_message(e)
 
-    parallel.threaded(one_chunk, bounds, pipelines)
+    with collector.paused():  # its sessions' objects live until the tray is done, and are freed by reference counting
+        parallel.threaded(one_chunk, bounds, pipelines)
     return rows
 
 

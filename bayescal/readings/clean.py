@@ -104,8 +104,21 @@ def clean_many(sessions, max_rows: int | None = FIT_MAX_ROWS) -> list:
                 out[i] = clean(readings, source=source, lines=lines,
                                **({} if rails is None else {"rails": rails}), max_rows=max_rows)
             except Exception as e:  # noqa: BLE001 - the session's error, for its caller (a tray: its row)
-                out[i] = e
+                out[i] = _without_frames(e)
     return out
+
+
+def _without_frames(e: BaseException) -> BaseException:
+    """``e`` with no traceback, nor any exception it chains to: kept in a list, a traceback holds every frame up the
+    stack (a tray's prepared sessions among their locals) in a cycle that only the garbage collector frees."""
+    todo, seen = [e], set()
+    while todo:
+        x = todo.pop()
+        if x is not None and id(x) not in seen:
+            seen.add(id(x))
+            x.__traceback__ = None
+            todo += [x.__cause__, x.__context__]
+    return e
 
 
 def _pass_as_stack(stack, n: int, rails: tuple, idx: list) -> list:
