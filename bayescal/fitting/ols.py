@@ -65,21 +65,25 @@ def algebraic_fit(readings, field: float = 1.0) -> tuple[np.ndarray, np.ndarray]
     mu = column_means(r)
     x = r - mu
     s = float(np.sqrt(np.mean(row_squares(x)))) or 1.0
-    (b, a), = _algebraic((x / s)[None], mu[None], np.array([s]), field)
+    ((b, a),), _ = _algebraic((x / s)[None], mu[None], np.array([s]), field)
     if a is None:
         raise ValueError("the algebraic fit is not an ellipsoid (the data may cover too little of the sphere)")
     return b, a
 
 
 def _algebraic(scaled, mu, s, field):
-    """``[(offset, A) or (None, None)]``: :func:`algebraic_fit` of each session ``mu[k] + s[k] · scaled[k]``
-    (``scaled`` B×n×3, centred by the means and scaled by the spreads); None where it is no ellipsoid."""
+    """``([(offset, A) or (None, None)], rms)``: :func:`algebraic_fit` of each session ``mu[k] + s[k] · scaled[k]``
+    (``scaled`` B×n×3, centred by the means and scaled by the spreads), None where it is no ellipsoid; ``rms`` (B,)
+    the RMS residual of each quadric's equation, :func:`bayescal.fitting.verdict.ellipsoid_structure` to rounding
+    (the same least squares: its design spans the same columns, whitened there and scaled here)."""
     x, y, z = scaled[..., 0], scaled[..., 1], scaled[..., 2]
     design = np.empty(scaled.shape[:2] + (9,))
     design[..., 0], design[..., 1], design[..., 2] = x * x, y * y, z * z
     design[..., 3], design[..., 4], design[..., 5] = 2 * y * z, 2 * x * z, 2 * x * y
     design[..., 6:] = 2 * scaled
     p = lstsq_many(design, np.ones(scaled.shape[:2]))
+    res = (design @ p[:, :, None])[..., 0] - 1.0
+    rms = np.sqrt(np.mean(res * res, axis=1))
     q = p[:, [[0, 5, 4], [5, 1, 3], [4, 3, 2]]]
     v = p[:, 6:9]
     finite = np.all(np.isfinite(p), axis=1) & (np.abs(np.linalg.det(np.where(np.isfinite(q), q, 0.0))) > 0)
@@ -91,7 +95,7 @@ def _algebraic(scaled, mu, s, field):
     w, vec = np.linalg.eigh(np.where(finite[:, None, None], scaled_q, np.eye(3)))
     good = finite & np.all(w > 0, axis=1)
     root = (vec * np.sqrt(np.where(good[:, None], w, 1.0))[:, None, :]) @ np.swapaxes(vec, 1, 2)
-    return [(mu[k] + s[k] * x0[k], field * root[k] / s[k]) if good[k] else (None, None) for k in range(len(good))]
+    return [(mu[k] + s[k] * x0[k], field * root[k] / s[k]) if good[k] else (None, None) for k in range(len(good))], rms
 
 
 def sphere_residual_percent(readings, sphere=None) -> float:
@@ -112,13 +116,16 @@ def closed_form_starts(r, field, gauge, sphere=None, norm=None) -> list:
     return closed_form_starts_many([r], field, gauge, [sphere], [norm])[0]
 
 
-def closed_form_starts_many(rs, field, gauge, spheres=None, norms=None) -> list:
+def closed_form_starts_many(rs, field, gauge, spheres=None, norms=None, structure: bool = False):
     """:func:`closed_form_starts` of each session of ``rs`` (``spheres`` and ``norms`` one per session or
-    None), sessions of one length solved as one batch."""
+    None), sessions of one length solved as one batch. With ``structure``, ``(starts, structures)``: each session's
+    :func:`bayescal.fitting.verdict.ellipsoid_structure` too, to rounding, from the algebraic start's least squares
+    (the fleet's still-board check, at no cost: 1 000 sessions × 500 rows took 44–83 ms by the structure's own)."""
     rs = [np.asarray(r, dtype=float) for r in rs]
     spheres = [None] * len(rs) if spheres is None else list(spheres)
     norms = [None] * len(rs) if norms is None else list(norms)
     out = [None] * len(rs)
+    structures = np.full(len(rs), np.nan)
     groups: dict = {}
     for k, r in enumerate(rs):
         groups.setdefault(r.shape, []).append(k)
@@ -128,7 +135,7 @@ def closed_form_starts_many(rs, field, gauge, spheres=None, norms=None) -> list:
         s = np.array([(float(np.sqrt(np.mean(row_squares(xk)))) or 1.0) if norms[k] is None else norms[k].s
                       for k, xk in zip(idx, x)])
         paper = _paper(x, mu, field)
-        algebraic = _algebraic(x / s[:, None, None], mu, s, field)
+        algebraic, structures[idx] = _algebraic(x / s[:, None, None], mu, s, field)
         need = [k for k in idx if spheres[k] is None]
         fitted = dict(zip(need, sphere_fit_many([rs[k] for k in need])))
         sphere = [spheres[k] if spheres[k] is not None else fitted[k] for k in idx]
@@ -143,4 +150,4 @@ def closed_form_starts_many(rs, field, gauge, spheres=None, norms=None) -> list:
         for (name, pos, _, _), theta in zip(found, thetas):
             if theta is not None:  # its matrix has no Cholesky factor in this gauge: left out, like any failed start
                 out[idx[pos]].append((name, theta))
-    return out
+    return (out, structures) if structure else out

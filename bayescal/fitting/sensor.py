@@ -158,13 +158,21 @@ def _static_poses(readings, sensor, t, static, rails, lines, source):
 def check_structure(r, source=None) -> None:
     """Refuse readings that show no ellipsoid: a still or stuck board (:func:`bayescal.fitting.verdict.ellipsoid_structure`)."""
 
-    s = ellipsoid_structure(r)
-    if not s <= STILL_MAX:
-        raise CannotCalibrate(
-            f"the readings show no ellipsoid (structure {s:.2f} > {STILL_MAX:g}): the board did not move, or moved "
-            "too little for its noise", path=source,
-            hint="turn the board through many orientations while recording; a board that cannot be turned needs "
-                 "a prior (--prior with nominal_scale) or the paper's diagonal model (--model diagonal)")
+    refusal = structure_refusal(ellipsoid_structure(r), source)
+    if refusal is not None:
+        raise refusal
+
+
+def structure_refusal(structure: float, source=None) -> CannotCalibrate | None:
+    """The error :func:`check_structure` raises for readings of this ``structure`` (None where they show an
+    ellipsoid): the fleet gives a still board's row the same."""
+    if structure <= STILL_MAX:
+        return None
+    return CannotCalibrate(
+        f"the readings show no ellipsoid (structure {structure:.2f} > {STILL_MAX:g}): the board did not move, or moved "
+        "too little for its noise", path=source,
+        hint="turn the board through many orientations while recording; a board that cannot be turned needs "
+             "a prior (--prior with nominal_scale) or the paper's diagonal model (--model diagonal)")
 
 
 OVERLAP_ROWS = 20_000  # from this many readings the estimate's own figures are computed beside the fit's last steps

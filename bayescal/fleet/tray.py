@@ -92,7 +92,7 @@ from bayescal import model as _model
 from bayescal.errors import BayescalError, InputError
 from bayescal.fitting import nlls, ols, quality
 from bayescal.fitting.nlls import Solve
-from bayescal.fitting.sensor import best_solve, calibration_from, uncertainties_from_jacobians
+from bayescal.fitting.sensor import best_solve, calibration_from, structure_refusal, uncertainties_from_jacobians
 from bayescal.fleet import batch_lm, parallel
 from bayescal.fleet.limits import as_limits
 from bayescal.fleet.table_columns import COLUMNS, FleetRow  # noqa: F401 - COLUMNS: tray's own name before the split
@@ -245,6 +245,7 @@ class _Prepared:
     continued: object = None
     cov: np.ndarray | None = None
     sigma: float = float("nan")
+    source: object = None  # what its errors name (its path, or its row's id), as fit's
 
     @property
     def padded(self) -> np.ndarray:
@@ -289,19 +290,19 @@ def _prepare(read: list, model, field) -> list:
     normalised (:func:`_normalised`); a session that fails is its row's error."""
     cleaned = clean_many([(data, source, lines, rails) for _, (data, _, lines, rails, source, _) in read])
     ready = []
-    for (row, (_, sensor, _, _, _, skipped)), res in zip(read, cleaned):
+    for (row, (_, sensor, _, _, source, skipped)), res in zip(read, cleaned):
         if isinstance(res, Exception):
             row.error = error_message(res)
             continue
         r, cleaning = res
         if skipped:
             cleaning = {**cleaning, "skipped_rows": int(skipped)}
-        ready.append((row, r, sensor, model or DEFAULT_MODEL[sensor], cleaning))
+        ready.append((row, r, sensor, model or DEFAULT_MODEL[sensor], cleaning, source))
     return _normalised(ready, field)
 
 
 def _normalised(ready: list, field) -> list:
-    """``[_Prepared]`` of the cleaned sessions ``[(row, r, sensor, gauge, cleaning)]``: the sessions of one length
+    """``[_Prepared]`` of the cleaned sessions ``[(row, r, sensor, gauge, cleaning, source)]``: the sessions of one length
     normalised together (``nlls.Normaliser.of_many``, each as fit normalises it alone) and padded to a power of
     two (at least :data:`MIN_ROWS_PADDED` rows) with copies of their first row, whose mask is 0."""
     groups: dict = {}
@@ -326,14 +327,15 @@ def _normalised(ready: list, field) -> list:
                 ready[k][0].error = error_message(e)
             continue
         for pos, k in enumerate(idx):
-            row, rk, sensor, gauge, cleaning = ready[k]
-            out[k] = _Prepared(row, rk, sensor, gauge, field, cleaning, norms[pos], mask, padded, pos)
+            row, rk, sensor, gauge, cleaning, source = ready[k]
+            out[k] = _Prepared(row, rk, sensor, gauge, field, cleaning, norms[pos], mask, padded, pos, source=source)
     return [p for p in out if p is not None]
 
 
 def _add_starts(prepared: list) -> None:
     """Each session's sphere (for the sphere start and the quality report: fit computes it twice, the same) and
-    fit's closed-form starts, computed for the sessions of one gauge and length as batches of
+    fit's closed-form starts, and fit's refusal of a still board (its row's error: the readings show no ellipsoid,
+    :func:`bayescal.fitting.sensor.check_structure`, from the algebraic start's least squares), computed for the sessions of one gauge and length as batches of
     :data:`NUMPY_CHUNK` on threads (``fleet.parallel.threaded``; a session's numbers are the same as alone).
     Should a batch fail, its sessions are done one by one, so that one session's error is its row's."""
     groups: dict = {}
@@ -358,10 +360,13 @@ def _starts_of(group: list) -> None:
     """:func:`_add_starts` for sessions of one gauge and field."""
     for p, (centre, radius) in zip(group, sphere_fit_many([p.r for p in group])):
         p.sphere = None if centre is None else (centre, radius)
-    starts = ols.closed_form_starts_many([p.r for p in group], group[0].field, group[0].gauge,
-                                         [p.sphere for p in group], [p.norm for p in group])
-    for p, s in zip(group, starts):
+    starts, structures = ols.closed_form_starts_many([p.r for p in group], group[0].field, group[0].gauge,
+                                                     [p.sphere for p in group], [p.norm for p in group], structure=True)
+    for p, s, structure in zip(group, starts, structures):
         p.starts = s
+        refusal = structure_refusal(float(structure), p.source)
+        if refusal is not None:
+            p.row.error = error_message(refusal)
 
 
 # -- the batched numerical work -------------------------------------------------------------------

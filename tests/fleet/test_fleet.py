@@ -239,6 +239,54 @@ def test_a_straggler_does_not_change_the_others(tmp_path):
         assert row.passed and row.calibration.steps < 32
 
 
+def _still_boards(rng):
+    """Boards that did not move: noise about one reading (isotropic, one noisy axis, rounded to counts) and a
+    board rocked by a degree or two."""
+    g = np.array([0.02, -0.03, 1.01])
+    tilt = rng.normal(scale=0.02, size=(400, 3))
+    tilt[:, 2] = 0
+    return {"blob": g + rng.normal(scale=0.01, size=(400, 3)),
+            "one noisy axis": g + rng.normal(size=(400, 3)) * [0.004, 0.006, 0.02],
+            "counts": np.round((g + rng.normal(scale=0.004, size=(400, 3))) * 4096) / 4096,
+            "rocked": (g + tilt) / np.linalg.norm(g + tilt, axis=1, keepdims=True) + rng.normal(scale=0.01, size=(400, 3))}
+
+
+def test_a_board_that_did_not_move_is_refused_as_fit_refuses_it():
+    """fit raises CannotCalibrate for readings that show no ellipsoid; the tray's row has the same error (and no
+    calibration), and the moving boards beside them are fitted as before."""
+    from bayescal.errors import CannotCalibrate
+    from bayescal.fleet.tray import error_message
+
+    still = _still_boards(np.random.default_rng(7))
+    moving = {f"m{s}": sim.simulate("accel", n=400, seed=s, noise=0.005).readings for s in (1, 2)}
+    rows = {r.id: r for r in fit_many({**still, **moving}, sensor="accel")}
+    for name, readings in still.items():
+        with pytest.raises(CannotCalibrate) as e:
+            fit(readings, sensor="accel", source=name, residual="radial")
+        assert "show no ellipsoid" in str(e.value), name
+        assert rows[name].error == error_message(e.value) and rows[name].calibration is None, name
+        assert not rows[name].passed
+    for name, readings in moving.items():
+        assert rows[name].error is None and _close(rows[name].calibration.theta, fit(readings, residual="radial").theta)
+
+
+def test_the_structure_from_the_algebraic_start_is_the_structure_check_s():
+    """The still-board test the tray takes from its algebraic start's least squares equals
+    verdict.ellipsoid_structure (the same least squares, whitened there) to 1e-9, moving boards and still ones."""
+    from bayescal.fitting import ols
+    from bayescal.fitting.verdict import ellipsoid_structure
+
+    rng = np.random.default_rng(3)
+    sessions = [sim.simulate(kind, n=300, seed=s, noise=0.01, coverage=cov).readings
+                for kind in ("accel", "mag") for s, cov in ((1, "full"), (2, "cap"), (3, "band"))]
+    sessions += list(_still_boards(rng).values())[:3]
+    sessions = [x[:300] for x in sessions]
+    _, got = ols.closed_form_starts_many(sessions, 1.0, "triangular", structure=True)
+    want = np.array([ellipsoid_structure(x) for x in sessions])
+    np.testing.assert_allclose(got, want, rtol=1e-9)
+    assert want[:6].max() < 0.4 < want[6:].min()  # both sides of STILL_MAX
+
+
 def test_the_pipelines_change_no_row(monkeypatch):
     """Cut into pipelines (one a thread, each its batches on one thread) or run as one (its batches on threads),
     the same sessions give the same table to rounding: the batches are padded to other widths (1, 4 or 16
