@@ -395,6 +395,7 @@ def trusted_centres(sums, m) -> tuple[np.ndarray, np.ndarray]:
 
 
 MANY_CHUNK = 256  # sessions binned together by session_bins_many (memory, and work for each thread)
+PAIR_ROWS = 16384  # (row, centre) pairs binned at a time by _bins_of_equal_length, at least one segment's
 
 
 def session_bins_many(sessions, block: int = 256, threads: int = 1) -> np.ndarray:
@@ -483,30 +484,35 @@ def _bins_of_equal_length(x, block: int) -> np.ndarray:
     padded = np.concatenate([centres, np.full((n_s, 1, 3), np.nan)], axis=1)  # index k_n (and -1): NaN, none
     rows = np.arange(n_s)
     spans = list(zip(starts + [bounds[-1]], bounds + [n]))
-    vecs = []
-    for j in (before, after):  # each segment's rows about its centre (NaN rows: none), where some session has one
-        used = np.any((j >= 0) & (j < k_n), axis=0)
-        c = padded[rows[:, None], j]  # (S, k_n + 1, 3)
-        for k in first + [k_n]:  # the short segments and the one still open, one by one
-            lo, hi = spans[k]
-            if hi > lo and used[k]:
-                vecs.append(y[:, lo:hi] - c[:, k, None, :])
-        ks = [k for k in full if used[k]]  # the segments of ``block`` rows, all at once
-        if ks:
-            lo = starts[full[0]]
-            segs = y[:, lo:lo + len(full) * block].reshape(n_s, len(full), block, 3)
-            if len(ks) < len(full):
-                segs = segs[:, np.asarray(ks) - full[0]]
-            vecs.append((segs - c[:, ks, None, :]).reshape(n_s, -1, 3))
     hit = np.zeros((n_s, N_BINS), dtype=bool)
-    if vecs:
-        v = np.concatenate(vecs, axis=1)  # (S, rows × centres, 3)
+
+    def mark(v):  # v (S, m, 3): rows about their centres; True where every session has every region (nothing to add)
         keep = np.einsum("sij,sij->si", v, v) > 0  # False for NaN (no centre) and for a row on its centre
         if keep.all():  # the common case: no copy of the kept rows
             hit[rows[:, None], bin_index(v).reshape(keep.shape)] = True
         else:
             sid = np.broadcast_to(rows[:, None], keep.shape)[keep]
             hit[sid, bin_index(v[keep])] = True
+        return hit.all()
+
+    # each segment's rows about its centres (NaN rows: none), where some session has one, a piece at a time: the hit
+    # set is a union, so once every region is hit the rest cannot change it (a fully covered 10⁵-row session: hit
+    # in its first piece)
+    step = max(1, PAIR_ROWS // max(n_s * block, 1))  # segments of ``block`` rows a piece
+    for j in (before, after):
+        used = np.any((j >= 0) & (j < k_n), axis=0)
+        c = padded[rows[:, None], j]  # (S, k_n + 1, 3)
+        for k in first + [k_n]:  # the short segments and the one still open, one by one
+            lo, hi = spans[k]
+            if hi > lo and used[k] and mark(y[:, lo:hi] - c[:, k, None, :]):
+                return hit
+        ks = np.asarray([k for k in full if used[k]], dtype=int)  # the segments of ``block`` rows, ``step`` at a time
+        if len(ks):
+            segs = y[:, starts[full[0]]:starts[full[0]] + len(full) * block].reshape(n_s, len(full), block, 3)
+            for a in range(0, len(ks), step):
+                part = ks[a:a + step]
+                if mark((segs[:, part - full[0]] - c[:, part, None, :]).reshape(n_s, -1, 3)):
+                    return hit
     return hit
 
 
