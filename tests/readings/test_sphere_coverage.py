@@ -286,3 +286,17 @@ def test_bin_index_does_not_depend_on_its_pieces(monkeypatch):
         monkeypatch.setattr(cv, "BIN_CHUNK", 7)
         small = cv.bin_index(d)
     assert pieces.shape == (len(d),) and np.array_equal(pieces, whole) and np.array_equal(small, whole)
+
+
+def test_the_pairs_binned_a_piece_at_a_time_hit_what_all_of_them_hit(monkeypatch):
+    """_bins_of_equal_length bins its (row, centre) pairs a piece at a time and stops once every region is hit: the
+    same regions as the live class (every pair binned) for full, cap and band sessions of 3·10⁴ rows, whatever the
+    piece (one segment, the default, all at once), alone and as a batch."""
+    sessions = [simulate(sensor, n=30_000, coverage=kind, seed=k, noise=0.01).readings
+                for k, (sensor, kind) in enumerate([(s, c) for s in ("accel", "mag") for c in ("full", "cap", "band")])]
+    live = np.stack([cv.SessionCoverage().add(s).hit for s in sessions])
+    assert live[0].all() and not live[1].all()  # a session the first piece covers, and ones no piece does
+    for rows in (cv.PAIR_ROWS, 1, 10 ** 9):
+        monkeypatch.setattr(cv, "PAIR_ROWS", rows)
+        assert np.array_equal(np.concatenate([cv.session_bins_many([s]) for s in sessions]), live), rows
+        assert np.array_equal(cv.session_bins_many(sessions), live), rows
