@@ -224,9 +224,10 @@ def _lm_rounds(prob, th_n, prior_arr, rounds: int = 2):
         sigma = float(np.sqrt(np.sum(d * d) / max(prob.n, 1)))
         if not math.isfinite(sigma) or sigma <= 0:
             break
-        # from the host: the last round's answer is committed to the device, which jit keys apart (compiled twice)
-        th_n, ok, k, _ = _solve_map(to_device(np.asarray(th_n)), r, mask, a["shift"], a["diag"], prior_arr,
-                                    to_device(sigma), gauge=prob.gauge)
+        # numpy arguments (jit moves them in C++: a call with three small arrays 23 µs, 217 µs through device_put);
+        # never the last round's answer as it came back, committed to the device, which jit keys apart (compiled twice)
+        th_n, ok, k, _ = _solve_map(np.asarray(th_n, dtype=float), r, mask, a["shift"], a["diag"], prior_arr,
+                                    sigma, gauge=prob.gauge)
         steps += int(k)
     return np.asarray(th_n), bool(ok), steps
 
@@ -262,7 +263,7 @@ def _solved_starts(prob, prior_arr, screen: bool = True):
     tried, candidates = {}, []
     for pos, k in enumerate(order):
         name, th0 = starts[k]
-        th, ok, steps = _lm_rounds(prob, to_device(th0), prior_arr)
+        th, ok, steps = _lm_rounds(prob, np.asarray(th0, dtype=float), prior_arr)
         if not np.all(np.isfinite(th)):
             tried[name] = {"converged": False, "cost": None, "steps": steps, "start_cost": cost[name], "solved": True}
             continue

@@ -175,8 +175,10 @@ class Problem:
 
     def log_post_whitened(self, z, mean, chol) -> np.ndarray:
         """The log posterior at ``phi = mean + chol z`` for each row of ``z`` (one compiled call per shape)."""
-        return np.asarray(compiled("batch")(to_device(z), to_device(mean), to_device(chol), self.args,
-                                            settings=(self.gauge, self.kind)))
+        # the per-call arrays as numpy: jit moves them in C++ (a call with three small arrays 23 µs, through
+        # jax.device_put first 217 µs; the programs are the same)
+        z, mean, chol = (np.asarray(x, dtype=float) for x in (z, mean, chol))
+        return np.asarray(compiled("batch")(z, mean, chol, self.args, settings=(self.gauge, self.kind)))
 
     def neg_log_post(self, phi):
         """``(−log p, gradient, Hessian)`` at ``phi``; the last point is remembered (the mode's Hessian
@@ -184,14 +186,14 @@ class Problem:
         key = (np.asarray(phi, dtype=float).tobytes(), float(self.args["w"]), float(self.args["s2d"]),
                id(self.args["phi_v"]))
         if self._last is None or self._last[0] != key:
-            f, g, h = compiled("vgh")(to_device(phi, dtype=float), self.args, settings=(self.gauge, self.kind))
+            f, g, h = compiled("vgh")(np.asarray(phi, dtype=float), self.args, settings=(self.gauge, self.kind))
             self._last = (key, (float(f), np.asarray(g), np.asarray(h)))
         return self._last[1]
 
     def neg_log_post_grad(self, phi):
         """``(−log p, gradient)`` at ``phi``, without the Hessian (a quarter of :meth:`neg_log_post`'s time at 10⁵
         readings)."""
-        f, g = compiled("vg")(to_device(phi, dtype=float), self.args, settings=(self.gauge, self.kind))
+        f, g = compiled("vg")(np.asarray(phi, dtype=float), self.args, settings=(self.gauge, self.kind))
         return float(f), np.asarray(g)
 
     def find_mode(self, starts, max_iter: int = 200):
@@ -240,10 +242,11 @@ class Problem:
         q, pval = ljung_box(e_rest, LJUNG_BOX_LAGS)
         out["ljung_box_q"], out["ljung_box_p"] = q, pval
         if pval < ALPHA:
-            g = np.asarray(compiled("scores")(to_device(th_n), to_device(log_s), self.args,
+            th_h, log_s_h = np.asarray(th_n, dtype=float), np.asarray(log_s, dtype=float)
+            g = np.asarray(compiled("scores")(th_h, log_s_h, self.args,
                                               gauge=self.gauge, kind=self.kind))
             a = self.args
-            h_pri = np.asarray(compiled("prior_hess")(to_device(th_n), a["shift"], a["diag"], a["prior"], gauge=self.gauge))
+            h_pri = np.asarray(compiled("prior_hess")(th_h, a["shift"], a["diag"], a["prior"], gauge=self.gauge))
             h_lik = self.neg_log_post(phi)[2][:self.p, :self.p] - h_pri  # the weight is still 1 here
             ratio = batch_means_ratio(g[:self.n], h_lik, h_pri, BLOCKS)
             out["variance_ratio"] = ratio.tolist()
