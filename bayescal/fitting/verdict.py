@@ -30,7 +30,7 @@ import math
 import numpy as np
 
 from bayescal import model as _model
-from bayescal.linalg import column_means, lstsq_many, row_norms
+from bayescal.linalg import GRAM_RCOND, column_means, row_norms
 from bayescal.medians import median
 from bayescal.posterior.summary import derived_batch
 
@@ -58,11 +58,25 @@ def ellipsoid_structure(readings) -> float:
     w, v = np.linalg.eigh(x.T @ x / max(len(x) - 1, 1) + 1e-300 * np.eye(3))  # np.cov's, as one product
     if not w.max() > 0:
         return math.inf
-    y = (x @ v) / np.sqrt(np.maximum(w, w.max() * 1e-12))  # whitened: every direction of unit variance
-    design = np.column_stack([y * y, 2 * y[:, :1] * y[:, 1:2], 2 * y[:, :1] * y[:, 2:3], 2 * y[:, 1:2] * y[:, 2:3], y])
-    coef = lstsq_many(design[None], np.ones((1, len(y))))[0]  # normal equations: 2× faster than an SVD at 10⁵ rows
-    res = design @ coef - 1.0
-    return float(np.sqrt(np.mean(res * res)))
+    # whitened (every direction of unit variance), an axis a row, so that the design's columns are products of
+    # contiguous rows; its least squares by the normal equations, whose residual is n − bᵀc at the solution c
+    y = (v / np.sqrt(np.maximum(w, w.max() * 1e-12))).T @ x.T
+    design = np.empty((9, len(r)))
+    np.multiply(y, y, out=design[:3])
+    for row, (i, j) in enumerate(((0, 1), (0, 2), (1, 2)), start=3):
+        np.multiply(y[i], y[j], out=design[row])
+        design[row] *= 2
+    design[6:] = y
+    gram, b = design @ design.T, design.sum(axis=1)
+    scale = 1.0 / np.sqrt(np.maximum(np.diag(gram), 1e-300))
+    eq = gram * scale[:, None] * scale[None, :]  # equilibrated, as lstsq_many judges it
+    ev = np.linalg.eigvalsh(eq) if np.all(np.isfinite(eq)) else np.array([0.0, 1.0])
+    if not ev[0] > GRAM_RCOND * ev[-1]:  # a degenerate cloud (a line, a plane, one point): the least-norm answer
+        coef = np.linalg.lstsq(design.T, np.ones(len(r)), rcond=None)[0]
+        res = coef @ design - 1.0
+        return float(np.sqrt(np.mean(res * res)))
+    coef = scale * np.linalg.solve(eq, scale * b)
+    return float(np.sqrt(max(1.0 - float(b @ coef) / len(r), 0.0)))  # |1 − Dc|² = n − bᵀc
 
 
 def sample_noise(readings) -> tuple[float, bool]:
