@@ -271,3 +271,29 @@ def test_prior_without_samples_shapes_the_point_fit(tmp_path):
     plain = bayescal.fit(s.readings, sensor="accel")
     informed = bayescal.fit(s.readings, sensor="accel", prior={"nominal_scale": 16384, "scale_sd": 0.03})
     assert informed.quality["field_error_percent"] < 0.5 * plain.quality["field_error_percent"]
+
+
+def test_the_structure_is_the_least_squares_residual_of_the_whitened_quadric():
+    """ellipsoid_structure takes its least squares by the normal equations (the residual as n − bᵀc): the RMS
+    residual numpy's lstsq leaves on the same design, to 1e-10, for ellipsoids (full, a cap) and still clouds;
+    a degenerate cloud (on a plane) goes to lstsq itself."""
+    from bayescal.fitting.verdict import ellipsoid_structure
+    from bayescal.sim.sensor import simulate
+
+    def by_lstsq(r):
+        x = r - r.mean(axis=0)
+        w, v = np.linalg.eigh(np.cov(x.T))
+        y = (x @ v) / np.sqrt(np.maximum(w, w.max() * 1e-12))
+        d = np.column_stack([y * y, 2 * y[:, 0] * y[:, 1], 2 * y[:, 0] * y[:, 2], 2 * y[:, 1] * y[:, 2], y])
+        c = np.linalg.lstsq(d, np.ones(len(r)), rcond=None)[0]
+        return float(np.sqrt(np.mean((d @ c - 1) ** 2)))
+
+    rng = np.random.default_rng(4)
+    clouds = [simulate("accel", n=20_000, noise=0.01, seed=1).readings,
+              simulate("mag", n=3000, noise=0.01, seed=2, coverage="cap").readings,
+              rng.normal(size=(800, 3)) * [0.01, 0.02, 0.005] + [0, 0, 1],
+              np.round(rng.normal(size=(400, 3)) * 3) + 100,
+              np.c_[rng.normal(size=(300, 2)), np.zeros(300)]]
+    got = [ellipsoid_structure(c) for c in clouds]
+    np.testing.assert_allclose(got, [by_lstsq(c) for c in clouds], rtol=1e-10)
+    assert got[0] < 0.05 and got[1] < 0.1 and min(got[2:]) > 0.4
