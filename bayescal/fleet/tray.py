@@ -302,8 +302,8 @@ def _prepare(read: list, model, field) -> list:
 
 
 def _normalised(ready: list, field) -> list:
-    """``[_Prepared]`` of the cleaned sessions ``[(row, r, sensor, gauge, cleaning, source)]``: the sessions of one length
-    normalised together (``nlls.Normaliser.of_many``, each as fit normalises it alone) and padded to a power of
+    """``[_Prepared]`` of the cleaned sessions ``[(row, r, sensor, gauge, cleaning, source)]``: the sessions of one
+    length normalised together (``nlls.Normaliser.of_many``, each as fit normalises it alone) and padded to a power of
     two (at least :data:`MIN_ROWS_PADDED` rows) with copies of their first row, whose mask is 0."""
     groups: dict = {}
     for k, item in enumerate(ready):
@@ -335,8 +335,8 @@ def _normalised(ready: list, field) -> list:
 def _add_starts(prepared: list) -> None:
     """Each session's sphere (for the sphere start and the quality report: fit computes it twice, the same) and
     fit's closed-form starts, and fit's refusal of a still board (its row's error: the readings show no ellipsoid,
-    :func:`bayescal.fitting.sensor.check_structure`, from the algebraic start's least squares), computed for the sessions of one gauge and length as batches of
-    :data:`NUMPY_CHUNK` on threads (``fleet.parallel.threaded``; a session's numbers are the same as alone).
+    :func:`bayescal.fitting.sensor.check_structure`, from the algebraic start's least squares), computed for the
+    sessions of one gauge and length as batches of :data:`NUMPY_CHUNK` on threads (``fleet.parallel.threaded``; a session's numbers are the same as alone).
     Should a batch fail, its sessions are done one by one, so that one session's error is its row's."""
     groups: dict = {}
     for p in prepared:

@@ -486,7 +486,7 @@ def _bins_of_equal_length(x, block: int) -> np.ndarray:
     spans = list(zip(starts + [bounds[-1]], bounds + [n]))
     hit = np.zeros((n_s, N_BINS), dtype=bool)
 
-    def mark(v):  # v (S, m, 3): rows about their centres; True where every session has every region (nothing to add)
+    def mark(v):  # v (S, m, 3): rows about their centres; True once every session has every region (nothing to add)
         keep = np.einsum("sij,sij->si", v, v) > 0  # False for NaN (no centre) and for a row on its centre
         if keep.all():  # the common case: no copy of the kept rows
             hit[rows[:, None], bin_index(v).reshape(keep.shape)] = True
