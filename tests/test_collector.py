@@ -72,7 +72,7 @@ class _Probe:
 
 
 def _sessions(k=6):
-    return [sim.simulate("accel", n=300, noise=0.01, seed=500 + i, noise_in="raw").readings for i in range(k)]
+    return [sim.simulate("accel", n=250, noise=0.01, seed=500 + i, noise_in="raw").readings for i in range(k)]
 
 
 def test_fit_many_runs_with_the_collector_off_and_leaves_it_on():
@@ -88,8 +88,8 @@ def test_a_tray_with_bad_sessions_leaves_nothing_for_the_collector():
     clean keeps its exception, which kept its traceback's frames (the pipeline's prepared sessions among their
     locals) in a cycle: 10 788 objects for the collector after a tray of 1 000 with two bad sessions."""
     good = _sessions()
-    short, still = good[0][:5], np.random.default_rng(0).normal(size=(300, 3)) * 0.01 + [0, 0, 1]
-    sessions = good[:3] + [short, "no such file.csv", np.full((300, 3), np.nan), still] + good[3:]
+    short, still = good[0][:5], np.random.default_rng(0).normal(size=(250, 3)) * 0.01 + [0, 0, 1]
+    sessions = good[:3] + [short, "no such file.csv", np.full((250, 3), np.nan), still] + good[3:]
     fit_many(sessions, sensor="accel")  # compiled: what jax makes on its first calls is not the tray's
     gc.collect()
     gc.disable()  # the garbage stays for the count below
