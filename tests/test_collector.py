@@ -75,27 +75,23 @@ def _sessions(k=6):
     return [sim.simulate("accel", n=250, noise=0.01, seed=500 + i, noise_in="raw").readings for i in range(k)]
 
 
-def test_fit_many_runs_with_the_collector_off_and_leaves_it_on():
-    probe = _Probe(_sessions(1)[0])
-    rows = fit_many([probe] + _sessions(3), sensor="accel")
-    assert probe.seen and not any(probe.seen)
-    assert gc.isenabled()
-    assert all(r.error is None for r in rows)
-
-
-def test_a_tray_with_bad_sessions_leaves_nothing_for_the_collector():
-    """Pausing holds no memory back: the tray's objects are freed by reference counting. A session that fails to
-    clean keeps its exception, which kept its traceback's frames (the pipeline's prepared sessions among their
-    locals) in a cycle: 10 788 objects for the collector after a tray of 1 000 with two bad sessions."""
+def test_fit_many_runs_with_the_collector_off_and_a_tray_leaves_nothing_for_it():
+    """fit_many reads its sessions with the collector off, and leaves it on after. Pausing holds no memory back:
+    the tray's objects are freed by reference counting. A session that fails to clean kept its exception, whose
+    traceback kept the frames (the pipeline's prepared sessions among their locals) in a cycle: 10 788 objects for
+    the collector after a tray of 1 000 with two bad sessions."""
     good = _sessions()
     short, still = good[0][:5], np.random.default_rng(0).normal(size=(250, 3)) * 0.01 + [0, 0, 1]
     sessions = good[:3] + [short, "no such file.csv", np.full((250, 3), np.nan), still] + good[3:]
-    fit_many(sessions, sensor="accel")  # compiled: what jax makes on its first calls is not the tray's
+    probe = _Probe(good[0])
+    first = fit_many([probe] + sessions, sensor="accel")  # compiled: what jax makes on its first calls is not the tray's
+    assert probe.seen and not any(probe.seen) and gc.isenabled() and first[0].error is None
+    del first
     gc.collect()
     gc.disable()  # the garbage stays for the count below
-    rows = fit_many(sessions, sensor="accel")
-    errors = [r.error for r in rows]
+    rows = fit_many([probe] + sessions, sensor="accel")
+    errors = [r.error for r in rows[1:]]
     del rows
     assert gc.collect() == 0
-    assert errors[3].startswith("3: only 5 usable readings") and errors[4].startswith("no such file.csv")
+    assert errors[3].startswith("4: only 5 usable readings") and errors[4].startswith("no such file.csv")
     assert "NaN" in errors[5]

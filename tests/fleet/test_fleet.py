@@ -243,12 +243,12 @@ def _still_boards(rng):
     """Boards that did not move: noise about one reading (isotropic, one noisy axis, rounded to counts) and a
     board rocked by a degree or two."""
     g = np.array([0.02, -0.03, 1.01])
-    tilt = rng.normal(scale=0.02, size=(400, 3))
+    tilt = rng.normal(scale=0.02, size=(250, 3))
     tilt[:, 2] = 0
-    return {"blob": g + rng.normal(scale=0.01, size=(400, 3)),
-            "one noisy axis": g + rng.normal(size=(400, 3)) * [0.004, 0.006, 0.02],
-            "counts": np.round((g + rng.normal(scale=0.004, size=(400, 3))) * 4096) / 4096,
-            "rocked": (g + tilt) / np.linalg.norm(g + tilt, axis=1, keepdims=True) + rng.normal(scale=0.01, size=(400, 3))}
+    return {"blob": g + rng.normal(scale=0.01, size=(250, 3)),
+            "one noisy axis": g + rng.normal(size=(250, 3)) * [0.004, 0.006, 0.02],
+            "counts": np.round((g + rng.normal(scale=0.004, size=(250, 3))) * 4096) / 4096,
+            "rocked": (g + tilt) / np.linalg.norm(g + tilt, axis=1, keepdims=True) + rng.normal(scale=0.01, size=(250, 3))}
 
 
 def test_a_board_that_did_not_move_is_refused_as_fit_refuses_it():
@@ -258,7 +258,7 @@ def test_a_board_that_did_not_move_is_refused_as_fit_refuses_it():
     from bayescal.fleet.tray import error_message
 
     still = _still_boards(np.random.default_rng(7))
-    moving = {f"m{s}": sim.simulate("accel", n=400, seed=s, noise=0.005).readings for s in (1, 2)}
+    moving = {f"m{s}": sim.simulate("accel", n=250, seed=s, noise=0.005).readings for s in (1, 2)}
     rows = {r.id: r for r in fit_many({**still, **moving}, sensor="accel")}
     for name, readings in still.items():
         with pytest.raises(CannotCalibrate) as e:
@@ -280,7 +280,7 @@ def test_the_structure_from_the_algebraic_start_is_the_structure_check_s():
     sessions = [sim.simulate(kind, n=300, seed=s, noise=0.01, coverage=cov).readings
                 for kind in ("accel", "mag") for s, cov in ((1, "full"), (2, "cap"), (3, "band"))]
     sessions += list(_still_boards(rng).values())[:3]
-    sessions = [x[:300] for x in sessions]
+    sessions = [x[:250] for x in sessions]
     _, got = ols.closed_form_starts_many(sessions, 1.0, "triangular", structure=True)
     want = np.array([ellipsoid_structure(x) for x in sessions])
     np.testing.assert_allclose(got, want, rtol=1e-9)
