@@ -120,7 +120,8 @@ def closed_form_starts_many(rs, field, gauge, spheres=None, norms=None, structur
     """:func:`closed_form_starts` of each session of ``rs`` (``spheres`` and ``norms`` one per session or
     None), sessions of one length solved as one batch. With ``structure``, ``(starts, structures)``: each session's
     :func:`bayescal.fitting.verdict.ellipsoid_structure` too, to rounding, from the algebraic start's least squares
-    (the fleet's still-board check, at no cost: computed again, batched, it took 44–83 ms for 1 000 sessions × 500 rows)."""
+    (the fleet's still-board check, at no cost: computed again, batched, it took 44–83 ms for 1 000 sessions × 500
+    rows)."""
     rs = [np.asarray(r, dtype=float) for r in rs]
     spheres = [None] * len(rs) if spheres is None else list(spheres)
     norms = [None] * len(rs) if norms is None else list(norms)
