@@ -91,9 +91,25 @@ def distances(th_n, r, gauge, xp=None):
     return (norm - 1.0) * norm / xp.sqrt(q)  # |Aᵀĉ| = |Aᵀc| / |c|
 
 
+def distances_and_directions(th_n, r, gauge) -> tuple:
+    """``(d, (u₀, u₁, u₂))`` in numpy: :func:`distances` (the same numbers) and each reading's calibrated direction
+    ``ĉ = A u / |A u|`` by axis (the direction of ``A (r − b)`` in sensor units: the normalisation scales it), from
+    one pass over the readings (the real-data checks: :meth:`~bayescal.posterior.problem.Problem.check_dependence`)."""
+    _, (c0, c1, c2), s, q = _radial_parts(th_n, r, gauge, np)
+    norm = np.sqrt(s)
+    inv = 1.0 / norm
+    return (norm - 1.0) * norm / np.sqrt(q), (c0 * inv, c1 * inv, c2 * inv)
+
+
 def _radial_forms(th_n, r, gauge, xp):
     """``((x, y, z), s, q)`` of each reading: ``u = r − b`` by axis, ``s = |A u|²`` and ``q = |Aᵀ A u|²``, written out
     element by element (about twice as fast under vmap as small matrix products)."""
+    u, _, s, q = _radial_parts(th_n, r, gauge, xp)
+    return u, s, q
+
+
+def _radial_parts(th_n, r, gauge, xp):
+    """``((x, y, z), (c₀, c₁, c₂), s, q)``: :func:`_radial_forms` with ``c = A u`` by axis."""
     a = _model.matrix(th_n, gauge, xp)
     x, y, z = r[:, 0] - th_n[0], r[:, 1] - th_n[1], r[:, 2] - th_n[2]
     c0 = a[0, 0] * x + a[0, 1] * y + a[0, 2] * z
@@ -102,7 +118,7 @@ def _radial_forms(th_n, r, gauge, xp):
     g0 = c0 * a[0, 0] + c1 * a[1, 0] + c2 * a[2, 0]
     g1 = c0 * a[0, 1] + c1 * a[1, 1] + c2 * a[2, 1]
     g2 = c0 * a[0, 2] + c1 * a[1, 2] + c2 * a[2, 2]
-    return (x, y, z), c0 * c0 + c1 * c1 + c2 * c2, g0 * g0 + g1 * g1 + g2 * g2
+    return (x, y, z), (c0, c1, c2), c0 * c0 + c1 * c1 + c2 * c2, g0 * g0 + g1 * g1 + g2 * g2
 
 
 def _forms(t, gauge: str):

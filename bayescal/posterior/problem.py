@@ -18,7 +18,6 @@ import numpy as np
 from bayescal import model as _model
 from bayescal.errors import InputError
 from bayescal.fitting import nlls
-from bayescal.linalg import row_norms
 from bayescal.posterior import priors as _priors
 from bayescal.posterior.checks import (
     ALPHA,
@@ -28,10 +27,10 @@ from bayescal.posterior.checks import (
     LR_CRIT,
     batch_means_ratio,
     discrepancy_ml,
-    harmonics3,
+    harmonics3_rows,
     ljung_box,
 )
-from bayescal.posterior.likelihood import compiled, distances
+from bayescal.posterior.likelihood import compiled, distances_and_directions
 from bayescal.posterior.sampler import Run, laplace_covariance, newton, padded_size, run_ensemble
 from bayescal.readings.sphere_coverage import sphere_fit
 from bayescal.runtime import to_device
@@ -216,14 +215,13 @@ class Problem:
     def check_dependence(self, phi):
         """Discrepancy and time-correlation checks at the i.i.d. mode; updates the likelihood settings."""
         th_n, log_s = phi[:self.p], phi[self.p]
-        theta = self.theta_of(phi)
-        e = np.asarray(distances(np.asarray(th_n), self.rn, self.gauge, np))
+        # the distances and the calibrated directions from one pass (at 10⁵ readings 3.5–4 ms less than the distances,
+        # then the calibrated readings and their directions, each apart)
+        e, u = distances_and_directions(np.asarray(th_n, dtype=float), self.rn, self.gauge)
         out = {"applied": False, "discrepancy_sd": 0.0, "weight": 1.0}
         basis, s2d = None, 0.0
         if self.kind == "gaussian":
-            c = _model.apply(self.r, theta[:3], _model.matrix(theta, self.gauge, np))
-            u = c / row_norms(c)[:, None]
-            basis = harmonics3(u)
+            basis = harmonics3_rows(*u).T  # n×7, its columns contiguous
             s2d, lr = discrepancy_ml(e, basis)
             out["discrepancy_lr"] = lr
             if lr > LR_CRIT:

@@ -100,6 +100,30 @@ def test_degree3_harmonics_orthonormal_and_orthogonal_to_the_ellipsoid():
     assert np.max(np.abs(low.T @ y3 / len(u))) < 2e-3
 
 
+@pytest.mark.parametrize("sensor, gauge", [("accel", "triangular"), ("mag", "symmetric"), ("accel", "diagonal")])
+def test_the_checks_directions_from_the_normalised_readings_are_the_calibrated_readings(sensor, gauge):
+    """``distances_and_directions`` (one pass, normalised coordinates): the distances of ``distances`` to the bit, and the
+    directions of the calibrated readings ``A (r − b)`` in sensor units to rounding; ``harmonics3_rows`` is
+    ``harmonics3`` to the bit."""
+    from bayescal.fitting.nlls import Normaliser
+    from bayescal.posterior.likelihood import distances, distances_and_directions
+
+    s = simulate(sensor, n=3000, noise=0.01, seed=12)
+    norm = Normaliser.of(s.readings, s.field)
+    theta = _model.theta_from(np.asarray(s.truth["offset"]), np.asarray(s.truth["matrix"]), gauge)
+    th_n = norm.to_normalised(theta, gauge)
+    rn = norm.readings(s.readings)
+    d, u = distances_and_directions(th_n, rn, gauge)
+    np.testing.assert_array_equal(d, distances(th_n, rn, gauge, np))
+    c = _model.apply(s.readings, theta[:3], _model.matrix(theta, gauge, np))
+    np.testing.assert_allclose(np.column_stack(u), c / np.linalg.norm(c, axis=1)[:, None], rtol=0, atol=1e-13)
+    np.testing.assert_array_equal(checks.harmonics3_rows(*u).T, checks.harmonics3(np.column_stack(u)))
+    off = np.zeros_like(theta)
+    off[:3] = 0.1 * np.ptp(s.readings, axis=0)
+    wrong = norm.to_normalised(theta + off, gauge)  # the check can fail: another offset, other directions
+    assert np.max(np.abs(np.column_stack(distances_and_directions(wrong, rn, gauge)[1]) - np.column_stack(u))) > 1e-3
+
+
 def test_model_checks_stay_quiet_on_iid_data_and_fire_on_correlated_data():
     s = simulate("accel", n=2000, seed=11)
     e = np.random.default_rng(0).normal(size=2000)
