@@ -91,20 +91,24 @@ class MapFit:
     sphere: tuple | None = None  # the readings' best sphere (Problem.sphere), for the quality report
 
 
-def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0, on_mode=None) -> MapFit:
+def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0, on_mode=None, ready=None,
+            beside=None) -> MapFit:
     """The MAP point fit of cleaned readings ``r`` (see the module docstring). ``on_mode(theta, sphere)``, where
     given, is called once the estimate is known (the mode, before its covariance, checks and PSIS): what depends on
-    the estimate alone can start then (:func:`bayescal.fitting.sensor.fit` computes its quality figures beside)."""
+    the estimate alone can start then (:func:`bayescal.fitting.sensor.fit` computes its quality figures beside).
+    ``ready()``, where given, is called before the first solve (what it raises ends the fit); ``beside``, an executor,
+    computes the sphere start on every reading there while the starts race on their subsample."""
 
     pr = _priors.resolve(_priors.prior_for(sensor, prior), r, field)
     prob = problem.Problem.build(r, field, gauge, pr, "gaussian")
     norm, a = prob.norm, prob.args
     prior_arr = geometric.prior_arrays(_priors.params(pr, gauge))
-    phi, start, steps, tried = _mode(prob, prior_arr, pr, screen=True)
+    sphere = beside.submit(prob.starts, None) if beside is not None and prob.n > START_ROWS else None
+    phi, start, steps, tried = _mode(prob, prior_arr, pr, screen=True, ready=ready, sphere=sphere)
     cov_phi = checked_laplace(prob, phi)  # the i.i.d. mode: the estimate
     if cov_phi is None and any(not t.get("solved", True) for t in tried.values()):
         # no mode from the best start: every start solved, as when none is screened out
-        phi, start, steps, tried = _mode(prob, prior_arr, pr, screen=False)
+        phi, start, steps, tried = _mode(prob, prior_arr, pr, screen=False, sphere=sphere)
         cov_phi = checked_laplace(prob, phi)
     if on_mode is not None:  # phi is the estimate from here on
         on_mode(prob.theta_of(phi), prob.sphere)
@@ -140,25 +144,31 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0,
                   held=held, sphere=prob.sphere)
 
 
-def _mode(prob, prior_arr, pr, screen: bool):
+def _mode(prob, prior_arr, pr, screen: bool, ready=None, sphere=None):
     """``(φ, start, LM steps, tried)``: the starts solved (:func:`_solved_starts`, on a subsample of
     :data:`START_ROWS` readings when there are more, chosen there by the subsample's density, Newton then starting
     on every row from the winner's answer there), the best of them by posterior density, and Newton's steps from
-    it to the mode (steps 2 and 3 of the module docstring)."""
+    it to the mode (steps 2 and 3 of the module docstring). ``ready`` (:func:`fit_map`) is called before the
+    starts are solved; ``sphere``, a future of ``prob.starts(None)``, stands for it."""
     r, field, gauge = prob.r, prob.field, prob.gauge
     sub = evenly_spaced(len(r), START_ROWS)
     if sub is None:
+        if ready is not None:
+            ready()
         candidates, tried = _solved_starts(prob, prior_arr, screen)
     else:  # the starts race on a subsample, weighted to stand for every row and in the coordinates of prob
         # (the LM rounds do not see the weight: the mode is found by Newton on every row, from their answer)
         prob_s = problem.Problem.build(r[sub], field, gauge, pr, "gaussian", w=prob.n / len(sub), norm=prob.norm,
                                        discrepancy=False)
+        if ready is not None:
+            ready()
         cands, tried = _solved_starts(prob_s, prior_arr, screen)
         phi_s, name, steps, ok = cands[_best(prob_s, cands, tried)]
         if not ok:  # a solve that did not converge: the subsample's mode first, Newton from it on every row
             phi_s = prob_s.find_mode([phi_s])
         candidates = [(phi_s, name, steps, ok)]
-    candidates += [(phi0, "sphere", 0, False) for phi0 in prob.starts(None)]  # the sampler's own start, a fallback
+    fallback = prob.starts(None) if sphere is None else sphere.result()
+    candidates += [(phi0, "sphere", 0, False) for phi0 in fallback]  # the sampler's own start, a fallback
     best = _best(prob if sub is None else prob_s, candidates, tried)  # the subsample's density stands for the whole
     phi, start, steps, _ = candidates[best]
     if sub is not None:

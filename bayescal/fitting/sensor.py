@@ -98,7 +98,8 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
         raise InputError(f"field must be a positive number, not {field!r}", hint="pass --field F with F > 0")
 
     r, cleaning = clean(readings, source=source, lines=lines, rails=rails, max_rows=max_rows)
-    check_structure(r, source)
+    if residual != "geometric" or len(r) < OVERLAP_ROWS:
+        check_structure(r, source)
     if residual == "geometric":
         cal = _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, source)
         if not cal.converged and raise_on_failure:
@@ -181,8 +182,16 @@ OVERLAP_ROWS = 20_000  # from this many readings the estimate's own figures are 
 def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, source) -> Calibration:
     pending = {}
     beside = len(r) >= OVERLAP_ROWS
-    # the sample noise needs the readings alone: beside the whole fit (the worker runs it before the figures)
+    # what needs the readings alone runs beside the fit's problems and starts, on the worker, in this order: the
+    # still-board check (joined before the first solve: check_structure's refusal, from there on the main thread),
+    # the sample noise (before the figures), the sphere start (fit_map)
+    structure = _beside().submit(ellipsoid_structure, r) if beside else None
     noise = _beside().submit(_verdict.sample_noise, r) if beside else None
+
+    def ready():  # raises check_structure's refusal
+        refusal = None if structure is None else structure_refusal(structure.result(), source)
+        if refusal is not None:
+            raise refusal
 
     def on_mode(theta, sphere):  # the figures that need the estimate alone, beside the checks and PSIS
         if beside:
@@ -190,7 +199,12 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
         else:
             pending["figures"] = estimate_figures(r, theta, gauge, field, sphere)
 
-    m = fit_map(r, field, gauge, sensor, prior=prior, seed=seed, on_mode=on_mode)
+    try:
+        m = fit_map(r, field, gauge, sensor, prior=prior, seed=seed, on_mode=on_mode, ready=ready,
+                    beside=_beside() if beside else None)
+    except Exception:
+        ready()  # a board that did not move: that refusal, whatever its fit raised
+        raise
     figures = pending["figures"]
     figures = figures if isinstance(figures, dict) else figures.result()
     theta = m.theta

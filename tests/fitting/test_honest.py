@@ -254,6 +254,41 @@ def test_still_board_message_says_what_to_do(refused_files, capsys):
     assert "did not move" in err and "--prior" in err and "--model diagonal" in err
 
 
+def test_a_large_still_board_is_refused_before_any_solve_by_the_check_beside_the_fit(monkeypatch):
+    """From OVERLAP_ROWS readings the still-board check runs on the worker beside the fit's problems: the same refusal
+    as a small session's, raised before any start is solved; and where the fit itself raises first, the refusal still
+    wins for a still board (a moving board's error is its own)."""
+    import threading
+
+    from bayescal.errors import CannotCalibrate
+    from bayescal.fitting import pointfit, sensor, verdict
+
+    rng = np.random.default_rng(5)
+    still = (np.array([0, 0, 1.0]) + rng.uniform(-0.012, 0.012, (sensor.OVERLAP_ROWS + 5000, 3))) * 16384
+    where, solved = [], []
+    real_structure, real_solved = verdict.ellipsoid_structure, pointfit._solved_starts
+    monkeypatch.setattr(sensor, "ellipsoid_structure",
+                        lambda r: where.append(threading.current_thread().name) or real_structure(r))
+    monkeypatch.setattr(pointfit, "_solved_starts", lambda *a, **k: solved.append(1) or real_solved(*a, **k))
+    with pytest.raises(CannotCalibrate, match="did not move") as large:
+        bayescal.fit(still, sensor="accel", source="still.csv")
+    assert where and where[0].startswith("bayescal-figures") and not solved
+    with pytest.raises(CannotCalibrate) as small:
+        bayescal.fit(still[:2000], sensor="accel", source="still.csv")
+    assert str(large.value).split("(structure")[0] == str(small.value).split("(structure")[0]
+    assert where[1] == threading.current_thread().name  # a small session's check: in line, as before
+
+    def broken(*a, **k):
+        raise ValueError("a fault in the fit")
+
+    monkeypatch.setattr(pointfit.problem.Problem, "build", broken)
+    with pytest.raises(CannotCalibrate, match="did not move"):
+        bayescal.fit(still, sensor="accel")
+    moving = simulate("accel", n=sensor.OVERLAP_ROWS + 5000, noise=0.01, seed=8).readings
+    with pytest.raises(ValueError, match="a fault in the fit"):
+        bayescal.fit(moving, sensor="accel")
+
+
 def test_radial_flag_and_objective_in_the_file(tmp_path, capsys):
     path = tmp_path / "mag.csv"
     simulate("mag", n=800, noise=0.01, coverage="full", seed=4).to_csv(path)
