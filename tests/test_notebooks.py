@@ -1,4 +1,5 @@
-"""Every notebook in notebooks/ executes without error, with the small-sample setting (BAYESCAL_NB_FAST=1).
+"""Every notebook in notebooks/ executes without error, with the small-sample setting (BAYESCAL_NB_FAST=1); three
+of them with the slow tests (:data:`SLOW_NOTEBOOKS`).
 
 The notebooks run in memory through nbclient (what nbmake and ``jupyter nbconvert --execute`` use); the
 committed files and their outputs are left as they are (``make notebooks`` refreshes those).
@@ -42,7 +43,14 @@ def test_notebooks_are_committed_with_outputs():
         assert not errors, f"{path.name} was saved with an error: {errors[0].get('ename')}"
 
 
-@pytest.mark.parametrize("path", notebooks(), ids=lambda p: p.stem)
+# The notebooks of statistics over many sampled fits and sessions, and the real-time capture, run with the slow tests
+# (make test-slow; CI runs both): 107 of the fast suite's ~1 190 worker-seconds (2026-12-25), which took a fresh
+# clone's `make test` past the 10-minute line (611.8 s). The quickstart and the heading stay in `make test`.
+SLOW_NOTEBOOKS = {"02_paper_reproduced", "03_uncertainty", "04_capture"}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in SLOW_NOTEBOOKS else p
+                                  for p in notebooks()], ids=lambda p: p.stem)
 def test_notebook_runs(path, monkeypatch, tmp_path):
     monkeypatch.setenv("BAYESCAL_NB_FAST", "1")
     nb = nbformat.read(path, as_version=4)
