@@ -164,7 +164,9 @@ def test_record_stops_at_the_target_sd(tmp_path, env):
     final = dict(re.findall(r"(accel|mag) \w+, worst sd ([0-9.e+-]+)%", err))
     assert set(final) == {"accel", "mag"}, err
     final = {k: float(v) / 100 for k, v in final.items()}
-    assert max(final.values()) < 0.003, final
+    # printed to two significant digits (`.2g`): a sd just under the target prints as the target (a fresh clone's
+    # run on 2026-12-25 printed 0.3 % for a fit whose sd was below 0.003, as the line before it said)
+    assert max(final.values()) <= 0.003, final
     for s in seen:  # each state's sd_reached is its figures against the target; once reached, no fit
         fits = s["sensors"]  # follows: a state that reached it is the command's last line
         if fits and all(f.get("fitted") for f in fits.values()):
