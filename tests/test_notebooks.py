@@ -44,8 +44,8 @@ def test_notebooks_are_committed_with_outputs():
 
 
 # The notebooks of statistics over many sampled fits and sessions, and the real-time capture, run with the slow tests
-# (make test-slow; CI runs both): 107 of the fast suite's ~1 190 worker-seconds (2026-12-25), which took a fresh
-# clone's `make test` past the 10-minute line (611.8 s). The quickstart and the heading stay in `make test`.
+# (make test-slow; CI runs both): 20.8 + 35.2 + 34.1 s of one worker in the fast suite's run of 2026-12-25, which took a
+# fresh clone's `make test` past the 10-minute line (611.8 s). The quickstart and the heading stay in `make test`.
 SLOW_NOTEBOOKS = {"02_paper_reproduced", "03_uncertainty", "04_capture"}
 
 

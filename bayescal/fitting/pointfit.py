@@ -103,6 +103,7 @@ def fit_map(r, field: float, gauge: str, sensor: str, prior=None, seed: int = 0,
     prob = problem.Problem.build(r, field, gauge, pr, "gaussian")
     norm, a = prob.norm, prob.args
     prior_arr = geometric.prior_arrays(_priors.params(pr, gauge))
+    # (only where the starts race on a subsample: otherwise they read prob.sphere themselves, on this thread)
     sphere = beside.submit(prob.starts, None) if beside is not None and prob.n > START_ROWS else None
     phi, start, steps, tried = _mode(prob, prior_arr, pr, screen=True, ready=ready, sphere=sphere)
     cov_phi = checked_laplace(prob, phi)  # the i.i.d. mode: the estimate
@@ -152,16 +153,15 @@ def _mode(prob, prior_arr, pr, screen: bool, ready=None, sphere=None):
     starts are solved; ``sphere``, a future of ``prob.starts(None)``, stands for it."""
     r, field, gauge = prob.r, prob.field, prob.gauge
     sub = evenly_spaced(len(r), START_ROWS)
+    # above START_ROWS the starts race on a subsample, weighted to stand for every row and in the coordinates of prob
+    # (the LM rounds do not see the weight: the mode is found by Newton on every row, from their answer)
+    prob_s = None if sub is None else problem.Problem.build(r[sub], field, gauge, pr, "gaussian", w=prob.n / len(sub),
+                                                            norm=prob.norm, discrepancy=False)
+    if ready is not None:
+        ready()
     if sub is None:
-        if ready is not None:
-            ready()
         candidates, tried = _solved_starts(prob, prior_arr, screen)
-    else:  # the starts race on a subsample, weighted to stand for every row and in the coordinates of prob
-        # (the LM rounds do not see the weight: the mode is found by Newton on every row, from their answer)
-        prob_s = problem.Problem.build(r[sub], field, gauge, pr, "gaussian", w=prob.n / len(sub), norm=prob.norm,
-                                       discrepancy=False)
-        if ready is not None:
-            ready()
+    else:
         cands, tried = _solved_starts(prob_s, prior_arr, screen)
         phi_s, name, steps, ok = cands[_best(prob_s, cands, tried)]
         if not ok:  # a solve that did not converge: the subsample's mode first, Newton from it on every row

@@ -98,13 +98,12 @@ def fit(readings, sensor: str = "accel", model: str | None = None, field: float 
         raise InputError(f"field must be a positive number, not {field!r}", hint="pass --field F with F > 0")
 
     r, cleaning = clean(readings, source=source, lines=lines, rails=rails, max_rows=max_rows)
-    if residual != "geometric" or len(r) < OVERLAP_ROWS:
-        check_structure(r, source)
     if residual == "geometric":
         cal = _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, source)
         if not cal.converged and raise_on_failure:
             raise NotConverged(f"the fit did not converge ({cal.steps} steps from the {cal.quality.get('start')} start)")
     else:
+        check_structure(r, source)
         norm = nlls.Normaliser.of(r, field)
         tried, start_costs = nlls.solve_starts(r, field, gauge, ols.closed_form_starts(r, field, gauge), norm)
         best = best_solve(tried, source)
@@ -184,7 +183,9 @@ def _fit_geometric(r, sensor, gauge, field, cleaning, prior, dip_deg, seed, sour
     beside = len(r) >= OVERLAP_ROWS
     # what needs the readings alone runs beside the fit's problems and starts, on the worker, in this order: the
     # still-board check (joined before the first solve: check_structure's refusal, from there on the main thread),
-    # the sample noise (before the figures), the sphere start (fit_map)
+    # the sample noise (before the figures), the sphere start (fit_map); below OVERLAP_ROWS the check runs here
+    if not beside:
+        check_structure(r, source)
     structure = _beside().submit(ellipsoid_structure, r) if beside else None
     noise = _beside().submit(_verdict.sample_noise, r) if beside else None
 

@@ -337,7 +337,8 @@ def _add_starts(prepared: list) -> None:
     fit's closed-form starts, and fit's refusal of a still board (its row's error: the readings show no ellipsoid,
     :func:`bayescal.fitting.sensor.check_structure`, from the algebraic start's least squares), computed for the
     sessions of one gauge and length as batches of :data:`NUMPY_CHUNK` on threads (``fleet.parallel.threaded``; a
-    session's numbers are the same as alone). Should a batch fail, its sessions are done one by one, so that one session's error is its row's."""
+    session's numbers are the same as alone). Should a batch fail, its sessions are done one by one, so that one
+    session's error is its row's."""
     groups: dict = {}
     for p in prepared:
         groups.setdefault((p.gauge, p.field, len(p.r)), []).append(p)

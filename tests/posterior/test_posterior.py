@@ -102,8 +102,8 @@ def test_degree3_harmonics_orthonormal_and_orthogonal_to_the_ellipsoid():
 
 @pytest.mark.parametrize("sensor, gauge", [("accel", "triangular"), ("mag", "symmetric"), ("accel", "diagonal")])
 def test_the_checks_directions_from_the_normalised_readings_are_the_calibrated_readings(sensor, gauge):
-    """``distances_and_directions`` (one pass, normalised coordinates): the distances of ``distances`` to the bit, and the
-    directions of the calibrated readings ``A (r − b)`` in sensor units to rounding; ``harmonics3_rows`` is
+    """``distances_and_directions`` (one pass, normalised coordinates): the distances of ``distances`` to the bit, and
+    the directions of the calibrated readings ``A (r − b)`` in sensor units to rounding; ``harmonics3_rows`` is
     ``harmonics3`` to the bit."""
     from bayescal.fitting.nlls import Normaliser
     from bayescal.posterior.likelihood import distances, distances_and_directions
