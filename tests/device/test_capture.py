@@ -490,8 +490,7 @@ def test_emulate_record_fit_closes_without_flags(tmp_path, capsys):
     with --sensor both; a hand-turned session has no pauses, so the accelerometer uses its calmer rows."""
     from bayescal.cli.main import main
 
-    emu = spawn(["-m", "bayescal.cli.main", "emulate", "--rate", "400", "--turn-rate", "180", "--seed", "5",
-                 "--duration", "60"])
+    emu = spawn(["-m", "bayescal.cli.main", "emulate", "--rate", "200", "--seed", "5", "--duration", "60"])
     try:
         port = readline(emu.stdout).strip()
         out = tmp_path / "session.csv"
